@@ -1,0 +1,30 @@
+# All set-up from a machine that has only python3: `make demo` and `make test` create .venv,
+# install torch (TORCH_SPEC, default the local CPU build torch==2.13.0) and the package.
+PY ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+DEMO_OUT ?= runs/demo
+
+.PHONY: setup demo test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $@
+
+setup: $(VENV)/.installed
+
+demo: setup
+	$(BIN)/visionpad demo --out $(DEMO_OUT)
+
+test: setup
+	$(BIN)/python -m pytest -q tests
+
+bench: setup
+	$(BIN)/python benchmarks/prep.py
+	$(BIN)/python benchmarks/render.py
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info

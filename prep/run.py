@@ -1,0 +1,166 @@
+"""Orchestration of ``visionpad prep``: scan -> preflight -> plan -> write shards -> index last."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
+from visionpad.prep import schema
+from visionpad.prep.errors import PrepError
+from visionpad.prep.index import INDEX_NAME, REJECTED_NAME
+from visionpad.prep.scan import load_nuscenes, scan
+from visionpad.prep.shard_writer import write_shard
+
+logger = logging.getLogger(__name__)
+PREFLIGHT_SHOW = 5
+
+
+@dataclass
+class PrepOptions:
+    dataroot: str
+    out: str
+    version: str = "v1.0-mini"
+    split: str | None = None
+    workers: int = 1
+    image_size: tuple[int, int] | None = None   # None = original bytes passed through
+    shard_size_mb: float = 512.0                # whole scenes are grouped until a shard reaches this
+    strict: bool = False                        # a rejected image fails the run instead of being listed
+    check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
+
+
+def parse_image_size(s: str) -> tuple[int, int] | None:
+    if s == "original":
+        return None
+    try:
+        w, h = (int(x) for x in s.lower().split("x"))
+        assert w > 0 and h > 0
+    except (ValueError, AssertionError):
+        raise PrepError(f"--image-size must be 'original' or WxH like 800x450, got {s!r}") from None
+    return w, h
+
+
+def _preflight(dataroot: Path, scenes) -> dict[str, int]:
+    """Size of every file the shards need; PrepError with the exact count if any is missing."""
+    sizes, missing = {}, []
+    for sc in scenes:
+        for fn, tok, kind in sc.files:
+            p = dataroot / fn
+            try:
+                sizes[fn] = p.stat().st_size
+            except FileNotFoundError:
+                missing.append((fn, tok, kind))
+    if missing:
+        first = "\n".join(f"  {kind} {tok}: {fn}" for fn, tok, kind in missing[:PREFLIGHT_SHOW])
+        raise PrepError(f"preflight: {len(missing)} file(s) referenced by the tables are missing under "
+                        f"{dataroot} (first {min(PREFLIGHT_SHOW, len(missing))}):\n{first}\nno shard was written")
+    return sizes
+
+
+def _plan(scenes, sizes, target_bytes) -> list[list]:
+    groups, cur, cur_bytes = [], [], 0
+    for sc in scenes:
+        b = sum(sizes[fn] for fn, _, _ in sc.files)
+        if cur and cur_bytes + b > target_bytes:
+            groups.append(cur)
+            cur, cur_bytes = [], 0
+        cur.append(sc)
+        cur_bytes += b
+    if cur:
+        groups.append(cur)
+    return groups
+
+
+def _spec_hash(scenes_json, opts: dict) -> str:
+    return hashlib.sha256(json.dumps([scenes_json, opts], sort_keys=True).encode()).hexdigest()
+
+
+def _reusable(out: Path, name: str, spec: str) -> dict | None:
+    """The shard's done-record if its files exist and verify against it (resume after a crash)."""
+    done = out / f"{name}.done.json"
+    if not done.exists():
+        return None
+    try:
+        rec = json.loads(done.read_text())
+    except json.JSONDecodeError:
+        return None
+    if rec.get("spec") != spec:
+        return None
+    for f in rec["files"].values():
+        p = out / f["file"]
+        if not p.exists() or p.stat().st_size != f["bytes"] or sha256_file(p) != f["sha256"]:
+            return None
+    return rec
+
+
+def run_prep(opt: PrepOptions, progress=None) -> dict:
+    """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish."""
+    t0 = time.time()
+    dataroot = Path(opt.dataroot).resolve()
+    nusc = load_nuscenes(str(dataroot), opt.version)
+    scenes = scan(nusc, opt.split)
+    sizes = _preflight(dataroot, scenes)
+    out = Path(opt.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stale = remove_stale_tmp(out)
+    if stale:
+        logger.info("removed %d temp file(s) left by an interrupted run", stale)
+    fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode}
+    jobs, reused = [], []
+    for i, group in enumerate(_plan(scenes, sizes, opt.shard_size_mb * 2**20)):
+        name = f"shard-{i:05d}"
+        scenes_json = [{"token": s.token, "name": s.name, "cams": s.cams, "keyframes": s.keyframes} for s in group]
+        spec = _spec_hash(scenes_json, fmt_opts)
+        rec = _reusable(out, name, spec)
+        if rec is not None:
+            reused.append(rec)
+            continue
+        jobs.append({"name": name, "out": str(out), "dataroot": str(dataroot), "scenes": scenes_json, "spec": spec,
+                     "image_size": opt.image_size, "check_decode": opt.check_decode})
+    if reused:
+        logger.info("resuming: %d shard(s) verified and kept, %d to write", len(reused), len(jobs))
+    results = list(reused)
+
+    def finish(res):
+        atomic_write_json(out / f"{res['name']}.done.json", res)
+        results.append(res)
+        if progress:
+            progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
+
+    if opt.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(min(opt.workers, len(jobs))) as ex:
+            for res in ex.map(write_shard, jobs):
+                finish(res)
+    else:
+        for job in jobs:
+            finish(write_shard(job))
+    results.sort(key=lambda r: r["name"])
+    rejected = [r for res in results for r in res["rejected"]]
+    if rejected and opt.strict:
+        raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
+    atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
+    shards = [{"name": r["name"], "scenes": r["scenes"], "scene_names": r["scene_names"], "files": r["files"]}
+              for r in results]
+    index = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "source": {"dataroot": str(dataroot), "version": opt.version, "split": opt.split},
+        "options": {k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers")},
+        "pixel_centre_convention": "opencv (integer coordinates are pixel centres)",
+        "num_scenes": len(scenes),
+        "num_images": sum(s["files"]["cams"]["rows"] for s in shards),
+        "num_keyframes": sum(s["files"]["keyframes"]["rows"] for s in shards),
+        "num_rejected": len(rejected),
+        "shards": shards,
+    }
+    atomic_write_json(out / INDEX_NAME, index)
+    nbytes = sum(f["bytes"] for s in shards for f in s["files"].values())
+    summary = {"scenes": len(scenes), "shards": len(shards), "images": index["num_images"],
+               "keyframes": index["num_keyframes"], "rejected": len(rejected), "bytes": nbytes,
+               "seconds": round(time.time() - t0, 3), "reused_shards": len(reused)}
+    logger.info("prep done: %s", summary)
+    return summary

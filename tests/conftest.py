@@ -1,0 +1,40 @@
+"""Shared fixtures: one small synthetic world and its shards per test session (CPU, seconds)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+torch.set_num_threads(2)
+
+TINY = dict(scenes=6, seconds=1.5, width=64, height=36, seed=3, supersample=1, drop_prob=0.08,
+            occ_min=(-16.0, -16.0, -2.0), occ_max=(16.0, 16.0, 4.0), occ_voxel=1.0)
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+    from visionpad.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("synth")
+    generate(SynthOptions(out=str(root), workers=2, **TINY))
+    return root
+
+
+@pytest.fixture(scope="session")
+def nusc(synth_root):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes("v1.0-mini", str(synth_root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def shards(synth_root, tmp_path_factory):
+    from visionpad.prep import PrepOptions, run_prep
+
+    out = tmp_path_factory.mktemp("shards")
+    # tiny shard size: one scene per shard, so multi-shard paths are exercised
+    run_prep(PrepOptions(dataroot=str(synth_root), out=str(out), shard_size_mb=0.001, workers=1))
+    return out

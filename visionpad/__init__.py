@@ -1,0 +1,6 @@
+"""VisionPAD toolkit: nuScenes -> Arrow shards -> self-supervised 3D Gaussian pre-training.
+
+Conventions (written once, followed everywhere) are in :mod:`visionpad.conventions`.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""The ``visionpad`` command line: one module per subcommand."""

@@ -1,0 +1,51 @@
+"""Convert a nuScenes dataroot into Arrow IPC shards through the real nuscenes-devkit.
+
+Per camera image (key frames and sweeps): tokens, channel, timestamp, prev/next of the same camera
+and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego from the image's own
+records, and the JPEG bytes. Per key frame: LIDAR_TOP points and annotation boxes. index.json is
+written last; every file atomically. Re-running resumes: shards whose hash verifies are kept.
+
+Exit codes: 0 ok, 2 bad input (dataroot, version, split, missing files, --strict rejections).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from tqdm import tqdm
+
+from visionpad.prep import PrepError, PrepOptions, run_prep
+from visionpad.prep.run import parse_image_size
+
+HELP = "nuScenes -> Arrow shards"
+
+
+def add_arguments(p):
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--out", required=True, help="shard folder to write")
+    p.add_argument("--split", default=None, help="devkit split (mini_train, val, ...) or a name in splits.json")
+    p.add_argument("--workers", type=int, default=1, help="processes writing shards in parallel")
+    p.add_argument("--image-size", default="original", help="'original' (bytes passed through) or WxH (re-encoded)")
+    p.add_argument("--shard-size-mb", type=float, default=512.0, help="target shard size (whole scenes per shard)")
+    p.add_argument("--strict", action="store_true", help="fail on any rejected image instead of listing it")
+    p.add_argument("--check-decode", action="store_true", help="fully decode every JPEG while checking")
+
+
+def run(args) -> int:
+    try:
+        opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
+                          workers=args.workers, image_size=parse_image_size(args.image_size),
+                          shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode)
+        with tqdm(desc="prep images", unit="img") as bar:
+            summary = run_prep(opt, progress=bar.update)
+    except PrepError as e:
+        logging.getLogger("visionpad.prep").error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("scenes {scenes}  shards {shards}  images {images}  keyframes {keyframes}  rejected {rejected}  "
+          "MB {mb:.1f}  seconds {seconds}".format(mb=summary["bytes"] / 2**20, **summary))
+    if summary["rejected"]:
+        print(f"{summary['rejected']} image(s) rejected: see {args.out}/rejected.jsonl")
+    return 0

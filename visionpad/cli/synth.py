@@ -1,0 +1,38 @@
+"""Write the embedded synthetic world as a nuScenes v1.0 dataroot.
+
+The real nuscenes-devkit loads it (NuScenes(version, dataroot)); ground truth that nuScenes does
+not have (metric depth, velocity, occupancy) is written beside the tables in visionpad_gt/.
+Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+from visionpad.synth import SynthOptions, generate
+
+HELP = "write the synthetic world in nuScenes layout"
+
+
+def add_arguments(p):
+    d = SynthOptions(out="")
+    p.add_argument("--out", required=True, help="dataroot to write")
+    p.add_argument("--version", default=d.version)
+    p.add_argument("--scenes", type=int, default=d.scenes, help="number of scenes (official scene names)")
+    p.add_argument("--seconds", type=float, default=d.seconds, help="seconds per scene")
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--drop-prob", type=float, default=d.drop_prob, help="probability of a dropped camera sweep")
+    p.add_argument("--supersample", type=int, default=d.supersample, help="anti-aliasing factor per axis")
+    p.add_argument("--workers", type=int, default=1)
+
+
+def run(args) -> int:
+    opt = SynthOptions(out=args.out, version=args.version, scenes=args.scenes, seconds=args.seconds,
+                       width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
+                       supersample=args.supersample, workers=args.workers)
+    with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
+        generate(opt, progress=lambda: bar.update(1))
+    print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")
+    return 0

@@ -1,0 +1,59 @@
+"""The conventions of the whole project, written once.
+
+Shape glossary (used in every `# [..]` shape comment)
+-----------------------------------------------------
+``B`` batch, ``V`` cameras (views), ``H, W`` image height/width, ``C`` channels,
+``X, Y, Z`` voxel grid, ``N`` Gaussians, ``P`` pixels/rays, ``D`` rendered channels,
+``S`` adjacent (source) frames, ``M`` points.
+
+Frames and poses
+----------------
+* Frames: ``cam`` (OpenCV: x right, y down, z forward), ``ego`` (x forward, y left, z up),
+  ``lidar`` and ``global`` (the log's map frame), exactly as nuScenes.
+* Poses are 4x4 homogeneous matrices named ``T_<to>_<from>``: ``T_ego_cam`` maps camera-frame
+  points into the ego frame (nuScenes ``calibrated_sensor``), ``T_global_ego`` maps ego-frame
+  points into the global frame (nuScenes ``ego_pose`` of *that* sample_data).
+* ``T_camadj_cam = inv(T_global_ego_adj @ T_ego_cam_adj) @ T_global_ego @ T_ego_cam`` maps
+  current-camera points into the adjacent camera (photometric reprojection);
+  ``T_egoadj_ego = inv(T_global_ego_adj) @ T_global_ego`` maps current-ego points into the
+  adjacent ego frame (voxel warping).
+* ``viewmat`` (rasterizer input) is world->camera, i.e. ``T_cam_world``.
+
+Quaternions
+-----------
+(w, x, y, z), real part first, as nuScenes, pyquaternion, kornia and gsplat. Never scipy's default.
+
+Pixel centres
+-------------
+* Shards, datasets and every ``K`` a user sees follow nuScenes/OpenCV: the centre of pixel
+  column ``u`` is at continuous coordinate ``u`` (integer = pixel centre).
+* The rasterizer (gsplat's convention) samples pixel (i, j) at (i + 0.5, j + 0.5) in its ``K``.
+  The one conversion between the two is :func:`visionpad.geometry.camera.K_opencv_to_raster`
+  (adds 0.5 to cx, cy); it is called where cameras are built for rendering, nowhere else.
+* Resizing an image by (sx, sy) with pixel-area semantics (cv2.resize, align_corners=False) maps
+  ``fx' = sx*fx, cx' = sx*(cx + 0.5) - 0.5`` (same for y): :func:`visionpad.geometry.camera.scale_K`.
+
+Voxel grids
+-----------
+Stored as ``[B, C, X, Y, Z]``; voxel (i, j, k) has its centre at
+``min + (index + 0.5) * voxel_size``. ``grid_sample`` on a 5-D input ``[N, C, D, H, W]`` reads
+``grid[..., 0]`` along W, ``grid[..., 1]`` along H and ``grid[..., 2]`` along D: with X, Y, Z
+stored as D, H, W the grid's last axis holds normalised (z, y, x).
+See :func:`visionpad.geometry.voxels.metric_to_grid_sample`.
+
+Time
+----
+Timestamps are integer microseconds (int64); time differences for velocities are seconds (float).
+"""
+
+CAMERA_CHANNELS = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+"""The six nuScenes cameras in the order the converters (and our shards) use."""
+
+LIDAR_CHANNEL = "LIDAR_TOP"

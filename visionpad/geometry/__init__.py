@@ -1,0 +1,1 @@
+"""Pure geometry functions (numpy for data preparation, torch for the model)."""

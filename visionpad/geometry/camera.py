@@ -1,0 +1,41 @@
+"""Pinhole intrinsics helpers. The pixel-centre conventions are in :mod:`visionpad.conventions`."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def scale_K(K, sx: float, sy: float):
+    """Intrinsics after resizing an image by (sx, sy) with pixel-area semantics.
+
+    OpenCV convention (integer = pixel centre): ``fx' = sx*fx``, ``cx' = sx*(cx+0.5) - 0.5``.
+    Works for numpy ``[..., 3, 3]`` and torch ``[..., 3, 3]``.
+    """
+    K2 = K.copy() if isinstance(K, np.ndarray) else K.clone()
+    K2[..., 0, 0] = K[..., 0, 0] * sx
+    K2[..., 0, 1] = K[..., 0, 1] * sx
+    K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K2[..., 1, 1] = K[..., 1, 1] * sy
+    K2[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
+def K_opencv_to_raster(K: torch.Tensor) -> torch.Tensor:  # [..., 3, 3]
+    """OpenCV K (integer = pixel centre) -> rasterizer K (pixel (i, j) sampled at i+0.5, j+0.5).
+
+    The rasterizer evaluates pixel column u at continuous coordinate u + 0.5 of its K; for that
+    point to be the OpenCV pixel centre u, the principal point moves by +0.5.
+    """
+    K2 = K.clone()
+    K2[..., 0, 2] = K[..., 0, 2] + 0.5
+    K2[..., 1, 2] = K[..., 1, 2] + 0.5
+    return K2
+
+
+def crop_K(K, x0: float, y0: float):
+    """Intrinsics after cropping the image at top-left (x0, y0)."""
+    K2 = K.copy() if isinstance(K, np.ndarray) else K.clone()
+    K2[..., 0, 2] = K[..., 0, 2] - x0
+    K2[..., 1, 2] = K[..., 1, 2] - y0
+    return K2

@@ -1,0 +1,58 @@
+"""Crash-safe file writing and hashing: temp file + fsync + rename, then fsync the directory."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+HASH_CHUNK_BYTES = 8 << 20
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(str(path), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def tmp_path_for(path: Path) -> Path:
+    """Temp name beside ``path``; a leftover from a killed run is recognisable and removable."""
+    return path.with_name(f".{path.name}.tmp.{os.getpid()}")
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    path = Path(path)
+    tmp = tmp_path_for(path)
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def atomic_write_json(path: Path | str, obj, indent: int | None = 1) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=indent, sort_keys=False) + "\n").encode())
+
+
+def sha256_file(path: Path | str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(HASH_CHUNK_BYTES)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def remove_stale_tmp(folder: Path) -> int:
+    """Delete temp files left by killed writers (``.<name>.tmp.<pid>``); returns how many."""
+    n = 0
+    for p in folder.glob(".*.tmp.*"):
+        p.unlink(missing_ok=True)
+        n += 1
+    return n

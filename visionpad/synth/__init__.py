@@ -1,0 +1,5 @@
+"""A procedural driving world written in the exact nuScenes v1.0 layout (see :func:`generate`)."""
+
+from visionpad.synth.writer import SynthOptions, generate
+
+__all__ = ["SynthOptions", "generate"]

@@ -1,0 +1,283 @@
+"""Scene layout, ego trajectory and an exact numpy ray caster for the synthetic world.
+
+Everything is analytic: ground plane z = 0, oriented boxes (buildings, parked and moving
+vehicles, pedestrians, barriers) with constant velocity, and a sky at infinity. The ray caster
+returns the colour, the camera-z depth, the world velocity and the object id of every ray, so
+images, lidar and ground truth come from one consistent model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from visionpad.synth.texture import fbm
+
+# Object kinds; categories are real nuScenes names (sample_annotation.category_name).
+KIND_BUILDING, KIND_VEHICLE, KIND_PEDESTRIAN, KIND_BARRIER = 0, 1, 2, 3
+KIND_CATEGORY = {
+    KIND_BUILDING: None,  # static structure: not annotated, as in nuScenes
+    KIND_VEHICLE: "vehicle.car",
+    KIND_PEDESTRIAN: "human.pedestrian.adult",
+    KIND_BARRIER: "movable_object.barrier",
+}
+# Occupancy labels written to the ground truth.
+LABEL_FREE, LABEL_GROUND, LABEL_STRUCTURE, LABEL_VEHICLE, LABEL_PEDESTRIAN, LABEL_BARRIER = range(6)
+KIND_LABEL = {KIND_BUILDING: LABEL_STRUCTURE, KIND_VEHICLE: LABEL_VEHICLE,
+              KIND_PEDESTRIAN: LABEL_PEDESTRIAN, KIND_BARRIER: LABEL_BARRIER}
+
+HIT_SKY, HIT_GROUND = -2, -1
+SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
+AMBIENT = 0.45
+# Rays are cast with d = R @ K^-1 [u, v, 1], whose camera z is 1, so the ray parameter is the
+# camera-z depth. Slabs divide by direction components; this keeps them finite.
+_DIR_EPS = 1e-12
+
+
+@dataclass
+class Scene:
+    """One scene's world state, in the global frame at scene time t = 0 (seconds)."""
+
+    speed: float            # ego speed, m/s
+    yaw_rate: float         # ego yaw rate, rad/s
+    start_xy: np.ndarray    # [2]
+    start_yaw: float
+    center0: np.ndarray     # [M, 3] box centres at t = 0
+    size_wlh: np.ndarray    # [M, 3] nuScenes order (width, length, height)
+    yaw: np.ndarray         # [M]
+    velocity: np.ndarray    # [M, 3] m/s, constant
+    kind: np.ndarray        # [M] int
+    color: np.ndarray       # [M, 3] RGB in [0, 1]
+    seed: int
+    ground_seed: int
+
+    def ego_pose(self, t: float) -> tuple[np.ndarray, float]:
+        """Ego (x, y) and yaw at scene time t (unicycle, constant speed and yaw rate)."""
+        yaw = self.start_yaw + self.yaw_rate * t
+        if abs(self.yaw_rate) < 1e-9:
+            xy = self.start_xy + self.speed * t * np.array([np.cos(self.start_yaw), np.sin(self.start_yaw)])
+        else:
+            r = self.speed / self.yaw_rate
+            xy = self.start_xy + r * np.array([np.sin(yaw) - np.sin(self.start_yaw),
+                                               -np.cos(yaw) + np.cos(self.start_yaw)])
+        return xy, yaw
+
+    def centers(self, t: float) -> np.ndarray:  # [M, 3]
+        return self.center0 + self.velocity * t
+
+
+def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
+    """Lay out a street: buildings, parked cars, traffic in both lanes, pedestrians, barriers."""
+    speed = float(rng.uniform(3.0, 8.0))
+    yaw_rate = float(rng.uniform(-0.01, 0.01))
+    start_xy = rng.uniform(300.0, 1500.0, size=2)
+    start_yaw = float(rng.uniform(-np.pi, np.pi))
+    tmp = Scene(speed, yaw_rate, start_xy, start_yaw, *([np.zeros((0, 3))] * 2), np.zeros(0),
+                np.zeros((0, 3)), np.zeros(0, int), np.zeros((0, 3)), seed, seed)
+    length = speed * duration_s
+
+    def frame_at(s: float):
+        # Road frame at arc length s: position, tangent, left normal.
+        t = s / max(speed, 1e-6)
+        xy, yaw = tmp.ego_pose(t) if speed > 0 else (start_xy, start_yaw)
+        tan = np.array([np.cos(yaw), np.sin(yaw)])
+        return xy, tan, np.array([-tan[1], tan[0]]), yaw
+
+    centers, sizes, yaws, vels, kinds, colors = [], [], [], [], [], []
+
+    def add(s, lateral, wlh, kind, color, yaw_off=0.0, vel_along=0.0):
+        xy, tan, nrm, yaw = frame_at(s)
+        p = xy + lateral * nrm
+        centers.append([p[0], p[1], wlh[2] / 2.0])
+        sizes.append(wlh)
+        yaws.append(yaw + yaw_off)
+        v = vel_along * tan
+        vels.append([v[0], v[1], 0.0])
+        kinds.append(kind)
+        colors.append(color)
+
+    s_lo, s_hi = -40.0, length + 70.0
+    for side in (-1, 1):
+        s = s_lo
+        while s < s_hi:  # buildings
+            ln = rng.uniform(8.0, 16.0)
+            depth = rng.uniform(6.0, 12.0)
+            h = rng.uniform(5.0, 16.0)
+            lat = side * (rng.uniform(12.0, 16.0) + depth / 2)
+            add(s + ln / 2, lat, [depth, ln, h], KIND_BUILDING, rng.uniform(0.35, 0.85, 3))
+            s += ln + rng.uniform(1.0, 5.0)
+        s = s_lo
+        while s < s_hi:  # parked cars
+            if rng.random() < 0.6:
+                add(s, side * rng.uniform(5.6, 6.4), [rng.uniform(1.7, 2.0), rng.uniform(3.9, 4.8), rng.uniform(1.4, 1.7)],
+                    KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=rng.uniform(-0.05, 0.05))
+            s += rng.uniform(6.0, 12.0)
+        for _ in range(int(rng.integers(2, 5))):  # pedestrians on the sidewalk
+            walk = rng.choice([0.0, 1.2, -1.2])
+            add(rng.uniform(s_lo, s_hi), side * rng.uniform(8.0, 9.5), [0.6, 0.6, rng.uniform(1.6, 1.85)],
+                KIND_PEDESTRIAN, rng.uniform(0.1, 0.9, 3), vel_along=walk)
+        for _ in range(int(rng.integers(1, 3))):  # barriers at the kerb
+            add(rng.uniform(s_lo, s_hi), side * rng.uniform(4.3, 4.8), [0.5, 2.0, 1.0], KIND_BARRIER,
+                np.array([0.9, 0.5, 0.1]))
+    for _ in range(int(rng.integers(3, 7))):  # traffic, constant velocity, both lanes
+        same = rng.random() < 0.5
+        v = speed + rng.uniform(-2.5, 3.0) if same else -rng.uniform(4.0, 9.0)
+        add(rng.uniform(s_lo + 10, s_hi), 1.8 * (-1 if same else 1),
+            [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
+            KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), vel_along=v)
+    return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),
+                 np.array(yaws, float), np.array(vels, float), np.array(kinds, int), np.array(colors, float),
+                 seed, seed + 17)
+
+
+def box_rotations(yaw: np.ndarray) -> np.ndarray:  # [M] -> [M, 3, 3]
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros((len(yaw), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def cast(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray, max_dist: float = 150.0,
+         forward: np.ndarray | None = None, cos_half_fov: float = -1.0):
+    """Cast rays ``origin [3] + s * dirs [P, 3]`` at scene time t.
+
+    ``forward``/``cos_half_fov`` optionally cull boxes outside a view cone (exact: a box is kept
+    when any part of its bounding sphere can be inside the cone).
+    Returns (s [P] with inf for sky, hit [P] object index / HIT_GROUND / HIT_SKY,
+    local [P, 3] hit point in the object's frame (world point for the ground),
+    normal_axis [P] (0/1/2 box face axis; 2 for ground)).
+    """
+    P = len(dirs)
+    best = np.full(P, np.inf)
+    hit = np.full(P, HIT_SKY, dtype=np.int64)
+    dz = dirs[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_g = np.where(dz < -_DIR_EPS, -origin[2] / dz, np.inf)
+    g = s_g < best
+    best[g] = s_g[g]
+    hit[g] = HIT_GROUND
+    axis = np.full(P, 2, dtype=np.int64)
+
+    centers = scene.centers(t)
+    half = scene.size_wlh[:, [1, 0, 2]] / 2.0  # box frame: x along length, y along width
+    rad = np.linalg.norm(half, axis=1)
+    rel = centers - origin[None]
+    dist = np.linalg.norm(rel, axis=1)
+    keep = dist < max_dist + rad
+    if forward is not None:
+        # angle between the cone axis and the sphere centre, minus the sphere's angular radius
+        cosang = rel @ forward / np.maximum(dist, 1e-9)
+        ang = np.arccos(np.clip(cosang, -1, 1)) - np.arcsin(np.clip(rad / np.maximum(dist, 1e-9), 0, 1))
+        keep &= (dist <= rad) | (ang < np.arccos(np.clip(cos_half_fov, -1, 1)))
+    idx = np.nonzero(keep)[0]
+    if len(idx):
+        c, s_ = np.cos(scene.yaw[idx]), np.sin(scene.yaw[idx])
+        ro = origin[None] - centers[idx]                        # [m, 3]
+        o_l = np.stack([c * ro[:, 0] + s_ * ro[:, 1], -s_ * ro[:, 0] + c * ro[:, 1], ro[:, 2]], 1)
+        dx, dy = dirs[:, 0:1], dirs[:, 1:2]
+        tmin = np.full((P, len(idx)), -np.inf)
+        tmax = np.full((P, len(idx)), np.inf)
+        ax_arg = np.zeros((P, len(idx)), np.int8)
+        for a, d_a in enumerate((c * dx + s_ * dy, -s_ * dx + c * dy, np.broadcast_to(dirs[:, 2:3], (P, len(idx))))):
+            d_a = np.where(np.abs(d_a) < _DIR_EPS, _DIR_EPS, d_a)
+            inv = 1.0 / d_a
+            t1 = (-half[idx, a] - o_l[:, a]) * inv
+            t2 = (half[idx, a] - o_l[:, a]) * inv
+            lo = np.minimum(t1, t2)
+            upd = lo > tmin
+            tmin = np.where(upd, lo, tmin)
+            ax_arg = np.where(upd, np.int8(a), ax_arg)
+            tmax = np.minimum(tmax, np.maximum(t1, t2))
+        ok = (tmax >= tmin) & (tmin > 0)
+        tmin = np.where(ok, tmin, np.inf)                        # [P, m]
+        j = tmin.argmin(1)
+        ar = np.arange(P)
+        s_b = tmin[ar, j]
+        b = s_b < best
+        best[b] = s_b[b]
+        hit[b] = idx[j[b]]
+        axis[b] = ax_arg[ar, j][b]
+    fin = np.isfinite(best)
+    pts = origin[None] + np.where(fin, best, 0.0)[:, None] * dirs
+    local = pts.copy()
+    bi = hit >= 0
+    if bi.any():
+        R = box_rotations(scene.yaw[hit[bi]])
+        local[bi] = np.einsum("pji,pj->pi", R, pts[bi] - centers[hit[bi]])
+    return best, hit, local, axis
+
+
+def shade(scene: Scene, hit: np.ndarray, local: np.ndarray, axis: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """RGB in [0, 1] for cast rays: textured, Lambert-shaded, view-independent (photo-consistent)."""
+    P = len(hit)
+    rgb = np.zeros((P, 3))
+    sky = hit == HIT_SKY
+    if sky.any():
+        d = dirs[sky] / np.linalg.norm(dirs[sky], axis=1, keepdims=True)
+        e = np.clip(d[:, 2], 0, 1)[:, None]
+        rgb[sky] = (1 - e) * np.array([0.78, 0.82, 0.9]) + e * np.array([0.35, 0.55, 0.85])
+    gr = hit == HIT_GROUND
+    if gr.any():
+        x, y = local[gr, 0], local[gr, 1]
+        n1 = fbm(x, y, scene.ground_seed, 0.08, 2)[:, None]
+        n2 = fbm(x, y, scene.ground_seed + 1, 1.2, 3)[:, None]
+        base = (1 - n1) * np.array([0.33, 0.33, 0.35]) + n1 * np.array([0.45, 0.42, 0.33])
+        rgb[gr] = base * (0.55 + 0.9 * n2) * (AMBIENT + (1 - AMBIENT) * SUN[2])
+    bx = hit >= 0
+    if bx.any():
+        h = hit[bx]
+        loc = local[bx]
+        ax = axis[bx]
+        half = scene.size_wlh[h][:, [1, 0, 2]] / 2.0
+        # face coordinates: the two box axes other than the normal axis
+        u = np.where(ax == 0, loc[:, 1], loc[:, 0])
+        v = np.where(ax == 2, loc[:, 1], loc[:, 2])
+        seed = h * 3 + ax + scene.seed * 1000
+        n = fbm(u, v, seed, 1.5, 3)
+        col = scene.color[h] * (0.55 + 0.8 * n)[:, None]
+        kind = scene.kind[h]
+        # building windows and vehicle glass: strong, structured texture
+        win = ((kind == KIND_BUILDING) & (ax != 2) & (np.mod(u, 2.6) > 0.7) & (np.mod(v, 3.2) > 1.1)
+               | (kind == KIND_VEHICLE) & (ax != 2) & (loc[:, 2] > 0.05 * half[:, 2]))
+        col[win] = col[win] * 0.35 + np.array([0.1, 0.15, 0.25])
+        sign = np.sign(np.take_along_axis(loc / half, ax[:, None], 1)[:, 0])
+        nrm_local = np.zeros((len(h), 3))
+        nrm_local[np.arange(len(h)), ax] = sign
+        nrm = np.einsum("pij,pj->pi", box_rotations(scene.yaw[h]), nrm_local)
+        lam = AMBIENT + (1 - AMBIENT) * np.clip(nrm @ SUN, 0, 1)
+        rgb[bx] = col * lam[:, None]
+    return np.clip(rgb, 0.0, 1.0)
+
+
+def velocity_of(scene: Scene, hit: np.ndarray) -> np.ndarray:  # [P] -> [P, 3]
+    v = np.zeros((len(hit), 3))
+    bx = hit >= 0
+    v[bx] = scene.velocity[hit[bx]]
+    return v
+
+
+def occupancy(scene: Scene, t: float, T_global_ego: np.ndarray, grid_min, grid_max, voxel) -> tuple[np.ndarray, np.ndarray]:
+    """Semantic occupancy [X, Y, Z] (uint8 labels) and per-voxel world velocity [X, Y, Z, 2]
+    of the voxel grid in the ego frame at time t (voxel centres tested against the analytic world)."""
+    grid_min, grid_max = np.asarray(grid_min, float), np.asarray(grid_max, float)
+    dims = np.round((grid_max - grid_min) / voxel).astype(int)
+    axes = [grid_min[i] + (np.arange(dims[i]) + 0.5) * voxel for i in range(3)]
+    ctr = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    glob = ctr @ T_global_ego[:3, :3].T + T_global_ego[:3, 3]
+    labels = np.zeros(len(ctr), np.uint8)
+    vel = np.zeros((len(ctr), 2), np.float32)
+    zc = glob[:, 2]
+    labels[np.abs(zc) <= voxel / 2] = LABEL_GROUND
+    labels[zc < -voxel / 2] = LABEL_GROUND  # below the road surface is solid
+    centers = scene.centers(t)
+    half = scene.size_wlh[:, [1, 0, 2]] / 2.0
+    R = box_rotations(scene.yaw)
+    reach = np.linalg.norm(grid_max[:2] - grid_min[:2]) / 2 + np.linalg.norm(half, axis=1)
+    ego_xy = T_global_ego[:2, 3]
+    for m in np.nonzero(np.linalg.norm(centers[:, :2] - ego_xy, axis=1) < reach)[0]:
+        loc = (glob - centers[m]) @ R[m]
+        inside = np.all(np.abs(loc) <= half[m], axis=1)
+        labels[inside] = KIND_LABEL[int(scene.kind[m])]
+        vel[inside] = scene.velocity[m, :2]
+    return labels.reshape(*dims), vel.reshape(*dims, 2)

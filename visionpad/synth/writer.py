@@ -1,0 +1,354 @@
+"""Write the synthetic world as a nuScenes v1.0 dataroot that the real devkit loads.
+
+Layout: ``<dataroot>/<version>/*.json`` (the 13 tables), ``samples/`` and ``sweeps/`` (camera
+JPEGs, LIDAR_TOP ``.pcd.bin``), ``maps/<md5>.png``. Ground truth that real nuScenes does not
+have lives beside the tables, in ``<dataroot>/visionpad_gt/`` (see ``GT_README``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from visionpad.geometry.camera import scale_K
+from visionpad.geometry.poses import pose_matrix_np, rotmat_to_quat_np, quat_to_rotmat_np, yaw_quat
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json
+from visionpad.synth import rig, world
+
+logger = logging.getLogger(__name__)
+
+CATEGORIES = [
+    "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.wheelchair",
+    "human.pedestrian.stroller", "human.pedestrian.personal_mobility", "human.pedestrian.police_officer",
+    "human.pedestrian.construction_worker", "animal", "vehicle.car", "vehicle.motorcycle", "vehicle.bicycle",
+    "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.truck", "vehicle.construction",
+    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.trailer", "movable_object.barrier",
+    "movable_object.trafficcone", "movable_object.pushable_pullable", "movable_object.debris",
+    "static_object.bicycle_rack",
+]
+ATTRIBUTES = ["vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
+              "pedestrian.moving", "pedestrian.standing", "pedestrian.sitting_lying_down"]
+VISIBILITY = [("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")]
+LOCATIONS = ["singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage"]
+BASE_TIMESTAMP_US = 1_532_402_927_000_000
+SCENE_SPACING_US = 200_000_000
+ANNOTATION_RANGE_M = 50.0
+MOVING_SPEED_MPS = 0.2
+CALIB_ROT_JITTER_RAD = np.deg2rad(0.2)
+CALIB_TRANS_JITTER_M = 0.01
+TRIGGER_JITTER_US = 300
+
+GT_README = {
+    "images/<sample_data_token>.npz": {
+        "depth": "float32 [H, W]: camera-frame z depth in metres at each pixel centre; 0 = no surface (sky)",
+        "velocity": "float16 [H, W, 3]: world-frame velocity (m/s) of the surface seen at each pixel",
+        "object": "int32 [H, W]: object index hit (-1 ground, -2 sky)",
+    },
+    "occupancy/<sample_token>.npz": {
+        "labels": "uint8 [X, Y, Z]: 0 free, 1 ground, 2 structure, 3 vehicle, 4 pedestrian, 5 barrier",
+        "velocity": "float16 [X, Y, Z, 2]: world-frame (vx, vy) m/s of the occupying object",
+        "grid_min": "[3] metres, ego frame of the LIDAR_TOP key frame", "grid_max": "[3]", "voxel_size": "metres",
+        "T_global_ego": "4x4 ego pose of the LIDAR_TOP key frame",
+    },
+}
+
+
+@dataclass
+class SynthOptions:
+    """Options of ``visionpad synth``. Deterministic for a given value of every field."""
+
+    out: str
+    version: str = "v1.0-mini"
+    scenes: int = 4
+    seconds: float = 6.0
+    width: int = 320
+    height: int = 180
+    seed: int = 0
+    drop_prob: float = 0.03
+    jpeg_quality: int = 92
+    supersample: int = 2
+    occ_min: tuple = (-32.0, -32.0, -2.0)
+    occ_max: tuple = (32.0, 32.0, 4.0)
+    occ_voxel: float = 0.5
+    workers: int = 1
+
+
+def token(seed: int, *parts) -> str:
+    return hashlib.md5(("/".join(map(str, (seed,) + parts))).encode()).hexdigest()
+
+
+def scene_names(n: int) -> list[str]:
+    """Official mini scene names first (mini_val then mini_train), then other official names."""
+    from nuscenes.utils.splits import mini_train, mini_val, train, val
+
+    names = list(mini_val) + list(mini_train)
+    extra = [s for pair in zip(val, train) for s in pair if s not in names]
+    return (names + extra)[:n]
+
+
+def _pose_record(tok: str, T: np.ndarray, ts: int | None = None) -> dict:
+    rec = {"token": tok, "translation": [float(x) for x in T[:3, 3]],
+           "rotation": [float(x) for x in rotmat_to_quat_np(T[:3, :3])]}
+    if ts is not None:
+        rec["timestamp"] = int(ts)
+    return rec
+
+
+def _ego_T(scene: world.Scene, t: float) -> np.ndarray:
+    xy, yaw = scene.ego_pose(t)
+    return pose_matrix_np([xy[0], xy[1], 0.0], yaw_quat(yaw))
+
+
+def _pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Camera-frame rays with z = 1 through OpenCV pixel centres, row-major [h*w, 3]."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(w * h)], 1)
+    return pix @ np.linalg.inv(K).T
+
+
+def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions):
+    w, h, ss = opt.width, opt.height, opt.supersample
+    R, o = T_global_cam[:3, :3], T_global_cam[:3, 3]
+    dirs = _pixel_rays(K, w, h) @ R.T
+    # view cone that contains every pixel ray, for culling boxes
+    c_all = _pixel_rays(K, w, h)
+    cos_half = float(np.min(c_all[:, 2] / np.linalg.norm(c_all, axis=1))) * 0.98
+    fwd = R[:, 2]
+    depth, hit, local, axis = world.cast(scene, t, o, dirs, forward=fwd, cos_half_fov=cos_half)
+    if ss > 1:
+        Kss = scale_K(K, ss, ss)
+        dss = _pixel_rays(Kss, w * ss, h * ss) @ R.T
+        _, hss, lss, ass = world.cast(scene, t, o, dss, forward=fwd, cos_half_fov=cos_half)
+        rgb = world.shade(scene, hss, lss, ass, dss).reshape(h * ss, w * ss, 3)
+        rgb = cv2.resize(rgb.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    else:
+        rgb = world.shade(scene, hit, local, axis, dirs).reshape(h, w, 3)
+    depth = np.where(np.isfinite(depth), depth, 0.0).reshape(h, w).astype(np.float32)
+    vel = world.velocity_of(scene, hit).reshape(h, w, 3).astype(np.float16)
+    bgr = (np.clip(rgb[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
+    ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
+    assert ok
+    return jpg.tobytes(), depth, vel, hit.reshape(h, w).astype(np.int32)
+
+
+def _render_lidar(scene, t, T_global_lidar):
+    el = np.deg2rad(rig.LIDAR_ELEVATIONS_DEG)
+    az = np.linspace(-np.pi, np.pi, rig.LIDAR_AZIMUTHS, endpoint=False)
+    E, A = np.meshgrid(el, az, indexing="ij")
+    d_l = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    ring = np.repeat(np.arange(len(el)), len(az)).astype(np.float32)
+    R, o = T_global_lidar[:3, :3], T_global_lidar[:3, 3]
+    s, hit, _, _ = world.cast(scene, t, o, d_l @ R.T, max_dist=rig.LIDAR_MAX_RANGE_M)
+    keep = np.isfinite(s) & (s < rig.LIDAR_MAX_RANGE_M)
+    p = d_l[keep] * s[keep, None]
+    inten = np.where(hit[keep] >= 0, 60.0, 15.0).astype(np.float32)
+    pts = np.concatenate([p.astype(np.float32), inten[:, None], ring[keep, None]], 1)
+    return pts.astype(np.float32), hit[keep]
+
+
+def _calibration(rng, channel):
+    if channel == LIDAR_CHANNEL:
+        t, q, K = rig.LIDAR_TRANSLATION, rig.LIDAR_ROTATION, []
+    else:
+        fx, cx, cy, t, q, _ = rig.CAMERAS[channel]
+        K = None
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = rng.uniform(-1, 1) * CALIB_ROT_JITTER_RAD
+    dq = np.concatenate([[np.cos(ang / 2)], np.sin(ang / 2) * axis])
+    R = quat_to_rotmat_np(np.asarray(q, float)) @ quat_to_rotmat_np(dq)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t) + rng.uniform(-1, 1, 3) * CALIB_TRANS_JITTER_M
+    return T, K
+
+
+def _build_scene(args):
+    """Generate one scene: write its blobs and ground truth, return its table rows."""
+    opt, idx, name = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    S = opt.seed
+    rng = np.random.default_rng([S, idx])
+    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx)
+    root = Path(opt.out)
+    rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
+                            "instance", "sample_annotation")}
+    location = LOCATIONS[idx % len(LOCATIONS)]
+    t0 = BASE_TIMESTAMP_US + idx * SCENE_SPACING_US
+    date = "2018-07-%02d" % (1 + idx % 28)
+    logfile = f"n015-{date}-11-22-45+0800" if location.startswith("singapore") else f"n008-{date}-15-16-36-0400"
+    log_tok = token(S, "log", idx)
+    rows["log"].append({"token": log_tok, "logfile": logfile, "vehicle": logfile[:4],
+                        "date_captured": date, "location": location})
+    scene_tok = token(S, "scene", idx)
+    n_samples = max(2, int(round(opt.seconds * rig.KEYFRAME_HZ)))
+    ticks_per_sample = rig.LIDAR_HZ // rig.KEYFRAME_HZ
+    n_ticks = ticks_per_sample * (n_samples - 1) + 1
+    sample_toks = [token(S, "sample", idx, m) for m in range(n_samples)]
+    sample_ts = [t0 + m * ticks_per_sample * rig.LIDAR_PERIOD_US for m in range(n_samples)]
+    for m in range(n_samples):
+        rows["sample"].append({"token": sample_toks[m], "timestamp": sample_ts[m], "scene_token": scene_tok,
+                               "prev": sample_toks[m - 1] if m > 0 else "",
+                               "next": sample_toks[m + 1] if m + 1 < n_samples else ""})
+    rows["scene"].append({"token": scene_tok, "name": name, "description": "visionpad synthetic street",
+                          "log_token": log_tok, "nbr_samples": n_samples,
+                          "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1]})
+    sensor_tok = {ch: token(S, "sensor", ch) for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)}
+    calib = {}
+    for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,):
+        T, K = _calibration(rng, ch)
+        if ch != LIDAR_CHANNEL:
+            K = rig.intrinsics(ch, opt.width, opt.height)
+        cs_tok = token(S, "calibrated_sensor", idx, ch)
+        rec = _pose_record(cs_tok, T)
+        rec["sensor_token"] = sensor_tok[ch]
+        rec["camera_intrinsic"] = [] if ch == LIDAR_CHANNEL else [[float(x) for x in r] for r in K]
+        rows["calibrated_sensor"].append(rec)
+        calib[ch] = (cs_tok, T, K)
+
+    def sample_for_tick(tick):
+        return sample_toks[min(n_samples - 1, -(-tick // ticks_per_sample))]
+
+    def write_sd(ch, frames, fileformat, w, h):
+        # frames: list of (timestamp, tick, is_key, blob_writer)
+        toks = [token(S, "sample_data", idx, ch, ts) for ts, *_ in frames]
+        for i, (ts, tick, key, ext) in enumerate(frames):
+            folder = "samples" if key else "sweeps"
+            fn = f"{folder}/{ch}/{logfile}__{ch}__{ts}{ext}"
+            rows["sample_data"].append({
+                "token": toks[i], "sample_token": sample_for_tick(tick), "ego_pose_token": toks[i],
+                "calibrated_sensor_token": calib[ch][0], "filename": fn, "fileformat": fileformat,
+                "width": w, "height": h, "timestamp": ts, "is_key_frame": bool(key),
+                "prev": toks[i - 1] if i > 0 else "", "next": toks[i + 1] if i + 1 < len(frames) else ""})
+        return toks
+
+    gt_dir = root / "visionpad_gt"
+    # LIDAR_TOP at 20 Hz, key frame every 10th tick.
+    lidar_frames = [(t0 + k * rig.LIDAR_PERIOD_US, k, k % ticks_per_sample == 0, ".pcd.bin") for k in range(n_ticks)]
+    lidar_toks = write_sd(LIDAR_CHANNEL, lidar_frames, "pcd", 0, 0)
+    key_hits = {}
+    for tok_, (ts, k, key, _), rec in zip(lidar_toks, lidar_frames, rows["sample_data"][-n_ticks:]):
+        tsec = (ts - t0) / 1e6
+        T_ge = _ego_T(scene, tsec)
+        rows["ego_pose"].append(_pose_record(tok_, T_ge, ts))
+        pts, hit = _render_lidar(scene, tsec, T_ge @ calib[LIDAR_CHANNEL][1])
+        (root / rec["filename"]).parent.mkdir(parents=True, exist_ok=True)
+        (root / rec["filename"]).write_bytes(pts.tobytes())
+        if key:
+            key_hits[k // ticks_per_sample] = np.bincount(hit[hit >= 0], minlength=len(scene.kind))
+            labels, vel = world.occupancy(scene, tsec, T_ge, opt.occ_min, opt.occ_max, opt.occ_voxel)
+            with open(gt_dir / "occupancy" / f"{sample_for_tick(k)}.npz", "wb") as f:
+                np.savez_compressed(f, labels=labels, velocity=vel.astype(np.float16), grid_min=np.array(opt.occ_min),
+                                    grid_max=np.array(opt.occ_max), voxel_size=np.array(opt.occ_voxel), T_global_ego=T_ge)
+    # Cameras at 12 Hz on the 50 ms lidar grid, per-camera trigger offsets, dropped sweeps.
+    for ch in CAMERA_CHANNELS:
+        offset_us = int(round(rig.CAMERAS[ch][5] * 1000))
+        frames = []
+        for i in range(rig.CAMERA_HZ // rig.KEYFRAME_HZ * (n_samples - 1) + 1):
+            key = i % (rig.CAMERA_HZ // rig.KEYFRAME_HZ) == 0
+            if not key and rng.random() < opt.drop_prob:
+                continue
+            tick = rig.camera_tick(i)
+            ts = t0 + tick * rig.LIDAR_PERIOD_US + offset_us + int(rng.integers(-TRIGGER_JITTER_US, TRIGGER_JITTER_US + 1))
+            frames.append((ts, tick, key, ".jpg"))
+        toks = write_sd(ch, frames, "jpg", opt.width, opt.height)
+        recs = rows["sample_data"][-len(frames):]
+        cs_tok, T_ec, K = calib[ch]
+        for tok_, (ts, _, _, _), rec in zip(toks, frames, recs):
+            tsec = (ts - t0) / 1e6
+            T_ge = _ego_T(scene, tsec)
+            rows["ego_pose"].append(_pose_record(tok_, T_ge, ts))
+            jpg, depth, vel, obj = _render_camera(scene, tsec, T_ge @ T_ec, K, opt)
+            (root / rec["filename"]).parent.mkdir(parents=True, exist_ok=True)
+            (root / rec["filename"]).write_bytes(jpg)
+            with open(gt_dir / "images" / f"{tok_}.npz", "wb") as f:
+                np.savez_compressed(f, depth=depth, velocity=vel, object=obj)
+    # Annotations at key frames, tracked per object.
+    ann_by_obj: dict[int, list] = {}
+    for m in range(n_samples):
+        tsec = (sample_ts[m] - t0) / 1e6
+        ego_xy, _ = scene.ego_pose(tsec)
+        ctr = scene.centers(tsec)
+        for j in range(len(scene.kind)):
+            cat = world.KIND_CATEGORY[int(scene.kind[j])]
+            if cat is None or np.linalg.norm(ctr[j, :2] - ego_xy) > ANNOTATION_RANGE_M:
+                continue
+            ann_by_obj.setdefault(j, []).append((m, ctr[j]))
+    attr_tok = {a: token(S, "attribute", a) for a in ATTRIBUTES}
+    for j, anns in ann_by_obj.items():
+        inst_tok = token(S, "instance", idx, j)
+        toks = [token(S, "sample_annotation", idx, j, m) for m, _ in anns]
+        kind = int(scene.kind[j])
+        moving = np.linalg.norm(scene.velocity[j]) > MOVING_SPEED_MPS
+        attr = {world.KIND_VEHICLE: "vehicle.moving" if moving else "vehicle.parked",
+                world.KIND_PEDESTRIAN: "pedestrian.moving" if moving else "pedestrian.standing"}.get(kind)
+        for i, (m, c) in enumerate(anns):
+            rows["sample_annotation"].append({
+                "token": toks[i], "sample_token": sample_toks[m], "instance_token": inst_tok,
+                "visibility_token": "4", "attribute_tokens": [attr_tok[attr]] if attr else [],
+                "translation": [float(x) for x in c], "size": [float(x) for x in scene.size_wlh[j]],
+                "rotation": yaw_quat(float(scene.yaw[j])), "prev": toks[i - 1] if i > 0 else "",
+                "next": toks[i + 1] if i + 1 < len(anns) else "",
+                "num_lidar_pts": int(key_hits[m][j]), "num_radar_pts": 0})
+        rows["instance"].append({"token": inst_tok, "category_token": token(S, "category", world.KIND_CATEGORY[kind]),
+                                 "nbr_annotations": len(anns), "first_annotation_token": toks[0],
+                                 "last_annotation_token": toks[-1]})
+    return rows
+
+
+def generate(opt: SynthOptions, progress=None) -> Path:
+    """Write the world; returns the dataroot. ``progress`` is called once per finished scene."""
+    root = Path(opt.out)
+    names = scene_names(opt.scenes)
+    if len(names) < opt.scenes:
+        raise ValueError(f"at most {len(names)} scenes (official scene names) are available, got {opt.scenes}")
+    for sub in ("visionpad_gt/images", "visionpad_gt/occupancy", "maps", opt.version):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    S = opt.seed
+    jobs = [(opt, i, n) for i, n in enumerate(names)]
+    tables = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
+                              "instance", "sample_annotation")}
+    if opt.workers > 1:
+        with ProcessPoolExecutor(opt.workers) as ex:
+            results = ex.map(_build_scene, jobs)
+            for rows in results:
+                for k, v in rows.items():
+                    tables[k].extend(v)
+                if progress:
+                    progress()
+    else:
+        for job in jobs:
+            for k, v in _build_scene(job).items():
+                tables[k].extend(v)
+            if progress:
+                progress()
+    tables["category"] = [{"token": token(S, "category", c), "name": c, "description": c, "index": i}
+                          for i, c in enumerate(CATEGORIES)]
+    tables["attribute"] = [{"token": token(S, "attribute", a), "name": a, "description": a} for a in ATTRIBUTES]
+    tables["visibility"] = [{"token": t, "level": lv, "description": f"visibility of whole object is {lv}"}
+                            for t, lv in VISIBILITY]
+    tables["sensor"] = [{"token": token(S, "sensor", ch), "channel": ch,
+                         "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"}
+                        for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)]
+    mask = np.zeros((64, 64), np.uint8)
+    mask[:, 24:40] = 255
+    png = cv2.imencode(".png", mask)[1].tobytes()
+    map_fn = f"maps/{hashlib.md5(png).hexdigest()}.png"
+    atomic_write_bytes(root / map_fn, png)
+    tables["map"] = [{"token": token(S, "map", 0), "log_tokens": [l["token"] for l in tables["log"]],
+                      "category": "semantic_prior", "filename": map_fn}]
+    for name, rows in tables.items():
+        atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
+    atomic_write_json(root / "visionpad_gt" / "README.json",
+                      {"about": "VisionPAD synthetic-world ground truth (not part of nuScenes)",
+                       "files": GT_README, "options": asdict(opt)})
+    logger.info("wrote %d scenes, %d sample_data to %s", len(names), len(tables["sample_data"]), root)
+    return root
