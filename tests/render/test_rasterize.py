@@ -1,0 +1,160 @@
+"""The fast rasterizer against the brute-force reference, gradients, gradcheck, degenerate inputs."""
+
+import pytest
+import torch
+
+from visionpad.render import expected_depth, rasterize
+from visionpad.render.reference import render_reference
+
+from tests.render.helpers import random_scene
+
+
+def _compare(scene, bg=False, tile=4, chunk=5, atol=1e-10):
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = scene
+    V, D = viewmats.shape[-3], colors.shape[-1]
+    backgrounds = torch.rand(*viewmats.shape[:-2], D, dtype=means.dtype) if bg else None
+    fast = rasterize(means, quats, scales, opac, colors, viewmats, Ks, W, H, backgrounds=backgrounds,
+                     tile_size=tile, chunk=chunk)
+    ref = render_reference(means, quats, scales, opac, colors, viewmats, Ks, W, H, backgrounds=backgrounds)
+    for a, b, name in zip(fast, ref, ("color", "depth", "alpha")):
+        assert a.shape == b.shape, name
+        torch.testing.assert_close(a, b, atol=atol, rtol=0, msg=name)
+    return fast
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("tile,chunk", [(4, 5), (8, 32), (3, 1)])
+def test_matches_reference_float64(seed, tile, chunk):
+    out = _compare(random_scene(seed, N=25, V=2, W=17, H=11), bg=seed == 1, tile=tile, chunk=chunk)
+    assert out.alpha.max() > 0.5  # the scene is actually visible
+
+
+def test_matches_reference_batched_and_with_background():
+    _compare(random_scene(5, N=15, V=3, W=12, H=9, batch=(2,)), bg=True)
+    _compare(random_scene(6, N=10, V=1, W=9, H=7, batch=(1, 2)), bg=False)
+
+
+def test_matches_reference_float32():
+    _compare(random_scene(7, N=30, V=2, W=16, H=12, dtype=torch.float32), atol=2e-5)
+
+
+def test_dense_scene_hits_transmittance_stop():
+    """Many opaque Gaussians: rays terminate; the exact stop rule must match the reference."""
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(8, N=60, V=1, W=10, H=8)
+    opac = torch.full_like(opac, 0.99)
+    scales = scales + 0.4
+    out = _compare((means * 0.3, quats, scales, opac, colors, viewmats, Ks, W, H), chunk=4)
+    assert out.alpha.max() > 1 - 2e-4
+
+
+def test_gradients_match_reference():
+    scene = random_scene(9, N=12, V=2, W=10, H=8)
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = scene
+    params = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
+    g = torch.Generator().manual_seed(0)
+    wc, wd, wa = (torch.rand(2, H, W, k, generator=g, dtype=torch.float64) for k in (3, 1, 1))
+
+    def loss(fn):
+        c, d, a = fn(*params, viewmats, Ks, W, H)
+        return (c * wc).sum() + (d * wd).sum() + (a * wa).sum()
+
+    gf = torch.autograd.grad(loss(lambda *a: rasterize(*a, tile_size=4, chunk=3)), params)
+    gr = torch.autograd.grad(loss(render_reference), params)
+    for a, b, name in zip(gf, gr, ("means", "quats", "scales", "opacities", "colors")):
+        assert b.abs().max() > 0, name
+        torch.testing.assert_close(a, b, atol=1e-8, rtol=1e-6, msg=name)
+
+
+def test_gradcheck_float64():
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(10, N=4, V=1, W=6, H=5)
+    scales = scales + 0.3
+
+    def f(m, q, s, o, c):
+        out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, tile_size=4, chunk=2)
+        return out.color, out.depth, out.alpha
+
+    assert torch.autograd.gradcheck(f, tuple(t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)),
+                                    eps=1e-6, atol=1e-5)
+
+
+def test_opacity_filter_removes_before_projection():
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(11, N=20, V=1, W=12, H=9)
+    opac2 = opac.clone()
+    opac2[::2] = -0.5
+    out = rasterize(means, quats, scales, opac2, colors, viewmats, Ks, W, H)
+    keep = opac2 > 0
+    ref = rasterize(means[keep], quats[keep], scales[keep], opac2[keep], colors[keep], viewmats, Ks, W, H)
+    for a, b in zip(out, ref):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    # a removed Gaussian gets exactly zero gradient (not a masked-but-present one)
+    m = means.clone().requires_grad_(True)
+    rasterize(m, quats, scales, opac2, colors, viewmats, Ks, W, H).color.sum().backward()
+    assert (m.grad[~keep] == 0).all() and (m.grad[keep] != 0).any()
+
+
+def test_degenerate_inputs_finite():
+    dt = torch.float64
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(12, N=8, V=1, W=8, H=6)
+    cam_pos = -viewmats[0, :3, :3].T @ viewmats[0, :3, 3]
+    means = means.clone()
+    means[0] = cam_pos                      # z = 0 in the camera
+    means[1] = cam_pos - 2 * viewmats[0, 2, :3]  # behind the camera
+    scales = scales.clone()
+    scales[2] = 0                           # zero scale
+    quats = quats.clone()
+    quats[3] = 0                            # zero quaternion
+    opac = opac.clone()
+    opac[4] = 1.0                           # opacity 1
+    means[6] = means[5]                     # exactly on top of each other
+    quats[6], scales[6] = quats[5], scales[5]
+    params = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
+    out = rasterize(*params, viewmats, Ks, W, H)
+    ref = render_reference(means, quats, scales, opac, colors, viewmats, Ks, W, H)
+    for a, b in zip(out, ref):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a.detach(), b, atol=1e-10, rtol=0)
+    (out.color.sum() + out.depth.sum() + out.alpha.sum()).backward()
+    for p in params:
+        assert torch.isfinite(p.grad).all()
+
+
+def test_equal_depth_ties_are_stable():
+    _compare(random_scene(13, N=16, V=1, W=12, H=10, ties=True), chunk=3)
+
+
+def test_expected_depth_of_a_single_opaque_splat():
+    dt = torch.float64
+    means = torch.tensor([[0.0, 0.0, 5.0]], dtype=dt)
+    out = rasterize(means, torch.tensor([[1.0, 0, 0, 0]], dtype=dt), torch.full((1, 3), 2.0, dtype=dt),
+                    torch.tensor([0.99], dtype=dt), torch.ones(1, 3, dtype=dt), torch.eye(4, dtype=dt)[None],
+                    torch.tensor([[[10.0, 0, 4.0], [0, 10.0, 4.0], [0, 0, 1]]], dtype=dt), 8, 8)
+    ed = expected_depth(out.depth, out.alpha)
+    torch.testing.assert_close(ed[out.alpha > 0.01], torch.full_like(ed[out.alpha > 0.01], 5.0))
+
+
+def test_input_validation_messages():
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(14, N=5, V=1)
+    with pytest.raises(ValueError, match="quats must have shape"):
+        rasterize(means, quats[:, :3], scales, opac, colors, viewmats, Ks, W, H)
+    with pytest.raises(ValueError, match="dtype"):
+        rasterize(means, quats.float(), scales, opac, colors, viewmats, Ks, W, H)
+    with pytest.raises(ValueError, match="Ks must have shape"):
+        rasterize(means, quats, scales, opac, colors, viewmats, Ks[:, :2], W, H)
+    with pytest.raises(ValueError, match="width and height"):
+        rasterize(means, quats, scales, opac, colors, viewmats, Ks, 0, H)
+
+
+def test_empty_scene():
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(15, N=5, V=2)
+    out = rasterize(means, quats, scales, -opac, colors, viewmats, Ks, W, H,
+                    backgrounds=torch.full((2, 3), 0.25, dtype=torch.float64))
+    assert (out.alpha == 0).all() and (out.color == 0.25).all() and (out.depth == 0).all()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    scene = random_scene(16, N=40, V=2, W=20, H=12, dtype=torch.float32)
+    cpu = rasterize(*scene)
+    gpu = rasterize(*[t.cuda() if isinstance(t, torch.Tensor) else t for t in scene])
+    for a, b in zip(cpu, gpu):
+        torch.testing.assert_close(a, b.cpu(), atol=1e-5, rtol=0)

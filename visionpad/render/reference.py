@@ -1,0 +1,97 @@
+"""Brute-force reference rasterizer: every pixel, every Gaussian, front to back. Slow and plain.
+
+Written independently of :mod:`visionpad.render.rasterize` (no tiles, no chunks, no cumprod, no
+bounding boxes) with exactly the documented rules, so that comparing the two tests the fast one.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from visionpad.render.constants import (ALPHA_THRESHOLD, EPS2D, FOV_CLAMP_MARGIN, MAX_ALPHA, QUAT_NORM_EPS,
+                                        TRANSMITTANCE_THRESHOLD)
+
+
+def _rotmat(q):
+    q = q / torch.sqrt(torch.clamp((q * q).sum(), min=QUAT_NORM_EPS))
+    w, x, y, z = q
+    return torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+    ])
+
+
+def render_one(means, quats, scales, opacities, colors, viewmat, K, width, height, near=0.01, far=1e10,
+               background=None):
+    """One camera of one scene. Returns color [H, W, D], depth [H, W, 1], alpha [H, W, 1]."""
+    D = colors.shape[-1]
+    dt = means.dtype
+    jj, ii = torch.meshgrid(torch.arange(height, dtype=dt), torch.arange(width, dtype=dt), indexing="ij")
+    px, py = ii + 0.5, jj + 0.5  # pixel (i, j) is sampled at (i + 0.5, j + 0.5)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    splats = []
+    for n in range(means.shape[0]):
+        if not opacities[n] > 0:
+            continue
+        p = viewmat[:3, :3] @ means[n] + viewmat[:3, 3]
+        if not (p[2] > near and p[2] < far):
+            continue
+        Rq = _rotmat(quats[n])
+        S = torch.diag(scales[n])
+        cov = viewmat[:3, :3] @ (Rq @ S @ S @ Rq.T) @ viewmat[:3, :3].T
+        lxp = (width - cx) / fx + FOV_CLAMP_MARGIN * 0.5 * width / fx
+        lxn = cx / fx + FOV_CLAMP_MARGIN * 0.5 * width / fx
+        lyp = (height - cy) / fy + FOV_CLAMP_MARGIN * 0.5 * height / fy
+        lyn = cy / fy + FOV_CLAMP_MARGIN * 0.5 * height / fy
+        tx = p[2] * torch.clamp(p[0] / p[2], min=-lxn, max=lxp)
+        ty = p[2] * torch.clamp(p[1] / p[2], min=-lyn, max=lyp)
+        J = torch.stack([torch.stack([fx / p[2], torch.zeros((), dtype=dt), -fx * tx / p[2] ** 2]),
+                         torch.stack([torch.zeros((), dtype=dt), fy / p[2], -fy * ty / p[2] ** 2])])
+        cov2 = J @ cov @ J.T + EPS2D * torch.eye(2, dtype=dt)
+        inv = torch.linalg.inv(cov2)
+        mean2 = torch.stack([fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy])
+        splats.append((p[2], n, mean2, inv, opacities[n], colors[n]))
+    # front to back; equal depths keep Gaussian index order
+    splats.sort(key=lambda s: (float(s[0].detach()), s[1]))
+    T = torch.ones(height, width, dtype=dt)
+    done = torch.zeros(height, width, dtype=torch.bool)
+    col = torch.zeros(height, width, D, dtype=dt)
+    dep = torch.zeros(height, width, dtype=dt)
+    for z, _, m, inv, o, c in splats:
+        dx, dy = px - m[0], py - m[1]
+        sigma = 0.5 * (inv[0, 0] * dx * dx + inv[1, 1] * dy * dy) + inv[0, 1] * dx * dy
+        alpha = torch.clamp(o * torch.exp(-sigma), max=MAX_ALPHA)
+        use = ~done & (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
+        next_T = T * (1 - alpha)
+        stop = use & (next_T <= TRANSMITTANCE_THRESHOLD)
+        done = done | stop
+        use = use & ~stop
+        w = torch.where(use, alpha * T, torch.zeros_like(T))
+        col = col + w[..., None] * c
+        dep = dep + w * z
+        T = torch.where(use, next_T, T)
+    if background is not None:
+        col = col + T[..., None] * background
+    return col, dep[..., None], (1 - T)[..., None]
+
+
+def render_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near=0.01, far=1e10,
+                     backgrounds=None):
+    """Same signature and output shapes as :func:`visionpad.render.rasterize` (loops everything)."""
+    lead = means.shape[:-2]
+    N = means.shape[-2]
+    V = viewmats.shape[-3]
+    m = means.reshape(-1, N, 3)
+    outs = []
+    for b in range(m.shape[0]):
+        per_cam = []
+        for v in range(V):
+            bg = None if backgrounds is None else backgrounds.reshape(-1, V, colors.shape[-1])[b, v]
+            per_cam.append(render_one(m[b], quats.reshape(-1, N, 4)[b], scales.reshape(-1, N, 3)[b],
+                                      opacities.reshape(-1, N)[b], colors.reshape(-1, N, colors.shape[-1])[b],
+                                      viewmats.reshape(-1, V, 4, 4)[b, v], Ks.reshape(-1, V, 3, 3)[b, v],
+                                      width, height, near, far, bg))
+        outs.append([torch.stack(x) for x in zip(*per_cam)])
+    color, depth, alpha = (torch.stack(x).reshape(*lead, V, height, width, -1) for x in zip(*outs))
+    return color, depth, alpha
