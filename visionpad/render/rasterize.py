@@ -104,7 +104,8 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               width: int, height: int,
               near: float = 0.01, far: float = 1e10,
               backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32, checkpoint_chunks: bool = True) -> RenderOutput:
+              tile_size: int = 8, chunk: int = 32, checkpoint_chunks: bool = True,
+              stats: dict | None = None) -> RenderOutput:
     """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
 
     Pixel (i, j) (column i, row j) is sampled at (i + 0.5, j + 0.5) in ``Ks``' coordinates, as
@@ -120,6 +121,8 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     ``depth`` is the accumulated camera-z depth sum_i w_i z_i (the paper's), *not* divided by
     alpha: use :func:`expected_depth` (depth / max(alpha, 1e-10)) for the expected depth.
     ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given.
+    ``stats`` (optional dict) receives counts for benchmarks: gaussians kept, visible pairs,
+    tile intersections and evaluated Gaussian-pixel pairs.
     """
     _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     lead = means.shape[:-2]
@@ -208,9 +211,13 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
             d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
         else:
             d_acc, T_new, done_new = _composite_chunk(*args)
+        if stats is not None:
+            stats["evaluated_pairs"] = stats.get("evaluated_pairs", 0) + live.numel() * chunk * P
         acc = acc.index_add(0, live, d_acc)
         T = T.index_copy(0, live, T_new)
         done = done.index_copy(0, live, done_new)
+    if stats is not None:
+        stats.update(gaussians_kept=Mg, visible_pairs=int(order.numel()), tile_intersections=int(isect.numel()))
     # 4. scatter tiles back into images
     full_acc = torch.zeros(n_total_tiles, P, D + 1, dtype=dt, device=dev).index_copy(0, active, acc)
     full_T = torch.ones(n_total_tiles, P, dtype=dt, device=dev).index_copy(0, active, T)

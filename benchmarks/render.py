@@ -1,0 +1,135 @@
+"""Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
+
+  python benchmarks/render.py            # all tables (each case in a fresh process for peak RSS)
+  python benchmarks/render.py --case X   # one case, prints one JSON line
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import decode, machine, peak_rss_mb, rig_cameras, rss_mb, run_isolated, voxel_gaussians  # noqa: E402
+from nerf_baseline import TinyField, volume_render  # noqa: E402
+
+from visionpad.render import rasterize  # noqa: E402
+from visionpad.render.reference import render_reference  # noqa: E402
+
+LO, HI = (-54.0, -54.0, -5.0), (54.0, 54.0, 3.0)
+
+
+def timed(fn, reps):
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def case(name, W, H, dims, filt=True, reps=3):
+    torch.manual_seed(0)
+    viewmats, Ks = rig_cameras(W, H)
+    centres, raw, volume = voxel_gaussians(dims)
+    base = rss_mb()
+    stats = {}
+    if name == "ours":
+        raw.requires_grad_(True)
+
+        def step():
+            m, q, s, o, c = decode(centres, raw)
+            if not filt:
+                # ablation: Gaussians with opacity <= 0 zeroed but kept, as the public code does
+                # (a tiny positive opacity, so our opacity > 0 filter does not remove them)
+                o = torch.where(o > 0, o, torch.full_like(o, 1e-9))
+            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats)
+            (out.color.mean() + out.depth.mean() * 1e-3 + out.alpha.mean()).backward()
+    elif name == "nerf":
+        field = TinyField(volume.shape[1])
+        volume.requires_grad_(True)
+
+        def step():
+            rgb, d = volume_render(volume, field, viewmats, Ks, W, H, LO, HI)
+            (rgb.mean() + d.mean() * 1e-3).backward()
+    elif name == "reference":
+        raw.requires_grad_(True)
+
+        def step():
+            m, q, s, o, c = decode(centres, raw)
+            out = render_reference(m, q, s, o, c, viewmats, Ks, W, H)
+            (out[0].mean() + out[2].mean()).backward()
+    elif name == "ours_small":
+        raw.requires_grad_(True)
+
+        def step():
+            m, q, s, o, c = decode(centres, raw)
+            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H)
+            (out.color.mean() + out.alpha.mean()).backward()
+    else:
+        raise SystemExit(f"unknown case {name}")
+    step()  # warm-up
+    sec = timed(step, reps)
+    return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "seconds": sec,
+            "peak_mb": peak_rss_mb() - base, **stats}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--case")
+    ap.add_argument("--W", type=int, default=160)
+    ap.add_argument("--H", type=int, default=90)
+    ap.add_argument("--dims", default="64,64,5")
+    ap.add_argument("--no-filter", action="store_true")
+    ap.add_argument("--reps", type=int, default=3)
+    a = ap.parse_args()
+    if a.case:
+        print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps)))
+        return
+    me = [str(Path(__file__).resolve())]
+    lines = [f"machine: {machine()}", ""]
+    # 1. ours vs the brute-force reference (small scene)
+    r = run_isolated(me + ["--case", "reference", "--W", "24", "--H", "14", "--dims", "12,12,3", "--reps", "1"])
+    o = run_isolated(me + ["--case", "ours_small", "--W", "24", "--H", "14", "--dims", "12,12,3"])
+    lines += ["| 1. small scene (12x12x3 voxels, 6 cams 24x14), fwd+bwd | reference s | ours s | speed-up |",
+              "|---|---|---|---|", f"| | {r['seconds']:.2f} | {o['seconds']:.4f} | {r['seconds'] / o['seconds']:.0f}x |", ""]
+    # 2. ours vs NeRF-style volume rendering of the same volume
+    lines += ["| 2. vs NeRF volume rendering (96 samples/ray), 6 cams, fwd+bwd | W x H | voxels | NeRF s | ours s | "
+              "speed-up | NeRF peak MB | ours peak MB | memory ratio |", "|---|---|---|---|---|---|---|---|---|"]
+    for W, H, dims in ((96, 54, "64,64,5"), (160, 90, "64,64,5"), (320, 180, "128,128,5")):
+        n = run_isolated(me + ["--case", "nerf", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "2"])
+        o = run_isolated(me + ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims])
+        if n is None:
+            lines.append(f"| | {W}x{H} | {dims} | killed (out of memory, > 20 GB) | {o['seconds']:.2f} | - | > 20000 "
+                         f"| {o['peak_mb']:.0f} | - |")
+            continue
+        lines.append(f"| | {W}x{H} | {dims} | {n['seconds']:.2f} | {o['seconds']:.2f} | {n['seconds'] / o['seconds']:.1f}x "
+                     f"| {n['peak_mb']:.0f} | {o['peak_mb']:.0f} | {n['peak_mb'] / max(o['peak_mb'], 1):.1f}x |")
+    lines.append("")
+    # 3. opacity filter on/off
+    on = run_isolated(me + ["--case", "ours", "--W", "160", "--H", "90", "--dims", "128,128,5"])
+    off = run_isolated(me + ["--case", "ours", "--W", "160", "--H", "90", "--dims", "128,128,5", "--no-filter"])
+    lines += ["| 3. opacity filter, 128x128x5 voxels, 6 cams 160x90, fwd+bwd | Gaussians kept | s | peak MB |",
+              "|---|---|---|---|",
+              f"| without filter (zeroed, kept) | {off['gaussians_kept']} | {off['seconds']:.2f} | {off['peak_mb']:.0f} |",
+              f"| with filter (removed) | {on['gaussians_kept']} | {on['seconds']:.2f} | {on['peak_mb']:.0f} |",
+              f"| change | | {100 * (on['seconds'] / off['seconds'] - 1):+.0f} % | {100 * (on['peak_mb'] / off['peak_mb'] - 1):+.0f} % |", ""]
+    # 4. scaling
+    lines += ["| 4. scaling, fwd+bwd | W x H (x6) | voxels | evaluated pairs | s | Mpairs/s | peak MB |",
+              "|---|---|---|---|---|---|---|"]
+    for W, H, dims in ((80, 45, "64,64,5"), (160, 90, "64,64,5"), (320, 180, "64,64,5"), (160, 90, "128,128,5"),
+                       (160, 90, "180,180,5")):
+        o = run_isolated(me + ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims])
+        lines.append(f"| | {W}x{H} | {dims} | {o['evaluated_pairs'] / 1e6:.1f}M | {o['seconds']:.2f} | "
+                     f"{o['evaluated_pairs'] / 1e6 / o['seconds']:.1f} | {o['peak_mb']:.0f} |")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

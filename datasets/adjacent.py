@@ -1,0 +1,287 @@
+"""``AdjacentFrameDataset``: multi-view current frames with per-camera adjacent frames.
+
+Sample fields (V cameras in shard channel order, float32 unless noted):
+
+* ``images [V,3,H,W]`` RGB in [0, 1]; ``K [V,3,3]`` (OpenCV pixel-centre convention);
+  ``T_ego_cam [V,4,4]``, ``T_global_ego [V,4,4]`` (float64, each image's own ego pose);
+  ``timestamp_us [V]`` int64; ``token`` (list of sample_data tokens); ``scene`` (scene token);
+  ``scene_name``; ``sample_token``.
+* ``adjacent[offset]`` for every offset (default -1, +1) along each camera's own prev/next chain:
+  the same fields plus ``dt_s [V]`` (adjacent minus current, seconds), ``T_camadj_cam [V,4,4]``
+  (current camera frame -> adjacent camera frame, through each image's own ego pose),
+  ``T_egoadj_ego [V,4,4]`` (current ego frame -> adjacent ego frame, per camera) and
+  ``valid [V]`` bool.
+* ``backbone_mask [V,1,H,W]`` (1 keep, 0 masked) when masking is on: for the backbone input only.
+* with ``with_lidar``: ``lidar_points [M,5]`` (lidar frame), ``T_ego_lidar``, ``T_global_ego_lidar``;
+  with ``with_boxes``: ``boxes`` dict in the ego frame of the key frame's LIDAR_TOP pose.
+
+Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
+``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
+current frame in place of the neighbour (``dt_s`` 0, identity transforms). Pairs never cross scenes.
+
+Undecodable images: ``on_bad_image='raise'`` raises an error naming the shard and token;
+``'skip'`` drops the sample, logs it, counts it in ``bad_images`` and repeats the worker's previous
+good sample at the end, so every rank still yields the same number of samples.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from visionpad.conventions import CAMERA_CHANNELS
+from visionpad.datasets import partition
+from visionpad.datasets.augment import AugmentConfig, apply_augment
+from visionpad.datasets.shards import ShardSource
+from visionpad.datasets.subsets import select_scenes
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
+
+logger = logging.getLogger(__name__)
+DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
+
+
+class ResumeMismatch(ValueError):
+    """A saved loader state that does not belong to this dataset configuration."""
+
+
+class ImageDecodeError(RuntimeError):
+    pass
+
+
+class AdjacentFrameDataset(IterableDataset):
+    def __init__(self, source: str, *, subset: float = 1.0, subset_seed: int = 0, seed: int = 0,
+                 shuffle: bool = True, offsets=(-1, 1), augment: AugmentConfig | None = None,
+                 split: str | None = None, scenes=None, anchor: str = "keyframes", missing: str = "skip",
+                 max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
+                 rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
+                 with_boxes: bool = False, verify: str = "sha256", on_bad_image: str = "skip"):
+        super().__init__()
+        if missing not in ("skip", "mask"):
+            raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
+        if on_bad_image not in ("skip", "raise"):
+            raise ValueError(f"on_bad_image must be 'skip' or 'raise', got {on_bad_image!r}")
+        if anchor not in ("keyframes", "sweeps"):
+            raise ValueError(f"anchor must be 'keyframes' or 'sweeps', got {anchor!r}")
+        self.src = ShardSource(source, verify=verify)
+        self.offsets = tuple(int(o) for o in offsets)
+        if 0 in self.offsets:
+            raise ValueError("offsets must be non-zero")
+        self.subset, self.subset_seed, self.seed, self.shuffle = subset, subset_seed, seed, shuffle
+        self.augment = augment
+        self.missing, self.max_gap_us, self.anchor = missing, max_gap_us, anchor
+        self.batch_size, self.rank_mode = batch_size, rank_mode
+        self.with_lidar, self.with_boxes, self.on_bad_image = with_lidar, with_boxes, on_bad_image
+        if world_size is None or rank is None:
+            if torch.distributed.is_available() and torch.distributed.is_initialized():
+                world_size, rank = torch.distributed.get_world_size(), torch.distributed.get_rank()
+            else:
+                world_size, rank = 1, 0
+        self.world_size, self.rank = world_size, rank
+        self.epoch, self.consumed, self.bad_images = 0, 0, 0
+        self._build(split, scenes)
+
+    # ---------------------------------------------------------------- index
+    def _build(self, split, scenes):
+        m = self.src.meta
+        chans = [c for c in CAMERA_CHANNELS if c in set(m.channel)] + sorted(set(m.channel) - set(CAMERA_CHANNELS))
+        self.channels = chans
+        names = None
+        if split is not None:
+            from nuscenes.utils.splits import create_splits_scenes
+
+            sp = create_splits_scenes(verbose=False)
+            if split not in sp:
+                raise ValueError(f"unknown split {split!r}; devkit splits: {sorted(sp)}")
+            names = set(sp[split])
+        if scenes is not None:
+            names = set(scenes) if names is None else names & set(scenes)
+        scene_ok = np.ones(len(m.token), bool) if names is None else np.isin(m.scene_name, sorted(names))
+        candidates = sorted(set(m.scene[scene_ok]))
+        if not candidates:
+            raise ValueError(f"no scene left in {self.src.source} after split={split!r} scenes={scenes!r}")
+        self.scene_tokens = select_scenes(candidates, self.subset, self.subset_seed)
+        tok2scene_name = dict(zip(m.scene, m.scene_name))
+        self.scene_names = [tok2scene_name[t] for t in self.scene_tokens]
+        logger.info("subset %.3g of %d scenes (seed %d): %s", self.subset, len(candidates), self.subset_seed,
+                    ", ".join(sorted(self.scene_names)))
+        row_of = {t: i for i, t in enumerate(m.token)}
+        self.prev_row = np.array([row_of.get(t, -1) if t else -1 for t in m.prev], np.int64)
+        self.next_row = np.array([row_of.get(t, -1) if t else -1 for t in m.next], np.int64)
+        keep_scene = np.isin(m.scene, self.scene_tokens)
+        ch_idx = {c: i for i, c in enumerate(chans)}
+        V = len(chans)
+        groups = {}
+        if self.anchor == "keyframes":
+            for r in np.nonzero(keep_scene & m.is_key_frame)[0]:
+                groups.setdefault(m.sample[r], [-1] * V)[ch_idx[m.channel[r]]] = r
+        else:  # every frame of the reference camera, other cameras by nearest timestamp
+            for sc in self.scene_tokens:
+                rows = np.nonzero(m.scene == sc)[0]
+                by_ch = {c: rows[m.channel[rows] == c] for c in chans}
+                for r in by_ch[chans[0]]:
+                    g = [r]
+                    for c in chans[1:]:
+                        cand = by_ch[c]
+                        j = cand[np.argmin(np.abs(m.timestamp_us[cand] - m.timestamp_us[r]))] if len(cand) else -1
+                        g.append(j if j >= 0 and abs(m.timestamp_us[j] - m.timestamp_us[r]) <= self.max_gap_us else -1)
+                    groups[m.token[r]] = g
+        cur = np.array([g for g in groups.values() if min(g) >= 0], np.int64).reshape(-1, V)
+        order = np.lexsort((m.timestamp_us[cur[:, 0]], m.scene_name[cur[:, 0]])) if len(cur) else np.zeros(0, int)
+        cur = cur[order]
+        adj = np.full((len(cur), len(self.offsets), V), -1, np.int64)
+        for k, o in enumerate(self.offsets):
+            r = cur.copy()
+            ok = np.ones_like(r, bool)
+            step_arr = self.next_row if o > 0 else self.prev_row
+            for _ in range(abs(o)):
+                nr = np.where(ok, step_arr[np.maximum(r, 0)], -1)
+                ok &= nr >= 0
+                gap = np.abs(m.timestamp_us[np.maximum(nr, 0)] - m.timestamp_us[np.maximum(r, 0)])
+                ok &= gap <= self.max_gap_us
+                ok &= m.scene[np.maximum(nr, 0)] == m.scene[np.maximum(r, 0)]
+                r = np.where(ok, nr, -1)
+            adj[:, k] = r
+        valid = adj >= 0
+        if self.missing == "skip":
+            keep = valid.all((1, 2))
+            cur, adj, valid = cur[keep], adj[keep], valid[keep]
+        self.cur_rows, self.adj_rows, self.adj_valid = cur, adj, valid
+        self._kf_index = None
+        logger.info("%d samples (%d cameras, offsets %s) from %d scenes", len(cur), V, self.offsets, len(self.scene_tokens))
+
+    def __len__(self):
+        """Samples this rank yields per epoch (equal on every rank)."""
+        return partition.per_rank_count(len(self.cur_rows), self.world_size, self.rank_mode)
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.cur_rows)
+
+    # ---------------------------------------------------------------- state
+    def identity(self) -> dict:
+        return {"dataset": self.src.fingerprint, "scenes": list(self.scene_tokens), "subset": self.subset,
+                "subset_seed": self.subset_seed, "seed": self.seed, "shuffle": self.shuffle,
+                "offsets": list(self.offsets), "world_size": self.world_size, "batch_size": self.batch_size,
+                "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor}
+
+    def state_dict(self) -> dict:
+        return {**self.identity(), "epoch": self.epoch, "samples_consumed": self.consumed}
+
+    def load_state_dict(self, state: dict) -> None:
+        mine = self.identity()
+        diff = [k for k in mine if state.get(k) != mine[k]]
+        if diff:
+            what = ", ".join(f"{k}: saved {state.get(k)!r:.60} vs now {mine[k]!r:.60}" for k in diff)
+            raise ResumeMismatch(f"cannot resume: the saved loader state belongs to another configuration ({what})")
+        self.epoch, self.consumed = int(state["epoch"]), int(state["samples_consumed"])
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self.consumed = epoch, 0
+
+    def save_scene_list(self, path) -> None:
+        from visionpad.io_utils import atomic_write_json
+
+        atomic_write_json(path, {"subset": self.subset, "subset_seed": self.subset_seed,
+                                 "scene_tokens": list(self.scene_tokens), "scene_names": list(self.scene_names)})
+
+    def rank_order(self) -> np.ndarray:
+        order = partition.epoch_order(len(self.cur_rows), self.seed, self.epoch, self.shuffle)
+        return partition.rank_order(order, self.rank, self.world_size, self.rank_mode)
+
+    # ---------------------------------------------------------------- reading
+    def _image(self, r: int) -> np.ndarray:
+        m = self.src.meta
+        buf = self.src.jpeg(int(m.shard[r]), int(m.row[r]))
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        if img is None:
+            raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {self.src.shard_name(int(m.shard[r]))}")
+        return img[:, :, ::-1]  # BGR -> RGB
+
+    def _frame(self, rows):
+        m = self.src.meta
+        return {"images": [self._image(r) for r in rows], "K": m.K[rows].copy(), "T_ego_cam": m.T_ego_cam[rows].copy(),
+                "T_global_ego": m.T_global_ego[rows].copy(), "timestamp_us": m.timestamp_us[rows].copy(),
+                "token": [str(t) for t in m.token[rows]]}
+
+    def _keyframe(self, sample_token):
+        if self._kf_index is None:
+            self._kf_index = {}
+            for s in range(len(self.src.shards)):
+                t = self.src.keyframe_table(s)
+                for i, tok in enumerate(t.column("sample_token").to_pylist()):
+                    self._kf_index[tok] = (s, i)
+        s, i = self._kf_index[sample_token]
+        return self.src.keyframe_table(s).slice(i, 1).to_pylist()[0]
+
+    def build_sample(self, index: int, rng: np.random.Generator) -> dict:
+        m = self.src.meta
+        cur_rows = self.cur_rows[index]
+        cur = self._frame(cur_rows)
+        adj = {}
+        for k, o in enumerate(self.offsets):
+            valid = self.adj_valid[index, k]
+            rows = np.where(valid, self.adj_rows[index, k], cur_rows)
+            adj[o] = {**self._frame(rows), "valid": valid.copy()}
+        kf = None
+        if (self.with_lidar or self.with_boxes) and m.is_key_frame[cur_rows[0]]:
+            kf = self._keyframe(str(m.sample[cur_rows[0]]))
+        cur, adj, kf, mask = apply_augment(self.augment, cur, adj, kf, rng)
+        out = _finish_frame(cur)
+        out.update(scene=str(m.scene[cur_rows[0]]), scene_name=str(m.scene_name[cur_rows[0]]),
+                   sample_token=str(m.sample[cur_rows[0]]))
+        out["adjacent"] = {}
+        Tg_c = cur["T_global_ego"] @ cur["T_ego_cam"]
+        for o, a in adj.items():
+            f = _finish_frame(a)
+            Tg_a = a["T_global_ego"] @ a["T_ego_cam"]
+            f["T_camadj_cam"] = torch.from_numpy((invert_rigid_np(Tg_a) @ Tg_c).astype(np.float32))
+            f["T_egoadj_ego"] = torch.from_numpy((invert_rigid_np(a["T_global_ego"]) @ cur["T_global_ego"]).astype(np.float32))
+            f["dt_s"] = torch.from_numpy(((a["timestamp_us"] - cur["timestamp_us"]) / 1e6).astype(np.float32))
+            f["valid"] = torch.from_numpy(a["valid"])
+            out["adjacent"][o] = f
+        if mask is not None:
+            out["backbone_mask"] = torch.from_numpy(mask)
+        if kf is not None:
+            if self.with_lidar:
+                out["lidar_points"] = torch.from_numpy(np.frombuffer(kf["points"], np.float32).reshape(-1, 5).copy())
+                out["T_ego_lidar"] = torch.from_numpy(kf["T_ego_lidar"].astype(np.float32))
+                out["T_global_ego_lidar"] = torch.from_numpy(kf["T_global_ego_lidar"])
+            if self.with_boxes:
+                out["boxes"] = kf["boxes_ego"]
+        return out
+
+    def __iter__(self):
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        order = self.rank_order()
+        positions = partition.worker_positions(len(order), self.consumed, wid, nw, self.batch_size)
+        last, skipped = None, 0
+        for p in positions:
+            rng = np.random.default_rng([self.seed, self.epoch, int(p) * self.world_size + self.rank])
+            try:
+                s = self.build_sample(int(order[p]), rng)
+            except ImageDecodeError as e:
+                if self.on_bad_image == "raise":
+                    raise
+                self.bad_images += 1
+                skipped += 1
+                logger.warning("skipping sample %d: %s", int(order[p]), e)
+                continue
+            last = s
+            yield s
+        for _ in range(skipped if last is not None else 0):
+            yield last
+
+
+def _finish_frame(f: dict) -> dict:
+    imgs = np.stack(f["images"]).astype(np.float32) / 255.0
+    return {"images": torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))),
+            "K": torch.from_numpy(f["K"].astype(np.float32)),
+            "T_ego_cam": torch.from_numpy(f["T_ego_cam"].astype(np.float32)),
+            "T_global_ego": torch.from_numpy(f["T_global_ego"]),
+            "timestamp_us": torch.from_numpy(f["timestamp_us"].astype(np.int64)),
+            "token": f["token"]}

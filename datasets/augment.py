@@ -1,0 +1,122 @@
+"""Train-time augmentation that keeps the geometry exact.
+
+* Resize + crop (one scale and crop per sample, for current and adjacent frames alike):
+  ``K' = M K`` with ``M = [[sx, 0, (sx-1)/2 - x0], [0, sy, (sy-1)/2 - y0], [0, 0, 1]]``
+  (pixel-area resize in the OpenCV pixel-centre convention, then crop at (x0, y0)).
+* BEV rotation/scaling as a change of the ego frame, ``A = [[s R_z(theta), 0], [0, 1]]``:
+  ``T_ego_cam' = A T_ego_cam`` and ``T_global_ego' = T_global_ego A^-1`` for every image (current
+  and adjacent), so global geometry and T_camadj_cam are unchanged and ego-frame points, boxes,
+  the voxel grid and T_egoadj_ego' = A T_egoadj_ego A^-1 move together. With s != 1 the ego
+  frame is a similarity frame (units of s metres).
+* Backbone masking: 32 px patches, ratio 0.3, returned as a mask; images (the supervision
+  targets) are never modified.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np, quat_to_rotmat_np
+
+
+@dataclass
+class AugmentConfig:
+    out_size: tuple[int, int] | None = None      # (W, H) after resize + crop; None = keep
+    scale_range: tuple[float, float] = (1.0, 1.0)  # extra zoom on top of fitting out_size
+    random_crop: bool = True                      # else centre crop
+    bev_rot_deg: float = 0.0                      # uniform in [-deg, deg]
+    bev_scale: tuple[float, float] = (1.0, 1.0)
+    mask_ratio: float = 0.0                       # backbone-input masking (paper: 0.3)
+    mask_patch: int = 32
+
+
+def image_matrix(sx, sy, x0, y0) -> np.ndarray:
+    return np.array([[sx, 0.0, (sx - 1) / 2 - x0], [0.0, sy, (sy - 1) / 2 - y0], [0.0, 0.0, 1.0]])
+
+
+def bev_matrix(theta: float, s: float) -> np.ndarray:
+    A = np.eye(4)
+    c, si = np.cos(theta), np.sin(theta)
+    A[:3, :3] = s * np.array([[c, -si, 0], [si, c, 0], [0, 0, 1.0]])
+    return A
+
+
+def _resize_crop(frame, out_size, s_extra, fx, fy):
+    W, H = out_size
+    imgs, Ks = [], []
+    for img, K in zip(frame["images"], frame["K"]):
+        h0, w0 = img.shape[:2]
+        s = max(W / w0, H / h0) * s_extra
+        nw, nh = max(W, int(round(w0 * s))), max(H, int(round(h0 * s)))
+        sx, sy = nw / w0, nh / h0
+        x0, y0 = int(round(fx * (nw - W))), int(round(fy * (nh - H)))
+        r = cv2.resize(np.ascontiguousarray(img), (nw, nh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        imgs.append(r[y0:y0 + H, x0:x0 + W])
+        Ks.append(image_matrix(sx, sy, x0, y0) @ K)
+    frame["images"], frame["K"] = imgs, np.stack(Ks)
+
+
+def _bev(frame, A):
+    frame["T_ego_cam"] = A @ frame["T_ego_cam"]
+    frame["T_global_ego"] = frame["T_global_ego"] @ invert_rigid_np(A)
+
+
+def _mask(images, ratio, patch, rng):
+    out = []
+    for img in images:
+        h, w = img.shape[:2]
+        gh, gw = -(-h // patch), -(-w // patch)
+        n = gh * gw
+        m = np.ones(n, np.float32)
+        m[rng.choice(n, int(round(ratio * n)), replace=False)] = 0
+        out.append(np.kron(m.reshape(gh, gw), np.ones((patch, patch), np.float32))[:h, :w][None])
+    return np.stack(out)
+
+
+def _keyframe_extras(kf, A):
+    T_el = np.asarray(kf["lidar_T_ego_lidar"]).reshape(4, 4)
+    T_ge = np.asarray(kf["lidar_T_global_ego"]).reshape(4, 4)
+    kf["T_ego_lidar"] = A @ T_el
+    kf["T_global_ego_lidar"] = T_ge @ invert_rigid_np(A)
+    T_eg = A @ invert_rigid_np(T_ge)
+    n = len(kf["boxes"])
+    centers = np.array([b["center"] for b in kf["boxes"]]).reshape(n, 3)
+    R = np.stack([quat_to_rotmat_np(b["rotation_wxyz"]) for b in kf["boxes"]]) if n else np.zeros((0, 3, 3))
+    vel = np.array([b["velocity"] for b in kf["boxes"]]).reshape(n, 3)
+    R_e = T_eg[:3, :3] @ R
+    s = np.cbrt(abs(np.linalg.det(A[:3, :3])))
+    kf["boxes_ego"] = {
+        "center": (centers @ T_eg[:3, :3].T + T_eg[:3, 3]).astype(np.float32),
+        "size_wlh": (np.array([b["size_wlh"] for b in kf["boxes"]]).reshape(n, 3) * s).astype(np.float32),
+        "yaw": np.arctan2(R_e[:, 1, 0], R_e[:, 0, 0]).astype(np.float32),
+        "velocity": (vel @ T_eg[:3, :3].T).astype(np.float32),
+        "category": [b["category"] for b in kf["boxes"]],
+        "instance": [b["instance_token"] for b in kf["boxes"]],
+    }
+    return kf
+
+
+def apply_augment(cfg: AugmentConfig | None, cur, adj, kf, rng: np.random.Generator):
+    """Augment one sample in place (numpy frames); returns (cur, adj, kf, backbone_mask or None)."""
+    A = np.eye(4)
+    mask = None
+    if cfg is not None:
+        if cfg.out_size is not None:
+            s_extra = rng.uniform(*cfg.scale_range)
+            fx, fy = (rng.uniform(), rng.uniform()) if cfg.random_crop else (0.5, 0.5)
+            for f in [cur, *adj.values()]:
+                _resize_crop(f, cfg.out_size, s_extra, fx, fy)
+        theta = np.deg2rad(rng.uniform(-cfg.bev_rot_deg, cfg.bev_rot_deg)) if cfg.bev_rot_deg else 0.0
+        s = rng.uniform(*cfg.bev_scale) if cfg.bev_scale != (1.0, 1.0) else 1.0
+        if theta or s != 1.0:
+            A = bev_matrix(theta, s)
+            for f in [cur, *adj.values()]:
+                _bev(f, A)
+        if cfg.mask_ratio > 0:
+            mask = _mask(cur["images"], cfg.mask_ratio, cfg.mask_patch, rng)
+    if kf is not None:
+        kf = _keyframe_extras(kf, A)
+    return cur, adj, kf, mask

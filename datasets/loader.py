@@ -1,0 +1,37 @@
+"""A DataLoader wrapper that counts what the trainer consumed, for exact mid-epoch resume."""
+
+from __future__ import annotations
+
+from torch.utils.data import DataLoader
+
+from visionpad.datasets.adjacent import AdjacentFrameDataset
+from visionpad.datasets.collate import collate
+
+
+class StreamingLoader:
+    """Iterate one epoch from ``dataset.consumed``; ``state_dict()`` is valid between batches.
+
+    The dataset's ``batch_size`` must equal the loader's (it decides the worker split)."""
+
+    def __init__(self, dataset: AdjacentFrameDataset, num_workers: int = 0, prefetch_factor: int | None = None,
+                 persistent_workers: bool = False):
+        self.dataset = dataset
+        self.num_workers = num_workers
+        self.kw = {} if num_workers == 0 else {"prefetch_factor": prefetch_factor or 2}
+
+    def __len__(self):
+        return -(-len(self.dataset) // self.dataset.batch_size)
+
+    def __iter__(self):
+        ds = self.dataset
+        dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate, **self.kw)
+        for batch in dl:
+            ds.consumed += len(batch["token"])
+            yield batch
+        ds.set_epoch(ds.epoch + 1)
+
+    def state_dict(self) -> dict:
+        return self.dataset.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.dataset.load_state_dict(state)

@@ -1,0 +1,154 @@
+"""Read a shard folder (local, memory-mapped; or any pyarrow.fs URI such as s3://...).
+
+Workers open files lazily (open handles are never pickled); metadata is kept in numpy arrays
+(fixed-width strings, no Python objects) so DataLoader workers do not copy it on access.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.fs as pafs
+
+from visionpad.prep import schema
+from visionpad.prep.errors import ShardError
+
+logger = logging.getLogger(__name__)
+META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
+                "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
+
+
+def _fs_and_path(source: str):
+    if "://" in source:
+        fs, path = pafs.FileSystem.from_uri(source)
+        return fs, path.rstrip("/"), False
+    return pafs.LocalFileSystem(), str(source).rstrip("/"), True
+
+
+@dataclass
+class CameraMeta:
+    """Per camera image, concatenated over shards (global row ids)."""
+
+    shard: np.ndarray       # [R] int32
+    row: np.ndarray         # [R] int64 row within its shard
+    token: np.ndarray       # [R] str
+    scene: np.ndarray       # [R] str (token)
+    scene_name: np.ndarray  # [R] str
+    sample: np.ndarray      # [R] str
+    channel: np.ndarray     # [R] str
+    timestamp_us: np.ndarray
+    is_key_frame: np.ndarray
+    prev: np.ndarray
+    next: np.ndarray
+    K: np.ndarray           # [R, 3, 3] float64
+    T_ego_cam: np.ndarray   # [R, 4, 4] float64
+    T_global_ego: np.ndarray
+
+
+class ShardSource:
+    def __init__(self, source: str, verify: str = "sha256"):
+        if verify not in ("sha256", "size", "none"):
+            raise ValueError(f"verify must be 'sha256', 'size' or 'none', got {verify!r}")
+        self.source = source
+        self.fs, self.root, self.local = _fs_and_path(source)
+        try:
+            with self.fs.open_input_stream(f"{self.root}/index.json") as f:
+                self.index = json.loads(f.read())
+        except (FileNotFoundError, OSError) as e:
+            raise ShardError(f"{source}: cannot read index.json ({e})") from e
+        if self.index.get("schema_version") != schema.SCHEMA_VERSION:
+            raise ShardError(f"{source}/index.json: schema_version {self.index.get('schema_version')!r}, "
+                             f"this toolkit reads {schema.SCHEMA_VERSION!r}")
+        self.shards = self.index["shards"]
+        for sh in self.shards:
+            for f in sh["files"].values():
+                self._check_file(f, verify)
+        self.fingerprint = hashlib.sha256(json.dumps(
+            [[f["sha256"] for f in sh["files"].values()] for sh in self.shards]).encode()).hexdigest()[:16]
+        self._readers = {}
+        self.meta = self._load_meta()
+
+    def _path(self, name):
+        return f"{self.root}/{name}"
+
+    def _check_file(self, f, verify):
+        p = self._path(f["file"])
+        info = self.fs.get_file_info(p)
+        if info.type == pafs.FileType.NotFound:
+            raise ShardError(f"shard file {p} is missing (listed in index.json)")
+        if verify == "none":
+            return
+        if info.size != f["bytes"]:
+            raise ShardError(f"shard file {p}: {info.size} bytes, index.json says {f['bytes']}")
+        if verify == "sha256":
+            h = hashlib.sha256()
+            with self.fs.open_input_stream(p) as s:
+                while True:
+                    b = s.read(8 << 20)
+                    if not b:
+                        break
+                    h.update(b)
+            if h.hexdigest() != f["sha256"]:
+                raise ShardError(f"shard file {p}: sha256 does not match index.json (corrupt or changed)")
+
+    def reader(self, shard: int, kind: str = "cams") -> pa.ipc.RecordBatchFileReader:
+        key = (shard, kind)
+        r = self._readers.get(key)
+        if r is None:
+            p = self._path(self.shards[shard]["files"][kind]["file"])
+            src = pa.memory_map(p, "r") if self.local else self.fs.open_input_file(p)
+            r = pa.ipc.open_file(src)
+            if r.schema.metadata.get(b"schema_version", b"").decode() != schema.SCHEMA_VERSION:
+                raise ShardError(f"shard file {p}: schema_version is not {schema.SCHEMA_VERSION}")
+            starts = np.cumsum([0] + [r.get_batch(i).num_rows for i in range(r.num_record_batches)])
+            self._readers[key] = r = (r, starts)
+        return r
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_readers"] = {}
+        return d
+
+    def _load_meta(self) -> CameraMeta:
+        cols = {c: [] for c in META_COLUMNS}
+        shard_ids, rows = [], []
+        for i in range(len(self.shards)):
+            r, _ = self.reader(i)
+            t = r.read_all().select(META_COLUMNS)
+            for c in META_COLUMNS:
+                cols[c].append(t.column(c).combine_chunks())
+            shard_ids.append(np.full(t.num_rows, i, np.int32))
+            rows.append(np.arange(t.num_rows, dtype=np.int64))
+        self._readers = {}  # reopened lazily per worker
+
+        def s(c):
+            return np.asarray(pa.concat_arrays(cols[c]).to_numpy(zero_copy_only=False).astype(str))
+
+        def m(c, k):
+            return pa.concat_arrays(cols[c]).flatten().to_numpy().reshape(-1, k, k).astype(np.float64)
+
+        return CameraMeta(np.concatenate(shard_ids), np.concatenate(rows), s("token"), s("scene_token"),
+                          s("scene_name"), s("sample_token"), s("channel"),
+                          pa.concat_arrays(cols["timestamp_us"]).to_numpy(), pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
+                          s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4))
+
+    def jpeg(self, shard: int, row: int) -> np.ndarray:
+        """Read-only uint8 view of one image's JPEG bytes (zero-copy from the memory map)."""
+        r, starts = self.reader(shard)
+        b = int(np.searchsorted(starts, row, side="right") - 1)
+        arr = r.get_batch(b).column("jpeg")
+        i = row - starts[b] + arr.offset
+        off = np.frombuffer(arr.buffers()[1], np.int64, count=2, offset=8 * i)
+        return np.frombuffer(arr.buffers()[2], np.uint8, count=int(off[1] - off[0]), offset=int(off[0]))
+
+    def keyframe_table(self, shard: int) -> pa.Table:
+        r, _ = self.reader(shard, "keyframes")
+        return r.read_all()
+
+    def shard_name(self, shard: int) -> str:
+        return self.shards[shard]["name"]

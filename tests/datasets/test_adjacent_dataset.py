@@ -1,0 +1,200 @@
+"""AdjacentFrameDataset on real shards of the synthetic world, checked against the devkit."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from pyquaternion import Quaternion
+
+from visionpad.datasets import AdjacentFrameDataset, ResumeMismatch, StreamingLoader, collate
+from visionpad.prep.errors import ShardError
+
+
+def tokens(loader_or_ds, n=None):
+    out = []
+    for b in loader_or_ds:
+        out.extend(b["sample_token"] if isinstance(b["sample_token"], list) else [b["sample_token"]])
+        if n is not None and len(out) >= n:
+            break
+    return out
+
+
+def T(rec):
+    M = np.eye(4)
+    M[:3, :3] = Quaternion(rec["rotation"]).rotation_matrix
+    M[:3, 3] = rec["translation"]
+    return M
+
+
+def test_sample_contract_and_devkit_adjacency(shards, nusc):
+    ds = AdjacentFrameDataset(str(shards), shuffle=False, offsets=(-1, 1, 2))
+    assert ds.num_samples > 0
+    for s in ds:
+        V = len(ds.channels)
+        assert s["images"].shape[:2] == (V, 3) and s["images"].dtype == torch.float32
+        assert 0 <= s["images"].min() and s["images"].max() <= 1
+        assert s["K"].shape == (V, 3, 3) and s["T_global_ego"].dtype == torch.float64
+        for o, a in s["adjacent"].items():
+            for v in range(V):
+                sd = nusc.get("sample_data", s["token"][v])
+                walk = sd
+                for _ in range(abs(o)):
+                    walk = nusc.get("sample_data", walk["next"] if o > 0 else walk["prev"])
+                assert a["token"][v] == walk["token"]
+                assert a["dt_s"][v].item() == pytest.approx((walk["timestamp"] - sd["timestamp"]) / 1e6, abs=1e-6)
+                Tc = T(nusc.get("ego_pose", sd["ego_pose_token"])) @ T(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))
+                Ta = T(nusc.get("ego_pose", walk["ego_pose_token"])) @ T(nusc.get("calibrated_sensor", walk["calibrated_sensor_token"]))
+                np.testing.assert_allclose(a["T_camadj_cam"][v].numpy(), np.linalg.inv(Ta) @ Tc, atol=2e-5)
+                Te = np.linalg.inv(T(nusc.get("ego_pose", walk["ego_pose_token"]))) @ T(nusc.get("ego_pose", sd["ego_pose_token"]))
+                np.testing.assert_allclose(a["T_egoadj_ego"][v].numpy(), Te, atol=2e-5)
+                scene = lambda t: nusc.get("sample", nusc.get("sample_data", t)["sample_token"])["scene_token"]
+                assert scene(a["token"][v]) == scene(s["token"][v]) == s["scene"]
+
+
+def test_missing_neighbours_skip_or_mask(shards):
+    skip = AdjacentFrameDataset(str(shards), shuffle=False)
+    mask = AdjacentFrameDataset(str(shards), shuffle=False, missing="mask")
+    assert mask.num_samples > skip.num_samples
+    invalid = 0
+    for s in mask:
+        for a in s["adjacent"].values():
+            bad = ~a["valid"]
+            invalid += int(bad.sum())
+            assert (a["dt_s"][bad] == 0).all()
+            assert torch.allclose(a["T_camadj_cam"][bad], torch.eye(4).expand(int(bad.sum()), 4, 4), atol=1e-6)
+    assert invalid > 0
+    # a tolerance below 50 ms leaves no valid pair at all
+    with_tol = AdjacentFrameDataset(str(shards), shuffle=False, max_gap_us=40_000)
+    assert with_tol.num_samples == 0
+
+
+def test_same_order_at_0_and_2_workers(shards):
+    runs = []
+    for nw in (0, 2, 0):
+        ds = AdjacentFrameDataset(str(shards), seed=5, batch_size=2)
+        runs.append(tokens(StreamingLoader(ds, num_workers=nw)))
+    assert runs[0] == runs[1] == runs[2] and len(runs[0]) == len(ds)
+    ds.set_epoch(1)
+    assert tokens(StreamingLoader(ds)) != runs[0]
+
+
+@pytest.mark.parametrize("nw", [0, 2])
+def test_exact_resume_many_points(shards, nw):
+    def fresh():
+        return AdjacentFrameDataset(str(shards), seed=1, batch_size=1, verify="size")
+
+    full = []
+    ld = StreamingLoader(fresh())
+    for epoch in range(2):
+        full += tokens(ld)
+    n = len(full) // 2
+    for cuts in ([1], [2, 3], [1, 2, 4], [n - 1, n + 1]):
+        got, state, ds, pos = [], None, None, 0
+        for cut in cuts + [2 * n]:
+            ds = fresh()
+            if state is not None:
+                ds.load_state_dict(state)
+            ld = StreamingLoader(ds, num_workers=nw)
+            while pos < cut:
+                it = iter(ld)
+                for b in it:
+                    got += b["sample_token"]
+                    pos += 1
+                    if pos >= cut:
+                        break
+                else:
+                    continue
+                break
+            state = json.loads(json.dumps(ds.state_dict()))  # survives a checkpoint file
+        assert got == full, cuts
+        assert len(got) == len(set(zip(got, range(len(got)))))
+
+
+def test_resume_refused_for_other_configuration(shards):
+    ds = AdjacentFrameDataset(str(shards), seed=1, verify="none")
+    state = ds.state_dict()
+    for kw in ({"seed": 2}, {"subset": 0.5}, {"world_size": 2, "rank": 0}, {"batch_size": 4}):
+        other = AdjacentFrameDataset(str(shards), **{"seed": 1, "verify": "none", **kw})
+        with pytest.raises(ResumeMismatch, match="cannot resume"):
+            other.load_state_dict(state)
+
+
+def test_subset_by_scene_nested_and_splits_disjoint(shards):
+    sets = [set(AdjacentFrameDataset(str(shards), subset=f, verify="none").scene_tokens) for f in (0.25, 0.5, 1.0)]
+    assert sets[0] < sets[1] < sets[2]
+    tr = AdjacentFrameDataset(str(shards), split="mini_train", verify="none")
+    va = AdjacentFrameDataset(str(shards), split="mini_val", verify="none")
+    assert not set(tr.scene_tokens) & set(va.scene_tokens)
+    assert {s["scene"] for s in va} <= set(va.scene_tokens)
+
+
+def test_equal_counts_across_ranks(shards):
+    counts = []
+    for r in range(3):
+        ds = AdjacentFrameDataset(str(shards), world_size=3, rank=r, verify="none")
+        counts.append(sum(1 for _ in ds))
+    assert len(set(counts)) == 1 and counts[0] == len(ds)
+
+
+def test_collate_adds_batch_dim(shards):
+    ds = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", with_lidar=True, with_boxes=True)
+    it = iter(ds)
+    b = collate([next(it), next(it)])
+    assert b["images"].shape[0] == 2 and b["adjacent"][1]["T_camadj_cam"].shape[:2] == (2, len(ds.channels))
+    assert len(b["lidar_points"]) == 2 and b["lidar_points"][0].shape[1] == 5 and len(b["token"]) == 2
+
+
+def test_bad_input_errors(shards, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(shards, bad)
+    f = sorted(bad.glob("*.cams.arrow"))[1]
+    data = bytearray(f.read_bytes())
+    data[-100] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(ShardError, match=f.name + ".*sha256"):
+        AdjacentFrameDataset(str(bad))
+    f.unlink()
+    with pytest.raises(ShardError, match=f.name + ".*missing"):
+        AdjacentFrameDataset(str(bad))
+    idx = json.loads((shards / "index.json").read_text())
+    idx["schema_version"] = "visionpad-shards/0"
+    other = tmp_path / "old"
+    shutil.copytree(shards, other)
+    (other / "index.json").write_text(json.dumps(idx))
+    with pytest.raises(ShardError, match="schema_version"):
+        AdjacentFrameDataset(str(other))
+    with pytest.raises(ShardError, match="index.json"):
+        AdjacentFrameDataset(str(tmp_path / "nothing"))
+
+
+def test_undecodable_image_skip_or_raise(shards, monkeypatch):
+    from visionpad.datasets import adjacent as mod
+
+    ds = AdjacentFrameDataset(str(shards), shuffle=False, verify="none")
+    n = len(ds)
+    target = ds.cur_rows[1][0]
+    real = mod.cv2.imdecode
+    src = ds.src
+
+    def jpeg(shard, row, _orig=src.jpeg):
+        buf = _orig(shard, row)
+        if shard == src.meta.shard[target] and row == src.meta.row[target]:
+            return np.zeros(10, np.uint8)
+        return buf
+
+    monkeypatch.setattr(src, "jpeg", jpeg)
+    got = list(ds)
+    assert len(got) == n and ds.bad_images == 1
+    ds2 = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", on_bad_image="raise")
+    monkeypatch.setattr(ds2.src, "jpeg", lambda s, r, _o=ds2.src.jpeg: np.zeros(10, np.uint8) if (s, r) == (src.meta.shard[target], src.meta.row[target]) else _o(s, r))
+    with pytest.raises(mod.ImageDecodeError, match="shard-"):
+        list(ds2)
+
+
+def test_remote_uri_through_pyarrow_fs(shards):
+    a = AdjacentFrameDataset(str(shards), shuffle=False, verify="sha256")
+    b = AdjacentFrameDataset("file://" + str(shards), shuffle=False, verify="sha256")
+    sa, sb = next(iter(a)), next(iter(b))
+    assert sa["token"] == sb["token"] and torch.equal(sa["images"], sb["images"])

@@ -1,0 +1,59 @@
+"""Augmented cameras still see known 3D points where the augmented images put them."""
+
+import numpy as np
+import pytest
+
+from visionpad.datasets.augment import AugmentConfig, apply_augment
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
+
+
+def _frame(points_ego, W=96, H=64):
+    K = np.array([[60.0, 0, 47.3], [0, 60.0, 31.6], [0, 0, 1]])
+    T_ec = pose_matrix_np([1.5, 0.1, 1.6], [0.5, -0.5, 0.5, -0.5])  # forward-looking
+    T_ge = pose_matrix_np([100.0, 50.0, 0.0], [np.cos(0.2), 0, 0, np.sin(0.2)])
+    img = np.zeros((H, W, 3), np.uint8)
+    uv = []
+    for p in points_ego:
+        pc = invert_rigid_np(T_ec) @ np.r_[p, 1.0]
+        u, v = (K @ pc[:3])[:2] / pc[2]
+        uv.append((u, v))
+        ui, vi = int(round(u)), int(round(v))
+        img[vi - 1:vi + 2, ui - 1:ui + 2] = 255  # 3x3 dot centred on the projection
+    return {"images": [img], "K": K[None], "T_ego_cam": T_ec[None], "T_global_ego": T_ge[None],
+            "timestamp_us": np.zeros(1, np.int64), "token": ["x"]}, uv
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_points_project_where_the_augmented_image_shows_them(seed):
+    pts = [np.array([12.0, 1.0, 1.0]), np.array([9.0, -2.0, 0.5]), np.array([15.0, 3.0, 2.0])]
+    cfg = AugmentConfig(out_size=(72, 40), scale_range=(1.0, 1.4), bev_rot_deg=20, bev_scale=(0.9, 1.1))
+    rng = np.random.default_rng(seed)
+    cur, uv0 = _frame(pts)
+    cur, _, _, _ = apply_augment(cfg, cur, {}, None, rng)
+    img = cur["images"][0].astype(float).sum(-1)
+    # the same physical points in the augmented ego frame: p' = A p, with A = T_ego'_cam T_ego_cam^-1
+    A = cur["T_ego_cam"][0] @ invert_rigid_np(_frame(pts)[0]["T_ego_cam"][0])
+    found = 0
+    for p in pts:
+        pc = invert_rigid_np(cur["T_ego_cam"][0]) @ (A @ np.r_[p, 1.0])
+        u, v = (cur["K"][0] @ pc[:3])[:2] / pc[2]
+        if not (4.5 <= u < 67.5 and 4.5 <= v < 35.5):
+            continue
+        ui, vi = int(round(u)), int(round(v))
+        win = img[vi - 4:vi + 5, ui - 4:ui + 5]
+        yy, xx = np.mgrid[vi - 4:vi + 5, ui - 4:ui + 5]
+        cu, cv = (win * xx).sum() / win.sum(), (win * yy).sum() / win.sum()
+        assert abs(cu - u) < 0.75 and abs(cv - v) < 0.75
+        found += 1
+    assert found >= 2
+    # global geometry unchanged by the ego-frame change
+    T0 = _frame(pts)[0]
+    np.testing.assert_allclose(cur["T_global_ego"][0] @ cur["T_ego_cam"][0], T0["T_global_ego"][0] @ T0["T_ego_cam"][0], atol=1e-9)
+
+
+def test_masking_never_touches_images():
+    cur, _ = _frame([np.array([10.0, 0, 1])])
+    before = cur["images"][0].copy()
+    _, _, _, mask = apply_augment(AugmentConfig(mask_ratio=0.3, mask_patch=32), cur, {}, None, np.random.default_rng(0))
+    assert np.array_equal(cur["images"][0], before)
+    assert mask.shape == (1, 1, 64, 96) and 0 < (mask == 0).mean() < 0.6
