@@ -1,0 +1,92 @@
+"""Loader throughput on the same shards (results: RESULTS.md).
+
+  ours       AdjacentFrameDataset (memory-mapped shards, zero-copy JPEG views, cv2 decode)
+  per-file   what mmdet3d-style pipelines do: devkit look-ups + cv2.imread per image
+  decode     the decode-only limit: cv2.imdecode of the same JPEG bytes already in memory
+  python benchmarks/loader.py --dataroot D --shards S
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine  # noqa: E402
+
+from visionpad.datasets import AdjacentFrameDataset  # noqa: E402
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np  # noqa: E402
+
+
+def per_file(nusc, root, sample_tokens_by_view, offsets=(-1, 1)):
+    """Devkit look-ups and cv2.imread for the same samples, with the same outputs computed."""
+    for toks in sample_tokens_by_view:
+        out = []
+        for tok in toks:
+            sd = nusc.get("sample_data", tok)
+            frames = [sd]
+            for o in offsets:
+                w = sd
+                for _ in range(abs(o)):
+                    w = nusc.get("sample_data", w["next"] if o > 0 else w["prev"])
+                frames.append(w)
+            Ts = []
+            for f in frames:
+                img = cv2.imread(str(root / f["filename"]), cv2.IMREAD_COLOR)[:, :, ::-1]
+                cs = nusc.get("calibrated_sensor", f["calibrated_sensor_token"])
+                ep = nusc.get("ego_pose", f["ego_pose_token"])
+                Ts.append(pose_matrix_np(ep["translation"], ep["rotation"]) @ pose_matrix_np(cs["translation"], cs["rotation"]))
+                out.append(img.astype(np.float32) / 255)
+            for Ta in Ts[1:]:
+                invert_rigid_np(Ta) @ Ts[0]
+        yield out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataroot", required=True)
+    ap.add_argument("--shards", required=True)
+    ap.add_argument("--version", default="v1.0-mini")
+    a = ap.parse_args()
+    ds = AdjacentFrameDataset(a.shards, shuffle=False, verify="none")
+    n = ds.num_samples
+    t = time.perf_counter()
+    samples = list(ds)
+    ours = n / (time.perf_counter() - t)
+    from nuscenes.nuscenes import NuScenes
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        nusc = NuScenes(a.version, a.dataroot, verbose=False)
+    toks = [s["token"] for s in samples]
+    t = time.perf_counter()
+    for _ in per_file(nusc, Path(a.dataroot), toks):
+        pass
+    base = n / (time.perf_counter() - t)
+    blobs = []
+    for i in range(n):
+        rows = np.concatenate([ds.cur_rows[i], ds.adj_rows[i].reshape(-1)])
+        blobs.append([bytes(ds.src.jpeg(int(ds.src.meta.shard[r]), int(ds.src.meta.row[r]))) for r in rows])
+    bufs = [[np.frombuffer(b, np.uint8) for b in bl] for bl in blobs]
+    t = time.perf_counter()
+    for bl in bufs:
+        for b in bl:
+            cv2.imdecode(b, cv2.IMREAD_COLOR)[:, :, ::-1].astype(np.float32) / 255
+    dec = n / (time.perf_counter() - t)
+    print(f"machine: {machine()}")
+    print(f"{n} samples x {len(ds.channels)} cameras x {1 + len(ds.offsets)} frames, images {samples[0]['images'].shape[-1]}x{samples[0]['images'].shape[-2]}, 1 process\n")
+    print("| loader | samples/s | ours / it |")
+    print("|---|---|---|")
+    print(f"| ours (AdjacentFrameDataset) | {ours:.1f} | 1.00 |")
+    print(f"| per-file baseline (devkit + cv2.imread) | {base:.1f} | {ours / base:.2f}x |")
+    print(f"| decode-only limit (cv2.imdecode + float, bytes in memory) | {dec:.1f} | {ours / dec:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()

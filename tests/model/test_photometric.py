@@ -1,0 +1,82 @@
+"""Photometric consistency on a pair rendered by the synthetic world's exact ray caster."""
+
+import numpy as np
+import pytest
+import torch
+
+import cv2
+
+from visionpad.geometry.camera import scale_K
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
+from visionpad.losses.photometric import photometric_loss, ssim_box3
+from visionpad.synth import world
+from visionpad.synth.writer import _pixel_rays
+
+W, H = 96, 54
+K = np.array([[60.0, 0, 47.5], [0, 60.0, 26.5], [0, 0, 1]])
+T_EC = pose_matrix_np([1.7, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5])  # forward-looking
+
+
+SS = 4  # supersampling: without anti-aliasing, texture aliasing (not geometry) dominates the error
+
+
+def _render(scene, T_global_ego):
+    T_gc = T_global_ego @ T_EC
+    dirs = _pixel_rays(K, W, H) @ T_gc[:3, :3].T
+    s, _, _, _ = world.cast(scene, 0.0, T_gc[:3, 3], dirs)
+    depth = np.where(np.isfinite(s), s, 0).reshape(H, W)
+    d_ss = _pixel_rays(scale_K(K, SS, SS), W * SS, H * SS) @ T_gc[:3, :3].T
+    _, hit, loc, ax = world.cast(scene, 0.0, T_gc[:3, 3], d_ss)
+    rgb = world.shade(scene, hit, loc, ax, d_ss).reshape(H * SS, W * SS, 3).astype(np.float32)
+    rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
+    return torch.tensor(rgb).permute(2, 0, 1), torch.tensor(depth, dtype=torch.float32)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    scene = world.make_scene(np.random.default_rng(4), 4.0, seed=4)
+    scene.velocity[:] = 0  # a static world: photometric consistency is exact up to resampling
+    xy, yaw = scene.ego_pose(1.0)
+    T0 = pose_matrix_np([xy[0], xy[1], 0], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+    xy1, yaw1 = scene.ego_pose(1.12)
+    T1 = pose_matrix_np([xy1[0], xy1[1], 0], [np.cos(yaw1 / 2), 0, 0, np.sin(yaw1 / 2)])
+    tgt, depth = _render(scene, T0)
+    src, _ = _render(scene, T1)
+    T_src_tgt = invert_rigid_np(T1 @ T_EC) @ (T0 @ T_EC)
+    return tgt, src, depth, torch.tensor(T_src_tgt, dtype=torch.float32)
+
+
+def _loss(tgt, src, depth, T, automask=False):
+    Kt = torch.tensor(K, dtype=torch.float32)[None]
+    d = torch.where(depth > 0, depth, torch.full_like(depth, 1e3))[None, None]
+    return photometric_loss(tgt[None], src[None, None], d, (depth > 0).float()[None, None], Kt, Kt[:, None],
+                            T[None, None], torch.ones(1, 1, dtype=torch.bool), automask=automask)
+
+
+def test_true_depth_gives_near_zero_and_scale_error_grows(pair):
+    tgt, src, depth, T = pair
+    losses = {s: float(_loss(tgt, src, depth * s, T)[0]) for s in (0.6, 0.8, 0.9, 1.0, 1.1, 1.25, 1.6)}
+    base = float(_loss(tgt, src, depth, torch.eye(4))[0])  # assuming no motion
+    assert losses[1.0] < 0.2 * base and losses[1.0] < 0.04
+    assert losses[0.6] > losses[0.8] > losses[0.9] > losses[1.0]
+    assert losses[1.6] > losses[1.25] > losses[1.1] > losses[1.0]
+
+
+def test_static_camera_identity_branch_wins(pair):
+    tgt, _, depth, _ = pair
+    loss, diag = _loss(tgt, tgt.clone(), depth * 0.7, torch.eye(4), automask=True)
+    assert diag["identity_won"] == 1.0 and float(loss) == 0.0
+
+
+def test_ssim_box_matches_the_formula():
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(1, 1, 6, 7, generator=g, dtype=torch.float64), torch.rand(1, 1, 6, 7, generator=g, dtype=torch.float64)
+    d = ssim_box3(x, y)
+    xp = torch.nn.functional.pad(x, (1, 1, 1, 1), mode="reflect")
+    yp = torch.nn.functional.pad(y, (1, 1, 1, 1), mode="reflect")
+    i, j = 3, 4
+    a, b = xp[0, 0, i:i + 3, j:j + 3].flatten(), yp[0, 0, i:i + 3, j:j + 3].flatten()
+    mx, my = a.mean(), b.mean()
+    sxx, syy, sxy = (a * a).mean() - mx ** 2, (b * b).mean() - my ** 2, (a * b).mean() - mx * my
+    s = ((2 * mx * my + 1e-4) * (2 * sxy + 9e-4)) / ((mx ** 2 + my ** 2 + 1e-4) * (sxx + syy + 9e-4))
+    assert float(d[0, 0, i, j]) == pytest.approx(float((1 - s) / 2), abs=1e-12)

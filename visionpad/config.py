@@ -1,0 +1,156 @@
+"""One flat, typed configuration with presets and ``key=value`` overrides (unknown keys are errors).
+
+Presets: ``paper`` (the paper's scale; GPU), ``light`` (a single-GPU scale), ``cpu-tiny``
+(trains in minutes on 2 CPU cores, on the synthetic world). Loss-weight presets: ``paper``
+(0.5, 1, 1) and ``released-code`` (0.15, 0.1, 10), the weights of the public rebuttal code.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+
+
+@dataclass
+class Config:
+    preset: str = "cpu-tiny"
+    # image backbone (ConvNeXt, timm parameter names) and neck
+    backbone_depths: tuple = (1, 1, 2, 1)
+    backbone_dims: tuple = (16, 32, 64, 128)
+    backbone_drop_path: float = 0.0
+    feat_channels: int = 32
+    feat_stride: int = 8
+    input_size: tuple = (160, 90)          # (W, H) the backbone sees; images are resized to it
+    mask_ratio: float = 0.3                # backbone-input masking during pre-training (0 = off)
+    mask_patch: int = 32
+    # voxel grid and view transform (ego frame of the current CAM_FRONT image)
+    grid_min: tuple = (-24.0, -24.0, -2.0)
+    grid_max: tuple = (24.0, 24.0, 6.0)
+    grid_dims: tuple = (48, 48, 4)         # (X, Y, Z)
+    voxel_channels: int = 32
+    vt_convs: int = 2
+    # Gaussian decoder
+    gs_hidden: int = 64
+    sh_degree: int = 0
+    offset_scale: float = 0.25
+    scale_min: float = 0.1
+    scale_max: float = 0.5
+    opacity_filter: bool = True
+    opacity_init_bias: float = 0.2
+    render_size: tuple = (96, 54)          # (W, H)
+    near: float = 0.1
+    far: float = 100.0
+    tile_size: int = 8
+    # velocity head and warp
+    use_velocity: bool = True
+    vel_hidden: int = 32
+    warp_offset: int = 1                   # adjacent frame rendered from the warped volume
+    # losses
+    use_photometric: bool = True
+    w_img: float = 0.5
+    w_vel: float = 1.0
+    w_pc: float = 1.0
+    ssim_weight: float = 0.85
+    pc_alpha_threshold: float = 0.5
+    offsets: tuple = (-1, 1)
+    # training
+    seed: int = 0
+    subset: float = 1.0
+    subset_seed: int = 0
+    epochs: int = 12
+    batch_size: int = 1
+    num_workers: int = 0
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 0.01
+    warmup_steps: int = 20
+    min_lr_ratio: float = 1e-3
+    grad_clip: float = 35.0
+    max_steps: int = 0                      # 0 = epochs decide
+    nonfinite_patience: int = 5
+    log_every: int = 10
+    preview_every: int = 50
+    ckpt_every: int = 50
+    bev_rot_deg: float = 0.0
+    amp: bool = True                        # bf16 autocast on CUDA only
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    "cpu-tiny": {},
+    "light": dict(backbone_depths=(3, 3, 9, 3), backbone_dims=(96, 192, 384, 768), feat_channels=128, feat_stride=16,
+                  input_size=(800, 450), grid_min=(-54.0, -54.0, -5.0), grid_max=(54.0, 54.0, 3.0),
+                  grid_dims=(128, 128, 5), voxel_channels=128, render_size=(320, 180), vel_hidden=64,
+                  batch_size=1, warmup_steps=500, log_every=50, preview_every=500, ckpt_every=1000),
+    "paper": dict(backbone_depths=(3, 3, 27, 3), backbone_dims=(96, 192, 384, 768), backbone_drop_path=0.2,
+                  feat_channels=256, feat_stride=16, input_size=(1600, 900), grid_min=(-54.0, -54.0, -5.0),
+                  grid_max=(54.0, 54.0, 3.0), grid_dims=(180, 180, 5), voxel_channels=256, render_size=(640, 360),
+                  vel_hidden=128, batch_size=1, warmup_steps=500, log_every=50, preview_every=1000, ckpt_every=2000),
+}
+LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0), "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0)}
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def _coerce(f: dataclasses.Field, text: str):
+    typ = f.type if isinstance(f.type, str) else f.type.__name__
+    try:
+        if typ == "bool":
+            if text.lower() in ("1", "true", "yes", "on"):
+                return True
+            if text.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if typ == "int":
+            return int(text)
+        if typ == "float":
+            return float(text)
+        if typ == "tuple":
+            v = ast.literal_eval(text if text.strip().startswith(("(", "[")) else f"({text},)")
+            return tuple(v)
+        return text
+    except (ValueError, SyntaxError):
+        raise ConfigError(f"config key {f.name!r} expects {typ}, got {text!r}") from None
+
+
+def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None) -> Config:
+    """Preset, then loss preset, then ``key=value`` overrides, in that order."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
+    cfg = Config(preset=preset, **PRESETS[preset])
+    if loss_preset is not None:
+        if loss_preset not in LOSS_PRESETS:
+            raise ConfigError(f"unknown loss preset {loss_preset!r}; loss presets: {sorted(LOSS_PRESETS)}")
+        cfg = dataclasses.replace(cfg, **LOSS_PRESETS[loss_preset])
+    by_name = {f.name: f for f in fields(Config)}
+    changes = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value")
+        k, v = item.split("=", 1)
+        k = k.strip().replace("-", "_")
+        if k not in by_name:
+            close = [n for n in by_name if k in n or n in k][:5]
+            raise ConfigError(f"unknown config key {k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
+        changes[k] = _coerce(by_name[k], v.strip())
+    return dataclasses.replace(cfg, **changes)
+
+
+def config_from_dict(d: dict) -> Config:
+    by_name = {f.name for f in fields(Config)}
+    unknown = set(d) - by_name
+    if unknown:
+        raise ConfigError(f"unknown config keys {sorted(unknown)}")
+    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def save_config(cfg: Config, path) -> None:
+    from visionpad.io_utils import atomic_write_json
+
+    atomic_write_json(path, cfg.to_dict())

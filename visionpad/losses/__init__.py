@@ -1,0 +1,1 @@
+"""Pure loss functions: image L1, Monodepth2-style photometric consistency."""

@@ -1,0 +1,70 @@
+"""Anchor-based 3D Gaussian decoder: one Gaussian per voxel, the paper's activations."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from visionpad.geometry.voxels import voxel_centres
+
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
+         1.445305721320277, -0.5900435899266435)
+MAX_SH_DEGREE = 3
+
+
+def eval_sh(deg: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """Colour from SH coefficients sh [..., (deg+1)^2, 3] and unit view directions dirs [..., 3]
+    (Inria/gsplat real SH basis); returns SH + 0.5 clamped at 0, as the Inria rasterizer."""
+    res = SH_C0 * sh[..., 0, :]
+    if deg > 0:
+        x, y, z = dirs[..., 0:1], dirs[..., 1:2], dirs[..., 2:3]
+        res = res - SH_C1 * y * sh[..., 1, :] + SH_C1 * z * sh[..., 2, :] - SH_C1 * x * sh[..., 3, :]
+        if deg > 1:
+            xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+            res = (res + SH_C2[0] * xy * sh[..., 4, :] + SH_C2[1] * yz * sh[..., 5, :]
+                   + SH_C2[2] * (2 * zz - xx - yy) * sh[..., 6, :] + SH_C2[3] * xz * sh[..., 7, :]
+                   + SH_C2[4] * (xx - yy) * sh[..., 8, :])
+            if deg > 2:
+                res = (res + SH_C3[0] * y * (3 * xx - yy) * sh[..., 9, :] + SH_C3[1] * xy * z * sh[..., 10, :]
+                       + SH_C3[2] * y * (4 * zz - xx - yy) * sh[..., 11, :]
+                       + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[..., 12, :]
+                       + SH_C3[4] * x * (4 * zz - xx - yy) * sh[..., 13, :] + SH_C3[5] * z * (xx - yy) * sh[..., 14, :]
+                       + SH_C3[6] * x * (xx - 3 * yy) * sh[..., 15, :])
+    return (res + 0.5).clamp_min(0.0)
+
+
+class GaussianDecoder(nn.Module):
+    """Per-voxel 2-layer MLP -> offset (sigmoid-0.5)*offset_scale, scale min+(max-min)*sigmoid,
+    normalised quaternion, opacity tanh (dropped where <= 0 when ``opacity_filter``; plain sigmoid,
+    all kept, for the no-filter ablation), colour (sigmoid RGB, or SH of ``sh_degree``)."""
+
+    def __init__(self, channels, hidden, grid_min, grid_max, grid_dims, sh_degree=0, offset_scale=0.25,
+                 scale_min=0.1, scale_max=0.5, opacity_filter=True, opacity_init_bias=0.2):
+        super().__init__()
+        if not 0 <= sh_degree <= MAX_SH_DEGREE:
+            raise ValueError(f"sh_degree must be in 0..{MAX_SH_DEGREE}, got {sh_degree}")
+        self.sh_degree, self.offset_scale = sh_degree, offset_scale
+        self.scale_min, self.scale_max, self.opacity_filter = scale_min, scale_max, opacity_filter
+        self.n_sh = (sh_degree + 1) ** 2
+        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3 + 3 + 4 + 1 + 3 * self.n_sh))
+        with torch.no_grad():
+            # tanh(bias) > 0: most Gaussians start visible instead of half of them being dropped
+            self.mlp[-1].bias[10] = opacity_init_bias if opacity_filter else 0.0
+            self.mlp[-1].bias[6] = 1.0  # quaternion starts near identity
+        self.register_buffer("centres", voxel_centres(grid_min, grid_max, grid_dims).reshape(-1, 3), persistent=False)
+
+    def forward(self, volume: torch.Tensor) -> dict:  # [B, C, X, Y, Z] -> Gaussians with N = X*Y*Z
+        B, C = volume.shape[:2]
+        raw = self.mlp(volume.reshape(B, C, -1).transpose(1, 2))              # [B, N, P]
+        means = self.centres + (torch.sigmoid(raw[..., 0:3]) - 0.5) * self.offset_scale
+        scales = self.scale_min + (self.scale_max - self.scale_min) * torch.sigmoid(raw[..., 3:6])
+        q = raw[..., 6:10]
+        quats = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        opacities = torch.tanh(raw[..., 10]) if self.opacity_filter else torch.sigmoid(raw[..., 10])
+        col = raw[..., 11:].reshape(B, -1, self.n_sh, 3)
+        return {"means": means, "quats": quats, "scales": scales, "opacities": opacities,
+                "colors": torch.sigmoid(col[..., 0, :]) if self.sh_degree == 0 else None,
+                "sh": col if self.sh_degree > 0 else None}

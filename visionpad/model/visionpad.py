@@ -1,0 +1,139 @@
+"""VisionPAD assembly: a thin module over the pure functions of geometry/, render/ and the parts.
+
+Frames: the volume lives in the *reference ego frame*, the ego pose of the current frame's first
+camera (CAM_FRONT); every camera is placed in it through its own ego pose
+(``T_ref_cam = inv(T_global_ego[0]) T_global_ego[v] T_ego_cam[v]``), because the six cameras fire
+up to ~43 ms apart. Warped renders for camera v use the ego frame of that camera's adjacent image.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.func import functional_call
+
+from visionpad.config import Config
+from visionpad.geometry.camera import K_opencv_to_raster, scale_K
+from visionpad.geometry.poses import invert_rigid
+from visionpad.geometry.voxels import warp_volume
+from visionpad.model.backbone import ConvNeXt, Neck
+from visionpad.model.gaussian_decoder import GaussianDecoder, eval_sh
+from visionpad.model.velocity_head import VelocityHead
+from visionpad.model.view_transform import ViewTransform
+from visionpad.render import expected_depth, rasterize
+
+
+def resize_images(images: torch.Tensor, K: torch.Tensor, size):  # [B,V,3,H,W], [B,V,3,3], (W, H)
+    """Resize with pixel-area semantics (align_corners=False) and the matching K (scale_K)."""
+    B, V, C, H0, W0 = images.shape
+    W, H = size
+    if (W, H) == (W0, H0):
+        return images, K
+    out = F.interpolate(images.reshape(B * V, C, H0, W0), size=(H, W), mode="bilinear", align_corners=False,
+                        antialias=True).reshape(B, V, C, H, W)
+    return out, scale_K(K, W / W0, H / H0)
+
+
+def reference_poses(T_global_ego: torch.Tensor, T_ego_cam: torch.Tensor, T_global_ref: torch.Tensor):
+    """T_ref_cam [B,V,4,4] (float32) from per-image poses, composed in float64."""
+    T = invert_rigid(T_global_ref.double())[:, None] @ T_global_ego.double() @ T_ego_cam.double()
+    return T.float()
+
+
+class VisionPAD(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = ConvNeXt(cfg.backbone_depths, cfg.backbone_dims, cfg.backbone_drop_path)
+        self.neck = Neck(cfg.backbone_dims, cfg.feat_channels, cfg.feat_stride)
+        self.view_transform = ViewTransform(cfg.feat_channels, cfg.voxel_channels, cfg.grid_min, cfg.grid_max,
+                                            cfg.grid_dims, cfg.vt_convs)
+        self.decoder = GaussianDecoder(cfg.voxel_channels, cfg.gs_hidden, cfg.grid_min, cfg.grid_max, cfg.grid_dims,
+                                       cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
+                                       cfg.opacity_filter, cfg.opacity_init_bias)
+        self.velocity_head = VelocityHead(cfg.voxel_channels, cfg.vel_hidden) if cfg.use_velocity else None
+
+    # ----------------------------------------------------------------- parts
+    def encode(self, images, K, T_ref_cam, backbone_mask=None):
+        """images [B,V,3,H,W] at input size -> volume [B,C,X,Y,Z]."""
+        B, V = images.shape[:2]
+        x = images.flatten(0, 1)
+        if backbone_mask is not None:  # pre-training masking: backbone input only, never the targets
+            x = x * backbone_mask.flatten(0, 1)
+        feats = self.neck(self.backbone(x), x.shape[-2:])
+        feats = feats.reshape(B, V, *feats.shape[1:])
+        return self.view_transform(feats, self.cfg.feat_stride, T_ref_cam, K)
+
+    def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor, select=None):
+        """Render batch element b's Gaussians into cameras viewmats [V,4,4], Ks [V,3,3] (OpenCV K at render
+        size). Gaussians with opacity <= 0 are removed here, so they never reach the rasterizer."""
+        cfg = self.cfg
+        W, H = cfg.render_size
+        o = gs["opacities"][b]
+        keep = o > 0 if cfg.opacity_filter else torch.ones_like(o, dtype=torch.bool)
+        means, quats, scales, o = gs["means"][b][keep], gs["quats"][b][keep], gs["scales"][b][keep], o[keep]
+        Kr = K_opencv_to_raster(Ks)
+        kw = dict(near=cfg.near, far=cfg.far, tile_size=cfg.tile_size)
+        if gs["colors"] is not None:
+            return rasterize(means, quats, scales, o, gs["colors"][b][keep], viewmats, Kr, W, H, **kw)
+        outs = []
+        for v in range(viewmats.shape[0]):  # view-dependent colour: one camera at a time
+            centre = invert_rigid(viewmats[v])[:3, 3]
+            d = means - centre
+            col = eval_sh(cfg.sh_degree, gs["sh"][b][keep], d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8))
+            outs.append(rasterize(means, quats, scales, o, col, viewmats[v:v + 1], Kr[v:v + 1], W, H, **kw))
+        return type(outs[0])(*(torch.cat(x, 0) for x in zip(*outs)))
+
+    # ----------------------------------------------------------------- forward
+    def forward(self, batch: dict, with_adjacent: bool = True) -> dict:
+        cfg = self.cfg
+        Tg = batch["T_global_ego"]
+        T_global_ref = Tg[:, 0]
+        T_ref_cam = reference_poses(Tg, batch["T_ego_cam"], T_global_ref)
+        img_in, K_in = resize_images(batch["images"], batch["K"], cfg.input_size)
+        mask = batch.get("backbone_mask")
+        if mask is not None:
+            mask = F.interpolate(mask.flatten(0, 1), size=img_in.shape[-2:], mode="nearest").reshape(*img_in.shape[:2], 1, *img_in.shape[-2:])
+        volume = self.encode(img_in, K_in, T_ref_cam, mask if self.training else None)
+        gs = self.decoder(volume)
+        target, K_r = resize_images(batch["images"], batch["K"], cfg.render_size)
+        view_r = invert_rigid(T_ref_cam)
+        B = volume.shape[0]
+        renders = [self.render(gs, b, view_r[b], K_r[b]) for b in range(B)]
+        color = torch.stack([r.color for r in renders]).permute(0, 1, 4, 2, 3)   # [B,V,3,H,W]
+        depth = torch.stack([r.depth for r in renders]).permute(0, 1, 4, 2, 3)   # [B,V,1,H,W] accumulated
+        alpha = torch.stack([r.alpha for r in renders]).permute(0, 1, 4, 2, 3)
+        out = {"volume": volume, "gaussians": gs, "color": color, "depth": depth, "alpha": alpha,
+               "expected_depth": expected_depth(depth, alpha), "target": target, "K_render": K_r,
+               "T_ref_cam": T_ref_cam}
+        if with_adjacent and "adjacent" in batch:
+            out["adjacent"] = {o: dict(zip(("images", "K"), resize_images(a["images"], a["K"], cfg.render_size)))
+                               for o, a in batch["adjacent"].items()}
+            if self.velocity_head is not None and cfg.warp_offset in batch["adjacent"]:
+                out.update(self.warped_renders(volume, batch, T_global_ref, out["adjacent"][cfg.warp_offset]["K"]))
+        return out
+
+    def warped_renders(self, volume, batch, T_global_ref, K_adj_r):
+        """Velocity -> per-camera backward warp -> decoder (frozen for this path) -> render camera v of the
+        adjacent frame. Only the velocity head receives gradients from what this returns."""
+        cfg = self.cfg
+        adj = batch["adjacent"][cfg.warp_offset]
+        vol = volume.detach()
+        velocity = self.velocity_head(vol)                                   # [B,2,X,Y,Z]
+        B, V = adj["T_global_ego"].shape[:2]
+        # target frame of camera v: the ego frame of its adjacent image; T_ref<-tgt composed in float64
+        T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ adj["T_global_ego"].double()).float()
+        dt = (adj["timestamp_us"] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,V]
+        warped = warp_volume(vol.repeat_interleave(V, 0), velocity.repeat_interleave(V, 0), T_ref_tgt.flatten(0, 1),
+                             dt.flatten(), cfg.grid_min, cfg.grid_max)
+        frozen = {**{n: p.detach() for n, p in self.decoder.named_parameters()}, **dict(self.decoder.named_buffers())}
+        gs = functional_call(self.decoder, frozen, (warped,))
+        view = invert_rigid(adj["T_ego_cam"].float())                        # [B,V,4,4] target ego -> camera
+        colors = []
+        for b in range(B):
+            for v in range(V):
+                r = self.render(gs, b * V + v, view[b, v:v + 1], K_adj_r[b, v:v + 1])
+                colors.append(r.color[0])
+        warped_color = torch.stack(colors).reshape(B, V, *colors[0].shape).permute(0, 1, 4, 2, 3)
+        return {"velocity": velocity, "warped_color": warped_color}
