@@ -68,7 +68,9 @@ class Config:
     warmup_steps: int = 20
     min_lr_ratio: float = 1e-3
     grad_clip: float = 35.0
-    max_steps: int = 0                      # 0 = epochs decide
+    max_steps: int = 0                      # 0 = epochs decide; bounds a run without changing the schedule
+    schedule_steps: int = 0                 # length of the lr schedule; 0 = epochs x steps per epoch
+    train_split: str = ""                   # devkit split of the training scenes ("" = every scene in the shards)
     nonfinite_patience: int = 5
     log_every: int = 10
     preview_every: int = 50

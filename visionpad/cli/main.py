@@ -12,6 +12,10 @@ COMMANDS = {
     "synth": "synth",
     "prep": "prep",
     "shards": "shards",
+    "pretrain": "pretrain",
+    "evaluate": "evaluate",
+    "render": "render",
+    "demo": "demo",
 }
 
 

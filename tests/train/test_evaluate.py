@@ -1,0 +1,71 @@
+"""Metrics against brute-force references, and evaluate / render on real shards."""
+
+import numpy as np
+import pytest
+import torch
+
+from visionpad.config import make_config
+from visionpad.model import VisionPAD
+from visionpad.train.checkpoint import save_checkpoint
+from visionpad.train.metrics import DepthAccumulator, depth_errors, lidar_depth_map, points_in_box
+
+
+def test_depth_errors_by_hand():
+    gt = np.array([2.0, 4.0, 10.0])
+    pred = np.array([2.2, 3.0, 10.0])
+    e = depth_errors(pred, gt)
+    assert e["abs_rel"] == pytest.approx((0.1 + 0.25 + 0) / 3)
+    assert e["rmse"] == pytest.approx(np.sqrt((0.04 + 1 + 0) / 3))
+    assert e["a1"] == pytest.approx(2 / 3)  # 4/3 = 1.333 > 1.25
+    acc = DepthAccumulator(0.5, 80)
+    acc.add(np.full((4, 4), 5.0), np.full((4, 4), 10.0))
+    r = acc.result()
+    assert r["metric"]["abs_rel"] == pytest.approx(0.5) and r["median_scaled"]["abs_rel"] == pytest.approx(0.0)
+
+
+def test_lidar_depth_map_nearest_wins_and_matches_loop():
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-5, 5, (300, 2)), rng.uniform(1, 20, 300)]
+    K = np.array([[20.0, 0, 15.5], [0, 20.0, 9.5], [0, 0, 1]])
+    d = lidar_depth_map(pts, np.eye(4), K, 32, 20)
+    ref = np.zeros((20, 32))
+    for x, y, z in pts:
+        u, v = int(np.round(20 * x / z + 15.5)), int(np.round(20 * y / z + 9.5))
+        if 0 <= u < 32 and 0 <= v < 20 and (ref[v, u] == 0 or z < ref[v, u]):
+            ref[v, u] = z
+    np.testing.assert_array_equal(d, ref)
+
+
+def test_points_in_box():
+    p = np.array([[1.9, 0.0, 0.0], [0.0, 0.9, 0.0], [2.1, 0.0, 0.0], [0.0, 0.0, 1.1]])
+    np.testing.assert_array_equal(points_in_box(p, np.zeros(3), np.array([2.0, 4.0, 2.0]), 0.0), [True, True, False, False])
+    np.testing.assert_array_equal(points_in_box(p[:2] @ np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]]).T, np.zeros(3),
+                                                np.array([2.0, 4.0, 2.0]), np.pi / 2), [True, True])
+
+
+TINY = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
+        "vel_hidden=8", "gs_hidden=16"]
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    cfg = make_config("cpu-tiny", TINY)
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("ck") / "m.pt"
+    save_checkpoint(p, {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})
+    return p
+
+
+def test_evaluate_and_render_on_shards(ckpt, shards, tmp_path):
+    from visionpad.train.evaluate import evaluate, format_table
+    from visionpad.train.render_export import render_export
+
+    res = evaluate(ckpt, str(shards), split="mini_val", max_samples=2)
+    assert res["samples"] == 2 and res["depth_lidar"]["images"] > 0 and res["depth_exact"]["images"] > 0
+    assert 0 < res["depth_lidar"]["metric"]["abs_rel"] < 10 and res["image"]["psnr"] > 0
+    assert {"epe_dynamic", "epe_static", "epe_dynamic_zero_baseline"} <= set(res["velocity"])
+    assert "abs_rel" in format_table(res)
+    n = render_export(ckpt, str(shards), str(tmp_path / "r"), split="mini_val", max_samples=1)
+    assert n == 6
+    d = np.load(sorted((tmp_path / "r").glob("*.npy"))[0])
+    assert d.shape == (18, 32) and d.dtype == np.float32 and len(list((tmp_path / "r").glob("*.png"))) == 6

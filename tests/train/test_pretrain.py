@@ -1,0 +1,69 @@
+"""Pre-training loop: exact resume, refused incompatible resume, non-finite handling, outputs."""
+
+import json
+
+import pytest
+import torch
+
+from visionpad.config import make_config
+from visionpad.train.checkpoint import ResumeError, load_checkpoint
+from visionpad.train.pretrain import NonFiniteError, run_pretrain
+
+TINY = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
+        "vel_hidden=8", "gs_hidden=16", "warmup_steps=2", "log_every=1", "preview_every=2", "ckpt_every=100",
+        "schedule_steps=6", "bev_rot_deg=5"]
+
+
+def cfg_for(steps, extra=()):
+    return make_config("cpu-tiny", TINY + [f"max_steps={steps}"] + list(extra))
+
+
+def losses(run):
+    return [json.loads(l)["total"] for l in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_resume_is_exact(shards, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_pretrain(cfg_for(6), str(shards), str(a))
+    run_pretrain(cfg_for(3), str(shards), str(b))
+    run_pretrain(cfg_for(6), str(shards), str(b), resume=True)
+    assert losses(a) == losses(b) and len(losses(a)) == 6
+    pa, pb = load_checkpoint(a / "checkpoints" / "last.pt"), load_checkpoint(b / "checkpoints" / "last.pt")
+    for k in pa["model"]:
+        assert torch.equal(pa["model"][k], pb["model"][k]), k
+    assert pa["data"] == pb["data"] and pa["step"] == pb["step"] == 6
+    assert (a / "config.json").exists() and (a / "scenes.json").exists() and list((a / "previews").glob("*.png"))
+    assert json.loads((a / "config.json").read_text())["max_steps"] == 6
+
+
+def test_resume_refused_for_incompatible_config(shards, tmp_path):
+    run = tmp_path / "r"
+    run_pretrain(cfg_for(1), str(shards), str(run))
+    with pytest.raises(ResumeError, match="lr"):
+        run_pretrain(cfg_for(2, ["lr=1e-3"]), str(shards), str(run), resume=True)
+    with pytest.raises(ResumeError, match="--resume"):
+        run_pretrain(cfg_for(2), str(shards), str(run))
+
+
+def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
+    import visionpad.train.pretrain as tp
+
+    real = tp.pretrain_losses
+    calls = {"n": 0}
+
+    def flaky(cfg, batch, out):
+        calls["n"] += 1
+        L = real(cfg, batch, out)
+        if calls["n"] == 2 or calls["n"] >= 4:
+            L["total"] = L["total"] * float("nan")
+        return L
+
+    monkeypatch.setattr(tp, "pretrain_losses", flaky)
+    run = tmp_path / "nan"
+    with pytest.raises(NonFiniteError, match="3 non-finite steps in a row"):
+        run_pretrain(cfg_for(10, ["nonfinite_patience=3"]), str(shards), str(run))
+    recs = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["skipped"] for r in recs][:2] == [False, True]
+    ck = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())

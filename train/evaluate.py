@@ -1,0 +1,138 @@
+"""``visionpad evaluate``: rendered depth against LIDAR_TOP (and the synthetic world's exact depth),
+rendered-image PSNR/L1, and voxel velocity end-point error against annotated boxes."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from visionpad.config import config_from_dict
+from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
+from visionpad.geometry.poses import invert_rigid_np
+from visionpad.geometry.voxels import voxel_centres
+from visionpad.model import VisionPAD
+from visionpad.train.checkpoint import load_checkpoint
+from visionpad.train.metrics import DepthAccumulator, lidar_depth_map, points_in_box, psnr
+
+logger = logging.getLogger(__name__)
+MIN_EVAL_DEPTH_M = 0.5
+MOVING_MPS = 0.5  # boxes faster than this are dynamic for the velocity metric
+
+
+def default_max_depth(cfg) -> float:
+    """Deepest GT depth that counts: 1.5x the grid's largest half extent (no Gaussian exists beyond
+    the grid), at most the usual 80 m."""
+    half = max(max(abs(a), abs(b)) for a, b in zip(cfg.grid_min[:2], cfg.grid_max[:2]))
+    return float(min(80.0, 1.5 * half))
+
+
+def load_model(checkpoint, device="cpu"):
+    ck = load_checkpoint(Path(checkpoint))
+    cfg = config_from_dict(ck["config"])
+    model = VisionPAD(cfg)
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg
+
+
+def _gt_depth_at_render(gt: np.ndarray, W: int, H: int) -> np.ndarray:
+    """Nearest sample of a full-resolution depth map at the render pixel centres (OpenCV convention)."""
+    h0, w0 = gt.shape
+    xs = np.clip(np.round((np.arange(W) + 0.5) * w0 / W - 0.5).astype(int), 0, w0 - 1)
+    ys = np.clip(np.round((np.arange(H) + 0.5) * h0 / H - 0.5).astype(int), 0, h0 - 1)
+    return gt[ys][:, xs]
+
+
+@torch.no_grad()
+def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int | None = None,
+             max_depth: float | None = None, dataroot: str | None = None) -> dict:
+    model, cfg = load_model(checkpoint)
+    max_depth = max_depth or default_max_depth(cfg)
+    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", with_lidar=True, with_boxes=True,
+                              split=split, verify="size")
+    root = Path(dataroot or ds.src.index["source"]["dataroot"])
+    gt_dir = root / "visionpad_gt" / "images"
+    has_gt = gt_dir.is_dir()
+    lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
+    psnrs, l1s, epe_dyn, epe_static, zero_dyn = [], [], [], [], []
+    W, H = cfg.render_size
+    centres = voxel_centres(cfg.grid_min, cfg.grid_max, cfg.grid_dims).reshape(-1, 3).numpy()
+    n = 0
+    for batch in StreamingLoader(ds):
+        out = model(batch, with_adjacent=False)
+        ed = out["expected_depth"][0, :, 0].numpy()
+        alpha = out["alpha"][0, :, 0].numpy()
+        pred = np.where(alpha > 1e-3, ed, 0.0)
+        K = out["K_render"][0].numpy().astype(np.float64)
+        Tg = batch["T_global_ego"][0].numpy()
+        Tec = batch["T_ego_cam"][0].numpy().astype(np.float64)
+        pts = batch["lidar_points"][0].numpy()
+        T_gl = batch["T_global_ego_lidar"][0].numpy() @ batch["T_ego_lidar"][0].numpy().astype(np.float64)
+        for v in range(ed.shape[0]):
+            T_cam_lidar = invert_rigid_np(Tg[v] @ Tec[v]) @ T_gl
+            lid.add(pred[v], lidar_depth_map(pts, T_cam_lidar, K[v], W, H))
+            if has_gt:
+                f = gt_dir / f"{batch['token'][0][v]}.npz"
+                if f.exists():
+                    exact.add(pred[v], _gt_depth_at_render(np.load(f)["depth"], W, H))
+            c = out["color"][0, v].numpy()
+            t = out["target"][0, v].numpy()
+            psnrs.append(psnr(c, t))
+            l1s.append(float(np.abs(c - t).mean()))
+        if model.velocity_head is not None:
+            vel = model.velocity_head(out["volume"])[0].reshape(2, -1).T.numpy()       # [N,2] reference ego frame
+            T_ref_lidarego = invert_rigid_np(Tg[0]) @ batch["T_global_ego_lidar"][0].numpy()
+            bx = batch["boxes"][0]
+            for i in range(len(bx["category"])):
+                c = T_ref_lidarego[:3, :3] @ bx["center"][i] + T_ref_lidarego[:3, 3]
+                R = T_ref_lidarego[:3, :3]
+                yaw = float(bx["yaw"][i]) + float(np.arctan2(R[1, 0], R[0, 0]))
+                gv = (R @ bx["velocity"][i])[:2]
+                if not np.all(np.isfinite(gv)):
+                    continue
+                inside = points_in_box(centres, c, bx["size_wlh"][i], yaw)
+                if not inside.any():
+                    continue
+                err = np.linalg.norm(vel[inside] - gv, axis=1)
+                if np.linalg.norm(gv) >= MOVING_MPS:
+                    epe_dyn.extend(err.tolist())
+                    zero_dyn.extend([float(np.linalg.norm(gv))] * int(inside.sum()))
+                else:
+                    epe_static.extend(err.tolist())
+        n += 1
+        if max_samples and n >= max_samples:
+            break
+    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": n,
+           "depth_lidar": lid.result(), "image": {"psnr": float(np.mean(psnrs)) if psnrs else None,
+                                                   "l1": float(np.mean(l1s)) if l1s else None}}
+    if has_gt:
+        res["depth_exact"] = exact.result()
+    if model.velocity_head is not None:
+        res["velocity"] = {"epe_dynamic": float(np.mean(epe_dyn)) if epe_dyn else None,
+                           "epe_static": float(np.mean(epe_static)) if epe_static else None,
+                           "epe_dynamic_zero_baseline": float(np.mean(zero_dyn)) if zero_dyn else None,
+                           "dynamic_voxels": len(epe_dyn), "static_voxels": len(epe_static)}
+    return res
+
+
+def format_table(res: dict) -> str:
+    lines = [f"samples {res['samples']}  split {res['split']}"]
+    for key in ("depth_lidar", "depth_exact"):
+        if key in res and res[key].get("metric"):
+            r = res[key]
+            lines.append(f"{key} ({r['images']} images, {r['pixels']} px, {r['range_m'][0]}-{r['range_m'][1]} m)")
+            lines.append("  " + " ".join(f"{k:>9}" for k in ("", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")))
+            for mode in ("metric", "median_scaled"):
+                lines.append("  " + f"{mode[:9]:>9} " + " ".join(f"{r[mode][k]:9.4f}" for k in
+                                                                 ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")))
+    if res["image"]["psnr"] is not None:
+        lines.append(f"image  psnr {res['image']['psnr']:.2f} dB  l1 {res['image']['l1']:.4f}")
+    if "velocity" in res:
+        v = res["velocity"]
+        fmt = lambda x: "n/a" if x is None else f"{x:.3f}"
+        lines.append(f"velocity EPE dynamic {fmt(v['epe_dynamic'])} m/s (zero-velocity baseline "
+                     f"{fmt(v['epe_dynamic_zero_baseline'])}, {v['dynamic_voxels']} voxels)  static {fmt(v['epe_static'])} m/s "
+                     f"({v['static_voxels']} voxels)")
+    return "\n".join(lines)

@@ -1,0 +1,88 @@
+"""The demo's ``report.md``: loss curve, previews, and trained-vs-untrained metrics."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def machine_description() -> str:
+    try:
+        cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
+    except (OSError, StopIteration):
+        cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def plot_losses(metrics_path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # matplotlib comes with nuscenes-devkit; no display needed
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(l) for l in Path(metrics_path).read_text().splitlines() if l]
+    steps = np.array([r["step"] for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
+    for k in ("total", "img", "vel", "pc"):
+        if k in rows[0]:
+            y = np.array([r.get(k, np.nan) for r in rows])
+            w = max(1, len(y) // 30)
+            ys = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax.plot(steps[w - 1:], ys, label=k)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (moving average)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def _row(name, r):
+    m = r["depth_exact"]["metric"] if "depth_exact" in r else {}
+    l = r["depth_lidar"]["metric"]
+    ms = r["depth_lidar"]["median_scaled"]
+    v = r.get("velocity", {})
+    f = lambda x: "n/a" if x is None else f"{x:.3f}"
+    return (f"| {name} | {f(l.get('abs_rel'))} | {f(l.get('rmse'))} | {f(l.get('a1'))} | {f(ms.get('abs_rel'))} | "
+            f"{f(m.get('abs_rel'))} | {f(r['image']['psnr'])} | {f(v.get('epe_dynamic'))} | {f(v.get('epe_static'))} |")
+
+
+def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
+    out = Path(out)
+    a0 = untrained["depth_lidar"]["metric"]["abs_rel"]
+    a1 = trained["depth_lidar"]["metric"]["abs_rel"]
+    ok = a1 <= 0.5 * a0
+    previews = sorted((out / "run" / "previews").glob("*.png"))
+    lines = [
+        "# VisionPAD demo report", "",
+        f"Synthetic world: {info['scenes']} scenes x {info['seconds']} s at {info['width']}x{info['height']}, "
+        f"seed {info['seed']}; trained on `mini_train` scenes, evaluated on the held-out `mini_val` scenes.",
+        f"Pre-training: preset `cpu-tiny`, {info['steps']} steps in {info['train_seconds']:.0f} s on this machine "
+        f"({info['machine']}).", "",
+        "## Held-out depth, image and velocity metrics", "",
+        "| model | AbsRel (LiDAR) | RMSE m (LiDAR) | d<1.25 (LiDAR) | AbsRel median-scaled (LiDAR) | AbsRel (exact GT) | PSNR dB | "
+        "velocity EPE moving m/s | velocity EPE static m/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+        _row("untrained (same init)", untrained), _row("pre-trained", trained), "",
+        f"Target (AbsRel of the trained model at most half the untrained one, LiDAR depth): "
+        f"{a1:.3f} vs {a0:.3f} -> **{'met' if ok else 'NOT met'}** (ratio {a1 / a0:.2f}).", "",
+        f"Depth range {trained['depth_lidar']['range_m'][0]}-{trained['depth_lidar']['range_m'][1]} m; "
+        f"{trained['depth_lidar']['images']} camera images. Velocity zero-baseline EPE on moving voxels: "
+        f"{trained.get('velocity', {}).get('epe_dynamic_zero_baseline')}.", "",
+        "## Loss curve", "", "![loss](loss_curve.png)", "",
+        "## Previews", "",
+        "Rows: input views, rendered RGB, rendered depth, warped render, adjacent frame, photometric residual.", "",
+    ]
+    for p in previews[-3:]:
+        lines += [f"### {p.stem}", "", f"![{p.stem}](run/previews/{p.name})", ""]
+    lines += ["## Full metrics", "", "```json", json.dumps({"untrained": untrained, "trained": trained}, indent=1), "```"]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,50 @@
+"""The README's main job, end to end on the embedded synthetic world:
+
+synth a small world -> prep to Arrow shards -> pre-train cpu-tiny (a few minutes on 2 CPU cores)
+-> evaluate the trained model and the same model untrained on held-out scenes -> OUT/report.md
+with the loss curve, preview PNGs and the depth/velocity metrics side by side.
+Re-running reuses the world and shards and resumes training.
+"""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+from visionpad.train.demo import DemoOptions
+
+HELP = "synth -> prep -> pretrain -> evaluate -> report.md"
+
+
+def add_arguments(p):
+    d = DemoOptions()
+    p.add_argument("--out", default=d.out)
+    p.add_argument("--scenes", type=int, default=d.scenes)
+    p.add_argument("--seconds", type=float, default=d.seconds)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--steps", type=int, default=d.steps, help="pre-training steps")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("overrides", nargs="*", help="config key=value overrides for pre-training")
+
+
+def run(args) -> int:
+    from visionpad.train.demo import run_demo
+
+    opt = DemoOptions(out=args.out, scenes=args.scenes, seconds=args.seconds, width=args.width, height=args.height,
+                      seed=args.seed, steps=args.steps, workers=args.workers, overrides=tuple(args.overrides))
+    bar = tqdm(total=opt.steps, desc="pretrain", unit="step")
+
+    def on_step(step, total, rec):
+        bar.n = step
+        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "img", "vel", "pc") if k in rec}, refresh=False)
+        bar.refresh()
+
+    res = run_demo(opt, on_stage=lambda s: tqdm.write(s), on_step=on_step)
+    bar.close()
+    from visionpad.train.evaluate import format_table
+
+    print("untrained:\n" + format_table(res["untrained"]))
+    print("pre-trained:\n" + format_table(res["trained"]))
+    print(f"report: {res['report']}")
+    return 0

@@ -1,0 +1,64 @@
+"""Self-supervised VisionPAD pre-training on a shard folder.
+
+  visionpad pretrain --shards S --preset cpu-tiny --subset 0.25 --out runs/NAME [key=value ...]
+  torchrun --nproc_per_node 2 -m visionpad.cli.main pretrain ...   (gloo on CPU, nccl on GPU)
+
+Writes OUT/config.json (resolved), OUT/scenes.json (the subset), OUT/metrics.jsonl,
+OUT/previews/*.png and OUT/checkpoints/{last,best}.pt. --resume continues exactly.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from tqdm import tqdm
+
+from visionpad.config import ConfigError, make_config
+
+HELP = "self-supervised pre-training"
+
+
+def add_arguments(p):
+    p.add_argument("--shards", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny | light | paper")
+    p.add_argument("--loss-preset", default=None, help="paper (0.5, 1, 1) | released-code (0.15, 0.1, 10)")
+    p.add_argument("--subset", type=float, default=None, help="fraction of scenes (nested, fixed by subset_seed)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
+    p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
+
+
+def run(args) -> int:
+    from visionpad.train.checkpoint import ResumeError
+    from visionpad.train.pretrain import NonFiniteError, run_pretrain
+
+    try:
+        ov = list(args.overrides)
+        if args.subset is not None:
+            ov.append(f"subset={args.subset}")
+        if args.max_steps is not None:
+            ov.append(f"max_steps={args.max_steps}")
+        cfg = make_config(args.preset, ov, args.loss_preset)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar = tqdm(desc="pretrain", unit="step")
+
+    def on_step(step, total, rec):
+        bar.total = total
+        bar.n = step
+        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "img", "vel", "pc") if k in rec} |
+                        ({"samples/s": f"{rec['samples_per_s']:.2f}"} if "samples_per_s" in rec else {}), refresh=False)
+        bar.refresh()
+
+    try:
+        summary = run_pretrain(cfg, args.shards, args.out, resume=args.resume, on_step=on_step)
+    except (ResumeError, NonFiniteError, ValueError) as e:
+        bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    print(f"done: {summary['steps']} steps, final loss {summary['final'].get('total', float('nan')):.4f}, "
+          f"checkpoints in {args.out}/checkpoints")
+    return 0
