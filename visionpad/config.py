@@ -26,8 +26,8 @@ class Config:
     mask_ratio: float = 0.3                # backbone-input masking during pre-training (0 = off)
     mask_patch: int = 32
     # voxel grid and view transform (ego frame of the current CAM_FRONT image)
-    grid_min: tuple = (-24.0, -24.0, -2.0)
-    grid_max: tuple = (24.0, 24.0, 6.0)
+    grid_min: tuple = (-24.0, -24.0, -1.0)   # layer centres at z = 0, 2, 4, 6: the ground lies on a layer
+    grid_max: tuple = (24.0, 24.0, 7.0)
     grid_dims: tuple = (48, 48, 4)         # (X, Y, Z)
     voxel_channels: int = 32
     vt_convs: int = 2
@@ -52,6 +52,7 @@ class Config:
     w_img: float = 0.5
     w_vel: float = 1.0
     w_pc: float = 1.0
+    w_smooth: float = 0.0                  # edge-aware smoothness of the mean-normalised disparity (Monodepth2)
     ssim_weight: float = 0.85
     pc_alpha_threshold: float = 0.5
     offsets: tuple = (-1, 1)
@@ -62,8 +63,8 @@ class Config:
     epochs: int = 12
     batch_size: int = 1
     num_workers: int = 0
-    lr: float = 2e-4
-    backbone_lr_mult: float = 0.1
+    lr: float = 2e-3                        # cpu-tiny trains from scratch; light/paper use the paper's 2e-4
+    backbone_lr_mult: float = 1.0           # paper: 0.1 (its backbone starts from ImageNet weights)
     weight_decay: float = 0.01
     warmup_steps: int = 20
     min_lr_ratio: float = 1e-3
@@ -87,13 +88,16 @@ PRESETS = {
     "light": dict(backbone_depths=(3, 3, 9, 3), backbone_dims=(96, 192, 384, 768), feat_channels=128, feat_stride=16,
                   input_size=(800, 450), grid_min=(-54.0, -54.0, -5.0), grid_max=(54.0, 54.0, 3.0),
                   grid_dims=(128, 128, 5), voxel_channels=128, render_size=(320, 180), vel_hidden=64,
-                  batch_size=1, warmup_steps=500, log_every=50, preview_every=500, ckpt_every=1000),
+                  batch_size=1, warmup_steps=500, log_every=50, preview_every=500, ckpt_every=1000, lr=2e-4,
+                  backbone_lr_mult=0.1),
     "paper": dict(backbone_depths=(3, 3, 27, 3), backbone_dims=(96, 192, 384, 768), backbone_drop_path=0.2,
                   feat_channels=256, feat_stride=16, input_size=(1600, 900), grid_min=(-54.0, -54.0, -5.0),
                   grid_max=(54.0, 54.0, 3.0), grid_dims=(180, 180, 5), voxel_channels=256, render_size=(640, 360),
-                  vel_hidden=128, batch_size=1, warmup_steps=500, log_every=50, preview_every=1000, ckpt_every=2000),
+                  vel_hidden=128, batch_size=1, warmup_steps=500, log_every=50, preview_every=1000, ckpt_every=2000,
+                  lr=2e-4, backbone_lr_mult=0.1),
 }
-LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0), "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0)}
+LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0, w_smooth=0.0),
+                "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0, w_smooth=0.001)}
 
 
 class ConfigError(ValueError):

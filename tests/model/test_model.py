@@ -115,7 +115,7 @@ def test_timm_state_dict_loads():
 def test_config_presets_and_overrides(tmp_path):
     cfg = make_config("cpu-tiny", ["lr=1e-3", "grid_dims=(8,8,2)", "use_velocity=false"], loss_preset="released-code")
     assert cfg.lr == 1e-3 and cfg.grid_dims == (8, 8, 2) and cfg.use_velocity is False
-    assert (cfg.w_img, cfg.w_vel, cfg.w_pc) == (0.15, 0.1, 10.0)
+    assert (cfg.w_img, cfg.w_vel, cfg.w_pc, cfg.w_smooth) == (0.15, 0.1, 10.0, 0.001)
     assert (make_config("paper").w_img, make_config("paper").grid_dims) == (0.5, (180, 180, 5))
     with pytest.raises(ConfigError, match="unknown config key 'lrr'"):
         make_config("cpu-tiny", ["lrr=1"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from kornia.losses import inverse_depth_smoothness_loss
 
 from visionpad.config import Config
 from visionpad.losses.photometric import photometric_loss
@@ -29,6 +30,10 @@ def pretrain_losses(cfg: Config, batch: dict, out: dict) -> dict:
                                              out["K_render"].flatten(0, 1), K_src, T, valid, cfg.ssim_weight,
                                              cfg.pc_alpha_threshold)
         out["pc_error"] = diag["error"].reshape(B, V, *diag["error"].shape[1:])
-    weights = {"img": cfg.w_img, "vel": cfg.w_vel, "pc": cfg.w_pc}
+    if cfg.w_smooth > 0:
+        disp = 1.0 / out["expected_depth"].flatten(0, 1).clamp(cfg.near, cfg.far)
+        disp = disp / disp.mean((2, 3), keepdim=True)  # Monodepth2 normalises by the mean disparity
+        terms["smooth"] = inverse_depth_smoothness_loss(disp, out["target"].flatten(0, 1))
+    weights = {"img": cfg.w_img, "vel": cfg.w_vel, "pc": cfg.w_pc, "smooth": cfg.w_smooth}
     total = sum(weights[k] * v for k, v in terms.items() if weights[k] != 0)
     return {"total": total, **terms}

@@ -39,13 +39,20 @@ class ViewTransform(nn.Module):
     def __init__(self, in_channels, channels, grid_min, grid_max, grid_dims, n_convs=2):
         super().__init__()
         self.grid_min, self.grid_max, self.grid_dims = tuple(grid_min), tuple(grid_max), tuple(grid_dims)
-        layers, c = [], in_channels + 1  # + visibility count, so empty voxels are distinguishable
+        # + visibility count (empty voxels are distinguishable) + normalised voxel position: image features
+        # are constant along each camera ray, so without position nothing tells the decoder where the
+        # ground (or any height-dependent structure) is
+        layers, c = [], in_channels + 1 + 3
         for _ in range(max(1, n_convs)):
             layers += [nn.Conv3d(c, channels, 3, padding=1, bias=False), nn.BatchNorm3d(channels), nn.ReLU(inplace=True)]
             c = channels
         self.proj = nn.Sequential(*layers)
         self.register_buffer("centres", voxel_centres(grid_min, grid_max, grid_dims), persistent=False)
+        lo, hi = torch.tensor(grid_min), torch.tensor(grid_max)
+        pos = (2 * (self.centres - lo) / (hi - lo) - 1).permute(3, 0, 1, 2)[None]
+        self.register_buffer("position", pos, persistent=False)  # [1, 3, X, Y, Z] in [-1, 1]
 
     def forward(self, feats, stride, T_ref_cam, K):  # -> V [B, C, X, Y, Z]
         vol, cnt = sample_image_features(feats, stride, self.centres, T_ref_cam, K)
-        return self.proj(torch.cat([vol, cnt / feats.shape[1]], 1))
+        pos = self.position.expand(vol.shape[0], -1, -1, -1, -1).to(vol.dtype)
+        return self.proj(torch.cat([vol, cnt / feats.shape[1], pos], 1))

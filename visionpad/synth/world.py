@@ -28,6 +28,7 @@ KIND_LABEL = {KIND_BUILDING: LABEL_STRUCTURE, KIND_VEHICLE: LABEL_VEHICLE,
               KIND_PEDESTRIAN: LABEL_PEDESTRIAN, KIND_BARRIER: LABEL_BARRIER}
 
 HIT_SKY, HIT_GROUND = -2, -1
+LANE_OFFSET_M = 3.5  # lateral offset of the traffic lanes from the ego path
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 AMBIENT = 0.45
 # Rays are cast with d = R @ K^-1 [u, v, 1], whose camera z is 1, so the ray parameter is the
@@ -117,13 +118,15 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
             walk = rng.choice([0.0, 1.2, -1.2])
             add(rng.uniform(s_lo, s_hi), side * rng.uniform(8.0, 9.5), [0.6, 0.6, rng.uniform(1.6, 1.85)],
                 KIND_PEDESTRIAN, rng.uniform(0.1, 0.9, 3), vel_along=walk)
-        for _ in range(int(rng.integers(1, 3))):  # barriers at the kerb
-            add(rng.uniform(s_lo, s_hi), side * rng.uniform(4.3, 4.8), [0.5, 2.0, 1.0], KIND_BARRIER,
+        for _ in range(int(rng.integers(1, 3))):  # barriers on the kerb, beyond the parked cars
+            add(rng.uniform(s_lo, s_hi), side * rng.uniform(7.6, 7.9), [0.5, 2.0, 1.0], KIND_BARRIER,
                 np.array([0.9, 0.5, 0.1]))
-    for _ in range(int(rng.integers(3, 7))):  # traffic, constant velocity, both lanes
+    # traffic at constant velocity in the neighbouring lanes (the ego drives on the path itself, so
+    # no vehicle ever overlaps it): same direction on the right, oncoming on the left
+    for _ in range(int(rng.integers(3, 7))):
         same = rng.random() < 0.5
         v = speed + rng.uniform(-2.5, 3.0) if same else -rng.uniform(4.0, 9.0)
-        add(rng.uniform(s_lo + 10, s_hi), 1.8 * (-1 if same else 1),
+        add(rng.uniform(s_lo + 10, s_hi), LANE_OFFSET_M * (-1 if same else 1),
             [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), vel_along=v)
     return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),

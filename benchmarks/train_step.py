@@ -1,0 +1,123 @@
+"""Per-step time broken down by stage, and peak memory, for a preset (results: RESULTS.md).
+
+  python benchmarks/train_step.py --shards S --preset cpu-tiny [--steps 5]
+  python benchmarks/train_step.py --shards S --preset light --steps 1
+
+Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
+velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, peak_rss_mb, rss_mb  # noqa: E402
+
+from visionpad.config import make_config  # noqa: E402
+from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader  # noqa: E402
+from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
+from visionpad.model import VisionPAD  # noqa: E402
+from visionpad.model import visionpad as mv  # noqa: E402
+
+
+def one(preset, shards, steps):
+    cfg = make_config(preset)
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    torch.manual_seed(0)
+    model = VisionPAD(cfg).to(dev).train()
+    ds = AdjacentFrameDataset(shards, batch_size=1, verify="none", augment=AugmentConfig(mask_ratio=cfg.mask_ratio))
+    times = {k: [] for k in ("data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total")}
+    base = rss_mb()
+    it = iter(StreamingLoader(ds))
+    # time the parts by wrapping the module methods the forward calls
+    orig = {"encode": model.encode, "warped": model.warped_renders}
+    cur = {}
+
+    def enc(images, K, T, mask=None):
+        sync(); t = time.perf_counter()
+        B, V = images.shape[:2]
+        x = images.flatten(0, 1) if mask is None else images.flatten(0, 1) * mask.flatten(0, 1)
+        f = model.neck(model.backbone(x), x.shape[-2:])
+        sync(); cur["backbone"] = time.perf_counter() - t; t = time.perf_counter()
+        vol = model.view_transform(f.reshape(B, V, *f.shape[1:]), cfg.feat_stride, T, K)
+        sync(); cur["view_transform"] = time.perf_counter() - t
+        cur["after_encode"] = time.perf_counter()
+        return vol
+
+    def warped(*a, **k):
+        sync(); cur["before_warp"] = time.perf_counter()
+        r = orig["warped"](*a, **k)
+        sync(); cur["warp_render"] = time.perf_counter() - cur["before_warp"]
+        return r
+
+    model.encode, model.warped_renders = enc, warped
+    for s in range(steps + 1):
+        t0 = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(StreamingLoader(ds))
+            batch = next(it)
+        batch = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        batch["adjacent"] = {o: {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in a.items()}
+                             for o, a in batch["adjacent"].items()}
+        t1 = time.perf_counter()
+        with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
+            out = model(batch)
+            sync(); t2 = time.perf_counter()
+            L = pretrain_losses(cfg, batch, out)
+        sync(); t3 = time.perf_counter()
+        L["total"].backward()
+        sync(); t4 = time.perf_counter()
+        model.zero_grad(set_to_none=True)
+        if s == 0:
+            continue  # warm-up
+        times["data"].append(t1 - t0)
+        times["backbone"].append(cur["backbone"])
+        times["view_transform"].append(cur["view_transform"])
+        times["decoder_render"].append(cur["before_warp"] - cur["after_encode"])
+        times["warp_render"].append(cur["warp_render"])
+        times["losses"].append(t3 - t2)
+        times["backward"].append(t4 - t3)
+        times["total"].append(t4 - t0)
+    peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
+    return {"preset": preset, "device": str(dev), "steps": steps, **{k: statistics.median(v) for k, v in times.items()},
+            "peak_mb": peak}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shards", required=True)
+    ap.add_argument("--preset", action="append")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--one", action="store_true")
+    a = ap.parse_args()
+    if a.one:
+        print(json.dumps(one(a.preset[0], a.shards, a.steps)))
+        return
+    print(f"machine: {machine()}\n")
+    print("| preset | device | data s | backbone s | view transform s | decoder+render s | warp+render s | losses s | backward s | total s | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for p in a.preset or ["cpu-tiny"]:
+        r = subprocess.run([sys.executable, __file__, "--shards", a.shards, "--preset", p, "--steps", str(a.steps), "--one"],
+                           capture_output=True, text=True)
+        if r.returncode:
+            print(f"| {p} | failed: {r.stderr[-200:]!r} |")
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        print(f"| {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in ("data", "backbone", "view_transform",
+              "decoder_render", "warp_render", "losses", "backward", "total")) + f" | {d['peak_mb']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
