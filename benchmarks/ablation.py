@@ -39,6 +39,7 @@ def main():
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--out", default="runs/ablation")
+    ap.add_argument("--loss-preset", default="released-code", help="the demo's weights by default")
     a = ap.parse_args()
     out = Path(a.out)
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -49,7 +50,8 @@ def main():
             res_path = out / f"{tag}.json"
             if not res_path.exists():
                 cfg = make_config("cpu-tiny", ov + ["train_split=mini_train", f"max_steps={a.steps}",
-                                                    f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"])
+                                                    f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"],
+                                  loss_preset=a.loss_preset)
                 t = time.time()
                 run_pretrain(cfg, a.shards, str(out / tag), resume=(out / tag / "checkpoints" / "last.pt").exists())
                 res = evaluate(out / tag / "checkpoints" / "last.pt", a.shards, split="mini_val")
@@ -61,7 +63,8 @@ def main():
         vals = [v for v in vals if v is not None]
         return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}" if vals else "n/a"
 
-    print(f"machine: {machine()}; {a.steps} steps per run, seeds {seeds}, cpu-tiny, eval on mini_val\n")
+    print(f"machine: {machine()}; {a.steps} steps per run, seeds {seeds}, cpu-tiny, loss preset {a.loss_preset}, "
+          f"eval on mini_val\n")
     print("| model | AbsRel LiDAR | AbsRel exact GT | RMSE LiDAR m | d<1.25 LiDAR | PSNR dB | vel EPE moving m/s | vel EPE static m/s |")
     print("|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -19,11 +18,9 @@ from visionpad.synth import rig
 
 
 def machine() -> str:
-    try:
-        cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except (OSError, StopIteration):
-        cpu = platform.processor()
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, threads {torch.get_num_threads()}"
+    from visionpad.train.report import machine_description
+
+    return f"{machine_description()}, threads {torch.get_num_threads()}"
 
 
 def rig_cameras(width: int, height: int, dtype=torch.float32):

@@ -26,7 +26,8 @@ from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np  # noqa: E4
 
 
 def per_file(nusc, root, sample_tokens_by_view, offsets=(-1, 1)):
-    """Devkit look-ups and cv2.imread for the same samples, with the same outputs computed."""
+    """What mmdet3d/UniPAD-style pipelines do per sample: NuScenes.get_sample_data for every image (path,
+    boxes, K, as UniPAD's converter and loaders call it), record look-ups for the poses, cv2.imread."""
     for toks in sample_tokens_by_view:
         out = []
         for tok in toks:
@@ -39,7 +40,8 @@ def per_file(nusc, root, sample_tokens_by_view, offsets=(-1, 1)):
                 frames.append(w)
             Ts = []
             for f in frames:
-                img = cv2.imread(str(root / f["filename"]), cv2.IMREAD_COLOR)[:, :, ::-1]
+                path, _, _ = nusc.get_sample_data(f["token"])
+                img = cv2.imread(path, cv2.IMREAD_COLOR)[:, :, ::-1]
                 cs = nusc.get("calibrated_sensor", f["calibrated_sensor_token"])
                 ep = nusc.get("ego_pose", f["ego_pose_token"])
                 Ts.append(pose_matrix_np(ep["translation"], ep["rotation"]) @ pose_matrix_np(cs["translation"], cs["rotation"]))
@@ -57,6 +59,8 @@ def main():
     a = ap.parse_args()
     ds = AdjacentFrameDataset(a.shards, shuffle=False, verify="none")
     n = ds.num_samples
+    for _ in ds:  # warm the page cache of the shard files (the baselines read warm files too)
+        pass
     t = time.perf_counter()
     samples = list(ds)
     ours = n / (time.perf_counter() - t)
@@ -84,7 +88,7 @@ def main():
     print("| loader | samples/s | ours / it |")
     print("|---|---|---|")
     print(f"| ours (AdjacentFrameDataset) | {ours:.1f} | 1.00 |")
-    print(f"| per-file baseline (devkit + cv2.imread) | {base:.1f} | {ours / base:.2f}x |")
+    print(f"| per-file baseline (devkit get_sample_data + cv2.imread) | {base:.1f} | {ours / base:.2f}x |")
     print(f"| decode-only limit (cv2.imdecode + float, bytes in memory) | {dec:.1f} | {ours / dec:.2f}x |")
 
 

@@ -199,7 +199,7 @@ class AdjacentFrameDataset(IterableDataset):
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         if img is None:
             raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {self.src.shard_name(int(m.shard[r]))}")
-        return img[:, :, ::-1]  # BGR -> RGB
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place, stays contiguous
 
     def _frame(self, rows):
         m = self.src.meta
@@ -278,8 +278,9 @@ class AdjacentFrameDataset(IterableDataset):
 
 
 def _finish_frame(f: dict) -> dict:
-    imgs = np.stack(f["images"]).astype(np.float32) / 255.0
-    return {"images": torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))),
+    # one conversion pass; the result is a [V,3,H,W] view of HWC memory (collate makes it contiguous)
+    imgs = torch.from_numpy(np.stack(f["images"])).permute(0, 3, 1, 2).float().div_(255.0)
+    return {"images": imgs,
             "K": torch.from_numpy(f["K"].astype(np.float32)),
             "T_ego_cam": torch.from_numpy(f["T_ego_cam"].astype(np.float32)),
             "T_global_ego": torch.from_numpy(f["T_global_ego"]),

@@ -71,6 +71,7 @@ class ShardSource:
         self.fingerprint = hashlib.sha256(json.dumps(
             [[f["sha256"] for f in sh["files"].values()] for sh in self.shards]).encode()).hexdigest()[:16]
         self._readers = {}
+        self._jpeg_batches = {}
         self.meta = self._load_meta()
 
     def _path(self, name):
@@ -112,6 +113,7 @@ class ShardSource:
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_readers"] = {}
+        d["_jpeg_batches"] = {}
         return d
 
     def _load_meta(self) -> CameraMeta:
@@ -125,6 +127,7 @@ class ShardSource:
             shard_ids.append(np.full(t.num_rows, i, np.int32))
             rows.append(np.arange(t.num_rows, dtype=np.int64))
         self._readers = {}  # reopened lazily per worker
+        self._jpeg_batches = {}
 
         def s(c):
             return np.asarray(pa.concat_arrays(cols[c]).to_numpy(zero_copy_only=False).astype(str))
@@ -137,14 +140,28 @@ class ShardSource:
                           pa.concat_arrays(cols["timestamp_us"]).to_numpy(), pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
                           s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4))
 
+    def _jpeg_batch(self, shard: int, b: int):
+        """(offsets int64 [rows+1], data uint8) views of one record batch's JPEG column, cached:
+        pyarrow object creation per image cost more than decoding a small JPEG."""
+        key = (shard, b)
+        hit = self._jpeg_batches.get(key)
+        if hit is None:
+            r, _ = self.reader(shard)
+            arr = r.get_batch(b).column("jpeg")
+            off = np.frombuffer(arr.buffers()[1], np.int64, count=len(arr) + 1, offset=8 * arr.offset)
+            data = np.frombuffer(arr.buffers()[2], np.uint8)
+            if len(self._jpeg_batches) > 256:  # bounded: views pin pages of the memory map only
+                self._jpeg_batches.clear()
+            self._jpeg_batches[key] = hit = (off, data)
+        return hit
+
     def jpeg(self, shard: int, row: int) -> np.ndarray:
         """Read-only uint8 view of one image's JPEG bytes (zero-copy from the memory map)."""
-        r, starts = self.reader(shard)
+        _, starts = self.reader(shard)
         b = int(np.searchsorted(starts, row, side="right") - 1)
-        arr = r.get_batch(b).column("jpeg")
-        i = row - starts[b] + arr.offset
-        off = np.frombuffer(arr.buffers()[1], np.int64, count=2, offset=8 * i)
-        return np.frombuffer(arr.buffers()[2], np.uint8, count=int(off[1] - off[0]), offset=int(off[0]))
+        off, data = self._jpeg_batch(shard, b)
+        i = row - int(starts[b])
+        return data[int(off[i]):int(off[i + 1])]
 
     def keyframe_table(self, shard: int) -> pa.Table:
         r, _ = self.reader(shard, "keyframes")

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
-from visionpad.geometry.poses import pose_matrix_np
+from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
 from visionpad.prep.errors import PrepError
 
 logger = logging.getLogger(__name__)
@@ -101,9 +101,12 @@ def scan_scene(nusc, scene) -> SceneRecords:
                 logger.warning("scene %s %s: next link leaves the scene at %s; chain cut", scene["name"], ch, chain[-1]["token"])
                 break
             chain.append(nxt)
+        cs_recs = [nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]) for sd in chain]
+        ep_recs = [nusc.get("ego_pose", sd["ego_pose_token"]) for sd in chain]
+        T_ec = pose_matrices_np([c["translation"] for c in cs_recs], [c["rotation"] for c in cs_recs])
+        T_ge = pose_matrices_np([e["translation"] for e in ep_recs], [e["rotation"] for e in ep_recs])
         for i, sd in enumerate(chain):
-            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            ep = nusc.get("ego_pose", sd["ego_pose_token"])
+            cs = cs_recs[i]
             prev_tok = chain[i - 1]["token"] if i > 0 else ""
             next_tok = chain[i + 1]["token"] if i + 1 < len(chain) else ""
             out.cams.append({
@@ -113,7 +116,7 @@ def scan_scene(nusc, scene) -> SceneRecords:
                 "prev_gap_us": int(sd["timestamp"] - chain[i - 1]["timestamp"]) if i > 0 else -1,
                 "next_gap_us": int(chain[i + 1]["timestamp"] - sd["timestamp"]) if next_tok else -1,
                 "K": np.asarray(cs["camera_intrinsic"], np.float64).reshape(-1).tolist(),
-                "T_ego_cam": _pose(cs), "T_global_ego": _pose(ep),
+                "T_ego_cam": T_ec[i].reshape(-1).tolist(), "T_global_ego": T_ge[i].reshape(-1).tolist(),
                 "width": int(sd["width"]), "height": int(sd["height"]),
                 "source_width": int(sd["width"]), "source_height": int(sd["height"]),
                 "filename": sd["filename"], "ego_pose_token": sd["ego_pose_token"],

@@ -31,8 +31,11 @@ class DemoOptions:
     width: int = 160
     height: int = 90
     seed: int = 0
-    steps: int = 300
+    steps: int = 1000
     workers: int = 2
+    # From scratch on 2 CPU cores the photometric term must dominate for geometry to appear within
+    # minutes; the public code's weights (0.15, 0.1, 10, smoothness 1e-3) do that (README, RESULTS.md).
+    loss_preset: str = "released-code"
     overrides: tuple = ()
 
 
@@ -42,7 +45,8 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
         return False
     saved = json.loads(readme.read_text())["options"]
     mine = json.loads(json.dumps(asdict(opt)))
-    return {k: v for k, v in saved.items() if k != "workers"} == {k: v for k, v in mine.items() if k != "workers"}
+    same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
+    return same(saved) == same(mine)
 
 
 def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
@@ -60,7 +64,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     summary = run_prep(PrepOptions(dataroot=str(root), out=str(shards), workers=opt.workers, shard_size_mb=2.0))
     stage(f"prep: {summary}")
     cfg = make_config("cpu-tiny", ["train_split=mini_train", f"max_steps={opt.steps}", f"schedule_steps={opt.steps}",
-                                   f"seed={opt.seed}"] + list(opt.overrides))
+                                   f"seed={opt.seed}"] + list(opt.overrides), loss_preset=opt.loss_preset)
     run_dir = out / "run"
     torch.manual_seed(cfg.seed)
     save_checkpoint(out / "untrained.pt", {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})

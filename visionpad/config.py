@@ -42,11 +42,13 @@ class Config:
     render_size: tuple = (96, 54)          # (W, H)
     near: float = 0.1
     far: float = 100.0
-    tile_size: int = 8
+    tile_size: int = 4                     # small tiles waste fewer pixel evaluations on CPU (RESULTS.md)
     # velocity head and warp
     use_velocity: bool = True
     vel_hidden: int = 32
     warp_offset: int = 1                   # adjacent frame rendered from the warped volume
+    warp_per_camera: bool = False           # exact per-camera target times (V warps + V renders) vs one warp
+                                            # at the reference camera's time (moving objects off by v * <=40 ms)
     # losses
     use_photometric: bool = True
     w_img: float = 0.5
@@ -89,12 +91,12 @@ PRESETS = {
                   input_size=(800, 450), grid_min=(-54.0, -54.0, -5.0), grid_max=(54.0, 54.0, 3.0),
                   grid_dims=(128, 128, 5), voxel_channels=128, render_size=(320, 180), vel_hidden=64,
                   batch_size=1, warmup_steps=500, log_every=50, preview_every=500, ckpt_every=1000, lr=2e-4,
-                  backbone_lr_mult=0.1),
+                  backbone_lr_mult=0.1, warp_per_camera=True),
     "paper": dict(backbone_depths=(3, 3, 27, 3), backbone_dims=(96, 192, 384, 768), backbone_drop_path=0.2,
                   feat_channels=256, feat_stride=16, input_size=(1600, 900), grid_min=(-54.0, -54.0, -5.0),
                   grid_max=(54.0, 54.0, 3.0), grid_dims=(180, 180, 5), voxel_channels=256, render_size=(640, 360),
                   vel_hidden=128, batch_size=1, warmup_steps=500, log_every=50, preview_every=1000, ckpt_every=2000,
-                  lr=2e-4, backbone_lr_mult=0.1),
+                  lr=2e-4, backbone_lr_mult=0.1, warp_per_camera=True),
 }
 LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0, w_smooth=0.0),
                 "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0, w_smooth=0.001)}

@@ -198,3 +198,12 @@ def test_remote_uri_through_pyarrow_fs(shards):
     b = AdjacentFrameDataset("file://" + str(shards), shuffle=False, verify="sha256")
     sa, sb = next(iter(a)), next(iter(b))
     assert sa["token"] == sb["token"] and torch.equal(sa["images"], sb["images"])
+
+
+def test_sweep_anchors(shards):
+    kf = AdjacentFrameDataset(str(shards), shuffle=False, verify="none")
+    sw = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", anchor="sweeps")
+    assert sw.num_samples > 2 * kf.num_samples
+    s = next(iter(sw))
+    ts = s["timestamp_us"].numpy()
+    assert ts.max() - ts.min() <= 200_000  # the six views of one anchor are close in time

@@ -57,3 +57,28 @@ def test_masking_never_touches_images():
     _, _, _, mask = apply_augment(AugmentConfig(mask_ratio=0.3, mask_patch=32), cur, {}, None, np.random.default_rng(0))
     assert np.array_equal(cur["images"][0], before)
     assert mask.shape == (1, 1, 64, 96) and 0 < (mask == 0).mean() < 0.6
+
+
+def test_bev_change_moves_boxes_and_lidar_with_the_ego_frame():
+    from visionpad.datasets.augment import bev_matrix
+
+    T_ge = pose_matrix_np([100.0, 50.0, 0.0], [np.cos(0.3), 0, 0, np.sin(0.3)])
+    T_el = pose_matrix_np([0.9, 0.0, 1.8], [np.cos(-np.pi / 4), 0, 0, np.sin(-np.pi / 4)])
+    c_ego = np.array([10.0, -3.0, 0.8])
+    c_glob = (T_ge @ np.r_[c_ego, 1.0])[:3]
+    box = {"center": c_glob.tolist(), "size_wlh": [2.0, 4.5, 1.6], "rotation_wxyz": [np.cos(0.5), 0, 0, np.sin(0.5)],
+           "velocity": [3.0, 1.0, 0.0], "category": "vehicle.car", "instance_token": "i"}
+    kf = {"lidar_T_ego_lidar": T_el.reshape(-1).tolist(), "lidar_T_global_ego": T_ge.reshape(-1).tolist(), "boxes": [box]}
+    cfg = AugmentConfig(bev_rot_deg=30, bev_scale=(0.9, 1.1))
+    cur, _ = _frame([np.array([10.0, 0, 1])])
+    rng = np.random.default_rng(5)
+    T_before = cur["T_ego_cam"][0].copy()
+    cur, _, kf, _ = apply_augment(cfg, cur, {}, kf, rng)
+    A = cur["T_ego_cam"][0] @ invert_rigid_np(T_before)
+    theta = np.arctan2(A[1, 0], A[0, 0])
+    assert abs(theta) > 1e-3
+    np.testing.assert_allclose(kf["boxes_ego"]["center"][0], (A @ np.r_[c_ego, 1.0])[:3], atol=1e-4)
+    assert np.isclose(kf["boxes_ego"]["yaw"][0], 1.0 - 0.6 + theta, atol=1e-5)  # box yaw 1.0, ego yaw 0.6
+    np.testing.assert_allclose(kf["T_ego_lidar"], A @ T_el, atol=1e-12)
+    # global geometry of the lidar is unchanged
+    np.testing.assert_allclose(kf["T_global_ego_lidar"] @ kf["T_ego_lidar"], T_ge @ T_el, atol=1e-9)

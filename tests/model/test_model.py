@@ -39,8 +39,9 @@ def test_forward_backward_shapes_finite(batch):
         assert p.grad is None or torch.isfinite(p.grad).all(), n
 
 
-def test_velocity_loss_updates_only_the_velocity_head(batch):
-    cfg, m = _model()
+@pytest.mark.parametrize("per_camera", [False, True])
+def test_velocity_loss_updates_only_the_velocity_head(batch, per_camera):
+    cfg, m = _model([f"warp_per_camera={per_camera}"])
     L = pretrain_losses(cfg, batch, m(batch))
     L["vel"].backward(retain_graph=True)
     vel_grads = [p.grad for p in m.velocity_head.parameters()]

@@ -25,6 +25,7 @@ def add_arguments(p):
     p.add_argument("--steps", type=int, default=d.steps, help="pre-training steps")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--loss-preset", default=d.loss_preset, help="paper | released-code (default, see README)")
     p.add_argument("overrides", nargs="*", help="config key=value overrides for pre-training")
 
 
@@ -32,7 +33,8 @@ def run(args) -> int:
     from visionpad.train.demo import run_demo
 
     opt = DemoOptions(out=args.out, scenes=args.scenes, seconds=args.seconds, width=args.width, height=args.height,
-                      seed=args.seed, steps=args.steps, workers=args.workers, overrides=tuple(args.overrides))
+                      seed=args.seed, steps=args.steps, workers=args.workers, loss_preset=args.loss_preset,
+                      overrides=tuple(args.overrides))
     bar = tqdm(total=opt.steps, desc="pretrain", unit="step")
 
     def on_step(step, total, rec):

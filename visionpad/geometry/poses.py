@@ -21,11 +21,24 @@ def pose_matrix_np(translation, rotation_wxyz) -> np.ndarray:
     return T
 
 
+def pose_matrices_np(translations, rotations_wxyz) -> np.ndarray:
+    """Many records at once: [M, 3] translations and [M, 4] (w, x, y, z) -> [M, 4, 4] float64
+    (one kornia call instead of M: the per-call overhead dominated prep's scan)."""
+    t = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    if len(t):
+        T[:, :3, :3] = quat_to_rotmat_np(np.asarray(rotations_wxyz, dtype=np.float64).reshape(-1, 4))
+        T[:, :3, 3] = t
+    return T
+
+
 def invert_rigid_np(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (or similarity) ``[..., 4, 4]`` transform, exactly via the 3x3 block."""
+    """Inverse of a rigid or similarity ``[..., 4, 4]`` transform (R = s Q, Q orthonormal):
+    R^-1 = R^T / s^2. (np.linalg.inv costs ~1 ms per call here through OpenBLAS threading.)"""
     R = T[..., :3, :3]
     t = T[..., :3, 3:]
-    Rinv = np.linalg.inv(R)
+    s2 = np.einsum("...ij,...ij->...", R, R)[..., None, None] / 3.0
+    Rinv = np.swapaxes(R, -1, -2) / s2
     out = np.zeros_like(T)
     out[..., :3, :3] = Rinv
     out[..., :3, 3:] = -Rinv @ t

@@ -122,18 +122,27 @@ class VisionPAD(nn.Module):
         vol = volume.detach()
         velocity = self.velocity_head(vol)                                   # [B,2,X,Y,Z]
         B, V = adj["T_global_ego"].shape[:2]
-        # target frame of camera v: the ego frame of its adjacent image; T_ref<-tgt composed in float64
-        T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ adj["T_global_ego"].double()).float()
-        dt = (adj["timestamp_us"] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,V]
-        warped = warp_volume(vol.repeat_interleave(V, 0), velocity.repeat_interleave(V, 0), T_ref_tgt.flatten(0, 1),
-                             dt.flatten(), cfg.grid_min, cfg.grid_max)
         frozen = {**{n: p.detach() for n, p in self.decoder.named_parameters()}, **dict(self.decoder.named_buffers())}
-        gs = functional_call(self.decoder, frozen, (warped,))
-        view = invert_rigid(adj["T_ego_cam"].float())                        # [B,V,4,4] target ego -> camera
-        colors = []
-        for b in range(B):
-            for v in range(V):
-                r = self.render(gs, b * V + v, view[b, v:v + 1], K_adj_r[b, v:v + 1])
-                colors.append(r.color[0])
-        warped_color = torch.stack(colors).reshape(B, V, *colors[0].shape).permute(0, 1, 4, 2, 3)
+        if cfg.warp_per_camera:
+            # target frame of camera v: the ego frame of its own adjacent image, at its own time
+            T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ adj["T_global_ego"].double()).float()
+            dt = (adj["timestamp_us"] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,V]
+            warped = warp_volume(vol.repeat_interleave(V, 0), velocity.repeat_interleave(V, 0),
+                                 T_ref_tgt.flatten(0, 1), dt.flatten(), cfg.grid_min, cfg.grid_max)
+            gs = functional_call(self.decoder, frozen, (warped,))
+            view = invert_rigid(adj["T_ego_cam"].float())                    # [B,V,4,4] target ego -> camera
+            colors = [self.render(gs, b * V + v, view[b, v:v + 1], K_adj_r[b, v:v + 1]).color[0]
+                      for b in range(B) for v in range(V)]
+            warped_color = torch.stack(colors).reshape(B, V, *colors[0].shape).permute(0, 1, 4, 2, 3)
+        else:
+            # one warp to the time and ego frame of the first camera's adjacent image; every adjacent
+            # camera is placed in that frame through its own ego pose
+            Tg_tgt = adj["T_global_ego"][:, 0]
+            T_ref_tgt = (invert_rigid(T_global_ref.double()) @ Tg_tgt.double()).float()
+            dt = (adj["timestamp_us"][:, 0] - batch["timestamp_us"][:, 0]).double().div(1e6).float()
+            warped = warp_volume(vol, velocity, T_ref_tgt, dt, cfg.grid_min, cfg.grid_max)
+            gs = functional_call(self.decoder, frozen, (warped,))
+            T_tgt_cam = reference_poses(adj["T_global_ego"], adj["T_ego_cam"], Tg_tgt)
+            view = invert_rigid(T_tgt_cam)
+            warped_color = torch.stack([self.render(gs, b, view[b], K_adj_r[b]).color for b in range(B)]).permute(0, 1, 4, 2, 3)
         return {"velocity": velocity, "warped_color": warped_color}

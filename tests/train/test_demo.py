@@ -1,0 +1,23 @@
+"""The README's main command end to end at toy size: synth -> prep -> pretrain -> evaluate -> report."""
+
+import json
+
+import pytest
+
+from visionpad.train.demo import DemoOptions, run_demo
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path):
+    opt = DemoOptions(out=str(tmp_path / "demo"), scenes=3, seconds=2.0, width=64, height=36, steps=3, workers=1,
+                      overrides=("input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,4)", "voxel_channels=8",
+                                 "feat_channels=8", "vel_hidden=8", "gs_hidden=16", "preview_every=2", "warmup_steps=1"))
+    res = run_demo(opt)
+    report = (tmp_path / "demo" / "report.md").read_text()
+    assert "untrained (same init)" in report and "pre-trained" in report and "loss_curve.png" in report
+    assert (tmp_path / "demo" / "loss_curve.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "demo" / "metrics_trained.json").read_text())["split"] == "mini_val"
+    assert res["trained"]["depth_lidar"]["images"] > 0
+    # a second run reuses the world and shards and resumes (nothing left to train)
+    res2 = run_demo(opt)
+    assert res2["trained"]["depth_lidar"] == res["trained"]["depth_lidar"]
