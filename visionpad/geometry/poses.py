@@ -57,16 +57,6 @@ def invert_rigid(T: torch.Tensor) -> torch.Tensor:  # [..., 4, 4]
     return torch.cat([top, bottom], dim=-2)
 
 
-def transform_points(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """Apply ``T [..., 4, 4]`` to points ``p [..., M, 3]`` (broadcasting over leading dims)."""
-    return p @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
-
-
-def yaw_matrix_np(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def yaw_quat(yaw: float) -> list[float]:
     """(w, x, y, z) of a rotation by ``yaw`` about +z."""
     return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]

@@ -68,9 +68,9 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
 def _composite_chunk(m2d, conic, opac, feat, valid, pix, T_in, done_in):
     """One depth chunk for a set of tiles.
 
-    m2d [t,K,2], conic [t,K,3], opac [t,K], feat [t,K,F], valid [t,K] (bool), pix [P,2] pixel
-    sample coordinates in the tile frame offset by the tile origin already added (see caller:
-    here pix is [t,P,2]), T_in [t,P], done_in [t,P] (bool). Returns (acc [t,P,F], T_out, done_out).
+    m2d [t,K,2], conic [t,K,3], opac [t,K], feat [t,K,F], valid [t,K] (bool), pix [t,P,2] pixel
+    sample coordinates (image frame), T_in [t,P], done_in [t,P] (bool).
+    Returns (acc [t,P,F], T_out [t,P], done_out [t,P]).
     """
     dx = pix[:, None, :, 0] - m2d[:, :, None, 0]          # [t,K,P]
     dy = pix[:, None, :, 1] - m2d[:, :, None, 1]

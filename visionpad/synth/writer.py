@@ -117,10 +117,10 @@ def _pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
 def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions):
     w, h, ss = opt.width, opt.height, opt.supersample
     R, o = T_global_cam[:3, :3], T_global_cam[:3, 3]
-    dirs = _pixel_rays(K, w, h) @ R.T
-    # view cone that contains every pixel ray, for culling boxes
-    c_all = _pixel_rays(K, w, h)
-    cos_half = float(np.min(c_all[:, 2] / np.linalg.norm(c_all, axis=1))) * 0.98
+    rays = _pixel_rays(K, w, h)
+    dirs = rays @ R.T
+    # a view cone (2 % wider) that contains every pixel ray, for culling boxes
+    cos_half = float(np.min(rays[:, 2] / np.linalg.norm(rays, axis=1))) * 0.98
     fwd = R[:, 2]
     depth, hit, local, axis = world.cast(scene, t, o, dirs, forward=fwd, cos_half_fov=cos_half)
     if ss > 1:
