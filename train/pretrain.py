@@ -184,4 +184,5 @@ def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_st
     checkpoint("last.pt")
     if rank == 0:
         mfile.close()
-    return {"steps": step, "final": record, "best_ema": best, "out": str(out)}
+    checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
+    return {"steps": step, "final": record, "best_ema": best, "out": str(out), "param_checksum": checksum}
