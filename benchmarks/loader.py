@@ -62,13 +62,15 @@ def main():
     for _ in ds:  # warm the page cache of the shard files (the baselines read warm files too)
         pass
     t = time.perf_counter()
-    samples = list(ds)
+    toks, size = [], None
+    for s in ds:  # keep only what the baselines need: holding every decoded sample would measure page faults
+        toks.append(s["token"])
+        size = tuple(s["images"].shape[-2:])
     ours = n / (time.perf_counter() - t)
     from nuscenes.nuscenes import NuScenes
 
     with contextlib.redirect_stdout(io.StringIO()):
         nusc = NuScenes(a.version, a.dataroot, verbose=False)
-    toks = [s["token"] for s in samples]
     t = time.perf_counter()
     for _ in per_file(nusc, Path(a.dataroot), toks):
         pass
@@ -84,7 +86,7 @@ def main():
             cv2.imdecode(b, cv2.IMREAD_COLOR)[:, :, ::-1].astype(np.float32) / 255
     dec = n / (time.perf_counter() - t)
     print(f"machine: {machine()}")
-    print(f"{n} samples x {len(ds.channels)} cameras x {1 + len(ds.offsets)} frames, images {samples[0]['images'].shape[-1]}x{samples[0]['images'].shape[-2]}, 1 process\n")
+    print(f"{n} samples x {len(ds.channels)} cameras x {1 + len(ds.offsets)} frames, images {size[1]}x{size[0]}, 1 process\n")
     print("| loader | samples/s | ours / it |")
     print("|---|---|---|")
     print(f"| ours (AdjacentFrameDataset) | {ours:.1f} | 1.00 |")

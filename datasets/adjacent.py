@@ -193,17 +193,27 @@ class AdjacentFrameDataset(IterableDataset):
         return partition.rank_order(order, self.rank, self.world_size, self.rank_mode)
 
     # ---------------------------------------------------------------- reading
-    def _image(self, r: int) -> np.ndarray:
+    def _decode(self, r: int) -> np.ndarray:  # BGR
         m = self.src.meta
-        buf = self.src.jpeg(int(m.shard[r]), int(m.row[r]))
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        img = cv2.imdecode(self.src.jpeg(int(m.shard[r]), int(m.row[r])), cv2.IMREAD_COLOR)
         if img is None:
             raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {self.src.shard_name(int(m.shard[r]))}")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place, stays contiguous
+        return img
+
+    def _images(self, rows):
+        """RGB uint8 [V, H, W, 3]: the BGR->RGB conversion writes straight into the stacked array (no
+        separate stacking copy); a list when the cameras differ in size."""
+        imgs = [self._decode(r) for r in rows]
+        if any(i.shape != imgs[0].shape for i in imgs):
+            return [cv2.cvtColor(i, cv2.COLOR_BGR2RGB) for i in imgs]
+        out = np.empty((len(imgs),) + imgs[0].shape, np.uint8)
+        for v, i in enumerate(imgs):
+            cv2.cvtColor(i, cv2.COLOR_BGR2RGB, dst=out[v])
+        return out
 
     def _frame(self, rows):
         m = self.src.meta
-        return {"images": [self._image(r) for r in rows], "K": m.K[rows].copy(), "T_ego_cam": m.T_ego_cam[rows].copy(),
+        return {"images": self._images(rows), "K": m.K[rows].copy(), "T_ego_cam": m.T_ego_cam[rows].copy(),
                 "T_global_ego": m.T_global_ego[rows].copy(), "timestamp_us": m.timestamp_us[rows].copy(),
                 "token": [str(t) for t in m.token[rows]]}
 
@@ -279,7 +289,11 @@ class AdjacentFrameDataset(IterableDataset):
 
 def _finish_frame(f: dict) -> dict:
     # one conversion pass; the result is a [V,3,H,W] view of HWC memory (collate makes it contiguous)
-    imgs = torch.from_numpy(np.stack(f["images"])).permute(0, 3, 1, 2).float().div_(255.0)
+    x = f["images"] if isinstance(f["images"], np.ndarray) else np.stack(f["images"])
+    # numpy, single-threaded: torch's intra-op pool made this 10x slower on a loaded 2-core machine
+    x = x.astype(np.float32)
+    x *= np.float32(1.0 / 255.0)
+    imgs = torch.from_numpy(x).permute(0, 3, 1, 2)
     return {"images": imgs,
             "K": torch.from_numpy(f["K"].astype(np.float32)),
             "T_ego_cam": torch.from_numpy(f["T_ego_cam"].astype(np.float32)),
