@@ -26,7 +26,6 @@ from visionpad.config import make_config  # noqa: E402
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader  # noqa: E402
 from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
 from visionpad.model import VisionPAD  # noqa: E402
-from visionpad.model import visionpad as mv  # noqa: E402
 
 
 def one(preset, shards, steps):
@@ -40,7 +39,7 @@ def one(preset, shards, steps):
     base = rss_mb()
     it = iter(StreamingLoader(ds))
     # time the parts by wrapping the module methods the forward calls
-    orig = {"encode": model.encode, "warped": model.warped_renders}
+    orig = {"warped": model.warped_renders}
     cur = {}
 
     def enc(images, K, T, mask=None):

@@ -38,7 +38,7 @@ from visionpad.datasets import partition
 from visionpad.datasets.augment import AugmentConfig, apply_augment
 from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.subsets import select_scenes
-from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
+from visionpad.geometry.poses import invert_rigid_np
 
 logger = logging.getLogger(__name__)
 DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame

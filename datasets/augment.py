@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np, quat_to_rotmat_np
+from visionpad.geometry.poses import invert_rigid_np, quat_to_rotmat_np
 
 
 @dataclass

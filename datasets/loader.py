@@ -13,8 +13,7 @@ class StreamingLoader:
 
     The dataset's ``batch_size`` must equal the loader's (it decides the worker split)."""
 
-    def __init__(self, dataset: AdjacentFrameDataset, num_workers: int = 0, prefetch_factor: int | None = None,
-                 persistent_workers: bool = False):
+    def __init__(self, dataset: AdjacentFrameDataset, num_workers: int = 0, prefetch_factor: int | None = None):
         self.dataset = dataset
         self.num_workers = num_workers
         self.kw = {} if num_workers == 0 else {"prefetch_factor": prefetch_factor or 2}

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +17,6 @@ import pyarrow.fs as pafs
 from visionpad.prep import schema
 from visionpad.prep.errors import ShardError
 
-logger = logging.getLogger(__name__)
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
 
@@ -72,6 +70,7 @@ class ShardSource:
             [[f["sha256"] for f in sh["files"].values()] for sh in self.shards]).encode()).hexdigest()[:16]
         self._readers = {}
         self._jpeg_batches = {}
+        self._kf_tables = {}
         self.meta = self._load_meta()
 
     def _path(self, name):
@@ -114,6 +113,7 @@ class ShardSource:
         d = dict(self.__dict__)
         d["_readers"] = {}
         d["_jpeg_batches"] = {}
+        d["_kf_tables"] = {}
         return d
 
     def _load_meta(self) -> CameraMeta:
@@ -164,8 +164,12 @@ class ShardSource:
         return data[int(off[i]):int(off[i + 1])]
 
     def keyframe_table(self, shard: int) -> pa.Table:
-        r, _ = self.reader(shard, "keyframes")
-        return r.read_all()
+        """Zero-copy table over the memory map, cached (samples read their key frame row from it)."""
+        t = self._kf_tables.get(shard)
+        if t is None:
+            r, _ = self.reader(shard, "keyframes")
+            self._kf_tables[shard] = t = r.read_all()
+        return t
 
     def shard_name(self, shard: int) -> str:
         return self.shards[shard]["name"]

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import json
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 
 @dataclass

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from pyquaternion import Quaternion
+from tests.devkit_helpers import T_devkit as T
 
 from visionpad.datasets import AdjacentFrameDataset, ResumeMismatch, StreamingLoader, collate
 from visionpad.prep.errors import ShardError
@@ -21,11 +21,6 @@ def tokens(loader_or_ds, n=None):
     return out
 
 
-def T(rec):
-    M = np.eye(4)
-    M[:3, :3] = Quaternion(rec["rotation"]).rotation_matrix
-    M[:3, 3] = rec["translation"]
-    return M
 
 
 def test_sample_contract_and_devkit_adjacency(shards, nusc):
@@ -175,7 +170,6 @@ def test_undecodable_image_skip_or_raise(shards, monkeypatch):
     ds = AdjacentFrameDataset(str(shards), shuffle=False, verify="none")
     n = len(ds)
     target = ds.cur_rows[1][0]
-    real = mod.cv2.imdecode
     src = ds.src
 
     def jpeg(shard, row, _orig=src.jpeg):

@@ -60,7 +60,6 @@ def test_masking_never_touches_images():
 
 
 def test_bev_change_moves_boxes_and_lidar_with_the_ego_frame():
-    from visionpad.datasets.augment import bev_matrix
 
     T_ge = pose_matrix_np([100.0, 50.0, 0.0], [np.cos(0.3), 0, 0, np.sin(0.3)])
     T_el = pose_matrix_np([0.9, 0.0, 1.8], [np.cos(-np.pi / 4), 0, 0, np.sin(-np.pi / 4)])

@@ -1,7 +1,6 @@
 """prep round trip against the devkit's own numbers, determinism, resume, and bad input."""
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -11,7 +10,7 @@ import time
 import numpy as np
 import pyarrow as pa
 import pytest
-from pyquaternion import Quaternion
+from tests.devkit_helpers import T_devkit
 
 from visionpad.cli.main import main as cli_main
 from visionpad.prep import PrepError, PrepOptions, run_prep
@@ -19,12 +18,6 @@ from visionpad.prep.dump import iter_dump
 from visionpad.prep.index import read_index, verify
 
 
-def T_devkit(rec):
-    """4x4 from a devkit record, composed with pyquaternion (the devkit's own quaternion library)."""
-    M = np.eye(4)
-    M[:3, :3] = Quaternion(rec["rotation"]).rotation_matrix
-    M[:3, 3] = rec["translation"]
-    return M
 
 
 def read_table(folder, kind):

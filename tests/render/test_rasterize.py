@@ -11,7 +11,7 @@ from tests.render.helpers import random_scene
 
 def _compare(scene, bg=False, tile=4, chunk=5, atol=1e-10):
     means, quats, scales, opac, colors, viewmats, Ks, W, H = scene
-    V, D = viewmats.shape[-3], colors.shape[-1]
+    D = colors.shape[-1]
     backgrounds = torch.rand(*viewmats.shape[:-2], D, dtype=means.dtype) if bg else None
     fast = rasterize(means, quats, scales, opac, colors, viewmats, Ks, W, H, backgrounds=backgrounds,
                      tile_size=tile, chunk=chunk)
@@ -93,7 +93,6 @@ def test_opacity_filter_removes_before_projection():
 
 
 def test_degenerate_inputs_finite():
-    dt = torch.float64
     means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(12, N=8, V=1, W=8, H=6)
     cam_pos = -viewmats[0, :3, :3].T @ viewmats[0, :3, 3]
     means = means.clone()

@@ -1,11 +1,9 @@
 """The synthetic world is a faithful nuScenes dataroot: checked through the real devkit."""
 
 import hashlib
-import json
 
 import numpy as np
-import pytest
-from pyquaternion import Quaternion
+from tests.devkit_helpers import T_devkit as T
 
 from visionpad.conventions import CAMERA_CHANNELS
 from visionpad.synth import SynthOptions, generate
@@ -96,12 +94,6 @@ def test_ground_truth_depth_agrees_with_lidar(nusc, synth_root):
     s = nusc.sample[2]
     lid = nusc.get("sample_data", s["data"]["LIDAR_TOP"])
     pts = np.fromfile(synth_root / lid["filename"], dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
-
-    def T(rec):
-        M = np.eye(4)
-        M[:3, :3] = Quaternion(rec["rotation"]).rotation_matrix
-        M[:3, 3] = rec["translation"]
-        return M
 
     T_gl = T(nusc.get("ego_pose", lid["ego_pose_token"])) @ T(nusc.get("calibrated_sensor", lid["calibrated_sensor_token"]))
     checked = 0

@@ -6,7 +6,6 @@ moving boxes and inside static boxes. Writes JSON and prints a table.
 
 from __future__ import annotations
 
-import json
 
 from visionpad.io_utils import atomic_write_json
 

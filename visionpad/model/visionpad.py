@@ -65,7 +65,7 @@ class VisionPAD(nn.Module):
         feats = feats.reshape(B, V, *feats.shape[1:])
         return self.view_transform(feats, self.cfg.feat_stride, T_ref_cam, K)
 
-    def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor, select=None):
+    def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor):
         """Render batch element b's Gaussians into cameras viewmats [V,4,4], Ks [V,3,3] (OpenCV K at render
         size). Gaussians with opacity <= 0 are removed here, so they never reach the rasterizer."""
         cfg = self.cfg
