@@ -3,7 +3,12 @@
 I/O limit = reading and sha256-hashing the same JPEG files (what any converter must at least do),
 one file after another as the issue defines it, and also with 2 threads (a stricter bound on two
 cores). "write floor" = read + hash + write the same bytes to one file + fsync, one thread: what a
-converter that writes its output costs at the least without overlapping anything.
+converter that writes its output costs at the least without overlapping anything. "durable write" =
+writing the same number of bytes (already in memory) to one file + fsync and nothing else: no
+converter that must make its output durable (the project's rule: temp + fsync + rename) can be faster,
+so limit / durable write is the best ratio this disk allows even with perfect overlap ("ceiling").
+"prep, no fsync" runs the same prep with fsync/fdatasync replaced by no-ops (a diagnostic only, never
+an option): it shows what the converter costs when the disk's write-back is taken out.
 Both page-cache states are measured: warm (files just read) and cold (evicted with
 posix_fadvise(DONTNEED) before every measured pass; nuScenes trainval is far larger than RAM, so
 cold is what a real conversion sees). Each figure is the median of --reps passes.
@@ -102,6 +107,32 @@ def write_floor(files) -> float:
     return dt
 
 
+def durable_write(nbytes: int) -> float:
+    buf = os.urandom(16 << 20)
+    d = Path(tempfile.mkdtemp())
+    t = time.perf_counter()
+    fd = os.open(d / "out.bin", os.O_WRONLY | os.O_CREAT, 0o644)
+    left = nbytes
+    while left > 0:
+        left -= os.write(fd, memoryview(buf)[:min(left, len(buf))])
+    os.fsync(fd)
+    os.close(fd)
+    dt = time.perf_counter() - t
+    shutil.rmtree(d)
+    return dt
+
+
+def prep_no_fsync(root: Path, shard_mb: float) -> float:
+    import visionpad.prep.streaming as streaming
+
+    real = os.fsync, streaming._datasync
+    os.fsync = streaming._datasync = lambda fd: None
+    try:
+        return prep_seconds(root, 1, shard_mb)
+    finally:
+        os.fsync, streaming._datasync = real
+
+
 def prep_seconds(root: Path, workers: int, shard_mb: float) -> float:
     out = Path(tempfile.mkdtemp()) / "shards"
     t = time.perf_counter()
@@ -130,16 +161,18 @@ def main():
     import nuscenes.nuscenes  # noqa: F401  (the devkit's import time, ~2 s, is paid once per process)
     jpgs = sorted(str(p) for p in root.rglob("*.jpg"))
     every_file = [str(p) for p in root.rglob("*") if p.is_file()]
+    nbytes = sum(Path(f).stat().st_size for f in every_file if "/samples/" in f or "/sweeps/" in f)
     mb = sum(Path(f).stat().st_size for f in jpgs) / 2**20
     shard_mb = mb / 4
     prep_seconds(root, 1, shard_mb)  # warm-up: imports, arenas, thread pools
     results = {}
     for cache in ("warm", "cold"):
-        runs = {k: [] for k in ("lim1", "lim2", "floor", "prep1", "prep2")}
+        runs = {k: [] for k in ("lim1", "lim2", "floor", "durable", "prep1", "prep2", "nosync")}
         for _ in range(a.reps):
             for key, fn in (("lim1", lambda: io_limit(jpgs, 1)), ("lim2", lambda: io_limit(jpgs, 2)),
                             ("floor", lambda: write_floor(jpgs)), ("prep1", lambda: prep_seconds(root, 1, shard_mb)),
-                            ("prep2", lambda: prep_seconds(root, 2, shard_mb))):
+                            ("prep2", lambda: prep_seconds(root, 2, shard_mb)),
+                            ("durable", lambda: durable_write(nbytes)), ("nosync", lambda: prep_no_fsync(root, shard_mb))):
                 if cache == "cold":
                     evict(every_file)  # the tables too: a real run reads them from disk
                 else:
@@ -151,14 +184,18 @@ def main():
     res = "1600x900 (re-encoded, nuScenes size)" if not a.no_upscale else f"{a.width}x{a.height}"
     print(f"data: {n} JPEGs at {res}, {mb:.1f} MB ({mb * 1024 / n:.0f} KB each), {a.scenes} scenes, 4 shards; "
           f"median of {a.reps}; prep time includes loading the tables with the devkit, the scan and the index\n")
-    print("| page cache | I/O limit 1 thread img/s | I/O limit 2 threads img/s | write floor img/s "
-          "| prep 1 worker img/s | ratio (1 thr / 2 thr / floor) | prep 2 workers img/s | ratio (1 thr / 2 thr / floor) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| page cache | I/O limit 1 thr img/s | I/O limit 2 thr img/s | write floor img/s | durable write s "
+          "| ceiling (limit / durable write) | prep 1 worker img/s | ratio (1 thr / 2 thr / floor) "
+          "| prep 2 workers img/s | ratio (1 thr / 2 thr / floor) | prep 1 worker, no fsync: ratio to 1 thr |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for cache, r in results.items():
-        cells = [cache, f"{n / r['lim1']:.0f}", f"{n / r['lim2']:.0f}", f"{n / r['floor']:.0f}"]
+        cells = [cache, f"{n / r['lim1']:.0f}", f"{n / r['lim2']:.0f}", f"{n / r['floor']:.0f}",
+                 f"{r['durable']:.3f}", f"{min(1.0, r['lim1'] / r['durable']):.2f}x"]
         for w in ("prep1", "prep2"):
             cells += [f"{n / r[w]:.0f}", f"{r['lim1'] / r[w]:.2f}x / {r['lim2'] / r[w]:.2f}x / {r['floor'] / r[w]:.2f}x"]
+        cells.append(f"{r['lim1'] / r['nosync']:.2f}x")
         print("| " + " | ".join(cells) + " |")
+    print(f"\ndurable write = {nbytes / 2**20:.0f} MB (every file under samples/ and sweeps/, what the shards hold)")
     if not a.keep:
         shutil.rmtree(root.parent)
 
