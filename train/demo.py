@@ -30,6 +30,7 @@ class DemoOptions:
     seconds: float = 4.0
     width: int = 160
     height: int = 90
+    cross_traffic: int = 0               # vehicles per scene on a crossing side street (synth option)
     seed: int = 0
     steps: int = 1200                    # ~10 min on 2 cores; AbsRel ratio 0.491 / 0.531 / 0.497 (seeds 0-2); 1000: 0.504
     workers: int = 2
@@ -43,7 +44,8 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     readme = root / "visionpad_gt" / "README.json"
     if not readme.exists():
         return False
-    saved = json.loads(readme.read_text())["options"]
+    # options added later default to the value that reproduces worlds written before them
+    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), **json.loads(readme.read_text())["options"]}
     mine = json.loads(json.dumps(asdict(opt)))
     same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
     return same(saved) == same(mine)
@@ -54,7 +56,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     stage = on_stage or (lambda s: logger.info("%s", s))
     root, shards = out / "data" / "synth", out / "data" / "shards"
     sopt = SynthOptions(out=str(root), scenes=opt.scenes, seconds=opt.seconds, width=opt.width, height=opt.height,
-                        seed=opt.seed, workers=opt.workers)
+                        seed=opt.seed, cross_traffic=opt.cross_traffic, workers=opt.workers)
     if _synth_done(root, sopt):
         stage(f"synth: reusing {root}")
     else:

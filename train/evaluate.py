@@ -78,6 +78,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     # the synthetic world's per-pixel velocity splits exact-GT pixels into static and moving ones
     exact_static, exact_moving = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
     psnrs, l1s, epe_dyn, epe_static, zero_dyn = [], [], [], [], []
+    # motion across the ego's heading (more than 45 deg off it) is the kind a monocular temporal loss
+    # can see; motion along it is explained exactly by a wrongly scaled static depth (synth.world)
+    epe_across, zero_across = [], []
     W, H = cfg.render_size
     centres = voxel_centres(cfg.grid_min, cfg.grid_max, cfg.grid_dims).reshape(-1, 3).numpy()
     n = 0
@@ -115,6 +118,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
                 if np.linalg.norm(gv) >= MOVING_MPS:
                     epe_dyn.extend(err.tolist())
                     zero_dyn.extend([float(np.linalg.norm(gv))] * int(inside.sum()))
+                    if abs(gv[1]) > abs(gv[0]):
+                        epe_across.extend(err.tolist())
+                        zero_across.extend([float(np.linalg.norm(gv))] * int(inside.sum()))
                 else:
                     epe_static.extend(err.tolist())
         n += 1
@@ -131,7 +137,10 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
         res["velocity"] = {"epe_dynamic": float(np.mean(epe_dyn)) if epe_dyn else None,
                            "epe_static": float(np.mean(epe_static)) if epe_static else None,
                            "epe_dynamic_zero_baseline": float(np.mean(zero_dyn)) if zero_dyn else None,
-                           "dynamic_voxels": len(epe_dyn), "static_voxels": len(epe_static)}
+                           "dynamic_voxels": len(epe_dyn), "static_voxels": len(epe_static),
+                           "epe_across": float(np.mean(epe_across)) if epe_across else None,
+                           "epe_across_zero_baseline": float(np.mean(zero_across)) if zero_across else None,
+                           "across_voxels": len(epe_across)}
     return res
 
 
@@ -153,4 +162,7 @@ def format_table(res: dict) -> str:
         lines.append(f"velocity EPE dynamic {fmt(v['epe_dynamic'])} m/s (zero-velocity baseline "
                      f"{fmt(v['epe_dynamic_zero_baseline'])}, {v['dynamic_voxels']} voxels)  static {fmt(v['epe_static'])} m/s "
                      f"({v['static_voxels']} voxels)")
+        if v.get("across_voxels"):
+            lines.append(f"  of which moving across the ego's heading: EPE {fmt(v['epe_across'])} m/s (zero-velocity "
+                         f"baseline {fmt(v['epe_across_zero_baseline'])}, {v['across_voxels']} voxels)")
     return "\n".join(lines)

@@ -140,3 +140,45 @@ def test_deterministic_for_a_seed(tmp_path):
     c = generate(SynthOptions(out=str(tmp_path / "c"), **{**kw, "seed": 12}))
     assert digest(a) == digest(b)
     assert digest(a) != digest(c)
+
+
+def test_cross_traffic_crosses_ahead_without_meeting_the_ego():
+    from visionpad.synth import world
+
+    T = 4.0
+    for seed in range(5):
+        plain = world.make_scene(np.random.default_rng(seed), T, seed=seed)
+        sc = world.make_scene(np.random.default_rng(seed), T, seed=seed, cross_traffic=4)
+        assert plain.speed == sc.speed and plain.yaw_rate == sc.yaw_rate  # same street, same ego
+        ts = np.linspace(0.0, T, 41)
+        ego = [sc.ego_pose(t) for t in ts]
+        heading = np.array([[np.cos(y), np.sin(y)] for _, y in ego])
+        v = sc.velocity[:, :2]
+        speed = np.linalg.norm(v, axis=1)
+        # velocity component across the ego's heading at the start (the road is nearly straight)
+        across = np.abs(v @ np.array([-heading[0, 1], heading[0, 0]]))
+        crossing = np.where((speed > 1.0) & (across > 0.9 * speed))[0]
+        assert len(crossing) == 4
+        assert not np.any((np.linalg.norm(plain.velocity[:, :2], axis=1) > 1.0)
+                          & (np.abs(plain.velocity[:, :2] @ np.array([-heading[0, 1], heading[0, 0]]))
+                             > 0.9 * np.linalg.norm(plain.velocity[:, :2], axis=1)))
+        for m in crossing:
+            # the box is oriented along its motion (length axis = motion direction)
+            R = world.box_rotations(sc.yaw[m:m + 1])[0]
+            assert abs(abs(R[:2, 0] @ v[m] / speed[m]) - 1.0) < 1e-6
+            pos = np.array([sc.centers(t)[m, :2] for t in ts])       # [41, 2]
+            ego_xy = np.array([e[0] for e in ego])
+            rel = pos - ego_xy
+            fwd = np.einsum("ti,ti->t", rel, heading)
+            lat = np.einsum("ti,ti->t", rel, heading[:, ::-1] * [-1, 1])
+            assert np.all(fwd > 3.0)                                     # always ahead of the ego's bumper
+            assert np.any((np.abs(lat) < 20.0) & (fwd < 24.0))          # seen inside the cpu-tiny grid
+        # no building or parked car stands in the side street: its centre line lies between the first
+        # two crossing cars' lanes, along the road's heading there (the car's yaw minus 90 deg)
+        road = sc.yaw[crossing[0]] - np.pi / 2
+        along = np.array([np.cos(road), np.sin(road)])
+        mid = (sc.center0[crossing[0], :2] + sc.center0[crossing[1], :2]) / 2
+        for m in np.where((speed <= 1e-6) & np.isin(sc.kind, [world.KIND_BUILDING, world.KIND_VEHICLE]))[0]:
+            d = abs((sc.center0[m, :2] - mid) @ along)
+            half = sc.size_wlh[m, 1] / 2 if sc.kind[m] == world.KIND_BUILDING else 2.5  # parked: +-2.5 m kept free
+            assert d + 0.5 >= world.CROSS_HALF_WIDTH_M + half

@@ -22,6 +22,8 @@ def add_arguments(p):
     p.add_argument("--seconds", type=float, default=d.seconds)
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--cross-traffic", type=int, default=d.cross_traffic,
+                   help="vehicles per scene crossing ahead on a side street (synth option)")
     p.add_argument("--steps", type=int, default=d.steps, help="pre-training steps")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workers", type=int, default=d.workers)
@@ -33,6 +35,7 @@ def run(args) -> int:
     from visionpad.train.demo import run_demo
 
     opt = DemoOptions(out=args.out, scenes=args.scenes, seconds=args.seconds, width=args.width, height=args.height,
+                      cross_traffic=args.cross_traffic,
                       seed=args.seed, steps=args.steps, workers=args.workers, loss_preset=args.loss_preset,
                       overrides=tuple(args.overrides))
     bar = tqdm(total=opt.steps, desc="pretrain", unit="step")

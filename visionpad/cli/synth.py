@@ -25,13 +25,16 @@ def add_arguments(p):
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--drop-prob", type=float, default=d.drop_prob, help="probability of a dropped camera sweep")
     p.add_argument("--supersample", type=int, default=d.supersample, help="anti-aliasing factor per axis")
+    p.add_argument("--cross-traffic", type=int, default=d.cross_traffic,
+                   help="vehicles per scene crossing ahead on a side street (motion a monocular loss can see)")
     p.add_argument("--workers", type=int, default=1)
 
 
 def run(args) -> int:
     opt = SynthOptions(out=args.out, version=args.version, scenes=args.scenes, seconds=args.seconds,
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
-                       supersample=args.supersample, workers=args.workers)
+                       supersample=args.supersample, cross_traffic=args.cross_traffic,
+                       workers=args.workers)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

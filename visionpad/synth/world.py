@@ -29,6 +29,8 @@ KIND_LABEL = {KIND_BUILDING: LABEL_STRUCTURE, KIND_VEHICLE: LABEL_VEHICLE,
 
 HIT_SKY, HIT_GROUND = -2, -1
 LANE_OFFSET_M = 3.5  # lateral offset of the traffic lanes from the ego path
+CROSS_HALF_WIDTH_M = 7.0   # half width of the side street kept free of buildings and parked cars
+CROSS_LANE_OFFSET_M = 1.75  # lanes of the side street, either side of its centre line
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 AMBIENT = 0.45
 # Rays are cast with d = R @ K^-1 [u, v, 1], whose camera z is 1, so the ray parameter is the
@@ -68,8 +70,14 @@ class Scene:
         return self.center0 + self.velocity * t
 
 
-def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
-    """Lay out a street: buildings, parked cars, traffic in both lanes, pedestrians, barriers."""
+def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_traffic: int = 0) -> Scene:
+    """Lay out a street: buildings, parked cars, traffic in both lanes, pedestrians, barriers, and
+    ``cross_traffic`` vehicles on a side street that crosses ahead of the ego's path.
+
+    Traffic in the lanes moves parallel to the ego, and for such motion a static-world reprojection
+    is satisfied exactly by a wrongly scaled depth (s = v_ego / (v_ego - v_obj)), so no monocular
+    temporal loss can see it; crossing traffic moves across the epipolar lines and can be seen.
+    With ``cross_traffic=0`` the random stream, and so the world, is the same as before the option."""
     speed = float(rng.uniform(3.0, 8.0))
     yaw_rate = float(rng.uniform(-0.01, 0.01))
     start_xy = rng.uniform(300.0, 1500.0, size=2)
@@ -87,18 +95,22 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
 
     centers, sizes, yaws, vels, kinds, colors = [], [], [], [], [], []
 
-    def add(s, lateral, wlh, kind, color, yaw_off=0.0, vel_along=0.0):
+    def add(s, lateral, wlh, kind, color, yaw_off=0.0, vel_along=0.0, vel_across=0.0):
         xy, tan, nrm, yaw = frame_at(s)
         p = xy + lateral * nrm
         centers.append([p[0], p[1], wlh[2] / 2.0])
         sizes.append(wlh)
         yaws.append(yaw + yaw_off)
-        v = vel_along * tan
+        v = vel_along * tan + vel_across * nrm
         vels.append([v[0], v[1], 0.0])
         kinds.append(kind)
         colors.append(color)
 
     s_lo, s_hi = -40.0, length + 70.0
+    # the side street: beyond the ego's last position (so no crossing vehicle ever meets the ego)
+    # and within ~20 m of it (inside the cpu-tiny grid); buildings and parked cars leave it free
+    cross_s = length + float(rng.uniform(6.0, 14.0)) if cross_traffic else None
+    in_street = (lambda a, b: cross_s is not None and a < cross_s + CROSS_HALF_WIDTH_M and b > cross_s - CROSS_HALF_WIDTH_M)
     for side in (-1, 1):
         s = s_lo
         while s < s_hi:  # buildings
@@ -106,11 +118,12 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
             depth = rng.uniform(6.0, 12.0)
             h = rng.uniform(5.0, 16.0)
             lat = side * (rng.uniform(12.0, 16.0) + depth / 2)
-            add(s + ln / 2, lat, [depth, ln, h], KIND_BUILDING, rng.uniform(0.35, 0.85, 3))
+            if not in_street(s, s + ln):
+                add(s + ln / 2, lat, [depth, ln, h], KIND_BUILDING, rng.uniform(0.35, 0.85, 3))
             s += ln + rng.uniform(1.0, 5.0)
         s = s_lo
         while s < s_hi:  # parked cars
-            if rng.random() < 0.6:
+            if rng.random() < 0.6 and not in_street(s - 2.5, s + 2.5):
                 add(s, side * rng.uniform(5.6, 6.4), [rng.uniform(1.7, 2.0), rng.uniform(3.9, 4.8), rng.uniform(1.4, 1.7)],
                     KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=rng.uniform(-0.05, 0.05))
             s += rng.uniform(6.0, 12.0)
@@ -129,6 +142,12 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int) -> Scene:
         add(rng.uniform(s_lo + 10, s_hi), LANE_OFFSET_M * (-1 if same else 1),
             [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), vel_along=v)
+    for i in range(cross_traffic):  # two lanes on the side street, each car seen crossing during the scene
+        lane = 1 if i % 2 == 0 else -1
+        v = lane * rng.uniform(4.0, 9.0)
+        lat0 = -v * duration_s / 2 + rng.uniform(-8.0, 8.0) - 12.0 * (i // 2) * np.sign(v)
+        add(cross_s + lane * CROSS_LANE_OFFSET_M, lat0, [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
+            KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=np.pi / 2, vel_across=v)
     return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),
                  np.array(yaws, float), np.array(vels, float), np.array(kinds, int), np.array(colors, float),
                  seed, seed + 17)

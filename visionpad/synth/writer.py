@@ -78,6 +78,7 @@ class SynthOptions:
     occ_min: tuple = (-32.0, -32.0, -2.0)
     occ_max: tuple = (32.0, 32.0, 4.0)
     occ_voxel: float = 0.5
+    cross_traffic: int = 0       # vehicles per scene crossing ahead on a side street (see world.make_scene)
     workers: int = 1
 
 
@@ -177,7 +178,7 @@ def _build_scene(args):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     S = opt.seed
     rng = np.random.default_rng([S, idx])
-    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx)
+    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx, cross_traffic=opt.cross_traffic)
     root = Path(opt.out)
     rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
                             "instance", "sample_annotation")}
