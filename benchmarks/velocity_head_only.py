@@ -20,16 +20,33 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
-from visionpad.config import config_from_dict  # noqa: E402
+from visionpad.config import config_from_dict, make_config  # noqa: E402
 from visionpad.train.evaluate import evaluate  # noqa: E402
 from visionpad.train.checkpoint import load_checkpoint  # noqa: E402
 from visionpad.train.pretrain import run_pretrain  # noqa: E402
 
 
-def head_only_config(base: dict, offset: int, steps: int, lr: float):
-    return dataclasses.replace(config_from_dict(base), warp_offset=offset, use_photometric=False, w_img=0.0, w_smooth=0.0,
-                               w_spatial=0.0, w_vel=1.0, vel_isolated=True, offsets=(offset,), max_steps=steps, schedule_steps=steps, lr=lr,
-                               warmup_steps=10, mask_ratio=0.0, preview_every=0, ckpt_every=0, train_split="mini_train")
+def head_only_config(base: dict, offset: int, steps: int, lr: float, overrides=()):
+    cfg = config_from_dict(base)
+    cfg = make_config(cfg.preset, [f"{k}={v}" for k, v in overrides])  # typed parsing of --set values
+    changed = {k: getattr(cfg, k) for k, _ in overrides}
+    return dataclasses.replace(config_from_dict(base), warp_offset=offset, use_photometric=False, w_img=0.0,
+                               w_smooth=0.0, w_spatial=0.0, w_vel=1.0, vel_isolated=True, offsets=(offset,),
+                               max_steps=steps, schedule_steps=steps, lr=lr, warmup_steps=10, mask_ratio=0.0,
+                               preview_every=0, ckpt_every=0, train_split="mini_train", **changed)
+
+
+def _with_fresh_head(src, dst):
+    import torch
+
+    from visionpad.model import VisionPAD
+    from visionpad.train.checkpoint import save_checkpoint
+
+    ck = load_checkpoint(Path(src))
+    torch.manual_seed(0)
+    fresh = VisionPAD(config_from_dict(ck["config"])).state_dict()
+    model = {k: fresh[k] if k.startswith("velocity_head.") else v for k, v in ck["model"].items()}
+    save_checkpoint(Path(dst), {"model": model, "config": ck["config"]})
 
 
 def main():
@@ -40,17 +57,24 @@ def main():
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--max-samples", type=int, default=None, help="held-out samples evaluated")
+    ap.add_argument("--fresh-head", action="store_true", help="start from a newly initialised velocity head")
+    ap.add_argument("--set", nargs="*", default=[], help="more config key=value for the head-only runs")
     a = ap.parse_args()
     base = load_checkpoint(Path(a.checkpoint))["config"]
     print(f"machine: {machine()}\ncheckpoint: {a.checkpoint}; velocity head only, {a.steps} steps, lr {a.lr}; "
-          f"EPE on held-out mini_val\n")
+          f"EPE on held-out mini_val; extra config: {' '.join(a.set) or 'none'}\n")
     print("| warp offset | dt | EPE moving m/s | zero baseline | EPE across heading m/s | zero baseline | EPE static m/s |")
     print("|---|---|---|---|---|---|---|")
     rows = [("before (checkpoint as is)", a.checkpoint)]
     with tempfile.TemporaryDirectory() as tmp:
+        init = a.checkpoint
+        if a.fresh_head:
+            init = Path(tmp) / "fresh_head.pt"
+            _with_fresh_head(a.checkpoint, init)
+            rows.append(("before (fresh head)", init))
         for off in (int(x) for x in a.offsets.split(",")):
             out = Path(tmp) / f"off{off}"
-            run_pretrain(head_only_config(base, off, a.steps, a.lr), a.shards, str(out), init_checkpoint=a.checkpoint)
+            run_pretrain(head_only_config(base, off, a.steps, a.lr, [kv.split("=", 1) for kv in a.set]), a.shards, str(out), init_checkpoint=init)
             rows.append((f"{off:+d}", out / "checkpoints" / "last.pt"))
         for name, ck in rows:
             v = evaluate(ck, a.shards, split="mini_val", max_samples=a.max_samples)["velocity"]

@@ -128,3 +128,45 @@ def test_view_neighbours_of_the_nuscenes_rig_are_the_ring():
     ring = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"]
     for i, ch in enumerate(ring):
         assert got[ch] == {ring[i - 1], ring[(i + 1) % 6]}, ch
+
+
+def test_motion_along_the_ego_path_is_explained_by_a_scaled_static_depth():
+    """Why no monocular temporal loss sees traffic moving parallel to the ego (synth.world): a point
+    moving with velocity u along the camera's translation t projects, in the next frame, exactly
+    where the static reprojection of depth s * d puts it, s = |t| / (|t| - |u|). Motion across the
+    translation has no such depth. Checked on ``reproject`` with a coordinate-ramp source image
+    (bilinear sampling of a linear ramp returns the sampling position exactly)."""
+    from visionpad.losses.photometric import reproject
+
+    H, W = 30, 40
+    K = torch.tensor([[30.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]])
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    ramp = torch.stack([xs / W, ys / H, torch.zeros_like(xs)])[None]            # [1,3,H,W]
+    d = torch.full((1, 1, H, W), 8.0)                                            # a fronto-parallel plane at 8 m
+    t = torch.tensor([0.6, 0.0, 0.0])                                            # camera moves sideways 0.6 m
+    T_src_tgt = torch.eye(4)[None]
+    T_src_tgt[0, :3, 3] = -t                                                     # static points shift by -t
+
+    def true_uv(u):  # where the moving points are seen from the next camera, in pixels
+        P = torch.stack([(xs - K[0, 2]) / K[0, 0] * d[0, 0], (ys - K[1, 2]) / K[1, 1] * d[0, 0], d[0, 0]], -1)
+        Q = P + u - t
+        return torch.stack([K[0, 0] * Q[..., 0] / Q[..., 2] + K[0, 2], K[1, 1] * Q[..., 1] / Q[..., 2] + K[1, 2]], -1)
+
+    def static_uv(scale):
+        warped, inside = reproject(ramp, d * scale, K[None], K[None], T_src_tgt)
+        return torch.stack([warped[0, 0] * W, warped[0, 1] * H], -1), inside[0, 0]
+
+    along = torch.tensor([0.4, 0.0, 0.0])                                        # same direction, slower than the ego
+    s = float(t.norm() / (t.norm() - along.norm()))
+    uv, inside = static_uv(s)
+    ref = true_uv(along)
+    ok = inside & (ref[..., 0] > 1) & (ref[..., 0] < W - 2)
+    assert ok.sum() > 100
+    assert torch.allclose(uv[ok], ref[ok], atol=1e-3)
+    # the wrong depth is s = 3x the true one, what the demo's co-moving objects show (2.6-3.4x)
+    assert s == pytest.approx(3.0)
+    across = torch.tensor([0.0, 0.4, 0.0])                                       # across t: no scale explains it
+    ref = true_uv(across)
+    motion = float((static_uv(1.0)[0] - ref)[ok].norm(dim=-1).mean())            # what the motion adds, pixels
+    best = min(float((static_uv(k)[0] - ref)[ok].norm(dim=-1).mean()) for k in np.linspace(0.3, 6.0, 115))
+    assert motion > 1.0 and best > 0.9 * motion
