@@ -56,6 +56,14 @@ def _row(name, r):
             f"{f(m.get('abs_rel'))} | {f(st.get('abs_rel'))} | {f(mv.get('abs_rel'))} | {f(r['image']['psnr'])} | {f(v.get('epe_dynamic'))} | {f(v.get('epe_static'))} |")
 
 
+def _across_line(r: dict) -> list:
+    v = r.get("velocity", {})
+    if not v.get("across_voxels"):
+        return []
+    return [f"Voxels of boxes moving across the ego's heading ({v['across_voxels']}, e.g. `--cross-traffic`): EPE "
+            f"{v['epe_across']:.3f} m/s vs {v['epe_across_zero_baseline']:.3f} for zero velocity.", ""]
+
+
 def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
     out = Path(out)
     a0 = untrained["depth_lidar"]["metric"]["abs_rel"]
@@ -80,6 +88,7 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         f"{trained['depth_lidar']['images']} camera images. Velocity zero-baseline EPE on moving voxels: "
         f"{trained.get('velocity', {}).get('epe_dynamic_zero_baseline')}. Moving pixels: the synthetic world's "
         f"per-pixel velocity >= 0.5 m/s (they violate the static-scene assumption of the photometric loss).", "",
+        *_across_line(trained),
         "## Loss curve", "", "![loss](loss_curve.png)", "",
         "## Previews", "",
         "Rows: input views, rendered RGB, rendered depth, warped render, adjacent frame, photometric residual.", "",
