@@ -182,3 +182,25 @@ def test_cross_traffic_crosses_ahead_without_meeting_the_ego():
             d = abs((sc.center0[m, :2] - mid) @ along)
             half = sc.size_wlh[m, 1] / 2 if sc.kind[m] == world.KIND_BUILDING else 2.5  # parked: +-2.5 m kept free
             assert d + 0.5 >= world.CROSS_HALF_WIDTH_M + half
+
+
+def test_cross_traffic_annotations_read_through_the_devkit(tmp_path):
+    from nuscenes.nuscenes import NuScenes
+    from pyquaternion import Quaternion
+
+    generate(SynthOptions(out=str(tmp_path), scenes=1, seconds=2.0, width=32, height=18, seed=5, supersample=1,
+                          cross_traffic=2))
+    nusc = NuScenes("v1.0-mini", str(tmp_path), verbose=False)
+    across = 0
+    for ann in nusc.sample_annotation:
+        v = nusc.box_velocity(ann["token"])[:2]
+        if not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1.0:
+            continue
+        sample = nusc.get("sample", ann["sample_token"])
+        ego = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        heading = Quaternion(ego["rotation"]).rotation_matrix[:2, 0]
+        if abs(v @ heading) < 0.3 * np.linalg.norm(v):   # moving across the ego's heading
+            across += 1
+            yaw_dir = Quaternion(ann["rotation"]).rotation_matrix[:2, 0]
+            assert abs(abs(yaw_dir @ v) / np.linalg.norm(v) - 1.0) < 1e-3  # the box points where it drives
+    assert across >= 2
