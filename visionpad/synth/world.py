@@ -142,7 +142,9 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
         add(rng.uniform(s_lo + 10, s_hi), LANE_OFFSET_M * (-1 if same else 1),
             [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), vel_along=v)
-    for i in range(cross_traffic):  # two lanes on the side street, each car seen crossing during the scene
+    # two lanes on the side street, each car seen crossing during the scene; they do not yield to the lane
+    # traffic, so two boxes may briefly interpenetrate (the ray caster shows the nearest surface)
+    for i in range(cross_traffic):
         lane = 1 if i % 2 == 0 else -1
         v = lane * rng.uniform(4.0, 9.0)
         lat0 = -v * duration_s / 2 + rng.uniform(-8.0, 8.0) - 12.0 * (i // 2) * np.sign(v)
