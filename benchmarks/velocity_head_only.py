@@ -27,13 +27,14 @@ from visionpad.train.pretrain import run_pretrain  # noqa: E402
 
 
 def head_only_config(base: dict, offset: int, steps: int, lr: float, overrides=()):
+    """The checkpoint's config with everything but L_vel switched off; ``overrides`` ((key, text)
+    pairs, parsed and typed like any ``key=value``) win over both."""
     cfg = config_from_dict(base)
-    cfg = make_config(cfg.preset, [f"{k}={v}" for k, v in overrides])  # typed parsing of --set values
-    changed = {k: getattr(cfg, k) for k, _ in overrides}
-    return dataclasses.replace(config_from_dict(base), warp_offset=offset, use_photometric=False, w_img=0.0,
-                               w_smooth=0.0, w_spatial=0.0, w_vel=1.0, vel_isolated=True, offsets=(offset,),
-                               max_steps=steps, schedule_steps=steps, lr=lr, warmup_steps=10, mask_ratio=0.0,
-                               preview_every=0, ckpt_every=0, train_split="mini_train", **changed)
+    parsed = make_config(cfg.preset, [f"{k}={v}" for k, v in overrides])
+    fixed = dict(warp_offset=offset, use_photometric=False, w_img=0.0, w_smooth=0.0, w_spatial=0.0, w_vel=1.0,
+                 vel_isolated=True, offsets=(offset,), max_steps=steps, schedule_steps=steps, lr=lr, warmup_steps=10,
+                 mask_ratio=0.0, preview_every=0, ckpt_every=0, train_split="mini_train")
+    return dataclasses.replace(cfg, **{**fixed, **{k: getattr(parsed, k) for k, _ in overrides}})
 
 
 def _with_fresh_head(src, dst):
@@ -74,7 +75,8 @@ def main():
             rows.append(("before (fresh head)", init))
         for off in (int(x) for x in a.offsets.split(",")):
             out = Path(tmp) / f"off{off}"
-            run_pretrain(head_only_config(base, off, a.steps, a.lr, [kv.split("=", 1) for kv in a.set]), a.shards, str(out), init_checkpoint=init)
+            cfg = head_only_config(base, off, a.steps, a.lr, [kv.split("=", 1) for kv in a.set])
+            run_pretrain(cfg, a.shards, str(out), init_checkpoint=init)
             rows.append((f"{off:+d}", out / "checkpoints" / "last.pt"))
         for name, ck in rows:
             v = evaluate(ck, a.shards, split="mini_val", max_samples=a.max_samples)["velocity"]

@@ -27,7 +27,7 @@ from common import machine  # noqa: E402
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader  # noqa: E402
 from visionpad.geometry.voxels import voxel_centres  # noqa: E402
 from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
-from visionpad.train.evaluate import MOVING_MPS, box_voxel_velocities, load_model  # noqa: E402
+from visionpad.train.evaluate import MOVING_MPS, box_voxel_velocities, load_model, moves_across_heading  # noqa: E402
 
 BOX_GROW = 1.3
 
@@ -36,7 +36,7 @@ def annotated_field(batch, centres, dims, across_only=False):
     field = np.zeros((len(centres), 2), np.float32)
     moving = False
     for inside, gv in box_voxel_velocities(batch, centres, BOX_GROW):
-        if across_only and abs(gv[1]) <= abs(gv[0]):
+        if across_only and not moves_across_heading(gv):
             continue
         field[inside] = gv
         moving |= bool(np.linalg.norm(gv) >= MOVING_MPS)

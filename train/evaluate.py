@@ -46,6 +46,13 @@ def _gt_depth_at_render(gt: np.ndarray, W: int, H: int) -> np.ndarray:
     return gt[ys][:, xs]
 
 
+def moves_across_heading(gv: np.ndarray) -> bool:
+    """Velocity [2] in the reference ego frame (x = heading) more than 45 deg off the heading: the kind
+    of motion a monocular temporal loss can see (motion along it is explained exactly by a wrongly
+    scaled static depth, see synth.world)."""
+    return bool(abs(gv[1]) > abs(gv[0]))
+
+
 def box_voxel_velocities(batch: dict, centres: np.ndarray, grow: float = 1.0):
     """(voxels inside the box [N] bool, annotated velocity [2] m/s) per box of batch element 0 with a
     finite velocity and at least one voxel centre inside; in the reference ego frame (CAM_FRONT's
@@ -78,9 +85,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     # the synthetic world's per-pixel velocity splits exact-GT pixels into static and moving ones
     exact_static, exact_moving = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
     psnrs, l1s, epe_dyn, epe_static, zero_dyn = [], [], [], [], []
-    # motion across the ego's heading (more than 45 deg off it) is the kind a monocular temporal loss
-    # can see; motion along it is explained exactly by a wrongly scaled static depth (synth.world)
-    epe_across, zero_across = [], []
+    epe_across, zero_across = [], []  # boxes for which moves_across_heading
     W, H = cfg.render_size
     centres = voxel_centres(cfg.grid_min, cfg.grid_max, cfg.grid_dims).reshape(-1, 3).numpy()
     n = 0
@@ -115,12 +120,13 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
             vel = model.velocity_head(out["volume"])[0].reshape(2, -1).T.numpy()       # [N,2] reference ego frame
             for inside, gv in box_voxel_velocities(batch, centres):
                 err = np.linalg.norm(vel[inside] - gv, axis=1)
-                if np.linalg.norm(gv) >= MOVING_MPS:
+                speed = float(np.linalg.norm(gv))
+                if speed >= MOVING_MPS:
                     epe_dyn.extend(err.tolist())
-                    zero_dyn.extend([float(np.linalg.norm(gv))] * int(inside.sum()))
-                    if abs(gv[1]) > abs(gv[0]):
+                    zero_dyn.extend([speed] * len(err))
+                    if moves_across_heading(gv):
                         epe_across.extend(err.tolist())
-                        zero_across.extend([float(np.linalg.norm(gv))] * int(inside.sum()))
+                        zero_across.extend([speed] * len(err))
                 else:
                     epe_static.extend(err.tolist())
         n += 1
