@@ -1,6 +1,7 @@
 """Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
 
   python benchmarks/render.py            # all tables (each case in a fresh process for peak RSS)
+  python benchmarks/render.py --table 5  # one table (5: analytic vs checkpointed chunk backward)
   python benchmarks/render.py --case X   # one case, prints one JSON line
 """
 
@@ -34,7 +35,7 @@ def timed(fn, reps):
     return statistics.median(ts)
 
 
-def case(name, W, H, dims, filt=True, reps=3):
+def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic"):
     torch.manual_seed(0)
     viewmats, Ks = rig_cameras(W, H)
     centres, raw, volume = voxel_gaussians(dims)
@@ -49,7 +50,7 @@ def case(name, W, H, dims, filt=True, reps=3):
                 # ablation: Gaussians with opacity <= 0 zeroed but kept, as the public code does
                 # (a tiny positive opacity, so our opacity > 0 filter does not remove them)
                 o = torch.where(o > 0, o, torch.full_like(o, 1e-9))
-            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats)
+            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats, chunk_backward=chunk_backward)
             (out.color.mean() + out.depth.mean() * 1e-3 + out.alpha.mean()).backward()
     elif name == "nerf":
         field = TinyField(volume.shape[1])
@@ -76,7 +77,7 @@ def case(name, W, H, dims, filt=True, reps=3):
         raise SystemExit(f"unknown case {name}")
     step()  # warm-up
     sec = timed(step, reps)
-    return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "seconds": sec,
+    return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "chunk_backward": chunk_backward, "seconds": sec,
             "peak_mb": peak_rss_mb() - base, **stats}
 
 
@@ -88,12 +89,18 @@ def main():
     ap.add_argument("--dims", default="64,64,5")
     ap.add_argument("--no-filter", action="store_true")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--chunk-backward", default="analytic")
+    ap.add_argument("--table", type=int, help="only this table")
     a = ap.parse_args()
     if a.case:
-        print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps)))
+        print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps,
+                              a.chunk_backward)))
         return
     me = [str(Path(__file__).resolve())]
     lines = [f"machine: {machine()}", ""]
+    if a.table == 5:
+        print("\n".join(lines + chunk_backward_table(me)))
+        return
     # 1. ours vs the brute-force reference (small scene)
     r = run_isolated(me + ["--case", "reference", "--W", "24", "--H", "14", "--dims", "12,12,3", "--reps", "1"])
     o = run_isolated(me + ["--case", "ours_small", "--W", "24", "--H", "14", "--dims", "12,12,3"])
@@ -128,7 +135,22 @@ def main():
         o = run_isolated(me + ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims])
         lines.append(f"| | {W}x{H} | {dims} | {o['evaluated_pairs'] / 1e6:.1f}M | {o['seconds']:.2f} | "
                      f"{o['evaluated_pairs'] / 1e6 / o['seconds']:.1f} | {o['peak_mb']:.0f} |")
+    lines += [""] + chunk_backward_table(me)
     print("\n".join(lines))
+
+
+def chunk_backward_table(me):
+    """5. the hand-derived chunk backward against checkpoint + autograd (the previous default), the
+    two alternated case by case so that machine load hits both alike."""
+    lines = ["| 5. chunk backward, fwd+bwd | W x H (x6) | voxels | checkpoint + autograd s | analytic s | speed-up | "
+             "checkpoint peak MB | analytic peak MB |", "|---|---|---|---|---|---|---|---|"]
+    for W, H, dims in ((96, 54, "48,48,4"), (160, 90, "64,64,5"), (320, 180, "128,128,5")):
+        args = ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "5"]
+        c = run_isolated(me + args + ["--chunk-backward", "checkpoint"])
+        o = run_isolated(me + args)
+        lines.append(f"| | {W}x{H} | {dims} | {c['seconds']:.3f} | {o['seconds']:.3f} | {c['seconds'] / o['seconds']:.2f}x "
+                     f"| {c['peak_mb']:.0f} | {o['peak_mb']:.0f} |")
+    return lines
 
 
 if __name__ == "__main__":

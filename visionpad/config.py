@@ -48,6 +48,9 @@ class Config:
     vel_isolated: bool = True              # the paper: L_vel trains only the velocity head; False = the public
                                            # code, where L_vel also reaches the volume and the decoder
     warp_offset: int = 1                   # adjacent frame rendered from the warped volume
+    w_vel_sparsity: float = 0.0            # NOT in the paper (0 = its objective): L1 of the predicted velocity,
+                                           # a static-unless-shown prior (self-supervised scene flow); trains only
+                                           # the velocity head when vel_isolated
     warp_per_camera: bool = False           # exact per-camera target times (V warps + V renders) vs one warp
                                             # at the reference camera's time (moving objects off by v * <=40 ms)
     # losses

@@ -56,6 +56,26 @@ def test_velocity_loss_updates_only_the_velocity_head(batch, per_camera):
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in mod.parameters()), name
 
 
+def test_velocity_sparsity_is_the_mean_speed_and_trains_only_the_velocity_head(batch):
+    cfg, m = _model(["w_vel_sparsity=0.5"])
+    with torch.no_grad():  # a non-zero head, so the L1 has a value and a gradient
+        m.velocity_head.mlp[-1].bias.copy_(torch.tensor([0.3, -0.2]))
+    out = m(batch)
+    L = pretrain_losses(cfg, batch, out)
+    v = out["velocity"].detach()
+    brute = sum(abs(float(x)) for x in v.flatten()) / v.numel()
+    assert float(L["vel_sparsity"].detach()) == pytest.approx(brute, rel=1e-5)
+    rest = cfg.w_img * L["img"] + cfg.w_vel * L["vel"] + cfg.w_pc * L["pc"]
+    assert float(L["total"]) == pytest.approx(float(rest + 0.5 * L["vel_sparsity"]), rel=1e-6)
+    L["vel_sparsity"].backward()
+    assert m.velocity_head.mlp[-1].bias.grad.abs().sum() > 0
+    for name, mod in (("backbone", m.backbone), ("view_transform", m.view_transform), ("decoder", m.decoder)):
+        for n, p in mod.named_parameters():
+            assert p.grad is None or (p.grad == 0).all(), f"{name}.{n} got gradient from the sparsity term"
+    cfg0, m0 = _model()
+    assert "vel_sparsity" not in pretrain_losses(cfg0, batch, m0(batch))  # off by default: the paper's objective
+
+
 def test_velocity_loss_reaches_the_whole_model_when_not_isolated(batch):
     cfg, m = _model(["vel_isolated=false"])
     L = pretrain_losses(cfg, batch, m(batch))

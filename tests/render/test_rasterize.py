@@ -4,6 +4,8 @@ import pytest
 import torch
 
 from visionpad.render import expected_depth, rasterize
+from visionpad.render.constants import MAX_ALPHA
+from visionpad.render.rasterize import _chunk_alpha, _composite_chunk, _CompositeChunk
 from visionpad.render.reference import render_reference
 
 from tests.render.helpers import random_scene
@@ -63,6 +65,72 @@ def test_gradients_match_reference():
     for a, b, name in zip(gf, gr, ("means", "quats", "scales", "opacities", "colors")):
         assert b.abs().max() > 0, name
         torch.testing.assert_close(a, b, atol=1e-8, rtol=1e-6, msg=name)
+
+
+def _chunk_inputs(seed, t=6, K=9, P=16, F=4):
+    """A random chunk with every branch of the compositing: clamped alphas (opacity near 1 at the
+    centre), rays stopped by the transmittance threshold, rays done before the chunk, padded slots."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.float64
+    pix = torch.rand(t, P, 2, generator=g, dtype=d) * 4
+    m2d = torch.rand(t, K, 2, generator=g, dtype=d) * 4
+    A = torch.rand(t, K, 2, 2, generator=g, dtype=d)
+    cov = A @ A.transpose(-1, -2) + 0.5 * torch.eye(2, dtype=d)
+    inv = torch.linalg.inv(cov)
+    conic = torch.stack([inv[..., 0, 0], inv[..., 0, 1], inv[..., 1, 1]], -1)
+    opac = torch.rand(t, K, generator=g, dtype=d) * 0.9 + 0.05
+    opac[:, ::3] = 0.9995
+    pix[:, 0] = m2d[:, 0]                       # a pixel on Gaussian 0's mean: alpha 0.9995 clamped to MAX_ALPHA
+    feat = torch.rand(t, K, F, generator=g, dtype=d)
+    valid = torch.rand(t, K, generator=g) < 0.85
+    valid[:, 0] = True
+    T_in = torch.rand(t, P, generator=g, dtype=d) * 0.9 + 0.05
+    T_in[0, :4] = 3e-4                          # almost opaque already: stops inside this chunk
+    done = torch.rand(t, P, generator=g) < 0.15
+    return m2d, conic, opac, feat, valid, pix, T_in, done
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_chunk_analytic_backward_matches_autograd(seed):
+    m2d, conic, opac, feat, valid, pix, T_in, done = _chunk_inputs(seed)
+    diff = [x.clone().requires_grad_(True) for x in (m2d, conic, opac, feat, T_in)]
+    g = torch.Generator().manual_seed(100 + seed)
+    w_acc = torch.randn(T_in.shape[0], T_in.shape[1], feat.shape[-1], generator=g, dtype=torch.float64)
+    w_T = torch.randn(T_in.shape, generator=g, dtype=torch.float64)
+
+    def loss(fn):
+        acc, T_out, done_out = fn()
+        return (acc * w_acc).sum() + (T_out * w_T).sum(), done_out
+
+    la, done_a = loss(lambda: _CompositeChunk.apply(*diff[:4], diff[4], valid, pix, done))
+    lr, done_r = loss(lambda: _composite_chunk(*diff[:4], valid, pix, diff[4], done))
+    assert torch.equal(done_a, done_r) and (done_a & ~done).any()  # some ray stopped in this chunk
+    torch.testing.assert_close(la, lr, atol=1e-12, rtol=0)
+    ga = torch.autograd.grad(la, diff)
+    gr = torch.autograd.grad(lr, diff)
+    for a, b, name in zip(ga, gr, ("m2d", "conic", "opac", "feat", "T_in")):
+        assert b.abs().max() > 0, name
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
+    raw = _chunk_alpha(m2d, conic, opac, valid, pix)[3]
+    assert (raw > MAX_ALPHA).any()  # the clamp branch was exercised
+
+
+@pytest.mark.parametrize("mode", ["checkpoint", "autograd"])
+def test_chunk_backwards_agree_on_a_dense_scene(mode):
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(8, N=60, V=1, W=10, H=8)
+    scene = (means * 0.3, quats, scales + 0.4, torch.full_like(opac, 0.99), colors)
+    g = torch.Generator().manual_seed(1)
+    wc, wd, wa = (torch.rand(1, H, W, k, generator=g, dtype=torch.float64) for k in (3, 1, 1))
+
+    def grads(chunk_backward):
+        params = [t.clone().requires_grad_(True) for t in scene]
+        c, d, a = rasterize(*params, viewmats, Ks, W, H, tile_size=4, chunk=4, chunk_backward=chunk_backward)
+        return torch.autograd.grad((c * wc).sum() + (d * wd).sum() + (a * wa).sum(), params)
+
+    for a, b, name in zip(grads("analytic"), grads(mode), ("means", "quats", "scales", "opacities", "colors")):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
+    with pytest.raises(ValueError, match="chunk_backward"):
+        rasterize(*scene, viewmats, Ks, W, H, chunk_backward="fast")
 
 
 def test_gradcheck_float64():

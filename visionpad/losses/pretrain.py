@@ -40,6 +40,8 @@ def pretrain_losses(cfg: Config, batch: dict, out: dict) -> dict:
         valid = batch["adjacent"][cfg.warp_offset]["valid"].to(out["warped_color"].dtype)   # [B,V]
         err = (out["warped_color"] - adj["images"]).abs().mean((2, 3, 4))
         terms["vel"] = (err * valid).sum() / valid.sum().clamp_min(1.0)
+    if cfg.w_vel_sparsity > 0 and "velocity" in out:
+        terms["vel_sparsity"] = out["velocity"].abs().mean()
     if cfg.use_photometric and "adjacent" in out:
         offs = [o for o in cfg.offsets if o in out["adjacent"]]
         B, V = out["target"].shape[:2]
@@ -58,6 +60,7 @@ def pretrain_losses(cfg: Config, batch: dict, out: dict) -> dict:
         disp = 1.0 / out["expected_depth"].flatten(0, 1).clamp(cfg.near, cfg.far)
         disp = disp / disp.mean((2, 3), keepdim=True)  # Monodepth2 normalises by the mean disparity
         terms["smooth"] = inverse_depth_smoothness_loss(disp, out["target"].flatten(0, 1))
-    weights = {"img": cfg.w_img, "vel": cfg.w_vel, "pc": cfg.w_pc, "smooth": cfg.w_smooth, "spatial": cfg.w_spatial}
+    weights = {"img": cfg.w_img, "vel": cfg.w_vel, "pc": cfg.w_pc, "smooth": cfg.w_smooth, "spatial": cfg.w_spatial,
+               "vel_sparsity": cfg.w_vel_sparsity}
     total = sum(weights[k] * v for k, v in terms.items() if weights[k] != 0)
     return {"total": total, **terms}

@@ -4,7 +4,8 @@ Algorithm (shared/research/raster_anchors.md §2): drop Gaussians with opacity <
 (camera, Gaussian) pairs in front of the camera (EWA, low-pass), bin them to small tiles with one
 stable depth sort plus one stable tile sort, then composite every tile at once in chunks of
 ``chunk`` Gaussians, carrying per-pixel transmittance between chunks. Each chunk is recomputed in
-backward (``torch.utils.checkpoint``), so memory stays bounded by one chunk's ``[tiles, K, P]``.
+backward, by a hand-derived backward (default) or ``torch.utils.checkpoint`` + autograd, so memory
+stays bounded by one chunk's ``[tiles, K, P]``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from visionpad.precision import full_precision
 from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX_ALPHA, MIN_EXTENT_OPACITY,
                                         TRANSMITTANCE_THRESHOLD)
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
+
+
+CHUNK_BACKWARDS = ("analytic", "checkpoint", "autograd")
 
 
 class RenderOutput(NamedTuple):
@@ -66,6 +70,19 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
         raise ValueError(f"width and height must be positive ints, got {width!r}, {height!r}")
 
 
+def _chunk_alpha(m2d, conic, opac, valid, pix):
+    """Shared by the forward and the analytic backward: dx, dy [t,K,P], exp(-sigma), unclamped alpha, clamped+masked alpha, ok."""
+    dx = pix[:, None, :, 0] - m2d[:, :, None, 0]
+    dy = pix[:, None, :, 1] - m2d[:, :, None, 1]
+    a, b, c = conic[..., 0, None], conic[..., 1, None], conic[..., 2, None]
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+    e = torch.exp(-sigma)
+    raw = opac[..., None] * e
+    alpha = torch.clamp(raw, max=MAX_ALPHA)
+    ok = valid[..., None] & (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
+    return dx, dy, e, raw, torch.where(ok, alpha, torch.zeros_like(alpha)), ok
+
+
 def _composite_chunk(m2d, conic, opac, feat, valid, pix, T_in, done_in):
     """One depth chunk for a set of tiles.
 
@@ -73,13 +90,7 @@ def _composite_chunk(m2d, conic, opac, feat, valid, pix, T_in, done_in):
     sample coordinates (image frame), T_in [t,P], done_in [t,P] (bool).
     Returns (acc [t,P,F], T_out [t,P], done_out [t,P]).
     """
-    dx = pix[:, None, :, 0] - m2d[:, :, None, 0]          # [t,K,P]
-    dy = pix[:, None, :, 1] - m2d[:, :, None, 1]
-    a, b, c = conic[..., 0, None], conic[..., 1, None], conic[..., 2, None]
-    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-    alpha = torch.clamp(opac[..., None] * torch.exp(-sigma), max=MAX_ALPHA)
-    ok = valid[..., None] & (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
-    alpha = torch.where(ok, alpha, torch.zeros_like(alpha))
+    _, _, _, _, alpha, ok = _chunk_alpha(m2d, conic, opac, valid, pix)   # [t,K,P]
     with torch.no_grad():
         # gsplat: a ray stops before the Gaussian whose next_T would be <= threshold. Transmittance
         # is monotone along the list, so "next_T > threshold" is a prefix of the chunk.
@@ -95,6 +106,70 @@ def _composite_chunk(m2d, conic, opac, feat, valid, pix, T_in, done_in):
     return acc, T_in * cp[:, -1], done_in | stop
 
 
+def _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in):
+    """:func:`_composite_chunk`'s weights with one cumprod instead of two: the kept pairs are a prefix
+    of the chunk, so there prod(1 - a_eff) = prod(1 - alpha), and beyond it w = 0 and transmittance
+    stays at its last kept value (the minimum over kept positions: cumprod of factors <= 1 only falls).
+    T_before is exact where kept and unused elsewhere."""
+    dx, dy, e, raw, alpha, ok = _chunk_alpha(m2d, conic, opac, valid, pix)
+    cpa = torch.cumprod(1 - alpha, dim=1)                                  # [t,K,P]
+    keep = (T_in[:, None] * cpa > TRANSMITTANCE_THRESHOLD) & ~done_in[:, None]
+    T_before = T_in[:, None] * torch.cat([torch.ones_like(cpa[:, :1]), cpa[:, :-1]], 1)
+    w = torch.where(keep, alpha * T_before, torch.zeros_like(alpha))
+    cp_last = torch.where(keep, cpa, torch.ones_like(cpa)).amin(1)        # [t,P] T_out / T_in
+    return dx, dy, e, raw, alpha, ok, keep, T_before, w, cp_last
+
+
+class _CompositeChunk(torch.autograd.Function):
+    """:func:`_composite_chunk` with a hand-derived backward. Why by hand: autograd through the chunk
+    (recomputed under ``checkpoint``) records ~30 elementwise [t,K,P] ops and a cumprod backward; the
+    closed form needs a few, and it is what gsplat's CUDA backward computes (no library offers it on
+    CPU). Forward saves only the inputs and recomputes alpha in backward, as checkpointing did.
+
+    With w_k = a_k T_k, G_k = <dL/dacc, f_k> and S_k = sum_{j>k} w_j G_j + T_out dL/dT_out:
+    dL/da_k = T_k G_k - S_k / (1 - a_k),  dL/dT_in = (sum_k w_k G_k + T_out dL/dT_out) / T_in,
+    dL/df_k = sum_p w_k dL/dacc; sigma's terms are summed over pixels before the per-Gaussian factors.
+    Checked against autograd of :func:`_composite_chunk` and the brute-force reference (tests/render)."""
+
+    @staticmethod
+    def forward(ctx, m2d, conic, opac, feat, T_in, valid, pix, done_in):
+        _, _, _, _, alpha, ok, keep, T_before, w, cp_last = _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in)
+        stop = (ok & ~keep & ~done_in[:, None]).any(1)
+        ctx.save_for_backward(m2d, conic, opac, feat, T_in, valid, pix, done_in)
+        done_out = done_in | stop
+        ctx.mark_non_differentiable(done_out)
+        return torch.einsum("tkp,tkf->tpf", w, feat), T_in * cp_last, done_out
+
+    @staticmethod
+    def backward(ctx, g_acc, g_T, _g_done):
+        m2d, conic, opac, feat, T_in, valid, pix, done_in = ctx.saved_tensors
+        dx, dy, e, raw, alpha, ok, keep, T_before, w, cp_last = _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in)
+        one_minus = 1 - alpha                                              # >= 1 - MAX_ALPHA; = 1 - a_eff where kept
+        if g_acc is None:
+            g_acc = torch.zeros(*T_in.shape, feat.shape[-1], dtype=feat.dtype, device=feat.device)
+        if g_T is None:
+            g_T = torch.zeros_like(T_in)
+        G = torch.einsum("tpf,tkf->tkp", g_acc, feat)
+        d_feat = torch.einsum("tkp,tpf->tkf", w, g_acc)
+        wG = w * G
+        total = wG.sum(1, keepdim=True)                                    # [t,1,P]
+        tail = (T_in * cp_last * g_T)[:, None]                             # T_out dL/dT_out
+        after = total - torch.cumsum(wG, 1)                                # sum_{j>k} w_j G_j
+        d_a = T_before * G - (after + tail) / one_minus                   # used where kept only
+        # T_in > TRANSMITTANCE_THRESHOLD for every ray still compositing, so the division is safe
+        d_T_in = total[:, 0] / T_in + cp_last * g_T
+        # through a = clamp(o exp(-sigma), max): only where the pair counted and was not clamped
+        d_raw = torch.where(keep & ok & (raw <= MAX_ALPHA), d_a, torch.zeros_like(d_a))
+        d_opac = (d_raw * e).sum(-1)
+        d_sigma = -d_raw * raw
+        sx, sy = d_sigma * dx, d_sigma * dy
+        Sx, Sy = sx.sum(-1), sy.sum(-1)                                    # [t,K]
+        d_conic = torch.stack([0.5 * (sx * dx).sum(-1), (sx * dy).sum(-1), 0.5 * (sy * dy).sum(-1)], -1)
+        a, b, c = conic[..., 0], conic[..., 1], conic[..., 2]
+        d_m2d = torch.stack([-(a * Sx + b * Sy), -(c * Sy + b * Sx)], -1)
+        return d_m2d, d_conic, d_opac, d_feat, d_T_in, None, None, None
+
+
 @full_precision
 def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               quats: torch.Tensor,      # [..., N, 4] (w, x, y, z), need not be normalised
@@ -106,7 +181,7 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               width: int, height: int,
               near: float = 0.01, far: float = 1e10,
               backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32, checkpoint_chunks: bool = True,
+              tile_size: int = 8, chunk: int = 32, chunk_backward: str = "analytic",
               stats: dict | None = None) -> RenderOutput:
     """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
 
@@ -123,10 +198,16 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     ``depth`` is the accumulated camera-z depth sum_i w_i z_i (the paper's), *not* divided by
     alpha: use :func:`expected_depth` (depth / max(alpha, 1e-10)) for the expected depth.
     ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given.
+    ``chunk_backward``: "analytic" (closed-form backward of each chunk, recomputed from its inputs),
+    "checkpoint" (the chunk recomputed under ``torch.utils.checkpoint`` and differentiated by
+    autograd) or "autograd" (no recomputation; memory grows with the whole image's pairs). The three
+    give the same gradients up to rounding (tests/render).
     ``stats`` (optional dict) receives counts for benchmarks: gaussians kept, visible pairs,
     tile intersections and evaluated Gaussian-pixel pairs.
     """
     _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
+    if chunk_backward not in CHUNK_BACKWARDS:
+        raise ValueError(f"chunk_backward must be one of {CHUNK_BACKWARDS}, got {chunk_backward!r}")
     lead = means.shape[:-2]
     N, D, V = means.shape[-2], colors.shape[-1], viewmats.shape[-3]
     B = math.prod(lead) if lead else 1
@@ -209,10 +290,12 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
         valid = j < counts[live, None]
         gi = isect[(starts[live, None] + j).clamp(max=isect.numel() - 1)]
         args = (m2d[gi], conic[gi], opac[gi], feat[gi], valid, pix[live], T[live], done[live])
-        if checkpoint_chunks and torch.is_grad_enabled():
-            d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
-        else:
+        if chunk_backward == "analytic":  # also without grad: its forward is the faster one
+            d_acc, T_new, done_new = _CompositeChunk.apply(*args[:4], args[6], args[4], args[5], args[7])
+        elif chunk_backward == "autograd" or not torch.is_grad_enabled():
             d_acc, T_new, done_new = _composite_chunk(*args)
+        else:
+            d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
         if stats is not None:
             stats["evaluated_pairs"] = stats.get("evaluated_pairs", 0) + live.numel() * chunk * P
         acc = acc.index_add(0, live, d_acc)
