@@ -1,7 +1,7 @@
 """Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
 
   python benchmarks/render.py            # all tables (each case in a fresh process for peak RSS)
-  python benchmarks/render.py --table 5  # one table (5: analytic vs checkpointed chunk backward)
+  python benchmarks/render.py --table 4  # one table (4: scaling, 5: compositing loop before / now)
   python benchmarks/render.py --case X   # one case, prints one JSON line
 """
 
@@ -35,7 +35,7 @@ def timed(fn, reps):
     return statistics.median(ts)
 
 
-def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic"):
+def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_buckets=True, tile=8):
     torch.manual_seed(0)
     viewmats, Ks = rig_cameras(W, H)
     centres, raw, volume = voxel_gaussians(dims)
@@ -45,12 +45,14 @@ def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic"):
         raw.requires_grad_(True)
 
         def step():
+            stats.clear()  # the counts of one call (they used to add up over the warm-up and every rep)
             m, q, s, o, c = decode(centres, raw)
             if not filt:
                 # ablation: Gaussians with opacity <= 0 zeroed but kept, as the public code does
                 # (a tiny positive opacity, so our opacity > 0 filter does not remove them)
                 o = torch.where(o > 0, o, torch.full_like(o, 1e-9))
-            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats, chunk_backward=chunk_backward)
+            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats, chunk_backward=chunk_backward,
+                            tile_buckets=tile_buckets, tile_size=tile)
             (out.color.mean() + out.depth.mean() * 1e-3 + out.alpha.mean()).backward()
     elif name == "nerf":
         field = TinyField(volume.shape[1])
@@ -77,7 +79,8 @@ def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic"):
         raise SystemExit(f"unknown case {name}")
     step()  # warm-up
     sec = timed(step, reps)
-    return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "chunk_backward": chunk_backward, "seconds": sec,
+    return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "chunk_backward": chunk_backward,
+            "tile_buckets": tile_buckets, "seconds": sec,
             "peak_mb": peak_rss_mb() - base, **stats}
 
 
@@ -90,16 +93,18 @@ def main():
     ap.add_argument("--no-filter", action="store_true")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--chunk-backward", default="analytic")
+    ap.add_argument("--no-buckets", action="store_true")
+    ap.add_argument("--tile", type=int, default=8)
     ap.add_argument("--table", type=int, help="only this table")
     a = ap.parse_args()
     if a.case:
         print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps,
-                              a.chunk_backward)))
+                              a.chunk_backward, not a.no_buckets, a.tile)))
         return
     me = [str(Path(__file__).resolve())]
     lines = [f"machine: {machine()}", ""]
-    if a.table == 5:
-        print("\n".join(lines + chunk_backward_table(me)))
+    if a.table in (4, 5):
+        print("\n".join(lines + (scaling_table if a.table == 4 else chunk_backward_table)(me)))
         return
     # 1. ours vs the brute-force reference (small scene)
     r = run_isolated(me + ["--case", "reference", "--W", "24", "--H", "14", "--dims", "12,12,3", "--reps", "1"])
@@ -127,29 +132,37 @@ def main():
               f"| without filter (zeroed, kept) | {off['gaussians_kept']} | {off['seconds']:.2f} | {off['peak_mb']:.0f} |",
               f"| with filter (removed) | {on['gaussians_kept']} | {on['seconds']:.2f} | {on['peak_mb']:.0f} |",
               f"| change | | {100 * (on['seconds'] / off['seconds'] - 1):+.0f} % | {100 * (on['peak_mb'] / off['peak_mb'] - 1):+.0f} % |", ""]
-    # 4. scaling
-    lines += ["| 4. scaling, fwd+bwd | W x H (x6) | voxels | evaluated pairs | s | Mpairs/s | peak MB |",
+    lines += scaling_table(me)
+    lines += [""] + chunk_backward_table(me)
+    print("\n".join(lines))
+
+
+def scaling_table(me):
+    lines = ["| 4. scaling, fwd+bwd | W x H (x6) | voxels | evaluated pairs | s | Mpairs/s | peak MB |",
               "|---|---|---|---|---|---|---|"]
     for W, H, dims in ((80, 45, "64,64,5"), (160, 90, "64,64,5"), (320, 180, "64,64,5"), (160, 90, "128,128,5"),
                        (160, 90, "180,180,5")):
         o = run_isolated(me + ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims])
         lines.append(f"| | {W}x{H} | {dims} | {o['evaluated_pairs'] / 1e6:.1f}M | {o['seconds']:.2f} | "
                      f"{o['evaluated_pairs'] / 1e6 / o['seconds']:.1f} | {o['peak_mb']:.0f} |")
-    lines += [""] + chunk_backward_table(me)
-    print("\n".join(lines))
+    return lines
 
 
 def chunk_backward_table(me):
-    """5. the hand-derived chunk backward against checkpoint + autograd (the previous default), the
-    two alternated case by case so that machine load hits both alike."""
-    lines = ["| 5. chunk backward, fwd+bwd | W x H (x6) | voxels | checkpoint + autograd s | analytic s | speed-up | "
-             "checkpoint peak MB | analytic peak MB |", "|---|---|---|---|---|---|---|---|"]
+    """5. the compositing loop before (one fixed chunk per tile, checkpoint + autograd backward) and now
+    (tiles bucketed by list length, hand-derived backward), with the bucketing alone in between; tile 4
+    (the cpu-tiny default), fresh process per case."""
+    lines = ["| 5. compositing loop, fwd+bwd, tile 4 | W x H (x6) | voxels | before s | + buckets s | + analytic backward "
+             "(now) s | speed-up | before peak MB | now peak MB | evaluated pairs before / now |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for W, H, dims in ((96, 54, "48,48,4"), (160, 90, "64,64,5"), (320, 180, "128,128,5")):
-        args = ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "5"]
+        args = ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "5", "--tile", "4"]
+        b = run_isolated(me + args + ["--chunk-backward", "checkpoint", "--no-buckets"])
         c = run_isolated(me + args + ["--chunk-backward", "checkpoint"])
         o = run_isolated(me + args)
-        lines.append(f"| | {W}x{H} | {dims} | {c['seconds']:.3f} | {o['seconds']:.3f} | {c['seconds'] / o['seconds']:.2f}x "
-                     f"| {c['peak_mb']:.0f} | {o['peak_mb']:.0f} |")
+        lines.append(f"| | {W}x{H} | {dims} | {b['seconds']:.3f} | {c['seconds']:.3f} | {o['seconds']:.3f} | "
+                     f"{b['seconds'] / o['seconds']:.2f}x | {b['peak_mb']:.0f} | {o['peak_mb']:.0f} | "
+                     f"{b['evaluated_pairs'] / 1e6:.2f}M / {o['evaluated_pairs'] / 1e6:.2f}M |")
     return lines
 
 

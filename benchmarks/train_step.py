@@ -2,7 +2,7 @@
 
   python benchmarks/train_step.py --shards S --preset cpu-tiny [--steps 5]
   python benchmarks/train_step.py --shards S --preset light --steps 1
-  python benchmarks/train_step.py --shards S --chunk-backward checkpoint --chunk-backward analytic
+  python benchmarks/train_step.py --shards S --raster before --raster now   # the compositing loop, side by side
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
 velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.
@@ -29,12 +29,15 @@ from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
 from visionpad.model import VisionPAD  # noqa: E402
 
 
-def one(preset, shards, steps, chunk_backward="analytic"):
-    if chunk_backward != "analytic":  # the rasterizer's other backward, for a side-by-side ratio
+RASTER = {"now": {}, "before": dict(chunk_backward="checkpoint", tile_buckets=False)}  # before: sessions 1-3
+
+
+def one(preset, shards, steps, raster="now"):
+    if RASTER[raster]:  # the rasterizer's previous compositing loop, for a side-by-side ratio
         import functools
 
         import visionpad.model.visionpad as vp
-        vp.rasterize = functools.partial(vp.rasterize, chunk_backward=chunk_backward)
+        vp.rasterize = functools.partial(vp.rasterize, **RASTER[raster])
     cfg = make_config(preset)
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -96,7 +99,7 @@ def one(preset, shards, steps, chunk_backward="analytic"):
         times["backward"].append(t4 - t3)
         times["total"].append(t4 - t0)
     peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
-    return {"preset": preset, "chunk_backward": chunk_backward, "device": str(dev), "steps": steps, **{k: statistics.median(v) for k, v in times.items()},
+    return {"preset": preset, "raster": raster, "device": str(dev), "steps": steps, **{k: statistics.median(v) for k, v in times.items()},
             "peak_mb": peak}
 
 
@@ -106,20 +109,20 @@ def main():
     ap.add_argument("--preset", action="append")
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--one", action="store_true")
-    ap.add_argument("--chunk-backward", action="append", help="rasterizer backward(s) to compare (default: analytic)")
+    ap.add_argument("--raster", action="append", choices=sorted(RASTER), help="compositing loop(s) (default: now)")
     a = ap.parse_args()
-    modes = a.chunk_backward or ["analytic"]
+    modes = a.raster or ["now"]
     if a.one:
         print(json.dumps(one(a.preset[0], a.shards, a.steps, modes[0])))
         return
     print(f"machine: {machine()}\n")
-    print("| preset | chunk backward | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
+    print("| preset | raster | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
           "losses s | backward s | total s | peak MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for p in a.preset or ["cpu-tiny"]:
         for mode in modes:
             r = subprocess.run([sys.executable, __file__, "--shards", a.shards, "--preset", p, "--steps", str(a.steps),
-                                "--one", "--chunk-backward", mode], capture_output=True, text=True)
+                                "--one", "--raster", mode], capture_output=True, text=True)
             if r.returncode:
                 print(f"| {p} | {mode} | failed: {r.stderr[-200:]!r} |")
                 continue

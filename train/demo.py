@@ -23,6 +23,12 @@ from visionpad.train.report import machine_description, plot_losses, write_repor
 logger = logging.getLogger(__name__)
 
 
+# No backbone-input masking in the demo: the paper's 32 px patches at 160x90 hide 30 % of each image in
+# 4-5 blocks of 1/15 of the frame (at the paper's 1600x900 they are 1/1450), and from scratch in 1200 steps
+# that costs depth: held-out AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (RESULTS.md).
+DEMO_RECIPE = ("mask_ratio=0",)
+
+
 @dataclass
 class DemoOptions:
     out: str = "runs/demo"
@@ -32,7 +38,7 @@ class DemoOptions:
     height: int = 90
     cross_traffic: int = 0               # vehicles per scene on a crossing side street (synth option)
     seed: int = 0
-    steps: int = 1200                    # ~10 min on 2 cores; AbsRel ratio 0.491 / 0.531 / 0.497 (seeds 0-2); 1000: 0.504
+    steps: int = 1200                    # 10.5-14.5 min on 2 cores; AbsRel ratio 0.473 / 0.520 / 0.478 (seeds 0-2)
     workers: int = 2
     # From scratch on 2 CPU cores the photometric term must dominate for geometry to appear within
     # minutes; the public code's weights (0.15, 0.1, 10, smoothness 1e-3) do that (README, RESULTS.md).
@@ -66,7 +72,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     summary = run_prep(PrepOptions(dataroot=str(root), out=str(shards), workers=opt.workers, shard_size_mb=2.0))
     stage(f"prep: {summary}")
     cfg = make_config("cpu-tiny", ["train_split=mini_train", f"max_steps={opt.steps}", f"schedule_steps={opt.steps}",
-                                   f"seed={opt.seed}"] + list(opt.overrides), loss_preset=opt.loss_preset)
+                                   f"seed={opt.seed}", *DEMO_RECIPE] + list(opt.overrides), loss_preset=opt.loss_preset)
     run_dir = out / "run"
     torch.manual_seed(cfg.seed)
     save_checkpoint(out / "untrained.pt", {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})

@@ -66,7 +66,7 @@ def test_velocity_sparsity_is_the_mean_speed_and_trains_only_the_velocity_head(b
     brute = sum(abs(float(x)) for x in v.flatten()) / v.numel()
     assert float(L["vel_sparsity"].detach()) == pytest.approx(brute, rel=1e-5)
     rest = cfg.w_img * L["img"] + cfg.w_vel * L["vel"] + cfg.w_pc * L["pc"]
-    assert float(L["total"]) == pytest.approx(float(rest + 0.5 * L["vel_sparsity"]), rel=1e-6)
+    assert float(L["total"].detach()) == pytest.approx(float((rest + 0.5 * L["vel_sparsity"]).detach()), rel=1e-6)
     L["vel_sparsity"].backward()
     assert m.velocity_head.mlp[-1].bias.grad.abs().sum() > 0
     for name, mod in (("backbone", m.backbone), ("view_transform", m.view_transform), ("decoder", m.decoder)):

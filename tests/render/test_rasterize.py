@@ -115,22 +115,41 @@ def test_chunk_analytic_backward_matches_autograd(seed):
     assert (raw > MAX_ALPHA).any()  # the clamp branch was exercised
 
 
-@pytest.mark.parametrize("mode", ["checkpoint", "autograd"])
-def test_chunk_backwards_agree_on_a_dense_scene(mode):
+@pytest.mark.parametrize("mode,buckets", [("checkpoint", True), ("autograd", True), ("checkpoint", False)])
+def test_chunk_backwards_and_buckets_agree_on_a_dense_scene(mode, buckets):
+    """The default loop (tile buckets, analytic backward) against the other backwards and against the
+    previous loop (one fixed chunk, checkpoint + autograd): same images, same gradients."""
     means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(8, N=60, V=1, W=10, H=8)
-    scene = (means * 0.3, quats, scales + 0.4, torch.full_like(opac, 0.99), colors)
-    g = torch.Generator().manual_seed(1)
-    wc, wd, wa = (torch.rand(1, H, W, k, generator=g, dtype=torch.float64) for k in (3, 1, 1))
-
-    def grads(chunk_backward):
-        params = [t.clone().requires_grad_(True) for t in scene]
-        c, d, a = rasterize(*params, viewmats, Ks, W, H, tile_size=4, chunk=4, chunk_backward=chunk_backward)
-        return torch.autograd.grad((c * wc).sum() + (d * wd).sum() + (a * wa).sum(), params)
-
-    for a, b, name in zip(grads("analytic"), grads(mode), ("means", "quats", "scales", "opacities", "colors")):
-        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
+    dense = (means * 0.3, quats, scales + 0.4, torch.full_like(opac, 0.99), colors)  # rays stop
+    *sparse, viewmats2, Ks2, W2, H2 = random_scene(9, N=30, V=2, W=24, H=16)        # short and long tile lists
+    for scene, viewmats, Ks, W, H, short_lists in ((dense, viewmats, Ks, W, H, False),
+                                                    (tuple(sparse), viewmats2, Ks2, W2, H2, True)):
+        _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists)
     with pytest.raises(ValueError, match="chunk_backward"):
-        rasterize(*scene, viewmats, Ks, W, H, chunk_backward="fast")
+        rasterize(*dense, viewmats, Ks, W, H, chunk_backward="fast")
+
+
+def _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists):
+    g = torch.Generator().manual_seed(1)
+    V = viewmats.shape[0]
+    wc, wd, wa = (torch.rand(V, H, W, k, generator=g, dtype=torch.float64) for k in (3, 1, 1))
+
+    def run(**kw):
+        params = [t.clone().requires_grad_(True) for t in scene]
+        stats = {}
+        out = rasterize(*params, viewmats, Ks, W, H, tile_size=4, chunk=32, stats=stats, **kw)
+        c, d, a = out
+        return out, torch.autograd.grad((c * wc).sum() + (d * wd).sum() + (a * wa).sum(), params), stats
+
+    out_a, grad_a, st_a = run()
+    out_b, grad_b, st_b = run(chunk_backward=mode, tile_buckets=buckets)
+    for a, b, name in zip(out_a, out_b, ("color", "depth", "alpha")):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0, msg=name)
+    for a, b, name in zip(grad_a, grad_b, ("means", "quats", "scales", "opacities", "colors")):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
+    assert st_a["tile_intersections"] == st_b["tile_intersections"]
+    if not buckets and short_lists:  # bucketing evaluates fewer padded pairs for the same image
+        assert st_a["evaluated_pairs"] < st_b["evaluated_pairs"]
 
 
 def test_gradcheck_float64():

@@ -23,6 +23,7 @@ from visionpad.render.projection import covariance_3d, extent_sigmas, project_ew
 
 
 CHUNK_BACKWARDS = ("analytic", "checkpoint", "autograd")
+CHUNK_BUCKETS = (2, 4, 8, 16)  # list lengths of the shorter tile buckets (each below ``chunk`` is used)
 
 
 class RenderOutput(NamedTuple):
@@ -181,7 +182,7 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               width: int, height: int,
               near: float = 0.01, far: float = 1e10,
               backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32, chunk_backward: str = "analytic",
+              tile_size: int = 8, chunk: int = 32, chunk_backward: str = "analytic", tile_buckets: bool = True,
               stats: dict | None = None) -> RenderOutput:
     """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
 
@@ -202,6 +203,8 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     "checkpoint" (the chunk recomputed under ``torch.utils.checkpoint`` and differentiated by
     autograd) or "autograd" (no recomputation; memory grows with the whole image's pairs). The three
     give the same gradients up to rounding (tests/render).
+    ``tile_buckets``: composite tiles in buckets of similar list length (fewer padded pairs, more
+    chunk calls; off = one fixed ``chunk`` for every tile, which may suit a GPU better).
     ``stats`` (optional dict) receives counts for benchmarks: gaussians kept, visible pairs,
     tile intersections and evaluated Gaussian-pixel pairs.
     """
@@ -280,27 +283,39 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     T = torch.ones(nt, P, dtype=dt, device=dev)
     done = torch.zeros(nt, P, dtype=torch.bool, device=dev)
     max_count = int(counts.max()) if nt else 0
-    ar = torch.arange(chunk, device=dev)
-    for k0 in range(0, max_count, chunk):
+    # Tiles are independent, so they are composited in buckets of similar list length, each with a
+    # chunk as long as its longest list (up to ``chunk``): one fixed chunk padded most tiles' short
+    # lists (57 % of the evaluated pairs were padding at the cpu-tiny scale, RESULTS.md).
+    sizes = ([s for s in CHUNK_BUCKETS if s < chunk] if tile_buckets else []) + [chunk]
+    lo = 0
+    for i, K in enumerate(sizes):
+        hi = K if i < len(sizes) - 1 else max_count
         with torch.no_grad():
-            live = torch.nonzero((counts > k0) & ~done.all(1), as_tuple=True)[0]
-        if live.numel() == 0:
-            break
-        j = k0 + ar[None]                                   # [t,K]
-        valid = j < counts[live, None]
-        gi = isect[(starts[live, None] + j).clamp(max=isect.numel() - 1)]
-        args = (m2d[gi], conic[gi], opac[gi], feat[gi], valid, pix[live], T[live], done[live])
-        if chunk_backward == "analytic":  # also without grad: its forward is the faster one
-            d_acc, T_new, done_new = _CompositeChunk.apply(*args[:4], args[6], args[4], args[5], args[7])
-        elif chunk_backward == "autograd" or not torch.is_grad_enabled():
-            d_acc, T_new, done_new = _composite_chunk(*args)
-        else:
-            d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
-        if stats is not None:
-            stats["evaluated_pairs"] = stats.get("evaluated_pairs", 0) + live.numel() * chunk * P
-        acc = acc.index_add(0, live, d_acc)
-        T = T.index_copy(0, live, T_new)
-        done = done.index_copy(0, live, done_new)
+            members = torch.nonzero((counts > lo) & (counts <= hi), as_tuple=True)[0]
+        lo = hi
+        if members.numel() == 0:
+            continue
+        ar = torch.arange(K, device=dev)
+        for k0 in range(0, hi, K):
+            with torch.no_grad():
+                live = members[(counts[members] > k0) & ~done[members].all(1)]
+            if live.numel() == 0:
+                break
+            j = k0 + ar[None]                                   # [t,K]
+            valid = j < counts[live, None]
+            gi = isect[(starts[live, None] + j).clamp(max=isect.numel() - 1)]
+            args = (m2d[gi], conic[gi], opac[gi], feat[gi], valid, pix[live], T[live], done[live])
+            if chunk_backward == "analytic":  # also without grad: its forward is the faster one
+                d_acc, T_new, done_new = _CompositeChunk.apply(*args[:4], args[6], args[4], args[5], args[7])
+            elif chunk_backward == "autograd" or not torch.is_grad_enabled():
+                d_acc, T_new, done_new = _composite_chunk(*args)
+            else:
+                d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
+            if stats is not None:
+                stats["evaluated_pairs"] = stats.get("evaluated_pairs", 0) + live.numel() * K * P
+            acc = acc.index_add(0, live, d_acc)
+            T = T.index_copy(0, live, T_new)
+            done = done.index_copy(0, live, done_new)
     if stats is not None:
         stats.update(gaussians_kept=Mg, visible_pairs=int(order.numel()), tile_intersections=int(isect.numel()))
     # 4. scatter tiles back into images
