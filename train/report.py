@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from visionpad.io_utils import atomic_write_bytes
+
 
 def machine_description() -> str:
     try:
@@ -64,6 +66,18 @@ def _across_line(r: dict) -> list:
             f"{v['epe_across']:.3f} m/s vs {v['epe_across_zero_baseline']:.3f} for zero velocity.", ""]
 
 
+def velocity_verdict(r: dict) -> list:
+    """One line: is motion learned, i.e. is the EPE on moving voxels below what predicting zero scores?"""
+    v = r.get("velocity") or {}
+    epe, zero = v.get("epe_dynamic"), v.get("epe_dynamic_zero_baseline")
+    if epe is None or zero is None:
+        return []
+    verdict = "learned" if epe < zero else "NOT learned"
+    static = "" if v.get("epe_static") is None else f" (static voxels: {v['epe_static']:.3f} m/s, 0 is perfect)"
+    return [f"Motion: EPE on moving voxels {epe:.3f} m/s vs {zero:.3f} for predicting zero velocity -> "
+            f"**{verdict}**{static}.", ""]
+
+
 def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
     out = Path(out)
     a0 = untrained["depth_lidar"]["metric"]["abs_rel"]
@@ -85,9 +99,9 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         f"Target (AbsRel of the trained model at most half the untrained one, LiDAR depth): "
         f"{a1:.3f} vs {a0:.3f} -> **{'met' if ok else 'NOT met'}** (ratio {a1 / a0:.2f}).", "",
         f"Depth range {trained['depth_lidar']['range_m'][0]}-{trained['depth_lidar']['range_m'][1]} m; "
-        f"{trained['depth_lidar']['images']} camera images. Velocity zero-baseline EPE on moving voxels: "
-        f"{trained.get('velocity', {}).get('epe_dynamic_zero_baseline')}. Moving pixels: the synthetic world's "
+        f"{trained['depth_lidar']['images']} camera images. Moving pixels: the synthetic world's "
         f"per-pixel velocity >= 0.5 m/s (they violate the static-scene assumption of the photometric loss).", "",
+        *velocity_verdict(trained),
         *_across_line(trained),
         "## Loss curve", "", "![loss](loss_curve.png)", "",
         "## Previews", "",
@@ -97,5 +111,5 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         lines += [f"### {p.stem}", "", f"![{p.stem}](run/previews/{p.name})", ""]
     lines += ["## Full metrics", "", "```json", json.dumps({"untrained": untrained, "trained": trained}, indent=1), "```"]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path

@@ -5,6 +5,15 @@ import json
 import pytest
 
 from visionpad.train.demo import DemoOptions, run_demo
+from visionpad.train.report import velocity_verdict
+
+
+def test_velocity_verdict_compares_with_the_zero_velocity_baseline():
+    v = {"epe_dynamic": 7.0, "epe_dynamic_zero_baseline": 6.5, "epe_static": 2.0}
+    assert "**NOT learned**" in velocity_verdict({"velocity": v})[0]
+    assert "**learned**" in velocity_verdict({"velocity": {**v, "epe_dynamic": 3.0}})[0]
+    assert "static" not in velocity_verdict({"velocity": {**v, "epe_static": None}})[0]
+    assert velocity_verdict({}) == [] and velocity_verdict({"velocity": {**v, "epe_dynamic": None}}) == []
 
 
 @pytest.mark.slow

@@ -2,10 +2,10 @@
 
 Algorithm (shared/research/raster_anchors.md §2): drop Gaussians with opacity <= 0, project the
 (camera, Gaussian) pairs in front of the camera (EWA, low-pass), bin them to small tiles with one
-stable depth sort plus one stable tile sort, then composite every tile at once in chunks of
-``chunk`` Gaussians, carrying per-pixel transmittance between chunks. Each chunk is recomputed in
-backward, by a hand-derived backward (default) or ``torch.utils.checkpoint`` + autograd, so memory
-stays bounded by one chunk's ``[tiles, K, P]``.
+stable depth sort plus one stable tile sort, then composite the tiles, grouped in buckets of similar
+list length, in chunks of up to ``chunk`` Gaussians, carrying per-pixel transmittance between chunks.
+In backward each chunk is recomputed from its inputs and differentiated in closed form (default) or by
+autograd under ``torch.utils.checkpoint``, so memory stays bounded by one chunk's ``[tiles, K, P]``.
 """
 
 from __future__ import annotations
@@ -72,7 +72,8 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
 
 
 def _chunk_alpha(m2d, conic, opac, valid, pix):
-    """Shared by the forward and the analytic backward: dx, dy [t,K,P], exp(-sigma), unclamped alpha, clamped+masked alpha, ok."""
+    """Shared by the forward and the analytic backward: dx, dy [t,K,P], exp(-sigma), unclamped alpha,
+    clamped and masked alpha, ok (the pair counts)."""
     dx = pix[:, None, :, 0] - m2d[:, :, None, 0]
     dy = pix[:, None, :, 1] - m2d[:, :, None, 1]
     a, b, c = conic[..., 0, None], conic[..., 1, None], conic[..., 2, None]
