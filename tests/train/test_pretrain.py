@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from visionpad.config import make_config
-from visionpad.train.checkpoint import ResumeError, load_checkpoint
+from visionpad.train.checkpoint import ResumeError, check_compatible, load_checkpoint
 from visionpad.train.pretrain import NonFiniteError, run_pretrain
 
 TINY = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
@@ -44,6 +44,16 @@ def test_resume_refused_for_incompatible_config(shards, tmp_path):
         run_pretrain(cfg_for(2, ["lr=1e-3"]), str(shards), str(run), resume=True)
     with pytest.raises(ResumeError, match="--resume"):
         run_pretrain(cfg_for(2), str(shards), str(run))
+
+
+def test_checkpoint_of_an_earlier_version_without_a_new_key_resumes():
+    cfg = make_config("cpu-tiny").to_dict()
+    older = {k: v for k, v in cfg.items() if k != "w_vel_sparsity"}  # written before the key existed
+    check_compatible(older, cfg)
+    with pytest.raises(ResumeError, match="w_vel_sparsity"):  # but a real change of it is refused
+        check_compatible(older, {**cfg, "w_vel_sparsity": 0.1})
+    with pytest.raises(ResumeError, match="mask_ratio"):
+        check_compatible(cfg, {**cfg, "mask_ratio": 0.0})
 
 
 def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
