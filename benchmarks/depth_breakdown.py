@@ -22,8 +22,8 @@ from common import machine  # noqa: E402
 
 from visionpad.conventions import CAMERA_CHANNELS  # noqa: E402
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader  # noqa: E402
-from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, _gt_depth_at_render, default_max_depth,  # noqa: E402
-                                      load_model)
+from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,  # noqa: E402
+                                      exact_depth_and_speed, load_model, rendered_depth)
 
 EDGES_M = (0.5, 4, 8, 12, 16, 20, 24, 30, 36, 48, 80)
 
@@ -42,16 +42,11 @@ def breakdown(checkpoint: str, shards: str, split: str) -> dict:
     counts = np.zeros_like(sums)
     cam_sum, cam_n = np.zeros(len(CAMERA_CHANNELS)), np.zeros(len(CAMERA_CHANNELS))
     for batch in StreamingLoader(ds):
-        out = model(batch, with_adjacent=False)
-        ed = out["expected_depth"][0, :, 0].numpy()
-        alpha = out["alpha"][0, :, 0].numpy()
-        for v in range(ed.shape[0]):
-            z = np.load(gt_dir / f"{batch['token'][0][v]}.npz")
-            gd = _gt_depth_at_render(z["depth"], W, H)
-            speed = np.linalg.norm(_gt_depth_at_render(z["velocity"][..., :2].astype(np.float32), W, H), axis=-1)
+        depth = rendered_depth(model(batch, with_adjacent=False))
+        for v in range(depth.shape[0]):
+            gd, speed = exact_depth_and_speed(gt_dir / f"{batch['token'][0][v]}.npz", W, H)
             ok = (gd > MIN_EVAL_DEPTH_M) & (gd < max_depth)
-            # as evaluate: no coverage = depth 0, clipped to the evaluation range
-            pred = np.clip(np.where(alpha[v] > 1e-3, ed[v], 0.0), MIN_EVAL_DEPTH_M, max_depth)
+            pred = np.clip(depth[v], MIN_EVAL_DEPTH_M, max_depth)  # as evaluate's metrics
             err = np.abs(pred - gd) / np.where(ok, gd, 1.0)
             cam_sum[v] += err[ok].sum()
             cam_n[v] += ok.sum()

@@ -62,8 +62,7 @@ def check_compatible(saved_cfg: dict, cfg: dict) -> None:
     """Refuse to resume under another configuration. A key the checkpoint lacks was added to Config
     later, with a default that keeps the earlier behaviour, so it counts as that default (as
     ``config_from_dict`` reads it)."""
-    defaults = Config().to_dict()
-    saved_cfg = {**{k: v for k, v in defaults.items() if k not in saved_cfg}, **saved_cfg}
+    saved_cfg = {**Config().to_dict(), **saved_cfg}
     diff = sorted(k for k in set(saved_cfg) | set(cfg) if k not in RESUMABLE_CHANGES and saved_cfg.get(k) != cfg.get(k))
     if diff:
         lines = ", ".join(f"{k}: checkpoint {saved_cfg.get(k)!r} vs now {cfg.get(k)!r}" for k in diff)

@@ -20,6 +20,7 @@ from visionpad.train.metrics import DepthAccumulator, lidar_depth_map, points_in
 logger = logging.getLogger(__name__)
 MIN_EVAL_DEPTH_M = 0.5
 MOVING_MPS = 0.5  # boxes faster than this are dynamic for the velocity metric
+MIN_COVERAGE_ALPHA = 1e-3  # a pixel with less rendered alpha has no depth (0, which the metrics cap at their minimum)
 
 
 def default_max_depth(cfg) -> float:
@@ -44,6 +45,19 @@ def _gt_depth_at_render(gt: np.ndarray, W: int, H: int) -> np.ndarray:
     xs = np.clip(np.round((np.arange(W) + 0.5) * w0 / W - 0.5).astype(int), 0, w0 - 1)
     ys = np.clip(np.round((np.arange(H) + 0.5) * h0 / H - 0.5).astype(int), 0, h0 - 1)
     return gt[ys][:, xs]
+
+
+def rendered_depth(out: dict) -> np.ndarray:
+    """Expected depth [V, H, W] of batch element 0, 0 where the render has no coverage."""
+    ed = out["expected_depth"][0, :, 0].numpy()
+    return np.where(out["alpha"][0, :, 0].numpy() > MIN_COVERAGE_ALPHA, ed, 0.0)
+
+
+def exact_depth_and_speed(path: Path, W: int, H: int):
+    """The synthetic world's exact z depth [H, W] and ground speed [H, W] (m/s) at the render pixels."""
+    z = np.load(path)
+    speed = np.linalg.norm(_gt_depth_at_render(z["velocity"][..., :2].astype(np.float32), W, H), axis=-1)
+    return _gt_depth_at_render(z["depth"], W, H), speed
 
 
 def moves_across_heading(gv: np.ndarray) -> bool:
@@ -91,25 +105,21 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     n = 0
     for batch in StreamingLoader(ds):
         out = model(batch, with_adjacent=False)
-        ed = out["expected_depth"][0, :, 0].numpy()
-        alpha = out["alpha"][0, :, 0].numpy()
-        pred = np.where(alpha > 1e-3, ed, 0.0)
+        pred = rendered_depth(out)
         K = out["K_render"][0].numpy().astype(np.float64)
         Tg = batch["T_global_ego"][0].numpy()
         Tec = batch["T_ego_cam"][0].numpy().astype(np.float64)
         pts = batch["lidar_points"][0].numpy()
         T_gl = batch["T_global_ego_lidar"][0].numpy() @ batch["T_ego_lidar"][0].numpy().astype(np.float64)
-        for v in range(ed.shape[0]):
+        for v in range(pred.shape[0]):
             T_cam_lidar = invert_rigid_np(Tg[v] @ Tec[v]) @ T_gl
             lid.add(pred[v], lidar_depth_map(pts, T_cam_lidar, K[v], W, H))
             if has_gt:
                 f = gt_dir / f"{batch['token'][0][v]}.npz"
                 if f.exists():
-                    z = np.load(f)
-                    gd = _gt_depth_at_render(z["depth"], W, H)
+                    gd, speed = exact_depth_and_speed(f, W, H)
                     exact.add(pred[v], gd)
-                    vel_xy = _gt_depth_at_render(z["velocity"][..., :2].astype(np.float32), W, H)  # [H,W,2]
-                    moving = np.linalg.norm(vel_xy, axis=-1) >= MOVING_MPS
+                    moving = speed >= MOVING_MPS
                     exact_static.add(pred[v], np.where(moving, 0.0, gd))
                     exact_moving.add(pred[v], np.where(moving, gd, 0.0))
             c = out["color"][0, v].numpy()

@@ -58,24 +58,21 @@ def _row(name, r):
             f"{f(m.get('abs_rel'))} | {f(st.get('abs_rel'))} | {f(mv.get('abs_rel'))} | {f(r['image']['psnr'])} | {f(v.get('epe_dynamic'))} | {f(v.get('epe_static'))} |")
 
 
-def _across_line(r: dict) -> list:
-    v = r.get("velocity", {})
-    if not v.get("across_voxels"):
-        return []
-    return [f"Voxels of boxes moving across the ego's heading ({v['across_voxels']}, e.g. `--cross-traffic`): EPE "
-            f"{v['epe_across']:.3f} m/s vs {v['epe_across_zero_baseline']:.3f} for zero velocity.", ""]
-
-
 def velocity_verdict(r: dict) -> list:
-    """One line: is motion learned, i.e. is the EPE on moving voxels below what predicting zero scores?"""
+    """Is motion learned, i.e. is the EPE on moving voxels below what predicting zero scores? Then the
+    same for boxes moving across the ego's heading, where there are any (e.g. ``--cross-traffic``)."""
     v = r.get("velocity") or {}
     epe, zero = v.get("epe_dynamic"), v.get("epe_dynamic_zero_baseline")
     if epe is None or zero is None:
         return []
     verdict = "learned" if epe < zero else "NOT learned"
     static = "" if v.get("epe_static") is None else f" (static voxels: {v['epe_static']:.3f} m/s, 0 is perfect)"
-    return [f"Motion: EPE on moving voxels {epe:.3f} m/s vs {zero:.3f} for predicting zero velocity -> "
-            f"**{verdict}**{static}.", ""]
+    lines = [f"Motion: EPE on moving voxels {epe:.3f} m/s vs {zero:.3f} for predicting zero velocity -> "
+             f"**{verdict}**{static}.", ""]
+    if v.get("across_voxels"):
+        lines += [f"Voxels of boxes moving across the ego's heading ({v['across_voxels']}): EPE "
+                  f"{v['epe_across']:.3f} m/s vs {v['epe_across_zero_baseline']:.3f} for zero velocity.", ""]
+    return lines
 
 
 def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
@@ -102,7 +99,6 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         f"{trained['depth_lidar']['images']} camera images. Moving pixels: the synthetic world's "
         f"per-pixel velocity >= 0.5 m/s (they violate the static-scene assumption of the photometric loss).", "",
         *velocity_verdict(trained),
-        *_across_line(trained),
         "## Loss curve", "", "![loss](loss_curve.png)", "",
         "## Previews", "",
         "Rows: input views, rendered RGB, rendered depth, warped render, adjacent frame, photometric residual.", "",
