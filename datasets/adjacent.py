@@ -13,7 +13,10 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
   ``valid [V]`` bool.
 * ``backbone_mask [V,1,H,W]`` (1 keep, 0 masked) when masking is on: for the backbone input only.
 * with ``with_lidar``: ``lidar_points [M,5]`` (lidar frame), ``T_ego_lidar``, ``T_global_ego_lidar``;
-  with ``with_boxes``: ``boxes`` dict in the ego frame of the key frame's LIDAR_TOP pose.
+  with ``with_boxes``: ``boxes`` dict in the reference ego frame (the current CAM_FRONT image's
+  ego pose, as the model's volume): ``center [M,3]``, ``size_wlh [M,3]``, ``yaw [M]``,
+  ``velocity [M,3]`` (NaN when the devkit has none), ``num_lidar_pts [M]``, ``category``,
+  ``instance`` lists.
 
 Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the

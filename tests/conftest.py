@@ -38,3 +38,36 @@ def shards(synth_root, tmp_path_factory):
     # tiny shard size: one scene per shard, so multi-shard paths are exercised
     run_prep(PrepOptions(dataroot=str(synth_root), out=str(out), shard_size_mb=0.001, workers=1))
     return out
+
+
+# a small v1.0-trainval world with all ten detection classes (built only by the tests that use it)
+
+
+DET_WORLD = dict(version="v1.0-trainval", scenes=5, seconds=1.5, width=64, height=36, seed=11, supersample=1,
+                 drop_prob=0.0, occ_min=(-8.0, -8.0, -2.0), occ_max=(8.0, 8.0, 4.0), occ_voxel=2.0,
+                 all_classes=True, val_fraction=0.2)
+
+
+@pytest.fixture(scope="session")
+def det_root(tmp_path_factory):
+    from visionpad.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("detworld")
+    generate(SynthOptions(out=str(root), workers=2, **DET_WORLD))
+    return root
+
+
+@pytest.fixture(scope="session")
+def det_nusc(det_root):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes("v1.0-trainval", str(det_root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def det_shards(det_root, tmp_path_factory):
+    from visionpad.prep import PrepOptions, run_prep
+
+    out = tmp_path_factory.mktemp("detshards")
+    run_prep(PrepOptions(dataroot=str(det_root), version="v1.0-trainval", out=str(out), workers=1))
+    return out

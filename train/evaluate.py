@@ -69,18 +69,15 @@ def moves_across_heading(gv: np.ndarray) -> bool:
 
 def box_voxel_velocities(batch: dict, centres: np.ndarray, grow: float = 1.0):
     """(voxels inside the box [N] bool, annotated velocity [2] m/s) per box of batch element 0 with a
-    finite velocity and at least one voxel centre inside; in the reference ego frame (CAM_FRONT's
-    ego pose), the frame the velocity head predicts in. ``grow`` scales the boxes."""
-    T = invert_rigid_np(batch["T_global_ego"][0].numpy()[0]) @ batch["T_global_ego_lidar"][0].numpy()
-    R = T[:3, :3]
+    finite velocity and at least one voxel centre inside; boxes come in the reference ego frame
+    (CAM_FRONT's ego pose), the frame the velocity head predicts in. ``grow`` scales the boxes."""
     bx = batch["boxes"][0]
     for i in range(len(bx["category"])):
-        gv = (R @ bx["velocity"][i])[:2]
+        gv = np.asarray(bx["velocity"][i], np.float64)[:2]
         if not np.all(np.isfinite(gv)):
             continue
-        c = R @ bx["center"][i] + T[:3, 3]
-        yaw = float(bx["yaw"][i]) + float(np.arctan2(R[1, 0], R[0, 0]))
-        inside = points_in_box(centres, c, np.asarray(bx["size_wlh"][i]) * grow, yaw)
+        inside = points_in_box(centres, np.asarray(bx["center"][i], np.float64), np.asarray(bx["size_wlh"][i]) * grow,
+                               float(bx["yaw"][i]))
         if inside.any():
             yield inside, gv
 

@@ -89,6 +89,18 @@ class Config:
     bev_rot_deg: float = 0.0
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
+    # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
+    task: str = "pretrain"                  # pretrain | detection
+    init: str = ""                          # fine-tune: "scratch" or the pre-training checkpoint the encoder loads
+    labels: float = 1.0                     # fine-tune: fraction of the labelled training scenes (nested, by scene)
+    labels_seed: int = 0                    # the scene order of those fractions (sha256 of seed:scene_token)
+    bev_flip: bool = False                  # fine-tune augmentation: random BEV mirror of x and/or y
+    det_hidden: int = 64                    # channels of the BEV detection head
+    det_top_k: int = 100                    # peaks decoded per sample (the devkit allows 500)
+    det_min_overlap: float = 0.1            # heatmap Gaussian radius: IoU a shifted box keeps (CenterPoint: 0.1)
+    det_min_radius: int = 1                 # cells; CenterPoint uses 2 at its 0.6 m cells, here cells are 1 m
+    w_det_heatmap: float = 1.0
+    w_det_reg: float = 0.25                 # CenterPoint's weight of the regression L1
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -136,6 +148,9 @@ def _coerce(f: dataclasses.Field, text: str):
         raise ConfigError(f"config key {f.name!r} expects {typ}, got {text!r}") from None
 
 
+TASKS = ("pretrain", "detection")
+
+
 def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None) -> Config:
     """Preset, then loss preset, then ``key=value`` overrides, in that order."""
     if preset not in PRESETS:
@@ -156,7 +171,12 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
             close = [n for n in by_name if k in n or n in k][:5]
             raise ConfigError(f"unknown config key {k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
         changes[k] = _coerce(by_name[k], v.strip())
-    return dataclasses.replace(cfg, **changes)
+    cfg = dataclasses.replace(cfg, **changes)
+    if cfg.task not in TASKS:
+        raise ConfigError(f"config key 'task' must be one of {TASKS}, got {cfg.task!r}")
+    if not 0 < cfg.labels <= 1:
+        raise ConfigError(f"config key 'labels' must be a fraction in (0, 1], got {cfg.labels}")
+    return cfg
 
 
 def config_from_dict(d: dict) -> Config:

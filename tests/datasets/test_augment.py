@@ -59,25 +59,33 @@ def test_masking_never_touches_images():
     assert mask.shape == (1, 1, 64, 96) and 0 < (mask == 0).mean() < 0.6
 
 
-def test_bev_change_moves_boxes_and_lidar_with_the_ego_frame():
-
-    T_ge = pose_matrix_np([100.0, 50.0, 0.0], [np.cos(0.3), 0, 0, np.sin(0.3)])
+@pytest.mark.parametrize("flip", [False, True])
+def test_bev_change_moves_boxes_and_lidar_with_the_ego_frame(flip):
+    # the reference frame is the camera's ego pose (_frame: yaw 0.4 at (100, 50)); the lidar's ego pose
+    # is another one (yaw 0.6, 0.24 m away), as the rig's trigger offsets make it
+    T_ge = pose_matrix_np([100.2, 50.13, 0.0], [np.cos(0.3), 0, 0, np.sin(0.3)])
     T_el = pose_matrix_np([0.9, 0.0, 1.8], [np.cos(-np.pi / 4), 0, 0, np.sin(-np.pi / 4)])
-    c_ego = np.array([10.0, -3.0, 0.8])
-    c_glob = (T_ge @ np.r_[c_ego, 1.0])[:3]
+    T_gr = pose_matrix_np([100.0, 50.0, 0.0], [np.cos(0.2), 0, 0, np.sin(0.2)])
+    c_ego = np.array([10.0, -3.0, 0.8])  # in the reference frame
+    c_glob = (T_gr @ np.r_[c_ego, 1.0])[:3]
     box = {"center": c_glob.tolist(), "size_wlh": [2.0, 4.5, 1.6], "rotation_wxyz": [np.cos(0.5), 0, 0, np.sin(0.5)],
-           "velocity": [3.0, 1.0, 0.0], "category": "vehicle.car", "instance_token": "i"}
+           "velocity": [3.0, 1.0, 0.0], "category": "vehicle.car", "instance_token": "i", "num_lidar_pts": 5}
     kf = {"lidar_T_ego_lidar": T_el.reshape(-1).tolist(), "lidar_T_global_ego": T_ge.reshape(-1).tolist(), "boxes": [box]}
-    cfg = AugmentConfig(bev_rot_deg=30, bev_scale=(0.9, 1.1))
+    cfg = AugmentConfig(bev_rot_deg=30, bev_scale=(1.0, 1.0) if flip else (0.9, 1.1), bev_flip=flip)
     cur, _ = _frame([np.array([10.0, 0, 1])])
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(5 if not flip else 2)
     T_before = cur["T_ego_cam"][0].copy()
     cur, _, kf, _ = apply_augment(cfg, cur, {}, kf, rng)
     A = cur["T_ego_cam"][0] @ invert_rigid_np(T_before)
-    theta = np.arctan2(A[1, 0], A[0, 0])
-    assert abs(theta) > 1e-3
     np.testing.assert_allclose(kf["boxes_ego"]["center"][0], (A @ np.r_[c_ego, 1.0])[:3], atol=1e-4)
-    assert np.isclose(kf["boxes_ego"]["yaw"][0], 1.0 - 0.6 + theta, atol=1e-5)  # box yaw 1.0, ego yaw 0.6
+    np.testing.assert_allclose(kf["boxes_ego"]["velocity"][0], A[:3, :3] @ (invert_rigid_np(T_gr)[:3, :3] @ [3.0, 1.0, 0.0]),
+                               atol=1e-5)
+    # heading: the box's length axis (yaw 1.0 global, 0.6 in the reference frame of yaw 0.4) mapped by A
+    h = A[:2, :2] @ np.array([np.cos(0.6), np.sin(0.6)])
+    assert np.isclose(np.cos(kf["boxes_ego"]["yaw"][0]), h[0] / np.linalg.norm(h), atol=1e-5)
+    assert np.isclose(np.sin(kf["boxes_ego"]["yaw"][0]), h[1] / np.linalg.norm(h), atol=1e-5)
+    if flip:
+        assert np.linalg.det(A[:3, :3]) < 0  # this seed mirrors exactly one axis
     np.testing.assert_allclose(kf["T_ego_lidar"], A @ T_el, atol=1e-12)
     # global geometry of the lidar is unchanged
     np.testing.assert_allclose(kf["T_global_ego_lidar"] @ kf["T_ego_lidar"], T_ge @ T_el, atol=1e-9)

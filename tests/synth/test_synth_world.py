@@ -204,3 +204,49 @@ def test_cross_traffic_annotations_read_through_the_devkit(tmp_path):
             yaw_dir = Quaternion(ann["rotation"]).rotation_matrix[:2, 0]
             assert abs(abs(yaw_dir @ v) / np.linalg.norm(v) - 1.0) < 1e-3  # the box points where it drives
     assert across >= 2
+
+
+def test_all_classes_adds_objects_without_changing_the_street():
+    from visionpad.synth import world
+
+    for seed in range(3):
+        base = world.make_scene(np.random.default_rng([seed, 0]), 4.0, seed=seed)
+        full = world.make_scene(np.random.default_rng([seed, 0]), 4.0, seed=seed, all_classes=True)
+        M = len(base.kind)
+        np.testing.assert_array_equal(full.center0[:M], base.center0)
+        np.testing.assert_array_equal(full.kind[:M], base.kind)
+        new = np.arange(M, len(full.kind))
+        assert len(new) > 5 and set(full.kind[new]) <= set(world.CLASS_WLH)
+        rect = lambda m: world._rectangle(full.center0[m, :2], full.size_wlh[m], full.yaw[m])
+        for m in new:  # a new object overlaps no other box where it is placed
+            for o in range(len(full.kind)):
+                assert o == m or not world.footprints_overlap(rect(m), rect(o)), (seed, m, o)
+
+
+def test_footprint_overlap_is_the_separating_axis_test():
+    from visionpad.synth.world import _rectangle, footprints_overlap
+
+    a = _rectangle(np.zeros(2), (2.0, 4.0, 1.0), 0.0)           # x in [-2, 2], y in [-1, 1]
+    assert footprints_overlap(a, _rectangle(np.array([3.9, 0.0]), (2.0, 4.0, 1.0), 0.0))
+    assert not footprints_overlap(a, _rectangle(np.array([4.1, 0.0]), (2.0, 4.0, 1.0), 0.0))
+    # a 2 m square centred at x = 3.2 reaches x = 2.2 axis-aligned, x = 3.2 - sqrt(2) = 1.79 rotated 45 deg
+    b = lambda yaw: _rectangle(np.array([3.2, 0.0]), (2.0, 2.0, 1.0), yaw)
+    assert not footprints_overlap(a, b(0.0)) and footprints_overlap(a, b(np.pi / 4))
+
+
+def test_trainval_world_follows_the_devkit_split_and_has_the_detection_classes(det_nusc):
+    from nuscenes.eval.detection.utils import category_to_detection_name
+    from nuscenes.utils.splits import create_splits_scenes
+
+    sp = create_splits_scenes(verbose=False)
+    names = [s["name"] for s in det_nusc.scene]
+    assert [n for n in names if n in sp["val"]] == ["scene-0103"] and all(n in sp["train"] for n in names[1:])
+    seen = {category_to_detection_name(a["category_name"]) for a in det_nusc.sample_annotation}
+    assert len(seen - {None}) >= 9, seen
+    for a in det_nusc.sample_annotation:  # one attribute at most, of the right family (the devkit raises otherwise)
+        attrs = [det_nusc.get("attribute", t)["name"] for t in a["attribute_tokens"]]
+        assert len(attrs) <= 1
+        fam = {"vehicle": "vehicle.", "human": "pedestrian.", "movable_object": None}[a["category_name"].split(".")[0]]
+        if a["category_name"] in ("vehicle.bicycle", "vehicle.motorcycle"):
+            fam = "cycle."
+        assert (not attrs) if fam is None else attrs[0].startswith(fam), (a["category_name"], attrs)

@@ -1,7 +1,15 @@
-"""Evaluate a checkpoint: rendered depth vs LIDAR_TOP points projected into every key-frame camera
+"""Evaluate a checkpoint.
+
+--task depth (pre-training checkpoints): rendered depth vs LIDAR_TOP points projected into every key-frame camera
 (and vs the exact depth of the synthetic world when present), AbsRel/SqRel/RMSE/RMSE-log/delta,
 metric and median-scaled; PSNR/L1 of the renders; velocity end-point error on voxels inside
 moving boxes and inside static boxes. Writes JSON and prints a table.
+
+--task detection (fine-tune checkpoints): predictions on every key frame of --split (default the
+version's val split) -> OUT/results_nusc.json (the official submission format, global frame) ->
+nuscenes-devkit DetectionEval (detection_cvpr_2019) against the dataroot named in the shard index:
+NDS, mAP, the five TP errors and per-class AP, also with class ranges clipped to the model's grid;
+BEV and camera pictures in OUT/pictures. OUT defaults to RUN/eval_detection_<split>.
 """
 
 from __future__ import annotations
@@ -9,19 +17,37 @@ from __future__ import annotations
 
 from visionpad.io_utils import atomic_write_json
 
-HELP = "depth / image / velocity metrics of a checkpoint"
+HELP = "depth / image / velocity metrics, or nuScenes detection NDS/mAP, of a checkpoint"
 
 
 def add_arguments(p):
+    p.add_argument("--task", default="depth", choices=["depth", "detection"])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--shards", required=True)
     p.add_argument("--split", default=None, help="devkit split of the evaluation scenes (e.g. mini_val)")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--max-depth", type=float, default=None, help="depth cap (default from the grid)")
     p.add_argument("--json", default=None, help="write the metrics here")
+    p.add_argument("--out", default=None, help="detection: folder for the submission, devkit output and pictures")
+    p.add_argument("--pictures", type=int, default=4, help="detection: samples to draw")
 
 
 def run(args) -> int:
+    if args.task == "detection":
+        import sys
+
+        from visionpad.detection.submission import SubmissionError
+        from visionpad.train.evaluate_detection import evaluate_detection, format_detection
+
+        try:
+            res = evaluate_detection(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures)
+        except (SubmissionError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(format_detection(res))
+        if args.json:
+            atomic_write_json(args.json, res)
+        return 0
     from visionpad.train.evaluate import evaluate, format_table
 
     res = evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth)

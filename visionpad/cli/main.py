@@ -13,9 +13,11 @@ COMMANDS = {
     "prep": "prep",
     "shards": "shards",
     "pretrain": "pretrain",
+    "finetune": "finetune",
     "evaluate": "evaluate",
     "render": "render",
     "demo": "demo",
+    "data-efficiency": "data_efficiency",
 }
 
 

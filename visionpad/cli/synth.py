@@ -27,6 +27,10 @@ def add_arguments(p):
     p.add_argument("--supersample", type=int, default=d.supersample, help="anti-aliasing factor per axis")
     p.add_argument("--cross-traffic", type=int, default=d.cross_traffic,
                    help="vehicles per scene crossing ahead on a side street (motion a monocular loss can see)")
+    p.add_argument("--all-classes", action="store_true",
+                   help="add trucks, buses, trailers, construction vehicles, cycles and cones (all 10 detection classes)")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction,
+                   help="v1.0-trainval: share of scenes named from the devkit's val split")
     p.add_argument("--workers", type=int, default=1)
 
 
@@ -34,7 +38,7 @@ def run(args) -> int:
     opt = SynthOptions(out=args.out, version=args.version, scenes=args.scenes, seconds=args.seconds,
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
-                       workers=args.workers)
+                       all_classes=args.all_classes, val_fraction=args.val_fraction, workers=args.workers)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

@@ -9,62 +9,28 @@ up to ~43 ms apart. Warped renders for camera v use the ego frame of that camera
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 from torch.func import functional_call
 
 from visionpad.config import Config
-from visionpad.geometry.camera import K_opencv_to_raster, scale_K
+from visionpad.geometry.camera import K_opencv_to_raster
 from visionpad.geometry.poses import invert_rigid
 from visionpad.geometry.voxels import warp_volume
-from visionpad.model.backbone import ConvNeXt, Neck
+from visionpad.model.encoder import VolumeEncoder, reference_poses, resize_images
 from visionpad.model.gaussian_decoder import GaussianDecoder, eval_sh
 from visionpad.model.velocity_head import VelocityHead
-from visionpad.model.view_transform import ViewTransform
 from visionpad.render import expected_depth, rasterize
 
 
-def resize_images(images: torch.Tensor, K: torch.Tensor, size):  # [B,V,3,H,W], [B,V,3,3], (W, H)
-    """Resize with pixel-area semantics (align_corners=False) and the matching K (scale_K)."""
-    B, V, C, H0, W0 = images.shape
-    W, H = size
-    if (W, H) == (W0, H0):
-        return images, K
-    out = F.interpolate(images.reshape(B * V, C, H0, W0), size=(H, W), mode="bilinear", align_corners=False,
-                        antialias=True).reshape(B, V, C, H, W)
-    return out, scale_K(K, W / W0, H / H0)
-
-
-def reference_poses(T_global_ego: torch.Tensor, T_ego_cam: torch.Tensor, T_global_ref: torch.Tensor):
-    """T_ref_cam [B,V,4,4] (float32) from per-image poses, composed in float64."""
-    T = invert_rigid(T_global_ref.double())[:, None] @ T_global_ego.double() @ T_ego_cam.double()
-    return T.float()
-
-
-class VisionPAD(nn.Module):
+class VisionPAD(VolumeEncoder):
     def __init__(self, cfg: Config):
-        super().__init__()
-        self.cfg = cfg
-        self.backbone = ConvNeXt(cfg.backbone_depths, cfg.backbone_dims, cfg.backbone_drop_path)
-        self.neck = Neck(cfg.backbone_dims, cfg.feat_channels, cfg.feat_stride)
-        self.view_transform = ViewTransform(cfg.feat_channels, cfg.voxel_channels, cfg.grid_min, cfg.grid_max,
-                                            cfg.grid_dims, cfg.vt_convs)
+        super().__init__(cfg)  # backbone, neck, view transform first: a fine-tune model's encoder with the same
+        # seed starts from the same weights
         self.decoder = GaussianDecoder(cfg.voxel_channels, cfg.gs_hidden, cfg.grid_min, cfg.grid_max, cfg.grid_dims,
                                        cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
                                        cfg.opacity_filter, cfg.opacity_init_bias)
         self.velocity_head = VelocityHead(cfg.voxel_channels, cfg.vel_hidden) if cfg.use_velocity else None
 
     # ----------------------------------------------------------------- parts
-    def encode(self, images, K, T_ref_cam, backbone_mask=None):
-        """images [B,V,3,H,W] at input size -> volume [B,C,X,Y,Z]."""
-        B, V = images.shape[:2]
-        x = images.flatten(0, 1)
-        if backbone_mask is not None:  # pre-training masking: backbone input only, never the targets
-            x = x * backbone_mask.flatten(0, 1)
-        feats = self.neck(self.backbone(x), x.shape[-2:])
-        feats = feats.reshape(B, V, *feats.shape[1:])
-        return self.view_transform(feats, self.cfg.feat_stride, T_ref_cam, K)
-
     def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor):
         """Render batch element b's Gaussians into cameras viewmats [V,4,4], Ks [V,3,3] (OpenCV K at render
         size). Gaussians with opacity <= 0 are removed here, so they never reach the rasterizer."""
@@ -88,14 +54,8 @@ class VisionPAD(nn.Module):
     # ----------------------------------------------------------------- forward
     def forward(self, batch: dict, with_adjacent: bool = True) -> dict:
         cfg = self.cfg
-        Tg = batch["T_global_ego"]
-        T_global_ref = Tg[:, 0]
-        T_ref_cam = reference_poses(Tg, batch["T_ego_cam"], T_global_ref)
-        img_in, K_in = resize_images(batch["images"], batch["K"], cfg.input_size)
-        mask = batch.get("backbone_mask")
-        if mask is not None:
-            mask = F.interpolate(mask.flatten(0, 1), size=img_in.shape[-2:], mode="nearest").reshape(*img_in.shape[:2], 1, *img_in.shape[-2:])
-        volume = self.encode(img_in, K_in, T_ref_cam, mask if self.training else None)
+        T_global_ref = batch["T_global_ego"][:, 0]
+        volume, T_ref_cam = self.encode_batch(batch)
         gs = self.decoder(volume)
         target, K_r = resize_images(batch["images"], batch["K"], cfg.render_size)
         view_r = invert_rigid(T_ref_cam)

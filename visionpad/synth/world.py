@@ -16,16 +16,35 @@ from visionpad.synth.texture import fbm
 
 # Object kinds; categories are real nuScenes names (sample_annotation.category_name).
 KIND_BUILDING, KIND_VEHICLE, KIND_PEDESTRIAN, KIND_BARRIER = 0, 1, 2, 3
+# the other nuScenes detection classes (``all_classes`` worlds only)
+KIND_TRUCK, KIND_BUS, KIND_TRAILER, KIND_CONSTRUCTION, KIND_BICYCLE, KIND_MOTORCYCLE, KIND_CONE = 4, 5, 6, 7, 8, 9, 10
 KIND_CATEGORY = {
     KIND_BUILDING: None,  # static structure: not annotated, as in nuScenes
     KIND_VEHICLE: "vehicle.car",
     KIND_PEDESTRIAN: "human.pedestrian.adult",
     KIND_BARRIER: "movable_object.barrier",
+    KIND_TRUCK: "vehicle.truck",
+    KIND_BUS: "vehicle.bus.rigid",
+    KIND_TRAILER: "vehicle.trailer",
+    KIND_CONSTRUCTION: "vehicle.construction",
+    KIND_BICYCLE: "vehicle.bicycle",
+    KIND_MOTORCYCLE: "vehicle.motorcycle",
+    KIND_CONE: "movable_object.trafficcone",
 }
+VEHICLE_KINDS = (KIND_VEHICLE, KIND_TRUCK, KIND_BUS, KIND_TRAILER, KIND_CONSTRUCTION)  # vehicle.* attributes
+CYCLE_KINDS = (KIND_BICYCLE, KIND_MOTORCYCLE)                                          # cycle.* attributes
+# Mean (w, l, h) of each class's annotations in nuScenes trainval (the sizes mmdetection3d's anchors use),
+# and the half-range of the uniform jitter applied per object.
+CLASS_WLH = {KIND_TRUCK: (2.51, 6.93, 2.84), KIND_BUS: (2.94, 10.5, 3.47), KIND_TRAILER: (2.90, 10.2, 3.87),
+             KIND_CONSTRUCTION: (2.73, 6.37, 3.19), KIND_BICYCLE: (0.60, 1.70, 1.28),
+             KIND_MOTORCYCLE: (0.77, 2.11, 1.47), KIND_CONE: (0.41, 0.41, 1.07)}
+SIZE_JITTER = 0.1
 # Occupancy labels written to the ground truth.
 LABEL_FREE, LABEL_GROUND, LABEL_STRUCTURE, LABEL_VEHICLE, LABEL_PEDESTRIAN, LABEL_BARRIER = range(6)
 KIND_LABEL = {KIND_BUILDING: LABEL_STRUCTURE, KIND_VEHICLE: LABEL_VEHICLE,
-              KIND_PEDESTRIAN: LABEL_PEDESTRIAN, KIND_BARRIER: LABEL_BARRIER}
+              KIND_PEDESTRIAN: LABEL_PEDESTRIAN, KIND_BARRIER: LABEL_BARRIER,
+              **{k: LABEL_VEHICLE for k in (KIND_TRUCK, KIND_BUS, KIND_TRAILER, KIND_CONSTRUCTION, KIND_BICYCLE,
+                                            KIND_MOTORCYCLE)}, KIND_CONE: LABEL_BARRIER}
 
 HIT_SKY, HIT_GROUND = -2, -1
 LANE_OFFSET_M = 3.5  # lateral offset of the traffic lanes from the ego path
@@ -70,14 +89,17 @@ class Scene:
         return self.center0 + self.velocity * t
 
 
-def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_traffic: int = 0) -> Scene:
+def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_traffic: int = 0,
+               all_classes: bool = False) -> Scene:
     """Lay out a street: buildings, parked cars, traffic in both lanes, pedestrians, barriers, and
     ``cross_traffic`` vehicles on a side street that crosses ahead of the ego's path.
 
     Traffic in the lanes moves parallel to the ego, and for such motion a static-world reprojection
     is satisfied exactly by a wrongly scaled depth (s = v_ego / (v_ego - v_obj)), so no monocular
     temporal loss can see it; crossing traffic moves across the epipolar lines and can be seen.
-    With ``cross_traffic=0`` the random stream, and so the world, is the same as before the option."""
+    With ``cross_traffic=0`` and ``all_classes=False`` the random stream, and so the world, is the same
+    as before either option. ``all_classes`` adds the other nuScenes detection classes (see
+    :func:`_add_detection_classes`) from a random stream of their own."""
     speed = float(rng.uniform(3.0, 8.0))
     yaw_rate = float(rng.uniform(-0.01, 0.01))
     start_xy = rng.uniform(300.0, 1500.0, size=2)
@@ -150,9 +172,77 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
         lat0 = -v * duration_s / 2 + rng.uniform(-8.0, 8.0) - 12.0 * (i // 2) * np.sign(v)
         add(cross_s + lane * CROSS_LANE_OFFSET_M, lat0, [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=np.pi / 2, vel_across=v)
+    if all_classes:
+        def fits(s, lateral, wlh, yaw_off):
+            xy, _, nrm, yaw = frame_at(s)
+            mine = _rectangle(xy + lateral * nrm, wlh, yaw + yaw_off)
+            return not any(footprints_overlap(mine, _rectangle(np.asarray(c[:2]), w, y))
+                           for c, w, y in zip(centers, sizes, yaws))
+
+        _add_detection_classes(np.random.default_rng([seed, 7919]), add, fits, s_lo, s_hi, speed)
     return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),
                  np.array(yaws, float), np.array(vels, float), np.array(kinds, int), np.array(colors, float),
                  seed, seed + 17)
+
+
+def _jittered(rng, kind):
+    return [float(x) * rng.uniform(1 - SIZE_JITTER, 1 + SIZE_JITTER) for x in CLASS_WLH[kind]]
+
+
+def _rectangle(xy, wlh, yaw):  # footprint corners [4, 2]
+    c, si = np.cos(yaw), np.sin(yaw)
+    ax = np.array([[c, si], [-si, c]])  # length axis, width axis
+    h = np.array([wlh[1], wlh[0]]) / 2
+    return np.array([xy + sx * h[0] * ax[0] + sy * h[1] * ax[1] for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
+
+
+def footprints_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex footprints [4, 2] (rectangles)."""
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            n = np.array([-e[1], e[0]])
+            pa, pb = a @ n, b @ n
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+def _add_detection_classes(rng, add, fits, s_lo, s_hi, speed):
+    """Trucks, buses, trailers, construction vehicles, bicycles, motorcycles and traffic cones at
+    nuScenes-like sizes and roughly nuScenes' relative frequencies (cars stay the commonest class,
+    then pedestrians, barriers and cones, trucks; buses, trailers, construction vehicles and cycles
+    are rarer). Large vehicles park in a row beyond the sidewalk, cycles ride or stand on the
+    sidewalk, cones line the kerb, trucks and buses also drive in the right-hand lane. An object is
+    placed only where its footprint overlaps no earlier box (``fits``)."""
+    for side in (-1, 1):
+        s = s_lo
+        while s < s_hi:  # a row of large parked vehicles between the sidewalk and the buildings
+            kind = rng.choice([KIND_TRUCK, KIND_TRAILER, KIND_CONSTRUCTION, KIND_BUS], p=[0.5, 0.2, 0.2, 0.1])
+            wlh = _jittered(rng, kind)
+            lat, yaw_off = side * rng.uniform(10.4, 10.8), rng.uniform(-0.03, 0.03)
+            if rng.random() < 0.6 and fits(s + wlh[1] / 2, lat, wlh, yaw_off):
+                add(s + wlh[1] / 2, lat, wlh, kind, rng.uniform(0.1, 0.9, 3), yaw_off=yaw_off)
+            s += wlh[1] + rng.uniform(3.0, 10.0)
+        for _ in range(int(rng.integers(2, 5))):  # cycles on the sidewalk, riding or standing
+            kind = KIND_BICYCLE if rng.random() < 0.5 else KIND_MOTORCYCLE
+            wlh, s_pos, lat = _jittered(rng, kind), rng.uniform(s_lo, s_hi), side * rng.uniform(8.4, 9.2)
+            v = float(rng.choice([0.0, 3.0, -3.0]))
+            yaw_off = np.pi if v < 0 else 0.0
+            if fits(s_pos, lat, wlh, yaw_off):
+                add(s_pos, lat, wlh, kind, rng.uniform(0.1, 0.9, 3), vel_along=v, yaw_off=yaw_off)
+        for _ in range(int(rng.integers(2, 4))):  # a short row of cones on the kerb
+            s0 = rng.uniform(s_lo, s_hi)
+            for k in range(int(rng.integers(3, 6))):
+                wlh, lat = _jittered(rng, KIND_CONE), side * rng.uniform(7.0, 7.3)
+                if fits(s0 + 1.2 * k, lat, wlh, 0.0):
+                    add(s0 + 1.2 * k, lat, wlh, KIND_CONE, np.array([0.95, 0.45, 0.05]))
+    for _ in range(int(rng.integers(1, 4))):  # trucks and buses driving in the right-hand lane
+        kind = KIND_TRUCK if rng.random() < 0.7 else KIND_BUS
+        wlh, s_pos = _jittered(rng, kind), rng.uniform(s_lo + 10, s_hi)
+        # a lane vehicle may still catch up with a car of the lane (the ray caster shows the nearest surface)
+        if fits(s_pos, -LANE_OFFSET_M, wlh, 0.0):
+            add(s_pos, -LANE_OFFSET_M, wlh, kind, rng.uniform(0.1, 0.9, 3), vel_along=speed + rng.uniform(-1.0, 1.0))
 
 
 def box_rotations(yaw: np.ndarray) -> np.ndarray:  # [M] -> [M, 3, 3]
@@ -263,7 +353,7 @@ def shade(scene: Scene, hit: np.ndarray, local: np.ndarray, axis: np.ndarray, di
         kind = scene.kind[h]
         # building windows and vehicle glass: strong, structured texture
         win = ((kind == KIND_BUILDING) & (ax != 2) & (np.mod(u, 2.6) > 0.7) & (np.mod(v, 3.2) > 1.1)
-               | (kind == KIND_VEHICLE) & (ax != 2) & (loc[:, 2] > 0.05 * half[:, 2]))
+               | np.isin(kind, VEHICLE_KINDS) & (ax != 2) & (loc[:, 2] > 0.05 * half[:, 2]))
         col[win] = col[win] * 0.35 + np.array([0.1, 0.15, 0.25])
         sign = np.sign(np.take_along_axis(loc / half, ax[:, None], 1)[:, 0])
         nrm_local = np.zeros((len(h), 3))

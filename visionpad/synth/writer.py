@@ -79,6 +79,8 @@ class SynthOptions:
     occ_max: tuple = (32.0, 32.0, 4.0)
     occ_voxel: float = 0.5
     cross_traffic: int = 0       # vehicles per scene crossing ahead on a side street (see world.make_scene)
+    all_classes: bool = False    # add the other nuScenes detection classes (world._add_detection_classes)
+    val_fraction: float = 0.25   # v1.0-trainval only: share of the scenes named from the devkit's val split
     workers: int = 1
 
 
@@ -86,10 +88,21 @@ def token(seed: int, *parts) -> str:
     return hashlib.md5(("/".join(map(str, (seed,) + parts))).encode()).hexdigest()
 
 
-def scene_names(n: int) -> list[str]:
-    """Official mini scene names first (mini_val then mini_train), then other official names."""
+def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) -> list[str]:
+    """Official scene names, so that the devkit's splits apply to the synthetic world.
+
+    ``v1.0-mini``: mini_val then mini_train names first, then other official names.
+    ``v1.0-trainval``: round(val_fraction * n) names (at least 1) from the devkit's ``val`` split
+    (mini_val's two first), the rest from ``train``; ``DetectionEval(eval_set='val')`` then scores
+    exactly the val scenes."""
     from nuscenes.utils.splits import mini_train, mini_val, train, val
 
+    if version.endswith("trainval"):
+        if n < 2:
+            raise ValueError(f"a v1.0-trainval world needs at least 2 scenes (one train, one val), got {n}")
+        n_val = min(n - 1, max(1, int(round(val_fraction * n))))
+        vals = list(mini_val) + [s for s in val if s not in mini_val]
+        return vals[:n_val] + list(train)[: n - n_val]
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
     return (names + extra)[:n]
@@ -178,7 +191,8 @@ def _build_scene(args):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     S = opt.seed
     rng = np.random.default_rng([S, idx])
-    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx, cross_traffic=opt.cross_traffic)
+    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx, cross_traffic=opt.cross_traffic,
+                             all_classes=opt.all_classes)
     root = Path(opt.out)
     rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
                             "instance", "sample_annotation")}
@@ -289,8 +303,9 @@ def _build_scene(args):
         toks = [token(S, "sample_annotation", idx, j, m) for m, _ in anns]
         kind = int(scene.kind[j])
         moving = np.linalg.norm(scene.velocity[j]) > MOVING_SPEED_MPS
-        attr = {world.KIND_VEHICLE: "vehicle.moving" if moving else "vehicle.parked",
-                world.KIND_PEDESTRIAN: "pedestrian.moving" if moving else "pedestrian.standing"}.get(kind)
+        attr = ("vehicle.moving" if moving else "vehicle.parked") if kind in world.VEHICLE_KINDS else \
+            ("cycle.with_rider" if moving else "cycle.without_rider") if kind in world.CYCLE_KINDS else \
+            ("pedestrian.moving" if moving else "pedestrian.standing") if kind == world.KIND_PEDESTRIAN else None
         for i, (m, c) in enumerate(anns):
             rows["sample_annotation"].append({
                 "token": toks[i], "sample_token": sample_toks[m], "instance_token": inst_tok,
@@ -308,7 +323,7 @@ def _build_scene(args):
 def generate(opt: SynthOptions, progress=None) -> Path:
     """Write the world; returns the dataroot. ``progress`` is called once per finished scene."""
     root = Path(opt.out)
-    names = scene_names(opt.scenes)
+    names = scene_names(opt.scenes, opt.version, opt.val_fraction)
     if len(names) < opt.scenes:
         raise ValueError(f"at most {len(names)} scenes (official scene names) are available, got {opt.scenes}")
     for sub in ("visionpad_gt/images", "visionpad_gt/occupancy", "maps", opt.version):

@@ -1,0 +1,226 @@
+"""The data-efficiency experiment (the paper's Table 5 protocol) as one resumable command.
+
+1. A ``v1.0-trainval`` synthetic world with all ten detection classes (val scenes follow the devkit's
+   val split), prepared into shards.
+2. Pre-training once on every train scene (no labels), cpu-tiny.
+3. Detection fine-tuning at each label fraction from the pre-trained encoder and from scratch (the
+   same seeded initialisation otherwise), for every seed, with the same schedule policy for every run:
+   ``epochs`` = the same number of passes over each fraction's scenes (the paper's protocol), or
+   ``steps`` = the same number of optimizer steps.
+4. ``DetectionEval`` on the val scenes (official ranges, and clipped to the grid's reach); the
+   pre-trained encoder's rendered depth vs an untrained one's, on the val scenes.
+
+Every finished piece is kept in OUT (world, shards, runs, per-run metrics JSON): re-running the
+command continues where it stopped. Writes OUT/report.md, OUT/results.json and OUT/nds_vs_labels.png.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from visionpad.config import make_config
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json
+
+logger = logging.getLogger(__name__)
+# the demo's pre-training recipe: from scratch on 2 cores the released code's weights, no input masking
+PRETRAIN_RECIPE = ("mask_ratio=0",)
+PRETRAIN_LOSS_PRESET = "released-code"
+
+
+@dataclass
+class ExperimentOptions:
+    out: str = "runs/data_efficiency"
+    scenes: int = 24                  # 6 val + 18 train: 10 % of the train scenes is 2 scenes
+    seconds: float = 4.0
+    width: int = 160
+    height: int = 90
+    world_seed: int = 0
+    pretrain_steps: int = 800
+    fractions: tuple = (0.1, 0.25, 0.5, 1.0)
+    seeds: tuple = (0, 1, 2)
+    schedule: str = "epochs"          # epochs | steps
+    epochs: int = 3                   # schedule=epochs: passes over each fraction's labelled scenes
+    steps: int = 150                  # schedule=steps: optimizer steps of every fine-tune
+    workers: int = 2
+    finetune_overrides: tuple = ("bev_rot_deg=10", "bev_flip=true")
+
+
+def _run_json(path: Path, fn):
+    """fn() once; its result is kept at path (a re-run reads it back)."""
+    if path.exists():
+        return json.loads(path.read_text())
+    res = fn()
+    atomic_write_json(path, res)
+    return res
+
+
+def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
+    from visionpad.model import VisionPAD
+    from visionpad.prep import PrepOptions, run_prep
+    from visionpad.synth import SynthOptions, generate
+    from visionpad.train.checkpoint import save_checkpoint
+    from visionpad.train.demo import _synth_done
+    from visionpad.train.evaluate import evaluate
+    from visionpad.train.evaluate_detection import evaluate_detection
+    from visionpad.train.finetune import run_finetune
+    from visionpad.train.pretrain import run_pretrain
+    from visionpad.train.report import machine_description
+
+    import torch
+
+    stage = stage or (lambda s: logger.info("%s", s))
+    if opt.schedule not in ("epochs", "steps"):
+        raise ValueError(f"schedule must be 'epochs' or 'steps', got {opt.schedule!r}")
+    out = Path(opt.out)
+    root, shards = out / "data" / "synth", out / "data" / "shards"
+    t0 = time.time()
+    sopt = SynthOptions(out=str(root), version="v1.0-trainval", scenes=opt.scenes, seconds=opt.seconds,
+                        width=opt.width, height=opt.height, seed=opt.world_seed, supersample=1, all_classes=True,
+                        occ_voxel=1.0, workers=opt.workers)
+    if not _synth_done(root, sopt):
+        stage(f"synth: {opt.scenes} scenes x {opt.seconds} s, all detection classes, v1.0-trainval")
+        generate(sopt)
+    if not (shards / "index.json").exists():
+        stage("prep")
+        run_prep(PrepOptions(dataroot=str(root), version="v1.0-trainval", out=str(shards), workers=opt.workers,
+                             shard_size_mb=8.0))
+    timing = {"data_s": time.time() - t0}
+    # -- pre-training once, on every train scene, no labels
+    t0 = time.time()
+    pcfg = make_config("cpu-tiny", ["train_split=train", f"max_steps={opt.pretrain_steps}",
+                                    f"schedule_steps={opt.pretrain_steps}", "seed=0", *PRETRAIN_RECIPE],
+                       loss_preset=PRETRAIN_LOSS_PRESET)
+    pt_dir = out / "pretrain"
+    pt_last = pt_dir / "checkpoints" / "last.pt"
+    stage(f"pretrain: {opt.pretrain_steps} steps on the train scenes")
+    run_pretrain(pcfg, str(shards), str(pt_dir), resume=pt_last.exists())  # returns at once when finished
+    torch.manual_seed(pcfg.seed)
+    untrained = out / "pretrain_untrained.pt"
+    if not untrained.exists():
+        save_checkpoint(untrained, {"model": VisionPAD(pcfg).state_dict(), "config": pcfg.to_dict()})
+    depth = {k: _run_json(out / f"depth_{k}.json", lambda c=c: evaluate(c, str(shards), split="val"))
+             for k, c in (("untrained", untrained), ("pretrained", pt_last))}
+    timing["pretrain_s"] = time.time() - t0
+    # -- fine-tune every (fraction, init, seed)
+    t0 = time.time()
+    runs = []
+    for frac in opt.fractions:
+        for init in ("pretrained", "scratch"):
+            for seed in opt.seeds:
+                tag = f"det_{frac:g}_{init}_s{seed}"
+                rd = out / "finetune" / tag
+                sched = [f"epochs={opt.epochs}"] if opt.schedule == "epochs" else [f"max_steps={opt.steps}",
+                                                                                  f"schedule_steps={opt.steps}"]
+                cfg = make_config("cpu-tiny", [*PRETRAIN_RECIPE, "task=detection",
+                                               f"init={pt_last if init == 'pretrained' else 'scratch'}",
+                                               f"labels={frac}", f"seed={seed}", "train_split=train", "preview_every=0",
+                                               "log_every=20", *sched, *opt.finetune_overrides])
+
+                def one(cfg=cfg, rd=rd, tag=tag):
+                    stage(f"finetune {tag}")
+                    t = time.time()
+                    s = run_finetune(cfg, str(shards), str(rd), resume=(rd / "checkpoints" / "last.pt").exists())
+                    train_s = time.time() - t
+                    r = evaluate_detection(rd / "checkpoints" / "last.pt", str(shards), "val", pictures=2)
+                    return {"steps": s["steps"], "train_s": train_s, "official": r["official"], "clipped": r["clipped"],
+                            "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"]}
+
+                runs.append({"fraction": frac, "init": init, "seed": seed, **_run_json(out / "finetune" / f"{tag}.json", one)})
+    timing["finetune_s"] = time.time() - t0
+    res = {"options": asdict(opt), "machine": machine_description(), "timing_s": timing, "depth": {
+        k: v["depth_lidar"]["metric"]["abs_rel"] for k, v in depth.items()}, "runs": runs}
+    atomic_write_json(out / "results.json", res)
+    plot(res, out / "nds_vs_labels.png")
+    write_report(res, out / "report.md")
+    return res
+
+
+def summarise(res: dict, key: str = "clipped") -> dict:
+    """{(fraction, init): {metric: (mean, std, n)}} over seeds."""
+    groups = {}
+    for r in res["runs"]:
+        groups.setdefault((r["fraction"], r["init"]), []).append(r[key])
+    out = {}
+    for g, ms in groups.items():
+        vals = {"NDS": [m["nds"] for m in ms], "mAP": [m["map"] for m in ms],
+                "mATE": [m["tp_errors"]["trans_err"] for m in ms], "mAOE": [m["tp_errors"]["orient_err"] for m in ms]}
+        out[g] = {k: (float(np.mean(v)), float(np.std(v)), len(v)) for k, v in vals.items()}
+    return out
+
+
+def table(res: dict, key: str) -> list[str]:
+    s = summarise(res, key)
+    lines = ["| labels | init | NDS | mAP | mATE | mAOE | seeds |", "|---|---|---|---|---|---|---|"]
+    for (frac, init), m in sorted(s.items(), key=lambda kv: (kv[0][0], kv[0][1] != "pretrained")):
+        f = lambda k: f"{m[k][0]:.4f} ± {m[k][1]:.4f}"
+        lines.append(f"| {frac:g} | {init} | {f('NDS')} | {f('mAP')} | {f('mATE')} | {f('mAOE')} | {m['NDS'][2]} |")
+    return lines
+
+
+def verdicts(res: dict, key: str = "clipped") -> list[str]:
+    """Per fraction: does pre-training help, i.e. is the pre-trained mean NDS above scratch's by more
+    than the two standard deviations added (non-overlapping +-1 std intervals)?"""
+    s = summarise(res, key)
+    lines = []
+    for frac in sorted({f for f, _ in s}):
+        p, c = s.get((frac, "pretrained")), s.get((frac, "scratch"))
+        if not p or not c:
+            continue
+        d = p["NDS"][0] - c["NDS"][0]
+        sep = abs(d) > p["NDS"][1] + c["NDS"][1]
+        word = ("helps" if d > 0 else "hurts") if sep else "no separable difference"
+        lines.append(f"- {frac:g} of the labels: pre-trained {p['NDS'][0]:.4f} vs scratch {c['NDS'][0]:.4f} NDS "
+                     f"(difference {d:+.4f}; std {p['NDS'][1]:.4f} / {c['NDS'][1]:.4f}) -> **{word}**")
+    return lines
+
+
+def plot(res: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
+    for ax, key, title in zip(axes, ("clipped", "official"), ("class ranges clipped to the grid", "detection_cvpr_2019")):
+        s = summarise(res, key)
+        for init, style in (("pretrained", "o-"), ("scratch", "s--")):
+            fr = sorted(f for f, i in s if i == init)
+            ax.errorbar(fr, [s[(f, init)]["NDS"][0] for f in fr], yerr=[s[(f, init)]["NDS"][1] for f in fr],
+                        fmt=style, capsize=3, label=f"{init} encoder")
+        ax.set_xscale("log")
+        ax.set_xticks(sorted({f for f, _ in s}))
+        ax.set_xticklabels([f"{f:g}" for f in sorted({f for f, _ in s})])
+        ax.set_xlabel("fraction of labelled train scenes")
+        ax.set_ylabel("NDS (mean ± std over seeds)")
+        ax.set_title(f"val NDS, {title}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def write_report(res: dict, path: Path) -> None:
+    o = res["options"]
+    sched = (f"{o['epochs']} epochs over each fraction's scenes (same epochs for every fraction)"
+             if o["schedule"] == "epochs" else f"{o['steps']} steps for every fraction")
+    lines = ["# Data efficiency: detection fine-tuning from the pre-trained encoder vs from scratch", "",
+             f"Machine: {res['machine']}. World: v1.0-trainval synthetic, {o['scenes']} scenes x {o['seconds']} s at "
+             f"{o['width']}x{o['height']}, all ten detection classes; val scenes = the devkit's val split.",
+             f"Pre-training: cpu-tiny, {o['pretrain_steps']} steps on every train scene (no labels); rendered depth "
+             f"AbsRel on val (LiDAR) {res['depth']['pretrained']:.4f} vs {res['depth']['untrained']:.4f} untrained.",
+             f"Fine-tuning: {sched}; seeds {list(o['seeds'])}; overrides {list(o['finetune_overrides'])}.",
+             f"Time: data {res['timing_s']['data_s']:.0f} s, pre-training {res['timing_s']['pretrain_s']:.0f} s, "
+             f"fine-tuning + evaluation {res['timing_s']['finetune_s']:.0f} s.", "",
+             "## NDS vs label fraction", "", "![NDS vs labels](nds_vs_labels.png)", "",
+             "## Val metrics, class ranges clipped to the grid's reach (the model cannot see farther)", "",
+             *table(res, "clipped"), "", *verdicts(res, "clipped"), "",
+             "## Val metrics, detection_cvpr_2019 as defined (ranges up to 50 m)", "", *table(res, "official"), "",
+             *verdicts(res, "official"), ""]
+    atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,174 @@
+"""``visionpad evaluate --task detection``: predictions on every key frame of a split -> the official
+submission JSON (global frame) -> the devkit's ``DetectionEval`` with ``detection_cvpr_2019`` against the
+dataroot the shards were made from (NDS, mAP, TP errors, per-class AP), once as the devkit defines it
+and once with every class range clipped to what the model's grid can see. Plus pictures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from visionpad.config import config_from_dict
+from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
+from visionpad.detection.classes import DETECTION_CLASSES
+from visionpad.datasets.shards import ShardSource
+from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
+from visionpad.io_utils import atomic_write_json
+from visionpad.model.detector import Detector
+from visionpad.train.checkpoint import load_checkpoint
+from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections, write_png
+from visionpad.train.finetune import default_splits
+
+logger = logging.getLogger(__name__)
+TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+
+
+def load_detector(checkpoint, device="cpu"):
+    ck = load_checkpoint(Path(checkpoint))
+    cfg = config_from_dict(ck["config"])
+    if cfg.task != "detection":
+        raise ValueError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a detection fine-tune")
+    model = Detector(cfg)
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg
+
+
+def grid_reach_m(cfg) -> float:
+    """Largest distance from the ego at which every direction is inside the grid (its inscribed circle)."""
+    return float(min(min(-a, b) for a, b in zip(cfg.grid_min[:2], cfg.grid_max[:2])))
+
+
+@torch.no_grad()
+def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
+            picture_dir: Path | None = None) -> dict:
+    """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
+    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size")
+    results = {}
+    for n, batch in enumerate(StreamingLoader(ds)):
+        out = model(batch)
+        det = model.det_head.decode(out)[0]
+        tok = batch["sample_token"][0]
+        T_global_ref = batch["T_global_ego"][0, 0].numpy().astype(np.float64)
+        results[tok] = boxes_to_global(det, T_global_ref, tok)
+        if picture_dir is not None and n < pictures:
+            gt = gt_as_detections(batch["boxes"][0])
+            bev = bev_picture(gt, det, cfg.grid_min, cfg.grid_max, title=f"{batch['scene_name'][0]} {tok[:8]}: "
+                              "ground truth thin, predictions thick")
+            img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+            # the first camera's own ego pose is the reference frame, so its T_ref_cam is its T_ego_cam
+            cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, ds.channels[0])
+            write_png(picture_dir / f"{tok}_bev.png", bev)
+            write_png(picture_dir / f"{tok}_{ds.channels[0]}.png", cam)
+        if max_samples and n + 1 >= max_samples:
+            break
+    return results
+
+
+def split_sample_tokens(nusc, split: str) -> list[str]:
+    from nuscenes.utils.splits import create_splits_scenes
+
+    names = set(create_splits_scenes(verbose=False)[split])
+    scene_name = {s["token"]: s["name"] for s in nusc.scene}
+    return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
+
+
+def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+    """DetectionEval(detection_cvpr_2019) -> its metrics summary, plus the GT box count per class it scored.
+    ``clip_range_m`` caps every class range (the devkit's own filter then drops farther boxes)."""
+    from nuscenes.eval.detection.config import config_factory
+    from nuscenes.eval.detection.data_classes import DetectionConfig
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    dc = config_factory("detection_cvpr_2019")
+    if clip_range_m is not None:
+        d = dc.serialize()
+        d["class_range"] = {k: min(v, clip_range_m) for k, v in d["class_range"].items()}
+        dc = DetectionConfig.deserialize(d)
+    with contextlib.redirect_stdout(io.StringIO()):
+        ev = DetectionEval(nusc, dc, str(result_path), split, str(out_dir), verbose=False)
+        summary = ev.main(plot_examples=0, render_curves=False)
+    counts = {c: 0 for c in DETECTION_CLASSES}
+    for b in ev.gt_boxes.all:
+        counts[b.detection_name] += 1
+    n_pred = len(ev.pred_boxes.all)
+    return {"nds": summary["nd_score"], "map": summary["mean_ap"],
+            "tp_errors": {k: summary["tp_errors"][k] for k in TP_METRICS},
+            "ap_per_class": summary["mean_dist_aps"], "tp_errors_per_class": summary["label_tp_errors"],
+            "gt_boxes_per_class": counts,
+            "classes_present": [c for c in DETECTION_CLASSES if counts[c]], "predictions_scored": n_pred,
+            "class_range_m": dc.class_range}
+
+
+def empty_metrics() -> dict:
+    return {"nds": 0.0, "map": 0.0, "tp_errors": {k: 1.0 for k in TP_METRICS},
+            "ap_per_class": {c: 0.0 for c in DETECTION_CLASSES}, "predictions_scored": 0,
+            "note": "no predictions at all: NDS and mAP are 0 (the devkit raises on an empty submission)"}
+
+
+def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+    """Check a submission file against the split (every sample present, valid names and values) and score
+    it with the devkit; an empty submission scores 0 with a warning."""
+    import json
+
+    try:
+        sub = json.loads(Path(result_path).read_text())
+    except (OSError, ValueError) as e:
+        raise SubmissionError(f"{result_path}: not a readable submission JSON ({e})") from None
+    check_submission(sub, split_sample_tokens(nusc, split), where=str(result_path))
+    if not any(sub["results"].values()):
+        logger.warning("%s: no predictions at all for %s: NDS and mAP are 0", result_path, split)
+        return empty_metrics()
+    return devkit_metrics(nusc, result_path, split, out_dir, clip_range_m)
+
+
+def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
+                       pictures: int = 4, dataroot: str | None = None) -> dict:
+    """Predict every key frame of ``split`` (default: the version's val split), write
+    OUT/results_nusc.json, score it as the devkit defines and clipped to the grid's reach."""
+    from nuscenes.nuscenes import NuScenes
+
+    model, cfg = load_detector(checkpoint)
+    split = split or default_splits(shards)[1]
+    if split is None:
+        raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
+    out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_detection_{split}")
+    source = ShardSource(shards, verify="size").index["source"]
+    nusc = NuScenes(source["version"], dataroot or source["dataroot"], verbose=False)
+    results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result_path = out_dir / "results_nusc.json"
+    atomic_write_json(result_path, make_submission(results), indent=None)
+    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": len(results),
+           "results_json": str(result_path), "grid_reach_m": grid_reach_m(cfg)}
+    if max_samples:
+        logger.warning("--max-samples: the submission covers %d samples, not the whole split; devkit not run",
+                       len(results))
+        return res
+    res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
+    res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(cfg))
+    atomic_write_json(out_dir / "metrics.json", res)
+    return res
+
+
+def format_detection(res: dict) -> str:
+    lines = [f"samples {res['samples']}  split {res['split']}  submission {res['results_json']}"]
+    for key, label in (("official", "detection_cvpr_2019"),
+                       ("clipped", f"class ranges clipped to the grid's {res['grid_reach_m']:.0f} m")):
+        if key not in res:
+            continue
+        m = res[key]
+        lines.append(f"{label}: NDS {m['nds']:.4f}  mAP {m['map']:.4f}  " +
+                     "  ".join(f"m{k.split('_')[0][:5].upper()} {m['tp_errors'][k]:.3f}" for k in TP_METRICS))
+        if "gt_boxes_per_class" in m:
+            lines.append("  AP per class (GT boxes): " + ", ".join(
+                f"{c} {m['ap_per_class'][c]:.3f} ({m['gt_boxes_per_class'][c]})" for c in DETECTION_CLASSES))
+            absent = [c for c in DETECTION_CLASSES if c not in m["classes_present"]]
+            if absent:
+                lines.append(f"  absent from the ground truth (AP 0 by the devkit's rule): {', '.join(absent)}")
+    return "\n".join(lines)

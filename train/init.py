@@ -1,0 +1,52 @@
+"""``--init``: the encoder of a pre-training checkpoint, loaded strictly into a fine-tune model."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+
+from visionpad.config import Config
+from visionpad.model.encoder import ENCODER_FIELDS, ENCODER_PREFIXES
+from visionpad.train.checkpoint import load_checkpoint
+
+logger = logging.getLogger(__name__)
+
+
+class InitError(ValueError):
+    pass
+
+
+def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
+    """Copy every encoder tensor (``ENCODER_PREFIXES``) of ``checkpoint`` into ``model``; returns the
+    checkpoint keys left out (decoder, velocity head, ...), which are logged. Refused with InitError when
+    the encoder's configuration differs (``ENCODER_FIELDS``), when an encoder key is missing on either
+    side, or when a shape differs."""
+    ck = load_checkpoint(Path(checkpoint))
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise InitError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
+    saved = {**Config().to_dict(), **ck["config"]}
+    mine = cfg.to_dict()
+    norm = lambda v: tuple(v) if isinstance(v, list) else v
+    diff = [f for f in ENCODER_FIELDS if norm(saved.get(f)) != norm(mine[f])]
+    if diff:
+        raise InitError(f"{checkpoint}: its encoder differs from this run's in " +
+                        ", ".join(f"{f} (checkpoint {saved.get(f)!r}, now {mine[f]!r})" for f in diff))
+    state = ck["model"]
+    enc = lambda keys: {k for k in keys if k.startswith(ENCODER_PREFIXES)}
+    want, have = enc(model.state_dict()), enc(state)
+    if want != have:
+        raise InitError(f"{checkpoint}: encoder keys differ: missing {sorted(want - have)[:5]}, "
+                        f"unexpected {sorted(have - want)[:5]}")
+    own = model.state_dict()
+    bad = [k for k in sorted(want) if own[k].shape != state[k].shape]
+    if bad:
+        raise InitError(f"{checkpoint}: encoder shapes differ: " +
+                        ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:5]))
+    missing, unexpected = model.load_state_dict({k: state[k] for k in want}, strict=False)
+    assert not unexpected and not enc(missing)
+    dropped = sorted(set(state) - want)
+    logger.info("--init %s: loaded %d encoder tensors; dropped %d checkpoint tensors (%s)", checkpoint, len(want),
+                len(dropped), ", ".join(sorted({k.split(".")[0] for k in dropped})) or "none")
+    return dropped

@@ -1,0 +1,64 @@
+"""The data-efficiency experiment in one command (the paper's protocol at CPU scale):
+
+synth a v1.0-trainval world with all ten detection classes -> prep -> pre-train once on the train
+scenes (no labels) -> fine-tune detection at each label fraction from the pre-trained encoder and from
+scratch, for every seed -> DetectionEval on the val scenes -> OUT/report.md (table, verdict per
+fraction), OUT/nds_vs_labels.png, OUT/results.json. The default size takes ~45 min on 2 CPU cores;
+re-running continues where it stopped.
+"""
+
+from __future__ import annotations
+
+HELP = "pre-trained vs scratch detection at 10/25/50/100 % labels -> report.md"
+
+
+def add_arguments(p):
+    from visionpad.train.data_efficiency import ExperimentOptions
+
+    d = ExperimentOptions()
+    p.add_argument("--out", default=d.out)
+    p.add_argument("--scenes", type=int, default=d.scenes, help="train + val scenes (a quarter are val)")
+    p.add_argument("--seconds", type=float, default=d.seconds)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
+    p.add_argument("--fractions", default=",".join(f"{f:g}" for f in d.fractions))
+    p.add_argument("--seeds", default=",".join(map(str, d.seeds)))
+    p.add_argument("--schedule", default=d.schedule, choices=["epochs", "steps"],
+                   help="same epochs for every fraction (the paper) or the same steps")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("overrides", nargs="*", help="config key=value overrides of every fine-tune")
+
+
+def run(args) -> int:
+    import sys
+
+    from tqdm import tqdm
+
+    from visionpad.config import ConfigError
+    from visionpad.train.data_efficiency import ExperimentOptions, run_experiment, table, verdicts
+
+    try:
+        fr = tuple(float(x) for x in args.fractions.split(","))
+        seeds = tuple(int(x) for x in args.seeds.split(","))
+    except ValueError:
+        print(f"error: --fractions and --seeds are comma-separated numbers, got {args.fractions!r} / {args.seeds!r}",
+              file=sys.stderr)
+        return 2
+    if not all(0 < f <= 1 for f in fr):
+        print(f"error: every label fraction must be in (0, 1], got {fr}", file=sys.stderr)
+        return 2
+    opt = ExperimentOptions(out=args.out, scenes=args.scenes, seconds=args.seconds, width=args.width,
+                            height=args.height, pretrain_steps=args.pretrain_steps, fractions=fr, seeds=seeds,
+                            schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers,
+                            finetune_overrides=ExperimentOptions().finetune_overrides + tuple(args.overrides))
+    try:
+        res = run_experiment(opt, stage=tqdm.write)
+    except (ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(table(res, "clipped") + [""] + verdicts(res, "clipped")))
+    print(f"report: {opt.out}/report.md")
+    return 0

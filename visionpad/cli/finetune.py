@@ -1,0 +1,67 @@
+"""Fine-tune the pre-trained encoder on a downstream task with a fixed fraction of the labels.
+
+  visionpad finetune --task detection --shards S --init runs/pt/checkpoints/last.pt --labels 0.1 --out runs/det10
+  visionpad finetune --task detection --shards S --init scratch --labels 0.1 --out runs/det10-scratch
+
+--init loads every encoder tensor (backbone, neck, view transform) of a pre-training checkpoint and
+refuses one whose encoder differs; 'scratch' starts from the same seeded initialisation. --labels F
+keeps the nested, seeded fraction F of the training split's scenes (OUT/scenes.json lists them).
+The preset and key=value overrides must give the encoder of the --init checkpoint. Writes
+OUT/config.json, OUT/scenes.json, OUT/metrics.jsonl, OUT/previews/*.png (BEV boxes and heatmap) and
+OUT/checkpoints/{last,best}.pt; --resume continues exactly. torchrun works as for pretrain.
+"""
+
+from __future__ import annotations
+
+import sys
+
+HELP = "fine-tune on a downstream task (detection) with a label fraction"
+
+
+def add_arguments(p):
+    p.add_argument("--task", default="detection", choices=["detection"])
+    p.add_argument("--shards", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--init", required=True, help="pre-training checkpoint, or 'scratch'")
+    p.add_argument("--labels", type=float, default=1.0, help="fraction of the labelled training scenes (0, 1]")
+    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny | light | paper (must match the --init encoder)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
+    p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from visionpad.config import ConfigError, make_config
+    from visionpad.train.checkpoint import ResumeError
+    from visionpad.train.finetune import run_finetune
+    from visionpad.train.init import InitError
+    from visionpad.train.loop import NonFiniteError
+
+    try:
+        ov = [f"task={args.task}", f"init={args.init}", f"labels={args.labels}", *args.overrides]
+        if args.max_steps is not None:
+            ov.append(f"max_steps={args.max_steps}")
+        cfg = make_config(args.preset, ov)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar = tqdm(desc=f"finetune {args.task}", unit="step")
+
+    def on_step(step, total, rec):
+        bar.total = total
+        bar.n = step
+        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "heatmap", "reg") if k in rec}, refresh=False)
+        bar.refresh()
+
+    try:
+        summary = run_finetune(cfg, args.shards, args.out, resume=args.resume, on_step=on_step)
+    except (ResumeError, NonFiniteError, InitError, ConfigError, ValueError) as e:
+        bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    print(f"done: {summary['steps']} steps, final loss {summary['final'].get('total', float('nan')):.4f}, "
+          f"checkpoints in {args.out}/checkpoints")
+    return 0
