@@ -3,9 +3,12 @@
   python benchmarks/train_step.py --shards S --preset cpu-tiny [--steps 5]
   python benchmarks/train_step.py --shards S --preset light --steps 1
   python benchmarks/train_step.py --shards S --raster before --raster now   # the compositing loop, side by side
+  python benchmarks/train_step.py --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
 velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.
+Detection fine-tuning: data (key frames with boxes), encoder (backbone + neck + view transform), BEV
+head, targets + losses, backward.
 """
 
 from __future__ import annotations
@@ -103,6 +106,50 @@ def one(preset, shards, steps, raster="now"):
             "peak_mb": peak}
 
 
+def one_detection(preset, shards, steps):
+    from visionpad.detection.targets import batch_targets
+    from visionpad.model.detector import Detector
+    from visionpad.train.finetune import build_finetune_dataset
+
+    cfg = make_config(preset, ["task=detection", "init=scratch", "bev_flip=true", "bev_rot_deg=10"])
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    torch.manual_seed(0)
+    model = Detector(cfg).to(dev).train()
+    ds = build_finetune_dataset(cfg, shards, 0, 1, verify="none")
+    times = {k: [] for k in ("data", "encoder", "head", "losses", "backward", "total")}
+    base = rss_mb()
+    it = iter(StreamingLoader(ds))
+    for s in range(steps + 1):
+        t0 = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(StreamingLoader(ds))
+            batch = next(it)
+        batch = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        t1 = time.perf_counter()
+        with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
+            vol, _ = model.encode_batch(batch)
+            sync(); t2 = time.perf_counter()
+            out = model.det_head(vol)
+            sync(); t3 = time.perf_counter()
+            tg = batch_targets(batch["boxes"], cfg.grid_min, cfg.grid_max, cfg.grid_dims, cfg.det_min_overlap,
+                               cfg.det_min_radius, device=dev)
+            L = model.det_head.losses(out, tg)
+        sync(); t4 = time.perf_counter()
+        L["total"].backward()
+        sync(); t5 = time.perf_counter()
+        model.zero_grad(set_to_none=True)
+        if s == 0:
+            continue  # warm-up
+        for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0)):
+            times[k].append(v)
+    peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
+    return {"preset": preset, "task": "detection", "device": str(dev), "steps": steps,
+            **{k: statistics.median(v) for k, v in times.items()}, "peak_mb": peak}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--shards", required=True)
@@ -110,12 +157,27 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--one", action="store_true")
     ap.add_argument("--raster", action="append", choices=sorted(RASTER), help="compositing loop(s) (default: now)")
+    ap.add_argument("--task", default="pretrain", choices=["pretrain", "detection"])
     a = ap.parse_args()
     modes = a.raster or ["now"]
     if a.one:
-        print(json.dumps(one(a.preset[0], a.shards, a.steps, modes[0])))
+        r = one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection" else one(a.preset[0], a.shards, a.steps, modes[0])
+        print(json.dumps(r))
         return
     print(f"machine: {machine()}\n")
+    if a.task == "detection":
+        keys = ("data", "encoder", "head", "losses", "backward", "total")
+        print("| task | preset | device | " + " | ".join(f"{k} s" for k in keys) + " | peak MB |")
+        print("|---|---|---|" + "---|" * len(keys) + "---|")
+        for p in a.preset or ["cpu-tiny"]:
+            r = subprocess.run([sys.executable, __file__, "--shards", a.shards, "--preset", p, "--steps", str(a.steps),
+                                "--one", "--task", "detection"], capture_output=True, text=True)
+            if r.returncode:
+                print(f"| detection | {p} | failed: {r.stderr[-200:]!r} |")
+                continue
+            d = json.loads(r.stdout.strip().splitlines()[-1])
+            print(f"| detection | {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in keys) + f" | {d['peak_mb']:.0f} |")
+        return
     print("| preset | raster | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
           "losses s | backward s | total s | peak MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")

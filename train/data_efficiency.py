@@ -175,6 +175,8 @@ def verdicts(res: dict, key: str = "clipped") -> list[str]:
         d = p["NDS"][0] - c["NDS"][0]
         sep = abs(d) > p["NDS"][1] + c["NDS"][1]
         word = ("helps" if d > 0 else "hurts") if sep else "no separable difference"
+        if min(p["NDS"][2], c["NDS"][2]) < 2:
+            word = "one seed: no verdict"
         lines.append(f"- {frac:g} of the labels: pre-trained {p['NDS'][0]:.4f} vs scratch {c['NDS'][0]:.4f} NDS "
                      f"(difference {d:+.4f}; std {p['NDS'][1]:.4f} / {c['NDS'][1]:.4f}) -> **{word}**")
     return lines

@@ -31,13 +31,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
+    from visionpad.cli.training import train_with_bar
     from visionpad.config import ConfigError, make_config
-    from visionpad.train.checkpoint import ResumeError
     from visionpad.train.finetune import run_finetune
-    from visionpad.train.init import InitError
-    from visionpad.train.loop import NonFiniteError
 
     try:
         ov = [f"task={args.task}", f"init={args.init}", f"labels={args.labels}", *args.overrides]
@@ -47,21 +43,5 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    bar = tqdm(desc=f"finetune {args.task}", unit="step")
-
-    def on_step(step, total, rec):
-        bar.total = total
-        bar.n = step
-        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "heatmap", "reg") if k in rec}, refresh=False)
-        bar.refresh()
-
-    try:
-        summary = run_finetune(cfg, args.shards, args.out, resume=args.resume, on_step=on_step)
-    except (ResumeError, NonFiniteError, InitError, ConfigError, ValueError) as e:
-        bar.close()
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    bar.close()
-    print(f"done: {summary['steps']} steps, final loss {summary['final'].get('total', float('nan')):.4f}, "
-          f"checkpoints in {args.out}/checkpoints")
-    return 0
+    return train_with_bar(f"finetune {args.task}", ("total", "heatmap", "reg"),
+                          lambda on_step: run_finetune(cfg, args.shards, args.out, resume=args.resume, on_step=on_step))

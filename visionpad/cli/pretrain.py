@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import sys
 
-from tqdm import tqdm
-
 from visionpad.config import ConfigError, make_config
 
 HELP = "self-supervised pre-training"
@@ -30,8 +28,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from visionpad.train.checkpoint import ResumeError
-    from visionpad.train.pretrain import NonFiniteError, run_pretrain
+    from visionpad.cli.training import train_with_bar
+    from visionpad.train.pretrain import run_pretrain
 
     try:
         ov = list(args.overrides)
@@ -43,22 +41,5 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    bar = tqdm(desc="pretrain", unit="step")
-
-    def on_step(step, total, rec):
-        bar.total = total
-        bar.n = step
-        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "img", "vel", "pc") if k in rec} |
-                        ({"samples/s": f"{rec['samples_per_s']:.2f}"} if "samples_per_s" in rec else {}), refresh=False)
-        bar.refresh()
-
-    try:
-        summary = run_pretrain(cfg, args.shards, args.out, resume=args.resume, on_step=on_step)
-    except (ResumeError, NonFiniteError, ValueError) as e:
-        bar.close()
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    bar.close()
-    print(f"done: {summary['steps']} steps, final loss {summary['final'].get('total', float('nan')):.4f}, "
-          f"checkpoints in {args.out}/checkpoints")
-    return 0
+    return train_with_bar("pretrain", ("total", "img", "vel", "pc"),
+                          lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=args.resume, on_step=on_step))

@@ -1,0 +1,46 @@
+"""The data-efficiency experiment: its summary and verdicts, and one tiny end-to-end run."""
+
+import json
+
+import pytest
+
+from visionpad.train.data_efficiency import ExperimentOptions, run_experiment, summarise, table, verdicts
+
+
+def _res(nds):  # {(fraction, init): [nds per seed]}
+    runs = []
+    for (f, init), vals in nds.items():
+        for s, v in enumerate(vals):
+            m = {"nds": v, "map": v / 2, "tp_errors": {"trans_err": 0.5, "orient_err": 0.7}}
+            runs.append({"fraction": f, "init": init, "seed": s, "clipped": m, "official": m})
+    return {"runs": runs}
+
+
+def test_summary_and_verdicts():
+    res = _res({(0.1, "pretrained"): [0.30, 0.32, 0.34], (0.1, "scratch"): [0.10, 0.12, 0.14],
+                (1.0, "pretrained"): [0.40, 0.50, 0.45], (1.0, "scratch"): [0.44, 0.46, 0.48]})
+    s = summarise(res)
+    assert s[(0.1, "pretrained")]["NDS"][0] == pytest.approx(0.32) and s[(0.1, "pretrained")]["NDS"][2] == 3
+    assert s[(0.1, "scratch")]["mAP"][0] == pytest.approx(0.06)
+    v = verdicts(res)
+    assert "**helps**" in v[0] and "**no separable difference**" in v[1]
+    assert "**hurts**" in verdicts(_res({(0.5, "pretrained"): [0.1, 0.1], (0.5, "scratch"): [0.3, 0.3]}))[0]
+    assert "no verdict" in verdicts(_res({(0.5, "pretrained"): [0.4], (0.5, "scratch"): [0.1]}))[0]
+    t = table(res, "clipped")
+    assert len(t) == 2 + 4 and t[2].startswith("| 0.1 | pretrained | 0.3200 ± 0.0163")
+
+
+@pytest.mark.slow
+def test_tiny_experiment_end_to_end(tmp_path):
+    opt = ExperimentOptions(out=str(tmp_path / "de"), scenes=5, seconds=1.5, width=64, height=36, pretrain_steps=2,
+                            fractions=(0.5, 1.0), seeds=(0,), epochs=1)
+    res = run_experiment(opt)
+    assert len(res["runs"]) == 4 and {r["init"] for r in res["runs"]} == {"pretrained", "scratch"}
+    for r in res["runs"]:
+        assert 0 <= r["clipped"]["nds"] <= 1 and r["steps"] == len(r["scenes"]) * 3  # 1 epoch of 3 key frames a scene
+    small = {r["fraction"]: set(r["scenes"]) for r in res["runs"] if r["init"] == "scratch"}
+    assert small[0.5] < small[1.0]
+    out = tmp_path / "de"
+    assert (out / "nds_vs_labels.png").stat().st_size > 1000 and "## NDS vs label fraction" in (out / "report.md").read_text()
+    again = run_experiment(opt)  # everything is kept: a re-run reads it back
+    assert json.dumps(again["runs"]) == json.dumps(res["runs"])
