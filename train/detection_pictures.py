@@ -14,6 +14,7 @@ from visionpad.detection.classes import CLASS_COLORS_BGR, DETECTION_CLASSES, det
 from visionpad.geometry.poses import invert_rigid_np
 
 PIXELS_PER_M = 8
+CAMERA_PICTURE_SCALE = 4     # camera pictures are drawn at 4x the stored image (cpu-tiny worlds are 160x90)
 PICTURE_MIN_SCORE = 0.3      # predictions drawn (every prediction counts in the metrics)
 MIN_PROJECT_DEPTH_M = 0.2    # box corners closer to the camera plane are not projected
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -76,36 +77,53 @@ def bev_picture(gt: dict, pred: dict, grid_min, grid_max, title: str = "") -> np
                 front = px[:2].mean(0).astype(int)
                 centre = np.round(to_px(np.asarray(boxes["center"][k][None, :2]))[0]).astype(int)
                 cv2.line(img, tuple(centre), tuple(front), col, 1, cv2.LINE_AA)
-    band = np.full((44, Wp, 3), 0, np.uint8)
-    cv2.putText(band, title or "BEV: ground truth thin, predictions thick (heading mark)", (4, 16), FONT, 0.42,
+    names = [n for n in DETECTION_CLASSES if n in drawn]
+    widths = [cv2.getTextSize(n, FONT, 0.38, 1)[0][0] + 10 for n in names]
+    rows, x = [[]], 4
+    for n, w in zip(names, widths):  # the legend wraps to the picture's width
+        if x + w > Wp and rows[-1]:
+            rows.append([])
+            x = 4
+        rows[-1].append((n, x))
+        x += w
+    band = np.zeros((24 + 16 * len(rows), Wp, 3), np.uint8)
+    cv2.putText(band, title or "BEV: ground truth thin, predictions thick (heading mark)", (4, 16), FONT, 0.38,
                 (255, 255, 255), 1, cv2.LINE_AA)
-    x = 4
-    for name in DETECTION_CLASSES:
-        if name in drawn:
-            cv2.putText(band, name, (x, 36), FONT, 0.38, CLASS_COLORS_BGR[name], 1, cv2.LINE_AA)
-            x += 9 * len(name) + 8
+    for r, row in enumerate(rows):
+        for n, x in row:
+            cv2.putText(band, n, (x, 34 + 16 * r), FONT, 0.38, CLASS_COLORS_BGR[n], 1, cv2.LINE_AA)
     return np.concatenate([band, img], 0)
 
 
-def camera_picture(image_rgb: np.ndarray, K: np.ndarray, T_ref_cam: np.ndarray, pred: dict, name: str) -> np.ndarray:
-    """One camera image (RGB [H, W, 3] uint8, OpenCV K) with the predicted boxes' edges projected (BGR)."""
-    pred = _np_boxes(pred)
-    img = np.ascontiguousarray(image_rgb[..., ::-1])
+def camera_picture(image_rgb: np.ndarray, K: np.ndarray, T_ref_cam: np.ndarray, pred: dict, name: str,
+                   gt: dict | None = None, scale: int = CAMERA_PICTURE_SCALE) -> np.ndarray:
+    """One camera image (RGB [H, W, 3] uint8, OpenCV K) enlarged ``scale`` times, with the predicted boxes'
+    edges (score >= PICTURE_MIN_SCORE, class colours) and, if given, the ground truth (thin, grey) projected."""
+    from visionpad.geometry.camera import scale_K
+
+    img = cv2.resize(np.ascontiguousarray(image_rgb[..., ::-1]), None, fx=scale, fy=scale,
+                     interpolation=cv2.INTER_LINEAR)
+    Ks = np.asarray(scale_K(np.asarray(K, np.float64), scale, scale))
     T_cam_ref = invert_rigid_np(np.asarray(T_ref_cam, np.float64))
     edges = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
-    for k in range(len(pred["score"])):
-        if pred["score"][k] < PICTURE_MIN_SCORE:
+    for boxes, is_pred in ((gt, False), (pred, True)):
+        if boxes is None:
             continue
-        c = box_corners(pred["center"][k], pred["size_wlh"][k], pred["yaw"][k]) @ T_cam_ref[:3, :3].T + T_cam_ref[:3, 3]
-        if (c[:, 2] < MIN_PROJECT_DEPTH_M).any():
-            continue
-        uv = (c @ np.asarray(K, np.float64).T)[:, :2] / c[:, 2:3]
-        col = CLASS_COLORS_BGR[DETECTION_CLASSES[int(pred["label"][k])]]
-        for a, b in edges:
-            cv2.line(img, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), col, 1, cv2.LINE_AA)
-    band = np.zeros((20, img.shape[1], 3), np.uint8)
-    cv2.putText(band, f"{name}: predictions (score >= {PICTURE_MIN_SCORE})", (4, 14), FONT, 0.4, (255, 255, 255), 1,
-                cv2.LINE_AA)
+        boxes = _np_boxes(boxes)
+        for k in range(len(boxes["score"])):
+            if boxes["score"][k] < PICTURE_MIN_SCORE:
+                continue
+            c = box_corners(boxes["center"][k], boxes["size_wlh"][k], boxes["yaw"][k]) @ T_cam_ref[:3, :3].T + T_cam_ref[:3, 3]
+            if (c[:, 2] < MIN_PROJECT_DEPTH_M).any():
+                continue
+            uv = (c @ Ks.T)[:, :2] / c[:, 2:3]
+            col = CLASS_COLORS_BGR[DETECTION_CLASSES[int(boxes["label"][k])]] if is_pred else (170, 170, 170)
+            for a, b in edges:
+                cv2.line(img, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), col,
+                         2 if is_pred else 1, cv2.LINE_AA)
+    band = np.zeros((24, img.shape[1], 3), np.uint8)
+    cv2.putText(band, f"{name}: predictions (score >= {PICTURE_MIN_SCORE}) in class colours, ground truth grey",
+                (4, 17), FONT, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return np.concatenate([band, img], 0)
 
 

@@ -59,10 +59,10 @@ def predict(model, cfg, shards: str, split: str, max_samples: int | None = None,
         if picture_dir is not None and n < pictures:
             gt = gt_as_detections(batch["boxes"][0])
             bev = bev_picture(gt, det, cfg.grid_min, cfg.grid_max, title=f"{batch['scene_name'][0]} {tok[:8]}: "
-                              "ground truth thin, predictions thick")
+                              "GT thin, predictions thick")
             img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
             # the first camera's own ego pose is the reference frame, so its T_ref_cam is its T_ego_cam
-            cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, ds.channels[0])
+            cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, ds.channels[0], gt)
             write_png(picture_dir / f"{tok}_bev.png", bev)
             write_png(picture_dir / f"{tok}_{ds.channels[0]}.png", cam)
         if max_samples and n + 1 >= max_samples:

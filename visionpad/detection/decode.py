@@ -3,10 +3,16 @@ class and cell, then each peak's regression gives its box. No NMS: a peak is one
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
 from visionpad.detection.targets import bev_cell
+
+# decoded sizes are clamped to [5 cm, 25 m] (beyond every nuScenes class; a trailer is ~12 m): an untrained
+# head's log-size can be anything, and exp() of it would overflow into boxes the size of the map
+LOG_SIZE_MIN, LOG_SIZE_MAX = math.log(0.05), math.log(25.0)
 
 
 def decode(heatmap_logits: torch.Tensor,  # [B, n_cls, X, Y]
@@ -31,7 +37,7 @@ def decode(heatmap_logits: torch.Tensor,  # [B, n_cls, X, Y]
         keep = score[b] > 0  # a suppressed (non-maximum) cell scores exactly 0
         out.append({"score": score[b][keep], "label": label[b][keep],
                     "center": torch.stack([x, y, rb[2]], -1)[keep],
-                    "size_wlh": rb[3:6].T.exp()[keep],
+                    "size_wlh": rb[3:6].T.clamp(LOG_SIZE_MIN, LOG_SIZE_MAX).exp()[keep],
                     "yaw": torch.atan2(rb[6], rb[7])[keep],
                     "velocity": rb[8:10].T[keep]})
     return out
