@@ -41,6 +41,15 @@ Stored as ``[B, C, X, Y, Z]``; voxel (i, j, k) has its centre at
 stored as D, H, W the grid's last axis holds normalised (z, y, x).
 See :func:`visionpad.geometry.voxels.metric_to_grid_sample`.
 
+Boxes
+-----
+Annotations (shards, submissions) are global-frame nuScenes boxes: centre, size (w, l, h), rotation
+quaternion. Models and their targets use the *reference ego frame*, the ego pose of the current
+frame's first camera (CAM_FRONT), the frame the volume lives in; there a box is centre (x, y, z),
+size (w, l, h), yaw about +z measured from +x (heading = the length axis), velocity (vx, vy) m/s.
+The LIDAR_TOP key frame's ego pose is another frame (its sweep and CAM_FRONT's exposure are ~35 ms
+apart); the devkit measures detection ranges from it.
+
 Time
 ----
 Timestamps are integer microseconds (int64); time differences for velocities are seconds (float).
