@@ -9,8 +9,6 @@ re-running continues where it stopped.
 
 from __future__ import annotations
 
-HELP = "pre-trained vs scratch detection at 10/25/50/100 % labels -> report.md"
-
 
 def add_arguments(p):
     from visionpad.train.data_efficiency import ExperimentOptions

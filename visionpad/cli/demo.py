@@ -12,8 +12,6 @@ from tqdm import tqdm
 
 from visionpad.train.demo import DemoOptions
 
-HELP = "synth -> prep -> pretrain -> evaluate -> report.md"
-
 
 def add_arguments(p):
     d = DemoOptions()

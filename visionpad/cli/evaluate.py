@@ -17,8 +17,6 @@ from __future__ import annotations
 
 from visionpad.io_utils import atomic_write_json
 
-HELP = "depth / image / velocity metrics, or nuScenes detection NDS/mAP, of a checkpoint"
-
 
 def add_arguments(p):
     p.add_argument("--task", default="depth", choices=["depth", "detection"])

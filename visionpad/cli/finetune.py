@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import sys
 
-HELP = "fine-tune on a downstream task (detection) with a label fraction"
-
 
 def add_arguments(p):
     p.add_argument("--task", default="detection", choices=["detection"])

@@ -18,8 +18,6 @@ from tqdm import tqdm
 from visionpad.prep import PrepError, PrepOptions, run_prep
 from visionpad.prep.run import parse_image_size
 
-HELP = "nuScenes -> Arrow shards"
-
 
 def add_arguments(p):
     p.add_argument("--dataroot", required=True)

@@ -13,8 +13,6 @@ import sys
 
 from visionpad.config import ConfigError, make_config
 
-HELP = "self-supervised pre-training"
-
 
 def add_arguments(p):
     p.add_argument("--shards", required=True)

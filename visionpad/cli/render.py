@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from tqdm import tqdm
 
-HELP = "export rendered RGB and depth"
-
 
 def add_arguments(p):
     p.add_argument("--checkpoint", required=True)

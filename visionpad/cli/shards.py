@@ -13,8 +13,6 @@ from visionpad.prep.dump import dump_jsonl, info_rows
 from visionpad.prep.errors import ShardError
 from visionpad.prep.index import verify
 
-HELP = "verify / info / dump a shard folder"
-
 
 def add_arguments(p):
     p.add_argument("action", choices=["verify", "info", "dump"])

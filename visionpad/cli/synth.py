@@ -11,8 +11,6 @@ from tqdm import tqdm
 
 from visionpad.synth import SynthOptions, generate
 
-HELP = "write the synthetic world in nuScenes layout"
-
 
 def add_arguments(p):
     d = SynthOptions(out="")
