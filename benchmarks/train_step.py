@@ -32,6 +32,15 @@ from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
 from visionpad.model import VisionPAD  # noqa: E402
 
 
+def batches(ds, dev):
+    """Batches on ``dev`` forever (the dataset restarts when it ends)."""
+    from visionpad.train.loop import to_device
+
+    while True:
+        for batch in StreamingLoader(ds):
+            yield to_device(batch, dev)
+
+
 RASTER = {"now": {}, "before": dict(chunk_backward="checkpoint", tile_buckets=False)}  # before: sessions 1-3
 
 
@@ -49,7 +58,7 @@ def one(preset, shards, steps, raster="now"):
     ds = AdjacentFrameDataset(shards, batch_size=1, verify="none", augment=AugmentConfig(mask_ratio=cfg.mask_ratio))
     times = {k: [] for k in ("data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total")}
     base = rss_mb()
-    it = iter(StreamingLoader(ds))
+    it = batches(ds, dev)
     # time the parts by wrapping the module methods the forward calls
     orig = {"warped": model.warped_renders}
     cur = {}
@@ -74,14 +83,7 @@ def one(preset, shards, steps, raster="now"):
     model.encode, model.warped_renders = enc, warped
     for s in range(steps + 1):
         t0 = time.perf_counter()
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(StreamingLoader(ds))
-            batch = next(it)
-        batch = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-        batch["adjacent"] = {o: {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in a.items()}
-                             for o, a in batch["adjacent"].items()}
+        batch = next(it)
         t1 = time.perf_counter()
         with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
             out = model(batch)
@@ -119,15 +121,10 @@ def one_detection(preset, shards, steps):
     ds = build_finetune_dataset(cfg, shards, 0, 1, verify="none")
     times = {k: [] for k in ("data", "encoder", "head", "losses", "backward", "total")}
     base = rss_mb()
-    it = iter(StreamingLoader(ds))
+    it = batches(ds, dev)
     for s in range(steps + 1):
         t0 = time.perf_counter()
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(StreamingLoader(ds))
-            batch = next(it)
-        batch = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        batch = next(it)
         t1 = time.perf_counter()
         with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
             vol, _ = model.encode_batch(batch)

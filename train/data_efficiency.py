@@ -31,6 +31,8 @@ logger = logging.getLogger(__name__)
 # the demo's pre-training recipe: from scratch on 2 cores the released code's weights, no input masking
 PRETRAIN_RECIPE = ("mask_ratio=0",)
 PRETRAIN_LOSS_PRESET = "released-code"
+TP_COLUMNS = (("mATE", "trans_err"), ("mASE", "scale_err"), ("mAOE", "orient_err"), ("mAVE", "vel_err"),
+              ("mAAE", "attr_err"))
 
 
 @dataclass
@@ -149,36 +151,37 @@ def summarise(res: dict, key: str = "clipped") -> dict:
     out = {}
     for g, ms in groups.items():
         vals = {"NDS": [m["nds"] for m in ms], "mAP": [m["map"] for m in ms],
-                "mATE": [m["tp_errors"]["trans_err"] for m in ms], "mAOE": [m["tp_errors"]["orient_err"] for m in ms]}
+                **{name: [m["tp_errors"][k] for m in ms] for name, k in TP_COLUMNS if k in ms[0]["tp_errors"]}}
         out[g] = {k: (float(np.mean(v)), float(np.std(v)), len(v)) for k, v in vals.items()}
     return out
 
 
 def table(res: dict, key: str) -> list[str]:
     s = summarise(res, key)
-    lines = ["| labels | init | NDS | mAP | mATE | mAOE | seeds |", "|---|---|---|---|---|---|---|"]
+    cols = ["NDS", "mAP"] + [c for c, _ in TP_COLUMNS if c in next(iter(s.values()))]
+    lines = ["| labels | init | " + " | ".join(cols) + " | seeds |", "|---|---|" + "---|" * len(cols) + "---|"]
     for (frac, init), m in sorted(s.items(), key=lambda kv: (kv[0][0], kv[0][1] != "pretrained")):
-        f = lambda k: f"{m[k][0]:.4f} ± {m[k][1]:.4f}"
-        lines.append(f"| {frac:g} | {init} | {f('NDS')} | {f('mAP')} | {f('mATE')} | {f('mAOE')} | {m['NDS'][2]} |")
+        lines.append(f"| {frac:g} | {init} | " + " | ".join(f"{m[c][0]:.4f} ± {m[c][1]:.4f}" for c in cols) +
+                     f" | {m['NDS'][2]} |")
     return lines
 
 
-def verdicts(res: dict, key: str = "clipped") -> list[str]:
-    """Per fraction: does pre-training help, i.e. is the pre-trained mean NDS above scratch's by more
-    than the two standard deviations added (non-overlapping +-1 std intervals)?"""
+def verdicts(res: dict, key: str = "clipped", metric: str = "NDS") -> list[str]:
+    """Per fraction: does pre-training help, i.e. is the pre-trained mean ``metric`` above scratch's by
+    more than the two standard deviations added (non-overlapping +-1 std intervals)?"""
     s = summarise(res, key)
     lines = []
     for frac in sorted({f for f, _ in s}):
         p, c = s.get((frac, "pretrained")), s.get((frac, "scratch"))
         if not p or not c:
             continue
-        d = p["NDS"][0] - c["NDS"][0]
-        sep = abs(d) > p["NDS"][1] + c["NDS"][1]
+        d = p[metric][0] - c[metric][0]
+        sep = abs(d) > p[metric][1] + c[metric][1]
         word = ("helps" if d > 0 else "hurts") if sep else "no separable difference"
-        if min(p["NDS"][2], c["NDS"][2]) < 2:
+        if min(p[metric][2], c[metric][2]) < 2:
             word = "one seed: no verdict"
-        lines.append(f"- {frac:g} of the labels: pre-trained {p['NDS'][0]:.4f} vs scratch {c['NDS'][0]:.4f} NDS "
-                     f"(difference {d:+.4f}; std {p['NDS'][1]:.4f} / {c['NDS'][1]:.4f}) -> **{word}**")
+        lines.append(f"- {frac:g} of the labels: pre-trained {p[metric][0]:.4f} vs scratch {c[metric][0]:.4f} {metric} "
+                     f"(difference {d:+.4f}; std {p[metric][1]:.4f} / {c[metric][1]:.4f}) -> **{word}**")
     return lines
 
 
@@ -189,18 +192,18 @@ def plot(res: dict, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
-    for ax, key, title in zip(axes, ("clipped", "official"), ("class ranges clipped to the grid", "detection_cvpr_2019")):
-        s = summarise(res, key)
+    s = summarise(res, "clipped")
+    for ax, metric in zip(axes, ("NDS", "mAP")):
         for init, style in (("pretrained", "o-"), ("scratch", "s--")):
             fr = sorted(f for f, i in s if i == init)
-            ax.errorbar(fr, [s[(f, init)]["NDS"][0] for f in fr], yerr=[s[(f, init)]["NDS"][1] for f in fr],
+            ax.errorbar(fr, [s[(f, init)][metric][0] for f in fr], yerr=[s[(f, init)][metric][1] for f in fr],
                         fmt=style, capsize=3, label=f"{init} encoder")
         ax.set_xscale("log")
         ax.set_xticks(sorted({f for f, _ in s}))
         ax.set_xticklabels([f"{f:g}" for f in sorted({f for f, _ in s})])
         ax.set_xlabel("fraction of labelled train scenes")
-        ax.set_ylabel("NDS (mean ± std over seeds)")
-        ax.set_title(f"val NDS, {title}", fontsize=9)
+        ax.set_ylabel(f"{metric} (mean ± std over seeds)")
+        ax.set_title(f"val {metric}, class ranges clipped to the grid's reach", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -220,9 +223,9 @@ def write_report(res: dict, path: Path) -> None:
              f"Fine-tuning: {sched}; seeds {list(o['seeds'])}; overrides {list(o['finetune_overrides'])}.",
              f"Time: data {res['timing_s']['data_s']:.0f} s, pre-training {res['timing_s']['pretrain_s']:.0f} s, "
              f"fine-tuning + evaluation {res['timing_s']['finetune_s']:.0f} s.", "",
-             "## NDS vs label fraction", "", "![NDS vs labels](nds_vs_labels.png)", "",
+             "## NDS and mAP vs label fraction", "", "![NDS and mAP vs labels](nds_vs_labels.png)", "",
              "## Val metrics, class ranges clipped to the grid's reach (the model cannot see farther)", "",
-             *table(res, "clipped"), "", *verdicts(res, "clipped"), "",
+             *table(res, "clipped"), "", *verdicts(res, "clipped", "mAP"), *verdicts(res, "clipped", "NDS"), "",
              "## Val metrics, detection_cvpr_2019 as defined (ranges up to 50 m)", "", *table(res, "official"), "",
-             *verdicts(res, "official"), ""]
+             *verdicts(res, "official", "mAP"), *verdicts(res, "official", "NDS"), ""]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())

@@ -11,7 +11,8 @@ def _res(nds):  # {(fraction, init): [nds per seed]}
     runs = []
     for (f, init), vals in nds.items():
         for s, v in enumerate(vals):
-            m = {"nds": v, "map": v / 2, "tp_errors": {"trans_err": 0.5, "orient_err": 0.7}}
+            m = {"nds": v, "map": v / 2, "tp_errors": {"trans_err": 0.5, "scale_err": 0.3, "orient_err": 0.7,
+                                                        "vel_err": 0.9, "attr_err": 0.4}}
             runs.append({"fraction": f, "init": init, "seed": s, "clipped": m, "official": m})
     return {"runs": runs}
 
@@ -26,8 +27,10 @@ def test_summary_and_verdicts():
     assert "**helps**" in v[0] and "**no separable difference**" in v[1]
     assert "**hurts**" in verdicts(_res({(0.5, "pretrained"): [0.1, 0.1], (0.5, "scratch"): [0.3, 0.3]}))[0]
     assert "no verdict" in verdicts(_res({(0.5, "pretrained"): [0.4], (0.5, "scratch"): [0.1]}))[0]
+    assert "0.1600 vs scratch 0.0600 mAP" in verdicts(res, "clipped", "mAP")[0]
     t = table(res, "clipped")
-    assert len(t) == 2 + 4 and t[2].startswith("| 0.1 | pretrained | 0.3200 ± 0.0163")
+    assert len(t) == 2 + 4 and t[2].startswith("| 0.1 | pretrained | 0.3200 ± 0.0163 | 0.1600 ± 0.0082 | 0.5000")
+    assert "mAVE" in t[0] and t[2].count("±") == 7
 
 
 @pytest.mark.slow

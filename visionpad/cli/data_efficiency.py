@@ -57,6 +57,6 @@ def run(args) -> int:
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print("\n".join(table(res, "clipped") + [""] + verdicts(res, "clipped")))
+    print("\n".join(table(res, "clipped") + [""] + verdicts(res, "clipped", "mAP") + verdicts(res, "clipped", "NDS")))
     print(f"report: {opt.out}/report.md")
     return 0
