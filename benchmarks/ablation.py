@@ -28,7 +28,7 @@ from common import machine  # noqa: E402
 
 from visionpad.config import make_config  # noqa: E402
 from visionpad.train.evaluate import evaluate  # noqa: E402
-from visionpad.train.finetune import default_splits  # noqa: E402
+from visionpad.datasets.splits import default_splits  # noqa: E402
 from visionpad.train.pretrain import run_pretrain  # noqa: E402
 
 VARIANTS = {

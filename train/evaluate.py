@@ -11,6 +11,7 @@ import torch
 
 from visionpad.config import config_from_dict
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
+from visionpad.datasets.splits import trained_scenes_scored
 from visionpad.geometry.poses import invert_rigid_np
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.model import VisionPAD
@@ -89,6 +90,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     max_depth = max_depth or default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", with_lidar=True, with_boxes=True,
                               split=split, verify="size")
+    leaked = trained_scenes_scored(checkpoint, ds.scene_names)
     root = Path(dataroot or ds.src.index["source"]["dataroot"])
     gt_dir = root / "visionpad_gt" / "images"
     has_gt = gt_dir.is_dir()
@@ -139,7 +141,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
         n += 1
         if max_samples and n >= max_samples:
             break
-    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": n,
+    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": n, "trained_scenes_scored": leaked,
            "depth_lidar": lid.result(), "image": {"psnr": float(np.mean(psnrs)) if psnrs else None,
                                                    "l1": float(np.mean(l1s)) if l1s else None}}
     if has_gt:

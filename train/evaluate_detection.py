@@ -23,7 +23,7 @@ from visionpad.io_utils import atomic_write_json
 from visionpad.model.detector import Detector
 from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections, write_png
-from visionpad.train.finetune import default_splits
+from visionpad.datasets.splits import default_splits, trained_scenes_scored
 
 logger = logging.getLogger(__name__)
 TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
@@ -46,9 +46,11 @@ def grid_reach_m(cfg) -> float:
 
 @torch.no_grad()
 def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
-            picture_dir: Path | None = None) -> dict:
+            picture_dir: Path | None = None, checkpoint=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size")
+    if checkpoint is not None:
+        trained_scenes_scored(checkpoint, ds.scene_names)
     results = {}
     for n, batch in enumerate(StreamingLoader(ds)):
         out = model(batch)
@@ -140,7 +142,7 @@ def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_di
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_detection_{split}")
     source = ShardSource(shards, verify="size").index["source"]
     nusc = NuScenes(source["version"], dataroot or source["dataroot"], verbose=False)
-    results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures")
+    results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures", checkpoint)
     out_dir.mkdir(parents=True, exist_ok=True)
     result_path = out_dir / "results_nusc.json"
     atomic_write_json(result_path, make_submission(results), indent=None)

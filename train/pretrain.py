@@ -6,6 +6,7 @@ from pathlib import Path
 
 from visionpad.config import Config
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig
+from visionpad.datasets.splits import resolve_train_split
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.model import VisionPAD
 from visionpad.train.checkpoint import load_checkpoint
@@ -17,7 +18,8 @@ def build_dataset(cfg: Config, shards: str, rank: int, world: int) -> AdjacentFr
     offsets = tuple(sorted(set(cfg.offsets) | ({cfg.warp_offset} if cfg.use_velocity else set())))
     aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, mask_ratio=cfg.mask_ratio, mask_patch=cfg.mask_patch)
     return AdjacentFrameDataset(shards, subset=cfg.subset, subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True,
-                                offsets=offsets, augment=aug, split=cfg.train_split or None, anchor=cfg.anchor,
+                                offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
+                                anchor=cfg.anchor,
                                 batch_size=cfg.batch_size,
                                 world_size=world, rank=rank, verify="sha256" if rank == 0 else "size")
 

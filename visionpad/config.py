@@ -80,7 +80,8 @@ class Config:
     grad_clip: float = 35.0
     max_steps: int = 0                      # 0 = epochs decide; bounds a run without changing the schedule
     schedule_steps: int = 0                 # length of the lr schedule; 0 = epochs x steps per epoch
-    train_split: str = ""                   # devkit split of the training scenes ("" = every scene in the shards)
+    train_split: str = ""                   # devkit split of the training scenes; "" = the train split of the shards'
+                                            # version (mini_train, train), so val scenes never train; "all" = every scene
     anchor: str = "keyframes"               # training samples: key frames (~2 Hz, the paper's) or every sweep (~12 Hz)
     nonfinite_patience: int = 5
     log_every: int = 10
