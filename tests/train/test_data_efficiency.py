@@ -44,6 +44,6 @@ def test_tiny_experiment_end_to_end(tmp_path):
     small = {r["fraction"]: set(r["scenes"]) for r in res["runs"] if r["init"] == "scratch"}
     assert small[0.5] < small[1.0]
     out = tmp_path / "de"
-    assert (out / "nds_vs_labels.png").stat().st_size > 1000 and "## NDS vs label fraction" in (out / "report.md").read_text()
+    assert (out / "nds_vs_labels.png").stat().st_size > 1000 and "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
     again = run_experiment(opt)  # everything is kept: a re-run reads it back
     assert json.dumps(again["runs"]) == json.dumps(res["runs"])
