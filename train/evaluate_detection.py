@@ -16,14 +16,14 @@ import torch
 
 from visionpad.config import config_from_dict
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.datasets.shards import ShardSource
+from visionpad.datasets.splits import default_splits, trained_scenes_scored
+from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
 from visionpad.model.detector import Detector
 from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections, write_png
-from visionpad.datasets.splits import default_splits, trained_scenes_scored
 
 logger = logging.getLogger(__name__)
 TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")

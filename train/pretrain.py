@@ -10,7 +10,7 @@ from visionpad.datasets.splits import resolve_train_split
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.model import VisionPAD
 from visionpad.train.checkpoint import load_checkpoint
-from visionpad.train.loop import NonFiniteError, Task, run_training, setup_distributed  # noqa: F401 (re-exported)
+from visionpad.train.loop import Task, run_training
 from visionpad.train.previews import write_preview
 
 

@@ -7,7 +7,8 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.train.checkpoint import ResumeError, check_compatible, load_checkpoint
-from visionpad.train.pretrain import NonFiniteError, run_pretrain
+from visionpad.train.loop import NonFiniteError
+from visionpad.train.pretrain import run_pretrain
 
 TINY = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
         "vel_hidden=8", "gs_hidden=16", "warmup_steps=2", "log_every=1", "preview_every=2", "ckpt_every=100",
