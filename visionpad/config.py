@@ -169,7 +169,13 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
         k, v = item.split("=", 1)
         k = k.strip().replace("-", "_")
         if k not in by_name:
-            close = [n for n in by_name if k in n or n in k][:5]
+            import difflib
+
+            # the key's initials (learning_rate -> lr), substrings (lr -> backbone_lr_mult), close spellings
+            initials = "".join(w[0] for w in k.split("_") if w)
+            close = list(dict.fromkeys([n for n in by_name if n == initials] +
+                                       [n for n in by_name if k in n or n in k] +
+                                       difflib.get_close_matches(k, list(by_name), n=3, cutoff=0.6)))[:5]
             raise ConfigError(f"unknown config key {k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
         changes[k] = _coerce(by_name[k], v.strip())
     cfg = dataclasses.replace(cfg, **changes)

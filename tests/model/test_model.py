@@ -149,6 +149,10 @@ def test_config_presets_and_overrides(tmp_path):
     assert (make_config("paper").w_img, make_config("paper").grid_dims) == (0.5, (180, 180, 5))
     with pytest.raises(ConfigError, match="unknown config key 'lrr'"):
         make_config("cpu-tiny", ["lrr=1"])
+    with pytest.raises(ConfigError, match=r"'learning_rate' \(did you mean lr\?\)"):  # the initials
+        make_config("cpu-tiny", ["learning_rate=1e-3"])
+    with pytest.raises(ConfigError, match=r"did you mean weight_decay\?"):  # the closest spelling
+        make_config("cpu-tiny", ["weightdecay=0"])
     with pytest.raises(ConfigError, match="expects int"):
         make_config("cpu-tiny", ["epochs=abc"])
     with pytest.raises(ConfigError, match="unknown preset"):
