@@ -18,11 +18,12 @@ from visionpad.model.detector import Detector
 from visionpad.train.init import load_encoder
 from visionpad.train.loop import Task, run_training
 
+
 def build_finetune_dataset(cfg: Config, shards: str, rank: int, world: int, verify: str = "sha256"):
     aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, bev_flip=cfg.bev_flip)
     return AdjacentFrameDataset(shards, subset=cfg.labels, subset_seed=cfg.labels_seed, seed=cfg.seed, shuffle=True,
-                                offsets=(), augment=aug, split=resolve_train_split(cfg.train_split, shards), anchor="keyframes",
-                                batch_size=cfg.batch_size, world_size=world, rank=rank, with_boxes=True,
+                                offsets=(), augment=aug, split=resolve_train_split(cfg.train_split, shards),
+                                anchor="keyframes", batch_size=cfg.batch_size, world_size=world, rank=rank, with_boxes=True,
                                 verify=verify)
 
 
