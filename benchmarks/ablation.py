@@ -75,7 +75,8 @@ def main():
                                                     f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"],
                                   loss_preset=a.loss_preset)
                 t = time.time()
-                run_pretrain(cfg, a.shards, str(out / tag), resume=(out / tag / "checkpoints" / "last.pt").exists())
+                run_pretrain(cfg, a.shards, str(out / tag), resume=(out / tag / "checkpoints" / "last.pt").exists(),
+                             overwrite=True)
                 res = evaluate(out / tag / "checkpoints" / "last.pt", a.shards, split=val_split)
                 res["train_seconds"] = time.time() - t
                 return res
@@ -91,7 +92,8 @@ def main():
                                                    f"labels={a.downstream}", f"seed={seed}", f"train_split={train_split}",
                                                    f"epochs={a.finetune_epochs}", "preview_every=0", "bev_rot_deg=10",
                                                    "bev_flip=true"])
-                    run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists())
+                    run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
+                                 overwrite=True)
                     r = evaluate_detection(rd / "checkpoints" / "last.pt", a.shards, val_split, pictures=0)
                     return {"official": r["official"], "clipped": r["clipped"]}
 

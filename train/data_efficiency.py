@@ -101,7 +101,8 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     pt_dir = out / "pretrain"
     pt_last = pt_dir / "checkpoints" / "last.pt"
     stage(f"pretrain: {opt.pretrain_steps} steps on the train scenes")
-    run_pretrain(pcfg, str(shards), str(pt_dir), resume=pt_last.exists())  # returns at once when finished
+    # resumes (returns at once when finished); a folder without last.pt holds only an interrupted start
+    run_pretrain(pcfg, str(shards), str(pt_dir), resume=pt_last.exists(), overwrite=True)
     torch.manual_seed(pcfg.seed)
     untrained = out / "pretrain_untrained.pt"
     if not untrained.exists():
@@ -127,7 +128,8 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                 def one(cfg=cfg, rd=rd, tag=tag):
                     stage(f"finetune {tag}")
                     t = time.time()
-                    s = run_finetune(cfg, str(shards), str(rd), resume=(rd / "checkpoints" / "last.pt").exists())
+                    s = run_finetune(cfg, str(shards), str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
+                                     overwrite=True)
                     train_s = time.time() - t
                     r = evaluate_detection(rd / "checkpoints" / "last.pt", str(shards), "val", pictures=2)
                     return {"steps": s["steps"], "train_s": train_s, "official": r["official"], "clipped": r["clipped"],

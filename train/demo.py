@@ -80,7 +80,8 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     resume = last.exists()
     stage(f"pretrain: cpu-tiny, {opt.steps} steps{' (resuming)' if resume else ''}")
     t0 = time.time()
-    run_pretrain(cfg, str(shards), str(run_dir), resume=resume, on_step=on_step)
+    # a run folder without last.pt holds at most an interrupted start (nothing to resume): overwrite it
+    run_pretrain(cfg, str(shards), str(run_dir), resume=resume, on_step=on_step, overwrite=True)
     train_s = time.time() - t0
     stage("evaluate: untrained vs pre-trained on held-out mini_val scenes")
     untrained = evaluate(out / "untrained.pt", str(shards), split="mini_val")

@@ -54,7 +54,8 @@ def detection_task(cfg: Config, shards: str):
     return build
 
 
-def run_finetune(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None) -> dict:
+def run_finetune(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None,
+                 overwrite: bool = False) -> dict:
     if cfg.task != "detection":
         raise ConfigError(f"fine-tuning task {cfg.task!r} is not available (tasks: detection)")
-    return run_training(cfg, detection_task(cfg, shards), out, resume=resume, on_step=on_step)
+    return run_training(cfg, detection_task(cfg, shards), out, resume=resume, on_step=on_step, overwrite=overwrite)

@@ -21,6 +21,7 @@ import torch.distributed as dist
 
 from visionpad.config import Config, save_config
 from visionpad.datasets import StreamingLoader
+from visionpad.io_utils import remove_stale_tmp
 from visionpad.train.checkpoint import (ResumeError, check_compatible, load_checkpoint, rng_state, save_checkpoint,
                                         set_rng_state)
 from visionpad.train.optim import make_optimizer, make_scheduler
@@ -65,15 +66,36 @@ def setup_distributed():
     return rank, world, torch.device("cpu")
 
 
-def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, on_step=None) -> dict:
+def prepare_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """A new run starts in an empty run folder: one that holds an earlier run's records (metrics.jsonl or a
+    checkpoint) is refused unless ``resume`` (continue it) or ``overwrite`` (remove those records first).
+    Temp files of a checkpoint write that was killed are removed either way."""
+    ck_dir = out / "checkpoints"
+    records = [p for p in (out / "metrics.jsonl", ck_dir / "last.pt", ck_dir / "best.pt") if p.exists()]
+    if records and not resume:
+        if not overwrite:
+            raise ResumeError(f"{out} holds an earlier run ({', '.join(p.name for p in records)}): pass --resume to "
+                              f"continue it, --overwrite to start again, or choose another --out")
+        for p in records:
+            p.unlink()
+        for p in (out / "previews").glob("*.png"):
+            p.unlink()
+    (out / "previews").mkdir(parents=True, exist_ok=True)
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    if remove_stale_tmp(ck_dir):
+        logger.info("removed temp files of an interrupted checkpoint write in %s", ck_dir)
+
+
+def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, on_step=None,
+                 overwrite: bool = False) -> dict:
     """Train ``build_task(cfg, rank, world, device) -> Task`` (called after seeding, so the model's initial
     weights are a function of ``cfg.seed``); returns a summary. ``on_step(step, total, record)`` is called
-    after every optimizer step."""
+    after every optimizer step. ``overwrite`` replaces an earlier run in ``out`` (see prepare_run_folder)."""
     rank, world, device = setup_distributed()
     out = Path(out)
     ck_dir = out / "checkpoints"
     if rank == 0:
-        (out / "previews").mkdir(parents=True, exist_ok=True)
+        prepare_run_folder(out, resume, overwrite)
     torch.manual_seed(cfg.seed)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
@@ -96,8 +118,6 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
         set_rng_state(ck["rng"])
         step, best, ema = ck["step"], ck["best"], ck["ema"]
         logger.info("resumed at step %d (epoch %d, %d samples into it)", step, ds.epoch, ds.consumed)
-    elif rank == 0 and (ck_dir / "last.pt").exists():
-        raise ResumeError(f"{ck_dir / 'last.pt'} exists: pass --resume to continue it, or choose another --out")
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,

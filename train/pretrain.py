@@ -24,7 +24,8 @@ def build_dataset(cfg: Config, shards: str, rank: int, world: int) -> AdjacentFr
                                 world_size=world, rank=rank, verify="sha256" if rank == 0 else "size")
 
 
-def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None, init_checkpoint=None) -> dict:
+def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None, init_checkpoint=None,
+                 overwrite: bool = False) -> dict:
     """Train; returns a summary. ``on_step(step, total, record)`` is called after every optimizer step.
     ``init_checkpoint`` starts from another run's full model (its optimizer state is not taken)."""
 
@@ -42,4 +43,4 @@ def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_st
 
         return Task(model, ds, losses, lambda path, batch, o: write_preview(path, batch, o, cfg))
 
-    return run_training(cfg, build, out, resume=resume, on_step=on_step)
+    return run_training(cfg, build, out, resume=resume, on_step=on_step, overwrite=overwrite)

@@ -78,3 +78,18 @@ def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
     assert [r["skipped"] for r in recs][:2] == [False, True]
     ck = load_checkpoint(run / "checkpoints" / "last.pt")
     assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_a_run_folder_with_an_earlier_run_is_refused_unless_resume_or_overwrite(shards, tmp_path):
+    run = tmp_path / "r"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "metrics.jsonl").write_text('{"step": 1, "total": 9.0}\n')  # killed before its first checkpoint
+    stale = run / "checkpoints" / ".last.pt.tmp.4242"                   # a killed checkpoint write
+    stale.write_bytes(b"partial")
+    with pytest.raises(ResumeError, match="--overwrite"):
+        run_pretrain(cfg_for(2), str(shards), str(run))
+    assert (run / "metrics.jsonl").read_text() == '{"step": 1, "total": 9.0}\n'  # nothing was changed
+    run_pretrain(cfg_for(2), str(shards), str(run), overwrite=True)
+    recs = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == [1, 2] and recs[0]["total"] != 9.0  # the old record is gone, not appended to
+    assert not stale.exists()

@@ -22,6 +22,7 @@ def add_arguments(p):
     p.add_argument("--subset", type=float, default=None, help="fraction of scenes (nested, fixed by subset_seed)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
+    p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
     p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
 
 
@@ -40,4 +41,5 @@ def run(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return train_with_bar("pretrain", ("total", "img", "vel", "pc"),
-                          lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=args.resume, on_step=on_step))
+                          lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=args.resume,
+                                                     overwrite=args.overwrite, on_step=on_step))
