@@ -16,7 +16,6 @@ tables; per-run JSON stays in OUT so an interrupted sweep continues where it sto
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from common import machine  # noqa: E402
 from visionpad.config import make_config  # noqa: E402
 from visionpad.train.evaluate import evaluate  # noqa: E402
 from visionpad.datasets.splits import default_splits  # noqa: E402
+from visionpad.io_utils import cached_json  # noqa: E402
 from visionpad.train.pretrain import run_pretrain  # noqa: E402
 
 VARIANTS = {
@@ -42,12 +42,6 @@ SHARED_GRADIENT_VARIANTS = {  # --downstream only: L_vel reaches the volume and 
     "C' (C, vel_isolated=false)": ["use_photometric=false", "vel_isolated=false"],
     "full' (full, vel_isolated=false)": ["vel_isolated=false"],
 }
-
-
-def _cached(path: Path, fn):
-    if not path.exists():
-        path.write_text(json.dumps(fn()))
-    return json.loads(path.read_text())
 
 
 def main():
@@ -81,7 +75,7 @@ def main():
                 res["train_seconds"] = time.time() - t
                 return res
 
-            rows.setdefault(name, []).append(_cached(out / f"{tag}.json", pretrain_and_depth))
+            rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
             if a.downstream:
                 def detection(seed=seed, tag=tag):
                     from visionpad.train.evaluate_detection import evaluate_detection
@@ -97,7 +91,7 @@ def main():
                     r = evaluate_detection(rd / "checkpoints" / "last.pt", a.shards, val_split, pictures=0)
                     return {"official": r["official"], "clipped": r["clipped"]}
 
-                det_rows.setdefault(name, []).append(_cached(out / f"{tag}_det{a.downstream:g}.json", detection))
+                det_rows.setdefault(name, []).append(cached_json(out / f"{tag}_det{a.downstream:g}.json", detection))
 
     def ms(vals):
         vals = [v for v in vals if v is not None]

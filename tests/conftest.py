@@ -14,13 +14,17 @@ TINY = dict(scenes=6, seconds=1.5, width=64, height=36, seed=3, supersample=1, d
             occ_min=(-16.0, -16.0, -2.0), occ_max=(16.0, 16.0, 4.0), occ_voxel=1.0)
 
 
-@pytest.fixture(scope="session")
-def synth_root(tmp_path_factory):
+def _world(tmp_path_factory, name, opts):
     from visionpad.synth import SynthOptions, generate
 
-    root = tmp_path_factory.mktemp("synth")
-    generate(SynthOptions(out=str(root), workers=2, **TINY))
+    root = tmp_path_factory.mktemp(name)
+    generate(SynthOptions(out=str(root), workers=2, **opts))
     return root
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+    return _world(tmp_path_factory, "synth", TINY)
 
 
 @pytest.fixture(scope="session")
@@ -50,11 +54,7 @@ DET_WORLD = dict(version="v1.0-trainval", scenes=5, seconds=1.5, width=64, heigh
 
 @pytest.fixture(scope="session")
 def det_root(tmp_path_factory):
-    from visionpad.synth import SynthOptions, generate
-
-    root = tmp_path_factory.mktemp("detworld")
-    generate(SynthOptions(out=str(root), workers=2, **DET_WORLD))
-    return root
+    return _world(tmp_path_factory, "detworld", DET_WORLD)
 
 
 @pytest.fixture(scope="session")

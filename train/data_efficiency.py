@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from visionpad.config import make_config
-from visionpad.io_utils import atomic_write_bytes, atomic_write_json
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json, cached_json
 
 logger = logging.getLogger(__name__)
 # the demo's pre-training recipe: from scratch on 2 cores the released code's weights, no input masking
@@ -51,15 +51,6 @@ class ExperimentOptions:
     steps: int = 150                  # schedule=steps: optimizer steps of every fine-tune
     workers: int = 2
     finetune_overrides: tuple = ("bev_rot_deg=10", "bev_flip=true")
-
-
-def _run_json(path: Path, fn):
-    """fn() once; its result is kept at path (a re-run reads it back)."""
-    if path.exists():
-        return json.loads(path.read_text())
-    res = fn()
-    atomic_write_json(path, res)
-    return res
 
 
 def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
@@ -107,7 +98,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     untrained = out / "pretrain_untrained.pt"
     if not untrained.exists():
         save_checkpoint(untrained, {"model": VisionPAD(pcfg).state_dict(), "config": pcfg.to_dict()})
-    depth = {k: _run_json(out / f"depth_{k}.json", lambda c=c: evaluate(c, str(shards), split="val"))
+    depth = {k: cached_json(out / f"depth_{k}.json", lambda c=c: evaluate(c, str(shards), split="val"))
              for k, c in (("untrained", untrained), ("pretrained", pt_last))}
     timing["pretrain_s"] = time.time() - t0
     # -- fine-tune every (fraction, init, seed)
@@ -135,7 +126,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                     return {"steps": s["steps"], "train_s": train_s, "official": r["official"], "clipped": r["clipped"],
                             "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"]}
 
-                runs.append({"fraction": frac, "init": init, "seed": seed, **_run_json(out / "finetune" / f"{tag}.json", one)})
+                runs.append({"fraction": frac, "init": init, "seed": seed, **cached_json(out / "finetune" / f"{tag}.json", one)})
     timing["finetune_s"] = time.time() - t0
     res = {"options": asdict(opt), "machine": machine_description(), "timing_s": timing, "depth": {
         k: v["depth_lidar"]["metric"]["abs_rel"] for k, v in depth.items()}, "runs": runs}

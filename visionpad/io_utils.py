@@ -56,3 +56,14 @@ def remove_stale_tmp(folder: Path) -> int:
         p.unlink(missing_ok=True)
         n += 1
     return n
+
+
+def cached_json(path: Path | str, fn):
+    """``fn()`` once: its JSON-able result is written atomically to ``path``, and read back on every later
+    call (experiments that continue where they stopped)."""
+    import json
+
+    path = Path(path)
+    if not path.exists():
+        atomic_write_json(path, fn())
+    return json.loads(path.read_text())

@@ -17,16 +17,12 @@ import sys
 
 
 def add_arguments(p):
+    from visionpad.cli.training import add_run_arguments
+
+    add_run_arguments(p, preset_help="cpu-tiny | light | paper (must match the --init encoder)")
     p.add_argument("--task", default="detection", choices=["detection"])
-    p.add_argument("--shards", required=True)
-    p.add_argument("--out", required=True)
     p.add_argument("--init", required=True, help="pre-training checkpoint, or 'scratch'")
     p.add_argument("--labels", type=float, default=1.0, help="fraction of the labelled training scenes (0, 1]")
-    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny | light | paper (must match the --init encoder)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
-    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
-    p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
-    p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
 
 
 def run(args) -> int:

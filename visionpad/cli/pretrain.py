@@ -15,15 +15,11 @@ from visionpad.config import ConfigError, make_config
 
 
 def add_arguments(p):
-    p.add_argument("--shards", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny | light | paper")
+    from visionpad.cli.training import add_run_arguments
+
+    add_run_arguments(p)
     p.add_argument("--loss-preset", default=None, help="paper (0.5, 1, 1) | released-code (0.15, 0.1, 10)")
     p.add_argument("--subset", type=float, default=None, help="fraction of scenes (nested, fixed by subset_seed)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
-    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
-    p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
-    p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
 
 
 def run(args) -> int:

@@ -5,6 +5,17 @@ from __future__ import annotations
 import sys
 
 
+def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
+    """--shards, --out, --preset, --max-steps, --resume, --overwrite and key=value overrides."""
+    p.add_argument("--shards", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--preset", default="cpu-tiny", help=preset_help)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
+    p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
+    p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
+
+
 def train_with_bar(desc: str, keys, train) -> int:
     """Run ``train(on_step) -> summary`` under a tqdm bar showing ``keys`` of each step's record; the
     project's own errors print as one line and exit 2."""
