@@ -155,7 +155,7 @@ def main():
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp()) / "synth"
     if not (root / "v1.0-mini").exists():
         generate(SynthOptions(out=str(root), scenes=a.scenes, seconds=a.seconds, width=a.width, height=a.height,
-                              supersample=1, workers=2))
+                              supersample=1, occ3d=False, workers=2))
         if not a.no_upscale:
             upscale_to_nuscenes_size(root)
     import nuscenes.nuscenes  # noqa: F401  (the devkit's import time, ~2 s, is paid once per process)

@@ -16,7 +16,12 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
   with ``with_boxes``: ``boxes`` dict in the reference ego frame (the current CAM_FRONT image's
   ego pose, as the model's volume): ``center [M,3]``, ``size_wlh [M,3]``, ``yaw [M]``,
   ``velocity [M,3]`` (NaN when the devkit has none), ``num_lidar_pts [M]``, ``category``,
-  ``instance`` lists.
+  ``instance`` lists;
+  with ``with_occupancy``: ``occupancy`` dict of the key frame's Occ3D labels, ``semantics [200,200,16]``
+  uint8, ``mask_camera`` and ``mask_lidar`` bool (their own grid, in the LIDAR_TOP key frame's ego
+  frame), and ``T_ref_occ [4,4]`` (float32) mapping that grid's frame into the reference ego frame
+  (augmentation included: the labels move with the BEV rotation/flip); key frames without labels
+  are left out.
 
 Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
@@ -42,6 +47,7 @@ from visionpad.datasets.augment import AugmentConfig, apply_augment
 from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.subsets import select_scenes
 from visionpad.geometry.poses import invert_rigid_np
+from visionpad.occupancy.labels import decode_labels
 
 logger = logging.getLogger(__name__)
 DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
@@ -61,7 +67,8 @@ class AdjacentFrameDataset(IterableDataset):
                  split: str | None = None, scenes=None, anchor: str = "keyframes", missing: str = "skip",
                  max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
-                 with_boxes: bool = False, verify: str = "sha256", on_bad_image: str = "skip"):
+                 with_boxes: bool = False, with_occupancy: bool = False, verify: str = "sha256",
+                 on_bad_image: str = "skip"):
         super().__init__()
         if missing not in ("skip", "mask"):
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -78,6 +85,7 @@ class AdjacentFrameDataset(IterableDataset):
         self.missing, self.max_gap_us, self.anchor = missing, max_gap_us, anchor
         self.batch_size, self.rank_mode = batch_size, rank_mode
         self.with_lidar, self.with_boxes, self.on_bad_image = with_lidar, with_boxes, on_bad_image
+        self.with_occupancy = with_occupancy
         if world_size is None or rank is None:
             if torch.distributed.is_available() and torch.distributed.is_initialized():
                 world_size, rank = torch.distributed.get_world_size(), torch.distributed.get_rank()
@@ -149,12 +157,38 @@ class AdjacentFrameDataset(IterableDataset):
                 r = np.where(ok, nr, -1)
             adj[:, k] = r
         valid = adj >= 0
+        self.occ_class_counts = None
+        if self.with_occupancy:
+            counts = self._labelled_keyframes()
+            has = np.array([str(m.sample[r]) in counts and bool(m.is_key_frame[r]) for r in cur[:, 0]], bool)
+            if not has.all():
+                logger.info("with_occupancy: %d of %d samples have no Occ3D labels and are left out",
+                            int((~has).sum()), len(has))
+            cur, adj, valid = cur[has], adj[has], valid[has]
+            if not len(cur):
+                raise ValueError(f"{self.src.source}: no key frame with Occ3D labels among the selected scenes "
+                                 "(were the shards prepared with --occ-root?)")
+            self.occ_class_counts = np.sum([counts[str(m.sample[r])] for r in cur[:, 0]], axis=0)
         if self.missing == "skip":
             keep = valid.all((1, 2))
             cur, adj, valid = cur[keep], adj[keep], valid[keep]
         self.cur_rows, self.adj_rows, self.adj_valid = cur, adj, valid
         self._kf_index = None
         logger.info("%d samples (%d cameras, offsets %s) from %d scenes", len(cur), V, self.offsets, len(self.scene_tokens))
+
+    def _labelled_keyframes(self) -> dict:
+        """{sample_token: class counts [18]} of the key frames whose row holds Occ3D labels."""
+        import pyarrow.compute as pc
+
+        out = {}
+        for s in range(len(self.src.shards)):
+            t = self.src.keyframe_table(s)
+            n = pc.binary_length(t.column("occ_labels")).to_numpy(zero_copy_only=False)
+            for tok, k, c in zip(t.column("sample_token").to_pylist(), n, t.column("occ_class_counts").to_pylist()):
+                if k > 0:
+                    out[tok] = np.asarray(c, np.int64)
+        self.src.drop_handles()  # reopened lazily per worker
+        return out
 
     def __len__(self):
         """Samples this rank yields per epoch (equal on every rank)."""
@@ -240,7 +274,7 @@ class AdjacentFrameDataset(IterableDataset):
             rows = np.where(valid, self.adj_rows[index, k], cur_rows)
             adj[o] = {**self._frame(rows), "valid": valid.copy()}
         kf = None
-        if (self.with_lidar or self.with_boxes) and m.is_key_frame[cur_rows[0]]:
+        if (self.with_lidar or self.with_boxes or self.with_occupancy) and m.is_key_frame[cur_rows[0]]:
             kf = self._keyframe(str(m.sample[cur_rows[0]]))
         cur, adj, kf, mask = apply_augment(self.augment, cur, adj, kf, rng)
         out = _finish_frame(cur)
@@ -265,6 +299,16 @@ class AdjacentFrameDataset(IterableDataset):
                 out["T_global_ego_lidar"] = torch.from_numpy(kf["T_global_ego_lidar"])
             if self.with_boxes:
                 out["boxes"] = kf["boxes_ego"]
+            if self.with_occupancy:
+                lab = decode_labels(kf["occ_labels"], f"shard {self.src.shard_name(int(m.shard[cur_rows[0]]))} "
+                                                      f"sample {m.sample[cur_rows[0]]} occ_labels")
+                out["occupancy"] = {"semantics": torch.from_numpy(lab.semantics),
+                                    "mask_camera": torch.from_numpy(lab.mask_camera),
+                                    "mask_lidar": torch.from_numpy(lab.mask_lidar)}
+                # the labels' grid lives in the un-augmented LIDAR_TOP ego frame; the reference frame is augmented
+                T_global_occ = np.asarray(kf["lidar_T_global_ego"]).reshape(4, 4)
+                out["T_ref_occ"] = torch.from_numpy(
+                    (invert_rigid_np(cur["T_global_ego"][0]) @ T_global_occ).astype(np.float32))
         return out
 
     def __iter__(self):

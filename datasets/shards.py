@@ -109,6 +109,10 @@ class ShardSource:
             self._readers[key] = r = (r, starts)
         return r
 
+    def drop_handles(self) -> None:
+        """Forget open files and cached tables (each DataLoader worker reopens its own)."""
+        self._readers, self._jpeg_batches, self._kf_tables = {}, {}, {}
+
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_readers"] = {}

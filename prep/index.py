@@ -13,6 +13,7 @@ from visionpad.prep.errors import ShardError
 
 INDEX_NAME = "index.json"
 REJECTED_NAME = "rejected.jsonl"
+OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz under --occ-root
 
 
 def read_index(folder: Path | str) -> dict:

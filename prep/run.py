@@ -13,7 +13,7 @@ from pathlib import Path
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
 from visionpad.prep import schema
 from visionpad.prep.errors import PrepError
-from visionpad.prep.index import INDEX_NAME, REJECTED_NAME
+from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME
 from visionpad.prep.scan import load_nuscenes, scan
 from visionpad.prep.shard_writer import write_shard
 
@@ -32,6 +32,7 @@ class PrepOptions:
     shard_size_mb: float = 512.0                # whole scenes are grouped until a shard reaches this
     strict: bool = False                        # a rejected image fails the run instead of being listed
     check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
+    occ_root: str | None = None                 # Occ3D gts folder (<scene>/<sample_token>/labels.npz) to carry in
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -60,6 +61,31 @@ def _preflight(dataroot: Path, scenes) -> dict[str, int]:
         raise PrepError(f"preflight: {len(missing)} file(s) referenced by the tables are missing under "
                         f"{dataroot} (first {min(PREFLIGHT_SHOW, len(missing))}):\n{first}\nno shard was written")
     return sizes
+
+
+def resolve_occ_root(occ_root: str) -> Path:
+    """The folder that holds ``<scene_name>/<sample_token>/labels.npz``: ``occ_root`` or its ``gts/``."""
+    root = Path(occ_root).resolve()
+    if not root.is_dir():
+        raise PrepError(f"--occ-root {occ_root!r} is not a directory")
+    return root / "gts" if (root / "gts").is_dir() else root
+
+
+def _attach_occupancy(scenes, occ_root: Path) -> list[dict]:
+    """Point every key frame at its labels.npz (path and size, so a changed file re-writes its shard);
+    returns the key frames that have none."""
+    from visionpad.occupancy.labels import labels_path
+
+    missing = []
+    for sc in scenes:
+        for kf in sc.keyframes:
+            p = labels_path(occ_root, sc.name, kf["sample_token"])
+            if p.is_file():
+                kf["occ_file"], kf["occ_bytes"] = str(p), p.stat().st_size
+            else:
+                kf["occ_file"], kf["occ_bytes"] = "", 0
+                missing.append({"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(p)})
+    return missing
 
 
 def _plan(scenes, sizes, target_bytes) -> list[list]:
@@ -105,6 +131,17 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
     nusc = load_nuscenes(str(dataroot), opt.version)
     scenes = scan(nusc, opt.split)
     sizes = _preflight(dataroot, scenes)
+    occ_missing = []
+    if opt.occ_root:
+        occ_root = resolve_occ_root(opt.occ_root)
+        occ_missing = _attach_occupancy(scenes, occ_root)
+        n_kf = sum(len(sc.keyframes) for sc in scenes)
+        if occ_missing and opt.strict:
+            raise PrepError(f"--strict: {len(occ_missing)} of {n_kf} key frame(s) have no labels.npz under {occ_root}, "
+                            f"first: {occ_missing[0]['expected']}")
+        if occ_missing:
+            logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
+                           n_kf, occ_root, OCC_MISSING_NAME)
     out = Path(opt.out)
     out.mkdir(parents=True, exist_ok=True)
     stale = remove_stale_tmp(out)
@@ -144,6 +181,7 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
     if rejected and opt.strict:
         raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
+    atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
     shards = [{"name": r["name"], "scenes": r["scenes"], "scene_names": r["scene_names"], "files": r["files"]}
               for r in results]
     index = {
@@ -155,12 +193,17 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         "num_images": sum(s["files"]["cams"]["rows"] for s in shards),
         "num_keyframes": sum(s["files"]["keyframes"]["rows"] for s in shards),
         "num_rejected": len(rejected),
+        "occupancy": None if not opt.occ_root else {
+            "format": "occ3d-nuscenes", "root": str(resolve_occ_root(opt.occ_root)),
+            "labelled_keyframes": sum(res.get("occ_labelled", 0) for res in results), "missing_keyframes": len(occ_missing)},
         "shards": shards,
     }
     atomic_write_json(out / INDEX_NAME, index)
     nbytes = sum(f["bytes"] for s in shards for f in s["files"].values())
     summary = {"scenes": len(scenes), "shards": len(shards), "images": index["num_images"],
                "keyframes": index["num_keyframes"], "rejected": len(rejected), "bytes": nbytes,
-               "seconds": round(time.time() - t0, 3), "reused_shards": len(reused)}
+               "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
+               "occ_labelled": index["occupancy"]["labelled_keyframes"] if opt.occ_root else 0,
+               "occ_missing": len(occ_missing)}
     logger.info("prep done: %s", summary)
     return summary

@@ -2,12 +2,13 @@
 
 A shard is two uncompressed Arrow IPC *files* (memory-mappable) holding whole scenes:
 ``<name>.cams.arrow`` (one row per camera image, key frames and sweeps) and
-``<name>.keyframes.arrow`` (one row per key frame: LIDAR_TOP points and annotation boxes).
+``<name>.keyframes.arrow`` (one row per key frame: LIDAR_TOP points, annotation boxes and, with
+``prep --occ-root``, the Occ3D occupancy labels).
 """
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "visionpad-shards/1"
+SCHEMA_VERSION = "visionpad-shards/2"  # 2: the key-frame table gained occ_labels, occ_class_counts
 CAM_BATCH_ROWS = 32
 KEYFRAME_BATCH_ROWS = 16
 
@@ -68,4 +69,7 @@ KEYFRAME_SCHEMA = pa.schema([
     ("num_points", pa.int64()),
     ("points", pa.large_binary()),       # float32 little-endian [num_points, 5]: x, y, z (lidar frame), intensity, ring
     ("boxes", pa.list_(BOX_TYPE)),
+    ("occ_labels", pa.large_binary()),   # the key frame's Occ3D labels.npz bytes as the user's file holds them
+                                         # (compressed npz: semantics, mask_lidar, mask_camera); empty = no labels
+    ("occ_class_counts", pa.list_(pa.int64())),  # [18] camera-visible voxels per Occ3D label; [] = no labels
 ], metadata={"schema_version": SCHEMA_VERSION})

@@ -162,22 +162,46 @@ def _write_cams(path: Path, root: Path, job: dict, rejected: list) -> dict:
     return _write_table(path, schema.CAM_SCHEMA, "jpeg", _chunks(recs, schema.CAM_BATCH_ROWS), process)
 
 
+def _occupancy(kf: dict) -> tuple[bytes, list]:
+    """(labels.npz bytes as stored, camera-visible voxels per label) of a key frame, checked by the reader
+    that training uses; (b"", []) when the key frame has no labels."""
+    from visionpad.occupancy.labels import OccLabelError, class_counts, decode_labels
+
+    if not kf.get("occ_file"):
+        return b"", []
+    try:
+        data = Path(kf["occ_file"]).read_bytes()
+        return data, class_counts(decode_labels(data, kf["occ_file"])).tolist()
+    except OSError as e:
+        raise PrepError(f"{kf['occ_file']}: cannot read ({e.strerror})") from None
+    except OccLabelError as e:
+        raise PrepError(str(e)) from None
+
+
+KEYFRAME_INPUT_ONLY = ("lidar_filename", "occ_file", "occ_bytes")  # scan fields that are not columns
+
+
 def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
+    labelled = [0]
+
     def process(arena: Arena, batch):
         rows = []
         for i, (kf, _) in enumerate(batch):
-            row = {k: v for k, v in kf.items() if k != "lidar_filename"}
+            row = {k: v for k, v in kf.items() if k not in KEYFRAME_INPUT_ONLY}
             n = arena.size(i)
             if n % (5 * 4):
                 raise PrepError(f"{kf['lidar_filename']}: {n} bytes is not a multiple of 5 float32 "
                                 "(x, y, z, intensity, ring)")
             row["num_points"] = n // 20
+            row["occ_labels"], row["occ_class_counts"] = _occupancy(kf)
+            labelled[0] += bool(row["occ_labels"])
             rows.append(row)
         return rows, arena.array()
 
     kfs = [(kf, root / kf["lidar_filename"] if kf["lidar_filename"] else None)
            for sc in job["scenes"] for kf in sc["keyframes"]]
-    return _write_table(path, schema.KEYFRAME_SCHEMA, "points", _chunks(kfs, schema.KEYFRAME_BATCH_ROWS), process)
+    rec = _write_table(path, schema.KEYFRAME_SCHEMA, "points", _chunks(kfs, schema.KEYFRAME_BATCH_ROWS), process)
+    return rec, labelled[0]
 
 
 def write_shard(job: dict) -> dict:
@@ -192,7 +216,8 @@ def write_shard(job: dict) -> dict:
     rejected: list = []
     files = {
         "cams": _write_cams(out / f"{name}.cams.arrow", root, job, rejected),
-        "keyframes": _write_keyframes(out / f"{name}.keyframes.arrow", root, job),
     }
+    files["keyframes"], labelled = _write_keyframes(out / f"{name}.keyframes.arrow", root, job)
     return {"name": name, "spec": job["spec"], "scenes": [s["token"] for s in job["scenes"]],
-            "scene_names": [s["name"] for s in job["scenes"]], "files": files, "rejected": rejected}
+            "scene_names": [s["name"] for s in job["scenes"]], "files": files, "rejected": rejected,
+            "occ_labelled": labelled}

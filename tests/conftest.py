@@ -11,7 +11,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 torch.set_num_threads(2)
 
 TINY = dict(scenes=6, seconds=1.5, width=64, height=36, seed=3, supersample=1, drop_prob=0.08,
-            occ_min=(-16.0, -16.0, -2.0), occ_max=(16.0, 16.0, 4.0), occ_voxel=1.0)
+            occ_min=(-16.0, -16.0, -2.0), occ_max=(16.0, 16.0, 4.0), occ_voxel=1.0, occ3d=False)
 
 
 def _world(tmp_path_factory, name, opts):
@@ -70,4 +70,15 @@ def det_shards(det_root, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("detshards")
     run_prep(PrepOptions(dataroot=str(det_root), version="v1.0-trainval", out=str(out), workers=1))
+    return out
+
+
+@pytest.fixture(scope="session")
+def occ_shards(det_root, tmp_path_factory):
+    """The detection world's shards with its Occ3D labels (gts/, written by synth) carried in."""
+    from visionpad.prep import PrepOptions, run_prep
+
+    out = tmp_path_factory.mktemp("occshards")
+    run_prep(PrepOptions(dataroot=str(det_root), version="v1.0-trainval", out=str(out), workers=1,
+                         occ_root=str(det_root / "gts")))
     return out

@@ -51,7 +51,9 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     if not readme.exists():
         return False
     # options added later default to the value that reproduces worlds written before them
-    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), **json.loads(readme.read_text())["options"]}
+    # (worlds written before the occ3d option have no gts/)
+    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), "occ3d": False,
+             **json.loads(readme.read_text())["options"]}
     mine = json.loads(json.dumps(asdict(opt)))
     same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
     return same(saved) == same(mine)
@@ -62,7 +64,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     stage = on_stage or (lambda s: logger.info("%s", s))
     root, shards = out / "data" / "synth", out / "data" / "shards"
     sopt = SynthOptions(out=str(root), scenes=opt.scenes, seconds=opt.seconds, width=opt.width, height=opt.height,
-                        seed=opt.seed, cross_traffic=opt.cross_traffic, workers=opt.workers)
+                        seed=opt.seed, cross_traffic=opt.cross_traffic, occ3d=False, workers=opt.workers)
     if _synth_done(root, sopt):
         stage(f"synth: reusing {root}")
     else:

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from visionpad.config import config_from_dict
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.splits import default_splits, trained_scenes_scored
@@ -22,7 +21,6 @@ from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
 from visionpad.model.detector import Detector
-from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections, write_png
 
 logger = logging.getLogger(__name__)
@@ -30,13 +28,9 @@ TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 
 
 def load_detector(checkpoint, device="cpu"):
-    ck = load_checkpoint(Path(checkpoint))
-    cfg = config_from_dict(ck["config"])
-    if cfg.task != "detection":
-        raise ValueError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a detection fine-tune")
-    model = Detector(cfg)
-    model.load_state_dict(ck["model"])
-    return model.to(device).eval(), cfg
+    from visionpad.train.init import load_finetuned
+
+    return load_finetuned(checkpoint, "detection", Detector, device)
 
 
 def grid_reach_m(cfg) -> float:

@@ -1,5 +1,6 @@
-"""``visionpad finetune --task detection``: the pre-trained encoder + a BEV detection head, trained on a
-fixed, nested fraction of the labelled training scenes, on the shared loop (``train.loop``).
+"""``visionpad finetune``: the pre-trained encoder + a task head, trained on a fixed, nested fraction of the
+labelled training scenes, on the shared loop (``train.loop``). ``--task detection``: a BEV detection head
+(this module); ``--task occupancy``: a per-voxel Occ3D head (``train.finetune_occupancy``).
 
 The label fraction is a scene subset chosen exactly as pre-training subsets are (sha256 of
 ``labels_seed:scene_token``; 0.1 of the scenes is a prefix of 0.25, ...), taken from the training
@@ -19,24 +20,35 @@ from visionpad.train.init import load_encoder
 from visionpad.train.loop import Task, run_training
 
 
-def build_finetune_dataset(cfg: Config, shards: str, rank: int, world: int, verify: str = "sha256"):
+def build_finetune_dataset(cfg: Config, shards: str, rank: int, world: int, verify: str = "sha256",
+                           occupancy: bool = False):
     aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, bev_flip=cfg.bev_flip)
     return AdjacentFrameDataset(shards, subset=cfg.labels, subset_seed=cfg.labels_seed, seed=cfg.seed, shuffle=True,
                                 offsets=(), augment=aug, split=resolve_train_split(cfg.train_split, shards),
-                                anchor="keyframes", batch_size=cfg.batch_size, world_size=world, rank=rank, with_boxes=True,
-                                verify=verify)
+                                anchor="keyframes", batch_size=cfg.batch_size, world_size=world, rank=rank,
+                                with_boxes=not occupancy, with_occupancy=occupancy, verify=verify)
+
+
+def check_init(cfg: Config) -> None:
+    if not cfg.init:
+        raise ConfigError("fine-tuning needs --init: a pre-training checkpoint, or 'scratch'")
+
+
+def model_and_data(cfg: Config, model_cls, shards: str, rank: int, world: int, occupancy: bool = False):
+    """A task's model (the encoder from ``--init`` unless 'scratch') and its labelled training dataset."""
+    model = model_cls(cfg)
+    if cfg.init != "scratch":
+        load_encoder(model, cfg.init, cfg)
+    ds = build_finetune_dataset(cfg, shards, rank, world, verify="sha256" if rank == 0 else "size", occupancy=occupancy)
+    return model, ds
 
 
 def detection_task(cfg: Config, shards: str):
     """The loop's task builder for detection fine-tuning."""
-    if not cfg.init:
-        raise ConfigError("fine-tuning needs --init: a pre-training checkpoint, or 'scratch'")
+    check_init(cfg)
 
     def build(cfg, rank, world, device):
-        model = Detector(cfg)
-        if cfg.init != "scratch":
-            load_encoder(model, cfg.init, cfg)
-        ds = build_finetune_dataset(cfg, shards, rank, world, verify="sha256" if rank == 0 else "size")
+        model, ds = model_and_data(cfg, Detector, shards, rank, world)
 
         def losses(net, batch):
             o = net(batch)
@@ -56,6 +68,9 @@ def detection_task(cfg: Config, shards: str):
 
 def run_finetune(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None,
                  overwrite: bool = False) -> dict:
-    if cfg.task != "detection":
-        raise ConfigError(f"fine-tuning task {cfg.task!r} is not available (tasks: detection)")
-    return run_training(cfg, detection_task(cfg, shards), out, resume=resume, on_step=on_step, overwrite=overwrite)
+    from visionpad.train.finetune_occupancy import occupancy_task
+
+    builders = {"detection": detection_task, "occupancy": occupancy_task}
+    if cfg.task not in builders:
+        raise ConfigError(f"fine-tuning task {cfg.task!r} is not available (tasks: {', '.join(builders)})")
+    return run_training(cfg, builders[cfg.task](cfg, shards), out, resume=resume, on_step=on_step, overwrite=overwrite)

@@ -1,4 +1,5 @@
-"""``--init``: the encoder of a pre-training checkpoint, loaded strictly into a fine-tune model."""
+"""``--init``: the encoder of a pre-training checkpoint, loaded strictly into a fine-tune model; and the
+fine-tuned model of a checkpoint, for evaluation."""
 
 from __future__ import annotations
 
@@ -50,3 +51,16 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     logger.info("--init %s: loaded %d encoder tensors; dropped %d checkpoint tensors (%s)", checkpoint, len(want),
                 len(dropped), ", ".join(sorted({k.split(".")[0] for k in dropped})) or "none")
     return dropped
+
+
+def load_finetuned(checkpoint, task: str, model_cls, device="cpu"):
+    """(model in eval mode, config) of a ``task`` fine-tune checkpoint; ValueError for another task's."""
+    from visionpad.config import config_from_dict
+
+    ck = load_checkpoint(Path(checkpoint))
+    cfg = config_from_dict(ck["config"])
+    if cfg.task != task:
+        raise ValueError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a {task} fine-tune")
+    model = model_cls(cfg)
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg

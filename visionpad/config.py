@@ -91,7 +91,7 @@ class Config:
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
     # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
-    task: str = "pretrain"                  # pretrain | detection
+    task: str = "pretrain"                  # pretrain | detection | occupancy
     init: str = ""                          # fine-tune: "scratch" or the pre-training checkpoint the encoder loads
     labels: float = 1.0                     # fine-tune: fraction of the labelled training scenes (nested, by scene)
     labels_seed: int = 0                    # the scene order of those fractions (sha256 of seed:scene_token)
@@ -102,6 +102,10 @@ class Config:
     det_min_radius: int = 1                 # cells; CenterPoint uses 2 at its 0.6 m cells, here cells are 1 m
     w_det_heatmap: float = 1.0
     w_det_reg: float = 0.25                 # CenterPoint's weight of the regression L1
+    occ_hidden: int = 32                    # channels of the occupancy head (3D conv + per-voxel MLP)
+    occ_class_weights: str = "enet"         # enet (1 / ln(1.02 + class frequency) over the labelled scenes) | none
+    w_occ_ce: float = 1.0
+    w_occ_lovasz: float = 0.0               # optional Lovasz-softmax term (a surrogate of 1 - IoU per class)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -149,7 +153,7 @@ def _coerce(f: dataclasses.Field, text: str):
         raise ConfigError(f"config key {f.name!r} expects {typ}, got {text!r}") from None
 
 
-TASKS = ("pretrain", "detection")
+TASKS = ("pretrain", "detection", "occupancy")
 
 
 def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None) -> Config:
@@ -181,6 +185,8 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
     cfg = dataclasses.replace(cfg, **changes)
     if cfg.task not in TASKS:
         raise ConfigError(f"config key 'task' must be one of {TASKS}, got {cfg.task!r}")
+    if cfg.occ_class_weights not in ("enet", "none"):
+        raise ConfigError(f"config key 'occ_class_weights' must be 'enet' or 'none', got {cfg.occ_class_weights!r}")
     if not 0 < cfg.labels <= 1:
         raise ConfigError(f"config key 'labels' must be a fraction in (0, 1], got {cfg.labels}")
     return cfg

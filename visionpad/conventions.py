@@ -50,6 +50,15 @@ size (w, l, h), yaw about +z measured from +x (heading = the length axis), veloc
 The LIDAR_TOP key frame's ego pose is another frame (its sweep and CAM_FRONT's exposure are ~35 ms
 apart); the devkit measures detection ranges from it.
 
+Occupancy
+---------
+Occ3D-nuScenes labels (``gts/<scene>/<sample_token>/labels.npz``: ``semantics``, ``mask_lidar``,
+``mask_camera``, uint8 [200, 200, 16] indexed (x, y, z)) live on the grid [-40, 40] x [-40, 40] x [-1, 5.4] m
+with 0.4 m voxels in the ego frame of the key frame's LIDAR_TOP sample_data (its ego pose, the
+``ego2global`` of Occ3D's and mmdetection3d's infos), voxel centres at ``min + (index + 0.5) * 0.4``.
+Models predict in the reference ego frame; ``T_ref_occ = inv(T_global_ref) @ T_global_ego(LIDAR_TOP)``
+maps the labels' voxel centres into it (``datasets.adjacent``). See ``visionpad.occupancy.classes``.
+
 Time
 ----
 Timestamps are integer microseconds (int64); time differences for velocities are seconds (float).

@@ -47,3 +47,18 @@ def test_tiny_experiment_end_to_end(tmp_path):
     assert (out / "nds_vs_labels.png").stat().st_size > 1000 and "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
     again = run_experiment(opt)  # everything is kept: a re-run reads it back
     assert json.dumps(again["runs"]) == json.dumps(res["runs"])
+
+
+def test_occupancy_summary_uses_the_occupancy_views():
+    runs = []
+    for (f, init), vals in {(0.1, "pretrained"): [0.30, 0.32], (0.1, "scratch"): [0.10, 0.12]}.items():
+        for s, v in enumerate(vals):
+            m = {"miou": v, "geometry_iou": v + 0.2, "free_iou": 0.9}
+            runs.append({"fraction": f, "init": init, "seed": s, "model_grid": m, "occ3d": {**m, "miou": v / 2}})
+    res = {"options": {"task": "occupancy"}, "runs": runs}
+    s = summarise(res)
+    assert s[(0.1, "pretrained")]["mIoU"][0] == pytest.approx(0.31) and set(s[(0.1, "scratch")]) == {"mIoU", "IoU_geo", "IoU_free"}
+    assert summarise(res, "occ3d")[(0.1, "scratch")]["mIoU"][0] == pytest.approx(0.055)
+    v = verdicts(res)
+    assert "mIoU" in v[0] and "**helps**" in v[0]
+    assert table(res)[0] == "| labels | init | mIoU | IoU_geo | IoU_free | seeds |"

@@ -10,6 +10,12 @@ version's val split) -> OUT/results_nusc.json (the official submission format, g
 nuscenes-devkit DetectionEval (detection_cvpr_2019) against the dataroot named in the shard index:
 NDS, mAP, the five TP errors and per-class AP, also with class ranges clipped to the model's grid;
 BEV and camera pictures in OUT/pictures. OUT defaults to RUN/eval_detection_<split>.
+
+--task occupancy (occupancy fine-tunes; shards prepared with --occ-root): every labelled key frame of --split
+-> the Occ3D protocol: confusion matrix over mask_camera voxels, IoU per class, mIoU over the 17 non-free
+classes (classes absent from the ground truth are listed, not averaged), geometry IoU; over the whole
+Occ3D grid and inside the model's grid; BEV and camera pictures in OUT/pictures (Occ3D colours).
+OUT defaults to RUN/eval_occupancy_<split>.
 """
 
 from __future__ import annotations
@@ -19,30 +25,41 @@ from visionpad.io_utils import atomic_write_json
 
 
 def add_arguments(p):
-    p.add_argument("--task", default="depth", choices=["depth", "detection"])
+    p.add_argument("--task", default="depth", choices=["depth", "detection", "occupancy"])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--shards", required=True)
     p.add_argument("--split", default=None, help="devkit split of the evaluation scenes (e.g. mini_val)")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--max-depth", type=float, default=None, help="depth cap (default from the grid)")
     p.add_argument("--json", default=None, help="write the metrics here")
-    p.add_argument("--out", default=None, help="detection: folder for the submission, devkit output and pictures")
-    p.add_argument("--pictures", type=int, default=4, help="detection: samples to draw")
+    p.add_argument("--out", default=None, help="detection/occupancy: folder for the results and pictures")
+    p.add_argument("--pictures", type=int, default=4, help="detection/occupancy: samples to draw")
 
 
-def run(args) -> int:
-    if args.task == "detection":
-        import sys
-
+def _downstream(task: str):
+    """(evaluate, format, the errors shown as one line) of a fine-tune task."""
+    if task == "detection":
         from visionpad.detection.submission import SubmissionError
         from visionpad.train.evaluate_detection import evaluate_detection, format_detection
 
+        return evaluate_detection, format_detection, (SubmissionError, ValueError)
+    from visionpad.occupancy.labels import OccLabelError
+    from visionpad.train.evaluate_occupancy import evaluate_occupancy, format_occupancy
+
+    return evaluate_occupancy, format_occupancy, (OccLabelError, ValueError)
+
+
+def run(args) -> int:
+    if args.task in ("detection", "occupancy"):
+        import sys
+
+        evaluate_task, fmt, errors = _downstream(args.task)
         try:
-            res = evaluate_detection(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures)
-        except (SubmissionError, ValueError) as e:
+            res = evaluate_task(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures)
+        except errors as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        print(format_detection(res))
+        print(fmt(res))
         if args.json:
             atomic_write_json(args.json, res)
         return 0

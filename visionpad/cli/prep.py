@@ -2,7 +2,9 @@
 
 Per camera image (key frames and sweeps): tokens, channel, timestamp, prev/next of the same camera
 and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego from the image's own
-records, and the JPEG bytes. Per key frame: LIDAR_TOP points and annotation boxes. index.json is
+records, and the JPEG bytes. Per key frame: LIDAR_TOP points, annotation boxes and, with --occ-root, the
+Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz, checked: a malformed file is an error; key
+frames without one are listed in occupancy_missing.jsonl, an error with --strict). index.json is
 written last; every file atomically. Re-running resumes: shards whose hash verifies are kept.
 
 Exit codes: 0 ok, 2 bad input (dataroot, version, split, missing files, --strict rejections).
@@ -27,7 +29,10 @@ def add_arguments(p):
     p.add_argument("--workers", type=int, default=1, help="processes writing shards in parallel")
     p.add_argument("--image-size", default="original", help="'original' (bytes passed through) or WxH (re-encoded)")
     p.add_argument("--shard-size-mb", type=float, default=512.0, help="target shard size (whole scenes per shard)")
-    p.add_argument("--strict", action="store_true", help="fail on any rejected image instead of listing it")
+    p.add_argument("--occ-root", default=None,
+                   help="Occ3D gts folder (or its parent) holding <scene>/<sample_token>/labels.npz")
+    p.add_argument("--strict", action="store_true",
+                   help="fail on any rejected image (or key frame without Occ3D labels) instead of listing it")
     p.add_argument("--check-decode", action="store_true", help="fully decode every JPEG while checking")
 
 
@@ -35,7 +40,8 @@ def run(args) -> int:
     try:
         opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
                           workers=args.workers, image_size=parse_image_size(args.image_size),
-                          shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode)
+                          shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode,
+                          occ_root=args.occ_root)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)
     except PrepError as e:
@@ -44,6 +50,9 @@ def run(args) -> int:
         return 2
     print("scenes {scenes}  shards {shards}  images {images}  keyframes {keyframes}  rejected {rejected}  "
           "MB {mb:.1f}  seconds {seconds}".format(mb=summary["bytes"] / 2**20, **summary))
+    if args.occ_root:
+        print(f"occupancy: {summary['occ_labelled']} key frame(s) labelled, {summary['occ_missing']} without labels"
+              + (f" (see {args.out}/occupancy_missing.jsonl)" if summary["occ_missing"] else ""))
     if summary["rejected"]:
         print(f"{summary['rejected']} image(s) rejected: see {args.out}/rejected.jsonl")
     return 0

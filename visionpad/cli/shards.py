@@ -39,6 +39,9 @@ def run(args) -> int:
                   f"{sum(r['MB'] for r in rows):>10.2f}")
             print(f"schema {idx['schema_version']}  source {idx['source']['version']} split {idx['source']['split']}"
                   f"  rejected {idx['num_rejected']}")
+            occ = idx.get("occupancy")
+            print(f"occupancy: {occ['labelled_keyframes']} labelled key frame(s), {occ['missing_keyframes']} without "
+                  f"labels ({occ['format']}, from {occ['root']})" if occ else "occupancy: none (prep without --occ-root)")
             return 0
         try:
             dump_jsonl(args.folder, sys.stdout)

@@ -1,7 +1,8 @@
 """Write the embedded synthetic world as a nuScenes v1.0 dataroot.
 
-The real nuscenes-devkit loads it (NuScenes(version, dataroot)); ground truth that nuScenes does
-not have (metric depth, velocity, occupancy) is written beside the tables in visionpad_gt/.
+The real nuscenes-devkit loads it (NuScenes(version, dataroot)); semantic occupancy is written in the
+Occ3D-nuScenes layout (gts/<scene>/<sample_token>/labels.npz, for `visionpad prep --occ-root`); ground
+truth that neither has (metric depth, velocity) is written beside the tables in visionpad_gt/.
 Deterministic for a seed.
 """
 
@@ -29,6 +30,8 @@ def add_arguments(p):
                    help="add trucks, buses, trailers, construction vehicles, cycles and cones (all 10 detection classes)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction,
                    help="v1.0-trainval: share of scenes named from the devkit's val split")
+    p.add_argument("--no-occ3d", action="store_true",
+                   help="skip the Occ3D labels (gts/): they cost ~1.3 s per key frame")
     p.add_argument("--workers", type=int, default=1)
 
 
@@ -36,7 +39,8 @@ def run(args) -> int:
     opt = SynthOptions(out=args.out, version=args.version, scenes=args.scenes, seconds=args.seconds,
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
-                       all_classes=args.all_classes, val_fraction=args.val_fraction, workers=args.workers)
+                       all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
+                       workers=args.workers)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

@@ -1,8 +1,9 @@
 """Write the synthetic world as a nuScenes v1.0 dataroot that the real devkit loads.
 
 Layout: ``<dataroot>/<version>/*.json`` (the 13 tables), ``samples/`` and ``sweeps/`` (camera
-JPEGs, LIDAR_TOP ``.pcd.bin``), ``maps/<md5>.png``. Ground truth that real nuScenes does not
-have lives beside the tables, in ``<dataroot>/visionpad_gt/`` (see ``GT_README``).
+JPEGs, LIDAR_TOP ``.pcd.bin``), ``maps/<md5>.png``; semantic occupancy in the Occ3D-nuScenes layout,
+``<dataroot>/gts/<scene_name>/<sample_token>/labels.npz`` (see ``visionpad.synth.occupancy``). Ground
+truth that neither has lives beside the tables, in ``<dataroot>/visionpad_gt/`` (see ``GT_README``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from visionpad.geometry.camera import scale_K
 from visionpad.geometry.poses import pose_matrix_np, rotmat_to_quat_np, quat_to_rotmat_np, yaw_quat
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json
+from visionpad.occupancy.classes import FREE
+from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
+from visionpad.synth import occupancy as synth_occ
 from visionpad.synth import rig, world
 
 logger = logging.getLogger(__name__)
@@ -53,7 +57,8 @@ GT_README = {
         "object": "int32 [H, W]: object index hit (-1 ground, -2 sky)",
     },
     "occupancy/<sample_token>.npz": {
-        "labels": "uint8 [X, Y, Z]: 0 free, 1 ground, 2 structure, 3 vehicle, 4 pedestrian, 5 barrier",
+        "labels": "uint8 [X, Y, Z]: 0 free, 1 ground (solid below the road), 2 structure, 3 vehicle, "
+                  "4 pedestrian, 5 barrier (the grid of the per-voxel velocity; semantic occupancy is gts/)",
         "velocity": "float16 [X, Y, Z, 2]: world-frame (vx, vy) m/s of the occupying object",
         "grid_min": "[3] metres, ego frame of the LIDAR_TOP key frame", "grid_max": "[3]", "voxel_size": "metres",
         "T_global_ego": "4x4 ego pose of the LIDAR_TOP key frame",
@@ -81,6 +86,7 @@ class SynthOptions:
     cross_traffic: int = 0       # vehicles per scene crossing ahead on a side street (see world.make_scene)
     all_classes: bool = False    # add the other nuScenes detection classes (world._add_detection_classes)
     val_fraction: float = 0.25   # v1.0-trainval only: share of the scenes named from the devkit's val split
+    occ3d: bool = True           # write gts/<scene>/<sample>/labels.npz (Occ3D-nuScenes format, ~1.3 s per key frame)
     workers: int = 1
 
 
@@ -185,6 +191,15 @@ def _calibration(rng, channel):
     return T, K
 
 
+def occ3d_labels(scene, tsec, T_ge, calib, opt: SynthOptions) -> OccLabels:
+    """The key frame's Occ3D labels: semantics, and the visibility from the rig's cameras and LIDAR_TOP."""
+    sem = synth_occ.semantics(scene, tsec, T_ge)
+    occupied = sem != FREE
+    cams = [(calib[ch][1], calib[ch][2], opt.width, opt.height) for ch in CAMERA_CHANNELS]
+    return OccLabels(sem, synth_occ.lidar_mask(scene, tsec, T_ge, calib[LIDAR_CHANNEL][1], occupied),
+                     synth_occ.camera_mask(scene, tsec, T_ge, cams, occupied))
+
+
 def _build_scene(args):
     """Generate one scene: write its blobs and ground truth, return its table rows."""
     opt, idx, name = args
@@ -263,6 +278,8 @@ def _build_scene(args):
             with open(gt_dir / "occupancy" / f"{sample_for_tick(k)}.npz", "wb") as f:
                 np.savez_compressed(f, labels=labels, velocity=vel.astype(np.float16), grid_min=np.array(opt.occ_min),
                                     grid_max=np.array(opt.occ_max), voxel_size=np.array(opt.occ_voxel), T_global_ego=T_ge)
+            if opt.occ3d:
+                write_labels(labels_path(root / "gts", name, sample_for_tick(k)), occ3d_labels(scene, tsec, T_ge, calib, opt))
     # Cameras at 12 Hz on the 50 ms lidar grid, per-camera trigger offsets, dropped sweeps.
     for ch in CAMERA_CHANNELS:
         offset_us = int(round(rig.CAMERAS[ch][5] * 1000))

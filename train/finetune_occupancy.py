@@ -1,0 +1,67 @@
+"""``visionpad finetune --task occupancy``: the pre-trained encoder + the per-voxel occupancy head, trained on
+Occ3D labels of a fixed, nested fraction of the training scenes (the same scene subsets, ``--init`` rules
+and shared loop as detection).
+
+Trained voxels: the camera-visible ones (``mask_camera``, the voxels the Occ3D metric counts) whose
+centre lies inside the model's grid. Loss: cross-entropy with ENet class weights from the labelled
+scenes' class counts (``occ_class_weights``), plus ``w_occ_lovasz`` x Lovász-softmax.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+from visionpad.config import Config
+from visionpad.losses.occupancy import enet_class_weights, occupancy_losses
+from visionpad.model.occupancy import OccupancyModel, occ_points_in_ref
+from visionpad.occupancy.classes import OCC3D_CLASSES, occ3d_voxel_centres
+
+logger = logging.getLogger(__name__)
+
+
+def trained_voxels(model: OccupancyModel, batch: dict, centres: torch.Tensor):
+    """Per sample: (points [P, 3] reference frame, labels [P] long) of the camera-visible voxels inside the grid."""
+    out = []
+    for b in range(batch["T_ref_occ"].shape[0]):
+        pts = occ_points_in_ref(batch["T_ref_occ"][b:b + 1], centres)[0]
+        sel = batch["occupancy"]["mask_camera"][b].reshape(-1) & model.occ_head.inside(pts)
+        out.append((pts[sel], batch["occupancy"]["semantics"][b].reshape(-1)[sel].long()))
+    return out
+
+
+def occupancy_task(cfg: Config, shards: str):
+    """The loop's task builder for occupancy fine-tuning."""
+    from visionpad.train.finetune import check_init, model_and_data
+    from visionpad.train.loop import Task
+
+    check_init(cfg)
+
+    def build(cfg, rank, world, device):
+        model, ds = model_and_data(cfg, OccupancyModel, shards, rank, world, occupancy=True)
+        weights = None
+        if cfg.occ_class_weights == "enet":
+            w = enet_class_weights(ds.occ_class_counts)
+            logger.info("class weights (ENet, %d labelled key frames): %s", ds.num_samples,
+                        ", ".join(f"{n} {x:.2f}" for n, x in zip(OCC3D_CLASSES, w)))
+            weights = torch.from_numpy(w).to(device)
+        centres = torch.from_numpy(occ3d_voxel_centres().reshape(-1, 3).astype(np.float32)).to(device)
+
+        def losses(net, batch):
+            o = net(batch)
+            logits, labels = [], []
+            for b, (pts, lab) in enumerate(trained_voxels(model, batch, centres)):
+                logits.append(model.occ_head.classify_points(o["occ_features"][b:b + 1], pts[None])[0])
+                labels.append(lab)
+            return occupancy_losses(torch.cat(logits), torch.cat(labels), weights, cfg.w_occ_ce, cfg.w_occ_lovasz), o
+
+        def preview(path, batch, o):
+            from visionpad.train.occupancy_pictures import write_training_preview
+
+            write_training_preview(path, batch, o, model, centres)
+
+        return Task(model, ds, losses, preview)
+
+    return build
