@@ -20,6 +20,7 @@ demo: setup
 	$(BIN)/visionpad demo --out $(DEMO_OUT)
 
 test: setup
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q tests
 
 bench: setup

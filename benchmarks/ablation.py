@@ -99,7 +99,8 @@ def main():
 
     print(f"machine: {machine()}; {a.steps} steps per run, seeds {seeds}, cpu-tiny, loss preset {a.loss_preset}, "
           f"eval on {val_split}\n")
-    print("| model | AbsRel LiDAR | AbsRel exact GT | RMSE LiDAR m | d<1.25 LiDAR | PSNR dB | vel EPE moving m/s | vel EPE static m/s |")
+    print("| model | AbsRel LiDAR | AbsRel exact GT | RMSE LiDAR m | d<1.25 LiDAR | PSNR dB | vel EPE moving m/s "
+          "| vel EPE static m/s |")
     print("|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():
         g = lambda f: ms([f(r) for r in rs])

@@ -22,8 +22,9 @@ from common import machine  # noqa: E402
 
 from visionpad.conventions import CAMERA_CHANNELS  # noqa: E402
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader  # noqa: E402
+from visionpad.synth.gt import exact_depth_and_speed, images_dir  # noqa: E402
 from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,  # noqa: E402
-                                      exact_depth_and_speed, load_model, rendered_depth)
+                                      load_model, rendered_depth)
 
 EDGES_M = (0.5, 4, 8, 12, 16, 20, 24, 30, 36, 48, 80)
 
@@ -33,7 +34,7 @@ def breakdown(checkpoint: str, shards: str, split: str) -> dict:
     model, cfg = load_model(checkpoint)
     max_depth = default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, verify="size")
-    gt_dir = Path(ds.src.index["source"]["dataroot"]) / "visionpad_gt" / "images"
+    gt_dir = images_dir(ds.src.index["source"]["dataroot"])
     if not gt_dir.is_dir():
         raise SystemExit(f"{gt_dir} does not exist: the breakdown needs the synthetic world's exact depth")
     edges = [e for e in EDGES_M if e < max_depth] + [max_depth]

@@ -131,7 +131,8 @@ def main():
               "|---|---|---|---|",
               f"| without filter (zeroed, kept) | {off['gaussians_kept']} | {off['seconds']:.2f} | {off['peak_mb']:.0f} |",
               f"| with filter (removed) | {on['gaussians_kept']} | {on['seconds']:.2f} | {on['peak_mb']:.0f} |",
-              f"| change | | {100 * (on['seconds'] / off['seconds'] - 1):+.0f} % | {100 * (on['peak_mb'] / off['peak_mb'] - 1):+.0f} % |", ""]
+              f"| change | | {100 * (on['seconds'] / off['seconds'] - 1):+.0f} % | "
+              f"{100 * (on['peak_mb'] / off['peak_mb'] - 1):+.0f} % |", ""]
     lines += scaling_table(me)
     lines += [""] + chunk_backward_table(me)
     print("\n".join(lines))

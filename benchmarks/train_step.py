@@ -56,7 +56,8 @@ def one(preset, shards, steps, raster="now"):
     torch.manual_seed(0)
     model = VisionPAD(cfg).to(dev).train()
     ds = AdjacentFrameDataset(shards, batch_size=1, verify="none", augment=AugmentConfig(mask_ratio=cfg.mask_ratio))
-    times = {k: [] for k in ("data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total")}
+    times = {k: [] for k in ("data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward",
+                             "total")}
     base = rss_mb()
     it = batches(ds, dev)
     # time the parts by wrapping the module methods the forward calls
@@ -104,7 +105,8 @@ def one(preset, shards, steps, raster="now"):
         times["backward"].append(t4 - t3)
         times["total"].append(t4 - t0)
     peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
-    return {"preset": preset, "raster": raster, "device": str(dev), "steps": steps, **{k: statistics.median(v) for k, v in times.items()},
+    return {"preset": preset, "raster": raster, "device": str(dev), "steps": steps,
+            **{k: statistics.median(v) for k, v in times.items()},
             "peak_mb": peak}
 
 
@@ -158,7 +160,8 @@ def main():
     a = ap.parse_args()
     modes = a.raster or ["now"]
     if a.one:
-        r = one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection" else one(a.preset[0], a.shards, a.steps, modes[0])
+        r = (one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection"
+             else one(a.preset[0], a.shards, a.steps, modes[0]))
         print(json.dumps(r))
         return
     print(f"machine: {machine()}\n")

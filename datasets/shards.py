@@ -141,7 +141,8 @@ class ShardSource:
 
         return CameraMeta(np.concatenate(shard_ids), np.concatenate(rows), s("token"), s("scene_token"),
                           s("scene_name"), s("sample_token"), s("channel"),
-                          pa.concat_arrays(cols["timestamp_us"]).to_numpy(), pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
+                          pa.concat_arrays(cols["timestamp_us"]).to_numpy(),
+                          pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
                           s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4))
 
     def _jpeg_batch(self, shard: int, b: int):

@@ -45,3 +45,18 @@ def dump_jsonl(folder: Path | str, stream) -> int:
         stream.write(json.dumps(row) + "\n")
         n += 1
     return n
+
+
+def dump_csv(folder: Path | str, stream) -> int:
+    """The same rows as CSV with a header; matrices as JSON text."""
+    import csv
+
+    w = None
+    n = 0
+    for row in iter_dump(folder):
+        if w is None:
+            w = csv.DictWriter(stream, fieldnames=list(row), lineterminator="\n")
+            w.writeheader()
+        w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in row.items()})
+        n += 1
+    return n

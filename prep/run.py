@@ -205,5 +205,15 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
                "occ_labelled": index["occupancy"]["labelled_keyframes"] if opt.occ_root else 0,
                "occ_missing": len(occ_missing)}
-    logger.info("prep done: %s", summary)
+    logger.debug("prep done: %s", summary)
     return summary
+
+
+def format_summary(summary: dict) -> str:
+    """One readable line of a ``run_prep`` summary."""
+    s = (f"{summary['scenes']} scenes -> {summary['shards']} shard(s) ({summary['reused_shards']} kept from an earlier run), "
+         f"{summary['images']} images, {summary['keyframes']} key frames, {summary['rejected']} rejected, "
+         f"{summary['bytes'] / 2**20:.1f} MB in {summary['seconds']:.1f} s")
+    if summary.get("occ_labelled") or summary.get("occ_missing"):
+        s += f"; Occ3D labels on {summary['occ_labelled']} key frames ({summary['occ_missing']} without)"
+    return s

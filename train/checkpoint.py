@@ -1,9 +1,12 @@
-"""Checkpoints: written atomically (temp + fsync + rename), holding everything an exact resume needs."""
+"""Checkpoints: written atomically (temp + fsync + rename), holding everything an exact resume needs, and
+checksummed: the file is ``MAGIC``, the sha256 of the payload in hex, a newline, then the ``torch.save``
+payload; loading verifies it, so a flipped or truncated byte is refused instead of resumed from. Files
+written before the checksum (a bare torch zip) still load."""
 
 from __future__ import annotations
 
+import hashlib
 import io
-import os
 import random
 from pathlib import Path
 
@@ -11,7 +14,9 @@ import numpy as np
 import torch
 
 from visionpad.config import Config
-from visionpad.io_utils import fsync_dir, tmp_path_for
+from visionpad.io_utils import atomic_write_bytes
+
+MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 
 # Config keys that may differ when resuming (they bound or observe the run, not its maths).
 RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "nonfinite_patience"}
@@ -39,23 +44,32 @@ def save_checkpoint(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save(state, buf)
-    tmp = tmp_path_for(path)
-    with open(tmp, "wb") as f:
-        f.write(buf.getbuffer())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    payload = buf.getvalue()
+    atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
 
 
 def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.exists():
         raise ResumeError(f"no checkpoint at {path}")
+    data = path.read_bytes()
+    if data.startswith(MAGIC):
+        head, _, payload = data.partition(b"\n")
+        if hashlib.sha256(payload).hexdigest().encode() != head[len(MAGIC):]:
+            raise ResumeError(f"{path}: sha256 of the checkpoint does not match its header (corrupt or truncated file)")
+    else:
+        payload = data  # written before checksums existed
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # a truncated or foreign file
+        return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
+    except Exception as e:  # a foreign file
         raise ResumeError(f"{path} is not a readable VisionPAD checkpoint ({type(e).__name__}: {e})") from e
+
+
+def check_finite(state_dict: dict, path) -> None:
+    """ResumeError naming the first tensor of ``state_dict`` holding NaN or inf."""
+    for k, v in state_dict.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise ResumeError(f"{path}: tensor {k!r} holds NaN or inf values; refusing to use this checkpoint")
 
 
 def check_compatible(saved_cfg: dict, cfg: dict) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -15,6 +16,7 @@ from visionpad.io_utils import atomic_write_json
 from visionpad.model import VisionPAD
 from visionpad.prep import PrepOptions, run_prep
 from visionpad.synth import SynthOptions, generate
+from visionpad.synth import gt as synth_gt
 from visionpad.train.checkpoint import save_checkpoint
 from visionpad.train.evaluate import evaluate
 from visionpad.train.pretrain import run_pretrain
@@ -47,7 +49,7 @@ class DemoOptions:
 
 
 def _synth_done(root: Path, opt: SynthOptions) -> bool:
-    readme = root / "visionpad_gt" / "README.json"
+    readme = synth_gt.readme_path(root)
     if not readme.exists():
         return False
     # options added later default to the value that reproduces worlds written before them
@@ -59,20 +61,77 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     return same(saved) == same(mine)
 
 
-def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
+class _NoBar:
+    """The progress bar of a caller that shows none."""
+
+    n = 0
+
+    def update(self, k=1):
+        self.n += k
+
+    def set_postfix(self, *a, **k):
+        pass
+
+    def refresh(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def heldout_before_after(out: Path, checkpoints, shards: str, split: str) -> Path:
+    """The first sample of ``split`` (never trained on) previewed by each checkpoint, side by side."""
+    from visionpad.datasets import StreamingLoader
+    from visionpad.losses.pretrain import pretrain_losses
+    from visionpad.train.evaluate import load_model
+    from visionpad.train.previews import compare_grids, preview_grid, write_png
+    from visionpad.train.pretrain import build_dataset
+
+    grids = []
+    for name, ck in checkpoints:
+        model, cfg = load_model(ck)
+        ds = build_dataset(dataclasses.replace(cfg, train_split=split, mask_ratio=0.0, bev_rot_deg=0.0), shards, 0, 1)
+        ds.shuffle = False
+        batch = next(iter(StreamingLoader(ds)))
+        with torch.no_grad():
+            o = model(batch)
+            pretrain_losses(cfg, batch, o)  # fills the photometric residual
+        grids.append(preview_grid(batch, o, cfg, ds.channels, f"{name}: held-out {batch['scene_name'][0]} "
+                                                               f"{batch['sample_token'][0][:8]}"))
+    path = out / "heldout_before_after.png"
+    write_png(path, compare_grids(grids))
+    return path
+
+
+def run_demo(opt: DemoOptions, on_stage=None, on_step=None, bar=None) -> dict:
+    """``on_stage(text)`` gets one line per stage; ``bar(desc, total, unit)`` makes each stage's progress bar
+    (tqdm's signature) when that stage starts; ``on_step`` is called after every training step."""
+    from visionpad.prep.run import format_summary
+
     out = Path(opt.out)
     stage = on_stage or (lambda s: logger.info("%s", s))
+    make_bar = bar or (lambda desc, total, unit: _NoBar())
     root, shards = out / "data" / "synth", out / "data" / "shards"
+    times = {}
     sopt = SynthOptions(out=str(root), scenes=opt.scenes, seconds=opt.seconds, width=opt.width, height=opt.height,
                         seed=opt.seed, cross_traffic=opt.cross_traffic, occ3d=False, workers=opt.workers)
+    t0 = time.time()
     if _synth_done(root, sopt):
         stage(f"synth: reusing {root}")
+        times["synth"] = None
     else:
-        stage(f"synth: {opt.scenes} scenes x {opt.seconds} s at {opt.width}x{opt.height}")
-        generate(sopt)
-    stage("prep: nuScenes layout -> Arrow shards")
-    summary = run_prep(PrepOptions(dataroot=str(root), out=str(shards), workers=opt.workers, shard_size_mb=2.0))
-    stage(f"prep: {summary}")
+        b = make_bar("synth", opt.scenes, "scene")
+        generate(sopt, progress=lambda: b.update(1))
+        b.close()
+        times["synth"] = time.time() - t0
+        stage(f"synth: {opt.scenes} scenes x {opt.seconds} s at {opt.width}x{opt.height} in {times['synth']:.0f} s")
+    t0 = time.time()
+    b = make_bar("prep", None, "img")
+    summary = run_prep(PrepOptions(dataroot=str(root), out=str(shards), workers=opt.workers, shard_size_mb=2.0),
+                       progress=b.update)
+    b.close()
+    times["prep"] = time.time() - t0
+    stage(f"prep: {format_summary(summary)}")
     cfg = make_config("cpu-tiny", ["train_split=mini_train", f"max_steps={opt.steps}", f"schedule_steps={opt.steps}",
                                    f"seed={opt.seed}", *DEMO_RECIPE] + list(opt.overrides), loss_preset=opt.loss_preset)
     run_dir = out / "run"
@@ -80,18 +139,38 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None) -> dict:
     save_checkpoint(out / "untrained.pt", {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})
     last = run_dir / "checkpoints" / "last.pt"
     resume = last.exists()
-    stage(f"pretrain: cpu-tiny, {opt.steps} steps{' (resuming)' if resume else ''}")
+    b = make_bar("pretrain", opt.steps, "step")
+
+    def step_bar(step, total, rec):
+        b.n = step
+        b.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "img", "vel", "pc") if k in rec}, refresh=False)
+        b.refresh()
+        if on_step:
+            on_step(step, total, rec)
+
     t0 = time.time()
     # a run folder without last.pt holds at most an interrupted start (nothing to resume): overwrite it
-    run_pretrain(cfg, str(shards), str(run_dir), resume=resume, on_step=on_step, overwrite=True)
-    train_s = time.time() - t0
-    stage("evaluate: untrained vs pre-trained on held-out mini_val scenes")
-    untrained = evaluate(out / "untrained.pt", str(shards), split="mini_val")
-    trained = evaluate(last, str(shards), split="mini_val")
+    s = run_pretrain(cfg, str(shards), str(run_dir), resume=resume, on_step=step_bar, overwrite=True)
+    b.close()
+    times["pretrain"] = time.time() - t0
+    train_s = s["elapsed_s"]
+    stage(f"pretrain: cpu-tiny, {s['steps']} steps, {train_s:.0f} s of training"
+          + (f" (resumed at step {s['resumed_from']}; {times['pretrain']:.0f} s in this call)"
+             if s["resumed_from"] is not None else ""))
+    t0 = time.time()
+    b = make_bar("evaluate", None, "sample")
+    untrained = evaluate(out / "untrained.pt", str(shards), split="mini_val", progress=lambda: b.update(1))
+    trained = evaluate(last, str(shards), split="mini_val", progress=lambda: b.update(1))
+    b.close()
+    heldout_before_after(out, [("untrained", out / "untrained.pt"), ("pre-trained", last)], str(shards), "mini_val")
+    times["evaluate"] = time.time() - t0
+    stage(f"evaluate: held-out AbsRel (LiDAR) {trained['depth_lidar']['metric']['abs_rel']:.4f} pre-trained vs "
+          f"{untrained['depth_lidar']['metric']['abs_rel']:.4f} untrained, {times['evaluate']:.0f} s")
     atomic_write_json(out / "metrics_untrained.json", untrained)
     atomic_write_json(out / "metrics_trained.json", trained)
     plot_losses(run_dir / "metrics.jsonl", out / "loss_curve.png")
-    info = {**asdict(opt), "steps": opt.steps, "train_seconds": train_s, "machine": machine_description()}
+    info = {**asdict(opt), "steps": s["steps"], "train_seconds": train_s, "resumed_from": s["resumed_from"],
+            "stage_seconds": times, "machine": machine_description()}
     report = write_report(out, info, untrained, trained)
-    stage(f"report: {report}")
-    return {"report": str(report), "untrained": untrained, "trained": trained, "train_seconds": train_s}
+    return {"report": str(report), "untrained": untrained, "trained": trained, "train_seconds": train_s,
+            "stage_seconds": times}

@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 import torch
 
+from visionpad.io_utils import write_png
+
 from visionpad.detection.classes import CLASS_COLORS_BGR, DETECTION_CLASSES, detection_name
 from visionpad.geometry.poses import invert_rigid_np
 
@@ -135,16 +137,6 @@ def heatmap_picture(heatmap_logits: torch.Tensor, size: int) -> np.ndarray:  # [
     cv2.putText(band, "heatmap: max over classes (0 black, 1 yellow)", (4, 16), FONT, 0.42, (255, 255, 255), 1,
                 cv2.LINE_AA)
     return np.concatenate([band, img], 0)
-
-
-def write_png(path: Path, img: np.ndarray) -> None:
-    from visionpad.io_utils import atomic_write_bytes
-
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError(f"could not encode {path}")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(Path(path), buf.tobytes())
 
 
 def write_training_preview(path: Path, batch: dict, out: dict, head, cfg) -> None:

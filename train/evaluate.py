@@ -15,7 +15,9 @@ from visionpad.datasets.splits import trained_scenes_scored
 from visionpad.geometry.poses import invert_rigid_np
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.model import VisionPAD
-from visionpad.train.checkpoint import load_checkpoint
+from visionpad.render import covered_depth
+from visionpad.synth import gt as synth_gt
+from visionpad.train.checkpoint import ResumeError, check_finite, load_checkpoint
 from visionpad.train.metrics import DepthAccumulator, lidar_depth_map, points_in_box, psnr
 
 logger = logging.getLogger(__name__)
@@ -33,32 +35,18 @@ def default_max_depth(cfg) -> float:
 
 def load_model(checkpoint, device="cpu"):
     ck = load_checkpoint(Path(checkpoint))
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise ResumeError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
+    check_finite(ck["model"], checkpoint)
     cfg = config_from_dict(ck["config"])
     model = VisionPAD(cfg)
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg
 
 
-def _gt_depth_at_render(gt: np.ndarray, W: int, H: int) -> np.ndarray:
-    """Nearest sample of a full-resolution map [h, w, ...] (depth, velocity) at the render pixel centres
-    (OpenCV convention)."""
-    h0, w0 = gt.shape[:2]
-    xs = np.clip(np.round((np.arange(W) + 0.5) * w0 / W - 0.5).astype(int), 0, w0 - 1)
-    ys = np.clip(np.round((np.arange(H) + 0.5) * h0 / H - 0.5).astype(int), 0, h0 - 1)
-    return gt[ys][:, xs]
-
-
 def rendered_depth(out: dict) -> np.ndarray:
     """Expected depth [V, H, W] of batch element 0, 0 where the render has no coverage."""
-    ed = out["expected_depth"][0, :, 0].numpy()
-    return np.where(out["alpha"][0, :, 0].numpy() > MIN_COVERAGE_ALPHA, ed, 0.0)
-
-
-def exact_depth_and_speed(path: Path, W: int, H: int):
-    """The synthetic world's exact z depth [H, W] and ground speed [H, W] (m/s) at the render pixels."""
-    z = np.load(path)
-    speed = np.linalg.norm(_gt_depth_at_render(z["velocity"][..., :2].astype(np.float32), W, H), axis=-1)
-    return _gt_depth_at_render(z["depth"], W, H), speed
+    return covered_depth(out["expected_depth"][0, :, 0], out["alpha"][0, :, 0], MIN_COVERAGE_ALPHA).numpy()
 
 
 def moves_across_heading(gv: np.ndarray) -> bool:
@@ -85,14 +73,14 @@ def box_voxel_velocities(batch: dict, centres: np.ndarray, grow: float = 1.0):
 
 @torch.no_grad()
 def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int | None = None,
-             max_depth: float | None = None, dataroot: str | None = None) -> dict:
+             max_depth: float | None = None, dataroot: str | None = None, progress=None) -> dict:
+    """Depth, image and velocity metrics of a pre-training checkpoint on ``split``; ``progress()`` per sample."""
     model, cfg = load_model(checkpoint)
     max_depth = max_depth or default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", with_lidar=True, with_boxes=True,
                               split=split, verify="size")
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    root = Path(dataroot or ds.src.index["source"]["dataroot"])
-    gt_dir = root / "visionpad_gt" / "images"
+    gt_dir = synth_gt.images_dir(dataroot or ds.src.index["source"]["dataroot"])
     has_gt = gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
     # the synthetic world's per-pixel velocity splits exact-GT pixels into static and moving ones
@@ -116,7 +104,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
             if has_gt:
                 f = gt_dir / f"{batch['token'][0][v]}.npz"
                 if f.exists():
-                    gd, speed = exact_depth_and_speed(f, W, H)
+                    gd, speed = synth_gt.exact_depth_and_speed(f, W, H)
                     exact.add(pred[v], gd)
                     moving = speed >= MOVING_MPS
                     exact_static.add(pred[v], np.where(moving, 0.0, gd))
@@ -139,6 +127,8 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
                 else:
                     epe_static.extend(err.tolist())
         n += 1
+        if progress:
+            progress()
         if max_samples and n >= max_samples:
             break
     res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": n, "trained_scenes_scored": leaked,

@@ -21,7 +21,8 @@ from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
 from visionpad.model.detector import Detector
-from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections, write_png
+from visionpad.io_utils import write_png
+from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections
 
 logger = logging.getLogger(__name__)
 TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
@@ -40,7 +41,7 @@ def grid_reach_m(cfg) -> float:
 
 @torch.no_grad()
 def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
-            picture_dir: Path | None = None, checkpoint=None) -> dict:
+            picture_dir: Path | None = None, checkpoint=None, progress=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size")
     if checkpoint is not None:
@@ -61,6 +62,8 @@ def predict(model, cfg, shards: str, split: str, max_samples: int | None = None,
             cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, ds.channels[0], gt)
             write_png(picture_dir / f"{tok}_bev.png", bev)
             write_png(picture_dir / f"{tok}_{ds.channels[0]}.png", cam)
+        if progress:
+            progress()
         if max_samples and n + 1 >= max_samples:
             break
     return results
@@ -124,7 +127,7 @@ def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_ra
 
 
 def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
-                       pictures: int = 4, dataroot: str | None = None) -> dict:
+                       pictures: int = 4, dataroot: str | None = None, progress=None) -> dict:
     """Predict every key frame of ``split`` (default: the version's val split), write
     OUT/results_nusc.json, score it as the devkit defines and clipped to the grid's reach."""
     from nuscenes.nuscenes import NuScenes
@@ -136,7 +139,7 @@ def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_di
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_detection_{split}")
     source = ShardSource(shards, verify="size").index["source"]
     nusc = NuScenes(source["version"], dataroot or source["dataroot"], verbose=False)
-    results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures", checkpoint)
+    results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures", checkpoint, progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     result_path = out_dir / "results_nusc.json"
     atomic_write_json(result_path, make_submission(results), indent=None)

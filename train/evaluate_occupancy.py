@@ -48,10 +48,10 @@ def predict_semantics(model: OccupancyModel, feats: torch.Tensor,   # [1, hidden
 
 @torch.no_grad()
 def evaluate_occupancy(checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
-                       pictures: int = 4) -> dict:
+                       pictures: int = 4, progress=None) -> dict:
     """Score every labelled key frame of ``split`` (default: the version's val split); writes OUT/metrics.json
     and OUT/pictures/*.png (OUT defaults to RUN/eval_occupancy_<split>)."""
-    from visionpad.train.detection_pictures import write_png
+    from visionpad.io_utils import write_png
     from visionpad.train.occupancy_pictures import camera_side_by_side, side_by_side
 
     model, cfg = load_occupancy_model(checkpoint)
@@ -80,6 +80,8 @@ def evaluate_occupancy(checkpoint, shards: str, split: str | None = None, out_di
                 batch["T_ref_occ"][0].numpy().astype(np.float64)
             write_png(out_dir / "pictures" / f"{tok}_{ds.channels[0]}.png",
                       camera_side_by_side(img, batch["K"][0, 0].numpy(), T_cam_occ, pred, gt, ds.channels[0]))
+        if progress:
+            progress()
         if max_samples and n + 1 >= max_samples:
             break
     res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "frames": whole.frames,

@@ -10,7 +10,7 @@ import torch
 
 from visionpad.config import Config
 from visionpad.model.encoder import ENCODER_FIELDS, ENCODER_PREFIXES
-from visionpad.train.checkpoint import load_checkpoint
+from visionpad.train.checkpoint import check_finite, load_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -35,6 +35,7 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
         raise InitError(f"{checkpoint}: its encoder differs from this run's in " +
                         ", ".join(f"{f} (checkpoint {saved.get(f)!r}, now {mine[f]!r})" for f in diff))
     state = ck["model"]
+    check_finite({k: v for k, v in state.items() if k.startswith(ENCODER_PREFIXES)}, checkpoint)
     enc = lambda keys: {k for k in keys if k.startswith(ENCODER_PREFIXES)}
     want, have = enc(model.state_dict()), enc(state)
     if want != have:
@@ -58,9 +59,12 @@ def load_finetuned(checkpoint, task: str, model_cls, device="cpu"):
     from visionpad.config import config_from_dict
 
     ck = load_checkpoint(Path(checkpoint))
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise InitError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
     cfg = config_from_dict(ck["config"])
     if cfg.task != task:
         raise ValueError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a {task} fine-tune")
+    check_finite(ck["model"], checkpoint)
     model = model_cls(cfg)
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg

@@ -22,8 +22,8 @@ import torch.distributed as dist
 from visionpad.config import Config, save_config
 from visionpad.datasets import StreamingLoader
 from visionpad.io_utils import remove_stale_tmp
-from visionpad.train.checkpoint import (ResumeError, check_compatible, load_checkpoint, rng_state, save_checkpoint,
-                                        set_rng_state)
+from visionpad.train.checkpoint import (ResumeError, check_compatible, check_finite, load_checkpoint, rng_state,
+                                        save_checkpoint, set_rng_state)
 from visionpad.train.optim import make_optimizer, make_scheduler
 
 logger = logging.getLogger(__name__)
@@ -108,15 +108,18 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
     opt = make_optimizer(model, cfg)
     sched = make_scheduler(opt, cfg, sched_total)
     step, best, ema, bad_in_row = 0, math.inf, None, 0
+    elapsed0, resumed_from = 0.0, None   # training seconds of the earlier parts of a resumed run
     if resume:
         ck = load_checkpoint(ck_dir / "last.pt")
         check_compatible(ck["config"], cfg.to_dict())
+        check_finite(ck["model"], ck_dir / "last.pt")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         loader.load_state_dict(ck["data"])
         set_rng_state(ck["rng"])
         step, best, ema = ck["step"], ck["best"], ck["ema"]
+        elapsed0, resumed_from = float(ck.get("elapsed_s", 0.0)), step
         logger.info("resumed at step %d (epoch %d, %d samples into it)", step, ds.epoch, ds.consumed)
     net = model
     if world > 1:
@@ -130,6 +133,8 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
             keep = [l for l in metrics_path.read_text().splitlines() if l and json.loads(l)["step"] <= step]
             metrics_path.write_text("".join(l + "\n" for l in keep))
         mfile = open(metrics_path, "a")
+    t_start = time.time()
+    elapsed = lambda: elapsed0 + time.time() - t_start
     use_amp = cfg.amp and (device.type == "cuda" or cfg.amp_on_cpu)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if use_amp else nullcontext()
 
@@ -138,7 +143,7 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
             return
         state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                  "data": loader.state_dict(), "rng": rng_state(), "config": cfg.to_dict(), "step": step,
-                 "best": best, "ema": ema}
+                 "best": best, "ema": ema, "elapsed_s": elapsed()}
         save_checkpoint(ck_dir / name, state)
 
     model.train()
@@ -183,7 +188,8 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
                 ema = lval if ema is None else BEST_EMA * ema + (1 - BEST_EMA) * lval
             record = {"step": step, "epoch": ds.epoch, "lr": opt.param_groups[-1]["lr"],
                       **{k: float(v.detach()) for k, v in L.items()}, "grad_norm": float(gnorm),
-                      "skipped": not finite, "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd}
+                      "skipped": not finite, "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd,
+                      "elapsed_s": elapsed()}
             if rank == 0:
                 if step % cfg.log_every == 0 or step == run_total:
                     record["samples_per_s"] = n_last / max(time.time() - t_last, 1e-9)
@@ -206,4 +212,5 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
     if rank == 0:
         mfile.close()
     checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
-    return {"steps": step, "final": record, "best_ema": best, "out": str(out), "param_checksum": checksum}
+    return {"steps": step, "final": record, "best_ema": best, "out": str(out), "param_checksum": checksum,
+            "elapsed_s": elapsed(), "resumed_from": resumed_from}

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 
 from visionpad.geometry.camera import scale_K
-from visionpad.geometry.poses import invert_rigid_np
 from visionpad.occupancy.classes import FREE, OCC3D_CLASSES, OCC3D_COLORS_RGB, OCC3D_VOXEL_M, occ3d_voxel_centres
-from visionpad.train.detection_pictures import CAMERA_PICTURE_SCALE, FONT, write_png
+from visionpad.io_utils import write_png
+from visionpad.train.detection_pictures import CAMERA_PICTURE_SCALE, FONT
 
 BEV_PIXELS_PER_VOXEL = 3
 BACKGROUND_BGR = (30, 30, 30)

@@ -1,4 +1,6 @@
-"""``visionpad render``: rendered RGB (PNG) and expected depth (.npy, metres) per camera image."""
+"""``visionpad render``: rendered RGB (PNG) and expected depth (.npy, metres) per camera image, in one folder
+per camera (``OUT/<channel>/<token>.png|.npy``), listed in ``OUT/index.csv`` (token, channel, timestamp,
+scene, sample, files)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,9 @@ import numpy as np
 import torch
 
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.train.evaluate import load_model
+from visionpad.io_utils import atomic_write_bytes
+from visionpad.render import covered_depth
+from visionpad.train.evaluate import MIN_COVERAGE_ALPHA, load_model
 
 
 @torch.no_grad()
@@ -19,17 +23,21 @@ def render_export(checkpoint, shards: str, out: str, split: str | None = None, m
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, verify="size")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    n = 0
+    index = ["token,channel,timestamp_us,scene_name,sample_token,png,npy"]
     for i, batch in enumerate(StreamingLoader(ds)):
         o = model(batch, with_adjacent=False)
         for v, tok in enumerate(batch["token"][0]):
+            ch = ds.channels[v]
+            (out / ch).mkdir(exist_ok=True)
             rgb = (o["color"][0, v].permute(1, 2, 0).clamp(0, 1).numpy()[..., ::-1] * 255 + 0.5).astype(np.uint8)
-            cv2.imwrite(str(out / f"{tok}.png"), rgb)
-            d = torch.where(o["alpha"][0, v, 0] > 1e-3, o["expected_depth"][0, v, 0], torch.zeros(()))
-            np.save(out / f"{tok}.npy", d.numpy().astype(np.float32))
-            n += 1
+            cv2.imwrite(str(out / ch / f"{tok}.png"), rgb)
+            d = covered_depth(o["expected_depth"][0, v, 0], o["alpha"][0, v, 0], MIN_COVERAGE_ALPHA)
+            np.save(out / ch / f"{tok}.npy", d.numpy().astype(np.float32))
+            index.append(f"{tok},{ch},{int(batch['timestamp_us'][0, v])},{batch['scene_name'][0]},"
+                         f"{batch['sample_token'][0]},{ch}/{tok}.png,{ch}/{tok}.npy")
         if progress:
             progress()
         if max_samples and i + 1 >= max_samples:
             break
-    return n
+    atomic_write_bytes(out / "index.csv", ("\n".join(index) + "\n").encode())
+    return len(index) - 1

@@ -21,7 +21,21 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
 
 
-def plot_losses(metrics_path: Path, png: Path) -> None:
+LOSS_NAMES = {"total": "total (weighted sum)", "img": "L_img: image L1, current frame",
+              "vel": "L_vel: image L1 of the warped volume, adjacent frame", "pc": "L_pc: photometric consistency",
+              "smooth": "disparity smoothness", "spatial": "cross-camera photometric", "vel_sparsity": "velocity sparsity"}
+COINCIDE_REL = 0.1  # two loss curves "coincide" when their median relative difference is below 10 %
+
+
+def _smooth(y: np.ndarray, w: int) -> np.ndarray:
+    """Trailing mean over up to ``w`` steps, defined from the first step on (the window grows at the start)."""
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    i = np.arange(1, len(y) + 1)
+    lo = np.maximum(0, i - w)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def plot_losses(metrics_path: Path, png: Path, title: str = "pre-training losses (unweighted terms)") -> None:
     import matplotlib
 
     matplotlib.use("Agg")  # matplotlib comes with nuscenes-devkit; no display needed
@@ -29,21 +43,32 @@ def plot_losses(metrics_path: Path, png: Path) -> None:
 
     rows = [json.loads(l) for l in Path(metrics_path).read_text().splitlines() if l]
     steps = np.array([r["step"] for r in rows])
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
-    for k in ("total", "img", "vel", "pc"):
+    fig, ax = plt.subplots(figsize=(9, 3.8), dpi=110)
+    w = max(1, len(rows) // 30)
+    for k in LOSS_NAMES:
         if k in rows[0]:
-            y = np.array([r.get(k, np.nan) for r in rows])
-            w = max(1, len(y) // 30)
-            ys = np.convolve(y, np.ones(w) / w, mode="valid")
-            ax.plot(steps[w - 1:], ys, label=k)
+            y = np.array([r.get(k, np.nan) for r in rows], float)
+            line, = ax.plot(steps, _smooth(y, w), label=LOSS_NAMES[k])
+            ax.plot(steps, y, color=line.get_color(), alpha=0.15, linewidth=0.7)
     ax.set_xlabel("step")
-    ax.set_ylabel("loss (moving average)")
+    ax.set_ylabel(f"loss (faint: per step; line: mean of the last {w})")
     ax.set_yscale("log")
-    ax.legend()
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png)
     plt.close(fig)
+
+
+def coinciding_curves(metrics_path: Path, a: str = "img", b: str = "vel") -> float | None:
+    """Median relative difference of two logged losses when below COINCIDE_REL (their curves overlap), else None."""
+    rows = [json.loads(l) for l in Path(metrics_path).read_text().splitlines() if l]
+    if not rows or a not in rows[0] or b not in rows[0]:
+        return None
+    x, y = np.array([r[a] for r in rows], float), np.array([r[b] for r in rows], float)
+    rel = float(np.median(np.abs(x - y) / np.maximum(np.abs(x), 1e-12)))
+    return rel if rel < COINCIDE_REL else None
 
 
 def _row(name, r):
@@ -55,7 +80,8 @@ def _row(name, r):
     v = r.get("velocity", {})
     f = lambda x: "n/a" if x is None else f"{x:.3f}"
     return (f"| {name} | {f(l.get('abs_rel'))} | {f(l.get('rmse'))} | {f(l.get('a1'))} | {f(ms.get('abs_rel'))} | "
-            f"{f(m.get('abs_rel'))} | {f(st.get('abs_rel'))} | {f(mv.get('abs_rel'))} | {f(r['image']['psnr'])} | {f(v.get('epe_dynamic'))} | {f(v.get('epe_static'))} |")
+            f"{f(m.get('abs_rel'))} | {f(st.get('abs_rel'))} | {f(mv.get('abs_rel'))} | {f(r['image']['psnr'])} | "
+            f"{f(v.get('epe_dynamic'))} | {f(v.get('epe_static'))} |")
 
 
 def velocity_verdict(r: dict) -> list:
@@ -75,6 +101,16 @@ def velocity_verdict(r: dict) -> list:
     return lines
 
 
+def coincide_note(metrics_path: Path) -> list:
+    rel = coinciding_curves(metrics_path) if Path(metrics_path).exists() else None
+    if rel is None:
+        return []
+    return [f"The L_img and L_vel curves lie on top of each other (median relative difference {100 * rel:.1f} %): "
+            "both are the L1 between a render of the volume and a camera image, and the adjacent sweep is only "
+            "50-100 ms away, so the two images, and the two renders, are nearly the same. That is expected, not a "
+            "logging error.", ""]
+
+
 def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
     out = Path(out)
     a0 = untrained["depth_lidar"]["metric"]["abs_rel"]
@@ -85,8 +121,11 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         "# VisionPAD demo report", "",
         f"Synthetic world: {info['scenes']} scenes x {info['seconds']} s at {info['width']}x{info['height']}, "
         f"seed {info['seed']}; trained on `mini_train` scenes, evaluated on the held-out `mini_val` scenes.",
-        f"Pre-training: preset `cpu-tiny`, {info['steps']} steps in {info['train_seconds']:.0f} s on this machine "
-        f"({info['machine']}).", "",
+        f"Pre-training: preset `cpu-tiny`, {info['steps']} steps in {info['train_seconds']:.0f} s of training on this "
+        f"machine ({info['machine']})" + (f"; the run was resumed at step {info['resumed_from']} and the time counts "
+                                          f"every part" if info.get("resumed_from") is not None else "") + ".",
+        "Time per stage in this call: " + ", ".join(
+            f"{k} " + ("reused" if v is None else f"{v:.0f} s") for k, v in info.get("stage_seconds", {}).items()) + ".", "",
         "## Held-out depth, image and velocity metrics", "",
         "| model | AbsRel (LiDAR) | RMSE m (LiDAR) | d<1.25 (LiDAR) | AbsRel median-scaled (LiDAR) | AbsRel (exact GT) | "
         "AbsRel exact, static pixels | AbsRel exact, moving pixels | PSNR dB | "
@@ -100,8 +139,14 @@ def write_report(out: Path, info: dict, untrained: dict, trained: dict) -> Path:
         f"per-pixel velocity >= 0.5 m/s (they violate the static-scene assumption of the photometric loss).", "",
         *velocity_verdict(trained),
         "## Loss curve", "", "![loss](loss_curve.png)", "",
-        "## Previews", "",
-        "Rows: input views, rendered RGB, rendered depth, warped render, adjacent frame, photometric residual.", "",
+        *coincide_note(out / "run" / "metrics.jsonl"),
+        "## A held-out sample before and after pre-training", "",
+        "The first `mini_val` sample (never trained on), rendered by the untrained model (left) and the pre-trained "
+        "one (right). Rows: input view, rendered RGB, rendered depth (colour bar in metres, black where nothing is "
+        "rendered), the volume warped to the adjacent sweep and its render, that adjacent frame, and the "
+        "photometric residual of reprojecting the adjacent frames through the rendered depth.", "",
+        "![held-out before and after](heldout_before_after.png)", "",
+        "## Training previews", "", "Training samples at the given steps (same rows).", "",
     ]
     for p in previews[-3:]:
         lines += [f"### {p.stem}", "", f"![{p.stem}](run/previews/{p.name})", ""]

@@ -14,37 +14,37 @@ from dataclasses import dataclass, fields
 
 @dataclass
 class Config:
-    preset: str = "cpu-tiny"
+    preset: str = "cpu-tiny"               # the preset these values started from (cpu-tiny | light | paper)
     # image backbone (ConvNeXt, timm parameter names) and neck
-    backbone_depths: tuple = (1, 1, 2, 1)
-    backbone_dims: tuple = (16, 32, 64, 128)
-    backbone_drop_path: float = 0.0
-    feat_channels: int = 32
-    feat_stride: int = 8
+    backbone_depths: tuple = (1, 1, 2, 1)  # ConvNeXt blocks per stage
+    backbone_dims: tuple = (16, 32, 64, 128) # ConvNeXt channels per stage
+    backbone_drop_path: float = 0.0        # stochastic depth rate of the backbone (paper: 0.2)
+    feat_channels: int = 32                # channels of the neck's image features
+    feat_stride: int = 8                   # image pixels per feature-map cell
     input_size: tuple = (160, 90)          # (W, H) the backbone sees; images are resized to it
     mask_ratio: float = 0.3                # backbone-input masking during pre-training (0 = off)
-    mask_patch: int = 32
+    mask_patch: int = 32                   # size of a masked square, input pixels
     # voxel grid and view transform (ego frame of the current CAM_FRONT image)
     grid_min: tuple = (-24.0, -24.0, -1.0)   # layer centres at z = 0, 2, 4, 6: the ground lies on a layer
-    grid_max: tuple = (24.0, 24.0, 7.0)
+    grid_max: tuple = (24.0, 24.0, 7.0)    # metres, ego frame (exclusive upper faces)
     grid_dims: tuple = (48, 48, 4)         # (X, Y, Z)
-    voxel_channels: int = 32
-    vt_convs: int = 2
+    voxel_channels: int = 32               # channels of the volume V
+    vt_convs: int = 2                      # 3D convolutions after lifting image features into the volume
     # Gaussian decoder
-    gs_hidden: int = 64
-    sh_degree: int = 0
-    offset_scale: float = 0.25
-    scale_min: float = 0.1
-    scale_max: float = 0.5
-    opacity_filter: bool = True
-    opacity_init_bias: float = 0.2
+    gs_hidden: int = 64                    # hidden width of the Gaussian decoder's per-voxel MLP
+    sh_degree: int = 0                     # spherical-harmonics degree of the colour (0 = view-independent RGB)
+    offset_scale: float = 0.25             # metres: centre offset = (sigmoid - 0.5) x this from the voxel centre
+    scale_min: float = 0.1                 # metres: Gaussian scale = scale_min + (scale_max - scale_min) x sigmoid
+    scale_max: float = 0.5                 # metres
+    opacity_filter: bool = True            # tanh opacity, Gaussians <= 0 removed (paper); false = sigmoid, all kept
+    opacity_init_bias: float = 0.2         # initial bias of the opacity output (tanh(0.2) = 0.2 at the start)
     render_size: tuple = (96, 54)          # (W, H)
-    near: float = 0.1
-    far: float = 100.0
+    near: float = 0.1                      # metres: nearest rendered / reprojected depth
+    far: float = 100.0                     # metres: farthest
     tile_size: int = 4                     # small tiles waste fewer pixel evaluations on CPU (RESULTS.md)
     # velocity head and warp
-    use_velocity: bool = True
-    vel_hidden: int = 32
+    use_velocity: bool = True              # the velocity head and the warped-volume loss L_vel
+    vel_hidden: int = 32                   # hidden width of the velocity head
     vel_isolated: bool = True              # the paper: L_vel trains only the velocity head; False = the public
                                            # code, where L_vel also reaches the volume and the decoder
     warp_offset: int = 1                   # adjacent frame rendered from the warped volume
@@ -54,40 +54,40 @@ class Config:
     warp_per_camera: bool = False           # exact per-camera target times (V warps + V renders) vs one warp
                                             # at the reference camera's time (moving objects off by v * <=40 ms)
     # losses
-    use_photometric: bool = True
-    w_img: float = 0.5
-    w_vel: float = 1.0
-    w_pc: float = 1.0
+    use_photometric: bool = True           # the photometric-consistency loss L_pc
+    w_img: float = 0.5                     # weight of L_img, the L1 of the current frame's render
+    w_vel: float = 1.0                     # weight of L_vel, L1 of the warped volume's render vs the adjacent frame
+    w_pc: float = 1.0                      # weight of L_pc, the Monodepth2 photometric consistency
     w_smooth: float = 0.0                  # edge-aware smoothness of the mean-normalised disparity (Monodepth2)
     w_spatial: float = 0.0                 # NOT in the paper (0 = its objective): photometric consistency between
                                            # neighbouring cameras of the same frame (GaussianOcc / SurroundDepth);
                                            # needs no static world, so it also constrains objects moving with the ego
-    ssim_weight: float = 0.85
-    pc_alpha_threshold: float = 0.5
-    offsets: tuple = (-1, 1)
+    ssim_weight: float = 0.85              # SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)
+    pc_alpha_threshold: float = 0.5        # pixels with rendered alpha below this are left out of L_pc
+    offsets: tuple = (-1, 1)               # adjacent camera sweeps that L_pc reprojects (-1 = previous, +1 = next)
     # training
-    seed: int = 0
-    subset: float = 1.0
-    subset_seed: int = 0
-    epochs: int = 12
-    batch_size: int = 1
-    num_workers: int = 0
+    seed: int = 0                          # initialisation, data order and augmentation
+    subset: float = 1.0                    # pre-training: fraction of the training scenes (nested, by scene)
+    subset_seed: int = 0                   # the scene order of those fractions
+    epochs: int = 12                       # passes over the training samples
+    batch_size: int = 1                    # samples per step and process
+    num_workers: int = 0                   # DataLoader worker processes per training process
     lr: float = 2e-3                        # cpu-tiny trains from scratch; light/paper use the paper's 2e-4
     backbone_lr_mult: float = 1.0           # paper: 0.1 (its backbone starts from ImageNet weights)
-    weight_decay: float = 0.01
-    warmup_steps: int = 20
-    min_lr_ratio: float = 1e-3
-    grad_clip: float = 35.0
+    weight_decay: float = 0.01             # AdamW weight decay
+    warmup_steps: int = 20                 # linear learning-rate warm-up, then cosine decay
+    min_lr_ratio: float = 1e-3             # final learning rate / lr
+    grad_clip: float = 35.0                # gradient-norm clip
     max_steps: int = 0                      # 0 = epochs decide; bounds a run without changing the schedule
     schedule_steps: int = 0                 # length of the lr schedule; 0 = epochs x steps per epoch
     train_split: str = ""                   # devkit split of the training scenes; "" = the train split of the shards'
                                             # version (mini_train, train), so val scenes never train; "all" = every scene
     anchor: str = "keyframes"               # training samples: key frames (~2 Hz, the paper's) or every sweep (~12 Hz)
-    nonfinite_patience: int = 5
-    log_every: int = 10
-    preview_every: int = 50
-    ckpt_every: int = 50
-    bev_rot_deg: float = 0.0
+    nonfinite_patience: int = 5            # non-finite steps in a row before a run stops (each one is skipped)
+    log_every: int = 10                    # steps between samples/s figures in metrics.jsonl (every step is logged)
+    preview_every: int = 50                # steps between preview PNGs (0 = none)
+    ckpt_every: int = 50                   # steps between last.pt checkpoints (0 = only at the end)
+    bev_rot_deg: float = 0.0               # augmentation: random rotation of the ego frame about z, uniform in +-deg
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
     # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
@@ -100,11 +100,11 @@ class Config:
     det_top_k: int = 100                    # peaks decoded per sample (the devkit allows 500)
     det_min_overlap: float = 0.1            # heatmap Gaussian radius: IoU a shifted box keeps (CenterPoint: 0.1)
     det_min_radius: int = 1                 # cells; CenterPoint uses 2 at its 0.6 m cells, here cells are 1 m
-    w_det_heatmap: float = 1.0
+    w_det_heatmap: float = 1.0             # weight of the heatmap focal loss
     w_det_reg: float = 0.25                 # CenterPoint's weight of the regression L1
     occ_hidden: int = 32                    # channels of the occupancy head (3D conv + per-voxel MLP)
     occ_class_weights: str = "enet"         # enet (1 / ln(1.02 + class frequency) over the labelled scenes) | none
-    w_occ_ce: float = 1.0
+    w_occ_ce: float = 1.0                  # weight of the occupancy cross-entropy
     w_occ_lovasz: float = 0.0               # optional Lovasz-softmax term (a surrogate of 1 - IoU per class)
 
     def to_dict(self) -> dict:
@@ -187,6 +187,8 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
         raise ConfigError(f"config key 'task' must be one of {TASKS}, got {cfg.task!r}")
     if cfg.occ_class_weights not in ("enet", "none"):
         raise ConfigError(f"config key 'occ_class_weights' must be 'enet' or 'none', got {cfg.occ_class_weights!r}")
+    if not 0 < cfg.subset <= 1:
+        raise ConfigError(f"config key 'subset' must be a fraction in (0, 1], got {cfg.subset}")
     if not 0 < cfg.labels <= 1:
         raise ConfigError(f"config key 'labels' must be a fraction in (0, 1], got {cfg.labels}")
     return cfg

@@ -24,18 +24,35 @@ def tmp_path_for(path: Path) -> Path:
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all: a failed write (a full disk) removes its temp file and
+    leaves any earlier ``path`` as it was."""
     path = Path(path)
     tmp = tmp_path_for(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     fsync_dir(path.parent)
 
 
 def atomic_write_json(path: Path | str, obj, indent: int | None = 1) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=indent, sort_keys=False) + "\n").encode())
+
+
+def write_png(path: Path | str, img) -> None:
+    """A BGR/gray uint8 array as a PNG, atomically (parent folders created)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise RuntimeError(f"could not encode {path}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def sha256_file(path: Path | str) -> str:

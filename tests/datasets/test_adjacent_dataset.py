@@ -39,10 +39,13 @@ def test_sample_contract_and_devkit_adjacency(shards, nusc):
                     walk = nusc.get("sample_data", walk["next"] if o > 0 else walk["prev"])
                 assert a["token"][v] == walk["token"]
                 assert a["dt_s"][v].item() == pytest.approx((walk["timestamp"] - sd["timestamp"]) / 1e6, abs=1e-6)
-                Tc = T(nusc.get("ego_pose", sd["ego_pose_token"])) @ T(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))
-                Ta = T(nusc.get("ego_pose", walk["ego_pose_token"])) @ T(nusc.get("calibrated_sensor", walk["calibrated_sensor_token"]))
+                Tc = T(nusc.get("ego_pose", sd["ego_pose_token"])) @ \
+                    T(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))
+                Ta = T(nusc.get("ego_pose", walk["ego_pose_token"])) @ \
+                    T(nusc.get("calibrated_sensor", walk["calibrated_sensor_token"]))
                 np.testing.assert_allclose(a["T_camadj_cam"][v].numpy(), np.linalg.inv(Ta) @ Tc, atol=2e-5)
-                Te = np.linalg.inv(T(nusc.get("ego_pose", walk["ego_pose_token"]))) @ T(nusc.get("ego_pose", sd["ego_pose_token"]))
+                Te = np.linalg.inv(T(nusc.get("ego_pose", walk["ego_pose_token"]))) @ \
+                    T(nusc.get("ego_pose", sd["ego_pose_token"]))
                 np.testing.assert_allclose(a["T_egoadj_ego"][v].numpy(), Te, atol=2e-5)
                 scene = lambda t: nusc.get("sample", nusc.get("sample_data", t)["sample_token"])["scene_token"]
                 assert scene(a["token"][v]) == scene(s["token"][v]) == s["scene"]
@@ -182,7 +185,8 @@ def test_undecodable_image_skip_or_raise(shards, monkeypatch):
     got = list(ds)
     assert len(got) == n and ds.bad_images == 1
     ds2 = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", on_bad_image="raise")
-    monkeypatch.setattr(ds2.src, "jpeg", lambda s, r, _o=ds2.src.jpeg: np.zeros(10, np.uint8) if (s, r) == (src.meta.shard[target], src.meta.row[target]) else _o(s, r))
+    bad = (src.meta.shard[target], src.meta.row[target])
+    monkeypatch.setattr(ds2.src, "jpeg", lambda s, r, _o=ds2.src.jpeg: np.zeros(10, np.uint8) if (s, r) == bad else _o(s, r))
     with pytest.raises(mod.ImageDecodeError, match="shard-"):
         list(ds2)
 

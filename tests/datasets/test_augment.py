@@ -48,7 +48,8 @@ def test_points_project_where_the_augmented_image_shows_them(seed):
     assert found >= 2
     # global geometry unchanged by the ego-frame change
     T0 = _frame(pts)[0]
-    np.testing.assert_allclose(cur["T_global_ego"][0] @ cur["T_ego_cam"][0], T0["T_global_ego"][0] @ T0["T_ego_cam"][0], atol=1e-9)
+    np.testing.assert_allclose(cur["T_global_ego"][0] @ cur["T_ego_cam"][0], T0["T_global_ego"][0] @ T0["T_ego_cam"][0],
+                               atol=1e-9)
 
 
 def test_masking_never_touches_images():

@@ -131,7 +131,8 @@ def test_timm_state_dict_loads():
             sd[f"stages.{i}.downsample.1.bias"] = torch.randn(c)
         for j in range(d):
             p = f"stages.{i}.blocks.{j}."
-            sd.update({p + "gamma": torch.randn(c), p + "conv_dw.weight": torch.randn(c, 1, 7, 7), p + "conv_dw.bias": torch.randn(c),
+            sd.update({p + "gamma": torch.randn(c), p + "conv_dw.weight": torch.randn(c, 1, 7, 7),
+                       p + "conv_dw.bias": torch.randn(c),
                        p + "norm.weight": torch.randn(c), p + "norm.bias": torch.randn(c),
                        p + "mlp.fc1.weight": torch.randn(4 * c, c), p + "mlp.fc1.bias": torch.randn(4 * c),
                        p + "mlp.fc2.weight": torch.randn(c, 4 * c), p + "mlp.fc2.bias": torch.randn(c)})

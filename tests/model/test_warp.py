@@ -72,7 +72,8 @@ def test_ego_motion_only_warp_matches_revoxelising():
     T = torch.eye(4, dtype=torch.float64)
     T[:3, :3] = torch.tensor([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     T[:3, 3] = torch.tensor(t)
-    out = warp_volume(vol, torch.zeros(1, 2, *DIMS, dtype=torch.float64), T[None], torch.tensor([0.1], dtype=torch.float64), LO, HI)
+    out = warp_volume(vol, torch.zeros(1, 2, *DIMS, dtype=torch.float64), T[None], torch.tensor([0.1], dtype=torch.float64),
+                      LO, HI)
     q = voxel_centres(LO, HI, DIMS, dtype=torch.float64)
     rng = np.random.default_rng(0)
     for _ in range(40):

@@ -41,7 +41,8 @@ def test_labels_round_trip_and_bad_files_are_named(tmp_path):
         return buf.getvalue()
 
     ok = dict(semantics=lab.semantics, mask_lidar=lab.mask_lidar.astype(np.uint8), mask_camera=lab.mask_camera.astype(np.uint8))
-    cases = [({**ok, "semantics": lab.semantics[:100]}, r"x.npz: field 'semantics' has shape \(100, 200, 16\), expected \(200, 200, 16\)"),
+    cases = [({**ok, "semantics": lab.semantics[:100]},
+              r"x.npz: field 'semantics' has shape \(100, 200, 16\), expected \(200, 200, 16\)"),
              ({**ok, "mask_camera": lab.mask_camera}, r"field 'mask_camera' has dtype bool, expected uint8"),
              ({**ok, "semantics": lab.semantics.astype(np.int32)}, "dtype int32, expected uint8"),
              ({k: v for k, v in ok.items() if k != "mask_lidar"}, "no array 'mask_lidar'"),

@@ -16,6 +16,7 @@ from visionpad.cli.main import main as cli_main
 from visionpad.prep import PrepError, PrepOptions, run_prep
 from visionpad.prep.dump import iter_dump
 from visionpad.prep.index import read_index, verify
+from visionpad.synth.gt import GT_DIR
 
 
 
@@ -128,7 +129,7 @@ def test_verify_catches_a_flipped_byte(shards, tmp_path):
 
 def test_corrupt_jpeg_is_rejected_and_listed(synth_root, tmp_path):
     root = tmp_path / "root"
-    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("visionpad_gt"))
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns(GT_DIR))
     victim = sorted((root / "sweeps" / "CAM_FRONT").glob("*.jpg"))[3]
     data = victim.read_bytes()
     victim.write_bytes(data[: len(data) // 2])  # truncated
@@ -145,7 +146,7 @@ def test_corrupt_jpeg_is_rejected_and_listed(synth_root, tmp_path):
 
 def test_missing_files_fail_preflight_with_exact_count(synth_root, tmp_path):
     root = tmp_path / "root"
-    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("visionpad_gt"))
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns(GT_DIR))
     gone = sorted((root / "sweeps" / "CAM_BACK").glob("*.jpg"))[:3] + sorted((root / "samples" / "LIDAR_TOP").glob("*"))[:1]
     for p in gone:
         p.unlink()
@@ -206,7 +207,7 @@ def test_cli_help_for_every_command(capsys):
 def test_shards_info_and_dump_cli(shards, capsys):
     assert cli_main(["shards", "info", str(shards)]) == 0
     assert "total" in capsys.readouterr().out
-    assert cli_main(["shards", "dump", str(shards), "--jsonl"]) == 0
+    assert cli_main(["shards", "dump", str(shards)]) == 0
     lines = capsys.readouterr().out.splitlines()
     first = json.loads(lines[0])
     assert {"token", "scene", "channel", "timestamp_us", "is_key_frame", "prev_token", "next_token",

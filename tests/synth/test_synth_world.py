@@ -7,6 +7,7 @@ from tests.devkit_helpers import T_devkit as T
 
 from visionpad.conventions import CAMERA_CHANNELS
 from visionpad.synth import SynthOptions, generate
+from visionpad.synth.gt import images_dir, occupancy_velocity_path
 
 TABLES = ["category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map"]
@@ -105,7 +106,7 @@ def test_ground_truth_depth_agrees_with_lidar(nusc, synth_root):
         p = p[p[:, 2] > 1.0]
         uv = (np.array(cs["camera_intrinsic"]) @ p.T).T
         uv = uv[:, :2] / uv[:, 2:]
-        gt = np.load(synth_root / "visionpad_gt" / "images" / f"{cam['token']}.npz")["depth"]
+        gt = np.load(images_dir(synth_root) / f"{cam['token']}.npz")["depth"]
         u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         ok = (u >= 0) & (u < cam["width"]) & (v >= 0) & (v < cam["height"])
         d_gt = gt[v[ok], u[ok]]
@@ -119,7 +120,7 @@ def test_ground_truth_depth_agrees_with_lidar(nusc, synth_root):
 
 def test_occupancy_ground_truth(nusc, synth_root):
     s = nusc.sample[0]
-    occ = np.load(synth_root / "visionpad_gt" / "occupancy" / f"{s['token']}.npz")
+    occ = np.load(occupancy_velocity_path(synth_root, s['token']))
     labels = occ["labels"]
     assert labels.shape == (32, 32, 6)
     assert (labels == 1).any() and (labels >= 2).any() and (labels == 0).any()

@@ -44,7 +44,8 @@ def test_tiny_experiment_end_to_end(tmp_path):
     small = {r["fraction"]: set(r["scenes"]) for r in res["runs"] if r["init"] == "scratch"}
     assert small[0.5] < small[1.0]
     out = tmp_path / "de"
-    assert (out / "nds_vs_labels.png").stat().st_size > 1000 and "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
+    assert (out / "nds_vs_labels.png").stat().st_size > 1000
+    assert "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
     again = run_experiment(opt)  # everything is kept: a re-run reads it back
     assert json.dumps(again["runs"]) == json.dumps(res["runs"])
 
@@ -57,7 +58,8 @@ def test_occupancy_summary_uses_the_occupancy_views():
             runs.append({"fraction": f, "init": init, "seed": s, "model_grid": m, "occ3d": {**m, "miou": v / 2}})
     res = {"options": {"task": "occupancy"}, "runs": runs}
     s = summarise(res)
-    assert s[(0.1, "pretrained")]["mIoU"][0] == pytest.approx(0.31) and set(s[(0.1, "scratch")]) == {"mIoU", "IoU_geo", "IoU_free"}
+    assert s[(0.1, "pretrained")]["mIoU"][0] == pytest.approx(0.31)
+    assert set(s[(0.1, "scratch")]) == {"mIoU", "IoU_geo", "IoU_free"}
     assert summarise(res, "occ3d")[(0.1, "scratch")]["mIoU"][0] == pytest.approx(0.055)
     v = verdicts(res)
     assert "mIoU" in v[0] and "**helps**" in v[0]

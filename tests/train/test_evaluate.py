@@ -8,6 +8,7 @@ from visionpad.config import make_config
 from visionpad.model import VisionPAD
 from visionpad.train.checkpoint import save_checkpoint
 from visionpad.train.metrics import DepthAccumulator, depth_errors, lidar_depth_map, points_in_box
+from visionpad.synth.gt import occupancy_velocity_path
 
 
 def test_depth_errors_by_hand():
@@ -70,8 +71,12 @@ def test_evaluate_and_render_on_shards(ckpt, shards, tmp_path):
     assert "abs_rel" in format_table(res) and "depth_exact_static" in format_table(res)
     n = render_export(ckpt, str(shards), str(tmp_path / "r"), split="mini_val", max_samples=1)
     assert n == 6
-    d = np.load(sorted((tmp_path / "r").glob("*.npy"))[0])
-    assert d.shape == (18, 32) and d.dtype == np.float32 and len(list((tmp_path / "r").glob("*.png"))) == 6
+    d = np.load(sorted((tmp_path / "r" / "CAM_FRONT").glob("*.npy"))[0])
+    assert d.shape == (18, 32) and d.dtype == np.float32 and len(list((tmp_path / "r").glob("CAM_*/*.png"))) == 6
+    index = (tmp_path / "r" / "index.csv").read_text().splitlines()
+    assert index[0] == "token,channel,timestamp_us,scene_name,sample_token,png,npy" and len(index) == 7
+    row = index[1].split(",")
+    assert row[1] == "CAM_FRONT" and (tmp_path / "r" / row[5]).exists() and row[5] == f"CAM_FRONT/{row[0]}.png"
 
 
 def test_box_voxel_velocities_match_the_generators_occupancy(synth_root, shards):
@@ -86,7 +91,7 @@ def test_box_voxel_velocities_match_the_generators_occupancy(synth_root, shards)
                               with_lidar=True, verify="size")
     checked = 0
     for batch in StreamingLoader(ds):
-        z = np.load(synth_root / "visionpad_gt" / "occupancy" / f"{batch['sample_token'][0]}.npz")
+        z = np.load(occupancy_velocity_path(synth_root, batch['sample_token'][0]))
         lo, vs, dims = z["grid_min"], float(z["voxel_size"]), z["labels"].shape
         axes = [lo[i] + (np.arange(dims[i]) + 0.5) * vs for i in range(3)]
         c_occ = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)

@@ -131,3 +131,36 @@ def test_cli_finetune_errors_are_one_line(det_shards, tmp_path, capsys):
     rc = main(["finetune", "--shards", str(det_shards), "--out", str(tmp_path / "r2"), "--init", "scratch",
                "--labels", "1.5"])
     assert rc == 2 and "labels" in capsys.readouterr().err
+
+
+def test_checkpoints_are_checksummed_and_non_finite_ones_refused(tmp_path, shards, capsys):
+    from visionpad.cli.main import main
+    from visionpad.train.checkpoint import MAGIC, ResumeError, check_finite
+    from visionpad.train.evaluate import load_model
+
+    m = _pretrain_checkpoint(tmp_path / "pt.pt")
+    data = (tmp_path / "pt.pt").read_bytes()
+    assert data.startswith(MAGIC)
+    ck = load_checkpoint(tmp_path / "pt.pt")
+    assert all(torch.equal(ck["model"][k], v) for k, v in m.state_dict().items())
+    # one flipped byte inside the tensor data, and a truncated file: both refused by name
+    for name, bad in (("flip.pt", data[:-500] + bytes([data[-500] ^ 1]) + data[-499:]), ("cut.pt", data[:-1000])):
+        (tmp_path / name).write_bytes(bad)
+        with pytest.raises(ResumeError, match=rf"{name}: sha256 of the checkpoint does not match"):
+            load_checkpoint(tmp_path / name)
+    # a checkpoint written before checksums (a bare torch file) still loads
+    torch.save(ck, tmp_path / "old.pt")
+    assert load_checkpoint(tmp_path / "old.pt")["step"] == 0
+    # NaN weights: refused by --init, by evaluate, and by name
+    ck["model"]["view_transform.out.0.weight" if "view_transform.out.0.weight" in ck["model"] else
+                next(k for k in ck["model"] if k.startswith("view_transform."))].fill_(float("nan"))
+    save_checkpoint(tmp_path / "nan.pt", ck)
+    with pytest.raises(ResumeError, match="tensor 'view_transform.* holds NaN or inf"):
+        check_finite(ck["model"], "x")
+    with pytest.raises(ResumeError, match="NaN or inf"):
+        load_model(tmp_path / "nan.pt")
+    with pytest.raises(ResumeError, match="NaN or inf"):
+        load_encoder(Detector(det_cfg()), tmp_path / "nan.pt", det_cfg())
+    rc = main(["evaluate", "--checkpoint", str(tmp_path / "flip.pt"), "--shards", str(shards)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error: ") and "sha256" in err[-1]

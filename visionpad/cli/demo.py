@@ -1,9 +1,10 @@
 """The README's main job, end to end on the embedded synthetic world:
 
-synth a small world -> prep to Arrow shards -> pre-train cpu-tiny (a few minutes on 2 CPU cores)
--> evaluate the trained model and the same model untrained on held-out scenes -> OUT/report.md
-with the loss curve, preview PNGs and the depth/velocity metrics side by side.
-Re-running reuses the world and shards and resumes training.
+synth a small world -> prep to Arrow shards -> pre-train cpu-tiny -> evaluate the trained model and the
+same model untrained on held-out scenes -> OUT/report.md with the loss curve, labelled previews (a
+held-out sample before and after training) and the depth/velocity metrics side by side, and the time
+of each stage. On an idle 2-core machine it takes 15-19 min (synth ~4 min, pre-training 10.5-14.5 min,
+the rest under a minute). Re-running reuses the world and shards and resumes training.
 """
 
 from __future__ import annotations
@@ -36,15 +37,8 @@ def run(args) -> int:
                       cross_traffic=args.cross_traffic,
                       seed=args.seed, steps=args.steps, workers=args.workers, loss_preset=args.loss_preset,
                       overrides=tuple(args.overrides))
-    bar = tqdm(total=opt.steps, desc="pretrain", unit="step")
-
-    def on_step(step, total, rec):
-        bar.n = step
-        bar.set_postfix({k: f"{rec[k]:.4f}" for k in ("total", "img", "vel", "pc") if k in rec}, refresh=False)
-        bar.refresh()
-
-    res = run_demo(opt, on_stage=lambda s: tqdm.write(s), on_step=on_step)
-    bar.close()
+    res = run_demo(opt, on_stage=lambda s: tqdm.write(s),
+                   bar=lambda desc, total, unit: tqdm(desc=desc, total=total, unit=unit))
     from visionpad.train.evaluate import format_table
 
     print("untrained:\n" + format_table(res["untrained"]))

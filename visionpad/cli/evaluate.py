@@ -21,6 +21,8 @@ OUT defaults to RUN/eval_occupancy_<split>.
 from __future__ import annotations
 
 
+from tqdm import tqdm
+
 from visionpad.io_utils import atomic_write_json
 
 
@@ -50,12 +52,17 @@ def _downstream(task: str):
 
 
 def run(args) -> int:
-    if args.task in ("detection", "occupancy"):
-        import sys
+    import sys
 
+    from visionpad.prep.errors import ShardError
+
+    if args.task in ("detection", "occupancy"):
         evaluate_task, fmt, errors = _downstream(args.task)
+        errors = errors + (ShardError,)
         try:
-            res = evaluate_task(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures)
+            with tqdm(desc=f"evaluate {args.task}", unit="sample") as bar:
+                res = evaluate_task(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures,
+                                    progress=bar.update)
         except errors as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -65,7 +72,12 @@ def run(args) -> int:
         return 0
     from visionpad.train.evaluate import evaluate, format_table
 
-    res = evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth)
+    try:
+        with tqdm(desc="evaluate depth", unit="sample") as bar:
+            res = evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth, progress=bar.update)
+    except (ShardError, ValueError) as e:  # ResumeError (unreadable, corrupt or non-finite checkpoint) is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(format_table(res))
     if args.json:
         atomic_write_json(args.json, res)

@@ -14,11 +14,12 @@ COMMANDS = {
     "prep": ("prep", "nuScenes -> Arrow shards"),
     "shards": ("shards", "verify / info / dump a shard folder"),
     "pretrain": ("pretrain", "self-supervised pre-training"),
-    "finetune": ("finetune", "fine-tune on a downstream task (detection) with a label fraction"),
-    "evaluate": ("evaluate", "depth / image / velocity metrics, or nuScenes detection NDS/mAP, of a checkpoint"),
+    "finetune": ("finetune", "fine-tune on a downstream task (detection, occupancy) with a label fraction"),
+    "evaluate": ("evaluate", "depth / image / velocity metrics, nuScenes detection NDS/mAP or Occ3D mIoU of a checkpoint"),
     "render": ("render", "export rendered RGB and depth"),
     "demo": ("demo", "synth -> prep -> pretrain -> evaluate -> report.md"),
-    "data-efficiency": ("data_efficiency", "pre-trained vs scratch detection at 10/25/50/100 % labels -> report.md"),
+    "data-efficiency": ("data_efficiency", "pre-trained vs scratch detection or occupancy at 10/25/50/100 % labels"),
+    "config": ("config", "show every config key of a preset with its value and meaning"),
 }
 
 
@@ -27,7 +28,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="visionpad",
         description="VisionPAD toolkit: synthetic nuScenes world, nuScenes -> Arrow shards, "
-                    "self-supervised 3D Gaussian pre-training, detection fine-tuning.")
+                    "self-supervised 3D Gaussian pre-training, detection and occupancy fine-tuning.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, help_) in COMMANDS.items():
@@ -36,10 +37,40 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             continue
         m = importlib.import_module(f"visionpad.cli.{mod}")
         sp = sub.add_parser(name, help=help_, description=m.__doc__,
-                            formatter_class=argparse.RawDescriptionHelpFormatter)
+                            formatter_class=HelpFormatter)
         m.add_arguments(sp)
+        _show_defaults(sp)
         sp.set_defaults(_run=m.run)
     return p
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Module docstrings as written, and every option's default in its help."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if action.option_strings and action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in h:
+            h += (" " if h else "") + "(default: %(default)s)"
+        return h
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Options written without help still show their default (argparse prints help text only when there is some)."""
+    for a in parser._actions:
+        if a.help is None and a.option_strings and a.default not in (None, False, argparse.SUPPRESS):
+            a.help = "(default: %(default)s)"
+
+
+class TqdmLogHandler(logging.StreamHandler):
+    """Log lines written through tqdm, so that they never break a progress bar."""
+
+    def emit(self, record):
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:  # noqa: BLE001 - logging must never raise
+            self.handleError(record)
 
 
 def _command_of(argv) -> str | None:
@@ -53,8 +84,9 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    handler = TqdmLogHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=[handler])
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -18,7 +18,7 @@ import sys
 from tqdm import tqdm
 
 from visionpad.prep import PrepError, PrepOptions, run_prep
-from visionpad.prep.run import parse_image_size
+from visionpad.prep.run import format_summary, parse_image_size
 
 
 def add_arguments(p):
@@ -48,8 +48,7 @@ def run(args) -> int:
         logging.getLogger("visionpad.prep").error("%s", e)
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print("scenes {scenes}  shards {shards}  images {images}  keyframes {keyframes}  rejected {rejected}  "
-          "MB {mb:.1f}  seconds {seconds}".format(mb=summary["bytes"] / 2**20, **summary))
+    print(f"prep: {format_summary(summary)}")
     if args.occ_root:
         print(f"occupancy: {summary['occ_labelled']} key frame(s) labelled, {summary['occ_missing']} without labels"
               + (f" (see {args.out}/occupancy_missing.jsonl)" if summary["occ_missing"] else ""))

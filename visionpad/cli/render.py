@@ -1,5 +1,6 @@
-"""Render every camera image of the chosen samples with a checkpoint: OUT/<sample_data token>.png
-(RGB at the render size) and OUT/<token>.npy (expected depth in metres, 0 where nothing was rendered)."""
+"""Render every camera image of the chosen samples with a checkpoint: OUT/<channel>/<sample_data token>.png
+(RGB at the render size) and OUT/<channel>/<token>.npy (expected depth in metres, 0 where nothing was
+rendered), listed in OUT/index.csv (token, channel, timestamp_us, scene_name, sample_token, png, npy)."""
 
 from __future__ import annotations
 

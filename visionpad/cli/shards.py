@@ -2,14 +2,14 @@
 
   visionpad shards verify S      re-hash every file, check schema and row counts; exit 1 on any problem
   visionpad shards info S        summary table
-  visionpad shards dump S --jsonl   one JSON line per camera image (no JPEG bytes)
+  visionpad shards dump S [--format jsonl|csv]   one line per camera image (no JPEG bytes)
 """
 
 from __future__ import annotations
 
 import sys
 
-from visionpad.prep.dump import dump_jsonl, info_rows
+from visionpad.prep.dump import dump_csv, dump_jsonl, info_rows
 from visionpad.prep.errors import ShardError
 from visionpad.prep.index import verify
 
@@ -17,7 +17,8 @@ from visionpad.prep.index import verify
 def add_arguments(p):
     p.add_argument("action", choices=["verify", "info", "dump"])
     p.add_argument("folder")
-    p.add_argument("--jsonl", action="store_true", help="dump: JSON lines (the only format)")
+    p.add_argument("--format", default="jsonl", choices=["jsonl", "csv"],
+                   help="dump: JSON lines, or CSV with a header (matrices as JSON text)")
     p.add_argument("--no-hash", action="store_true", help="verify: skip re-hashing (sizes and schema only)")
 
 
@@ -31,20 +32,22 @@ def run(args) -> int:
             return 1 if problems else 0
         if args.action == "info":
             idx, rows = info_rows(args.folder)
+            total = {"shard": "total", "scenes": idx["num_scenes"], "images": idx["num_images"],
+                     "keyframes": idx["num_keyframes"], "MB": round(sum(r["MB"] for r in rows), 2)}
             cols = ["shard", "scenes", "images", "keyframes", "MB"]
-            print("  ".join(f"{c:>10}" for c in cols))
-            for r in rows:
-                print("  ".join(f"{r[c]:>10}" for c in cols))
-            print(f"{'total':>10}  {idx['num_scenes']:>10}  {idx['num_images']:>10}  {idx['num_keyframes']:>10}  "
-                  f"{sum(r['MB'] for r in rows):>10.2f}")
-            print(f"schema {idx['schema_version']}  source {idx['source']['version']} split {idx['source']['split']}"
-                  f"  rejected {idx['num_rejected']}")
+            table = [cols] + [[f"{r[c]:.2f}" if c == "MB" else str(r[c]) for c in cols] for r in rows + [total]]
+            widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
+            for row in table:  # first column left-aligned, numbers right-aligned
+                print("  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(row, widths))))
+            src = idx["source"]
+            print(f"schema {idx['schema_version']}  source {src['version']}, "
+                  f"{'split ' + src['split'] if src['split'] else 'all scenes'}  rejected images {idx['num_rejected']}")
             occ = idx.get("occupancy")
             print(f"occupancy: {occ['labelled_keyframes']} labelled key frame(s), {occ['missing_keyframes']} without "
                   f"labels ({occ['format']}, from {occ['root']})" if occ else "occupancy: none (prep without --occ-root)")
             return 0
         try:
-            dump_jsonl(args.folder, sys.stdout)
+            dump_jsonl(args.folder, sys.stdout) if args.format == "jsonl" else dump_csv(args.folder, sys.stdout)
         except BrokenPipeError:  # `| head` closed the pipe: not an error
             sys.stderr.close()
         return 0

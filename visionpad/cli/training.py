@@ -5,12 +5,25 @@ from __future__ import annotations
 import sys
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (so a bad value stops before any folder or bar exists)."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
 def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
     """--shards, --out, --preset, --max-steps, --resume, --overwrite and key=value overrides."""
     p.add_argument("--shards", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="cpu-tiny", help=preset_help)
-    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="stop after N optimizer steps (default: epochs decide)")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
     p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
     p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")

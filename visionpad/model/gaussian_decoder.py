@@ -49,7 +49,8 @@ class GaussianDecoder(nn.Module):
         self.sh_degree, self.offset_scale = sh_degree, offset_scale
         self.scale_min, self.scale_max, self.opacity_filter = scale_min, scale_max, opacity_filter
         self.n_sh = (sh_degree + 1) ** 2
-        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3 + 3 + 4 + 1 + 3 * self.n_sh))
+        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(inplace=True),
+                                 nn.Linear(hidden, 3 + 3 + 4 + 1 + 3 * self.n_sh))
         with torch.no_grad():
             # tanh(bias) > 0: most Gaussians start visible instead of half of them being dropped
             self.mlp[-1].bias[10] = opacity_init_bias if opacity_filter else 0.0

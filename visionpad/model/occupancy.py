@@ -11,7 +11,8 @@ from visionpad.model.occupancy_head import OccupancyHead
 
 def occ_points_in_ref(T_ref_occ: torch.Tensor,   # [B, 4, 4]
                       centres: torch.Tensor) -> torch.Tensor:  # [P, 3] Occ3D-grid frame -> [B, P, 3] reference frame
-    return torch.einsum("bij,pj->bpi", T_ref_occ[:, :3, :3].to(centres.dtype), centres) + T_ref_occ[:, None, :3, 3].to(centres.dtype)
+    T = T_ref_occ.to(centres.dtype)
+    return torch.einsum("bij,pj->bpi", T[:, :3, :3], centres) + T[:, None, :3, 3]
 
 
 class OccupancyModel(VolumeEncoder):

@@ -1,5 +1,5 @@
 """Differentiable software 3D Gaussian splatting in pure PyTorch (CPU and CUDA, no compiled ops)."""
 
-from visionpad.render.rasterize import RenderOutput, expected_depth, rasterize
+from visionpad.render.rasterize import RenderOutput, covered_depth, expected_depth, rasterize
 
-__all__ = ["RenderOutput", "expected_depth", "rasterize"]
+__all__ = ["RenderOutput", "covered_depth", "expected_depth", "rasterize"]

@@ -1,6 +1,6 @@
 """Tile-binned, depth-chunked Gaussian compositing: gsplat's semantics in plain PyTorch.
 
-Algorithm (shared/research/raster_anchors.md §2): drop Gaussians with opacity <= 0, project the
+Algorithm (3D Gaussian Splatting, Kerbl et al. 2023, as gsplat implements it): drop Gaussians with opacity <= 0, project the
 (camera, Gaussian) pairs in front of the camera (EWA, low-pass), bin them to small tiles with one
 stable depth sort plus one stable tile sort, then composite the tiles, grouped in buckets of similar
 list length, in chunks of up to ``chunk`` Gaussians, carrying per-pixel transmittance between chunks.
@@ -35,6 +35,12 @@ class RenderOutput(NamedTuple):
 def expected_depth(depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     """Expected depth sum w z / sum w = depth / max(alpha, EXPECTED_DEPTH_EPS)."""
     return depth / alpha.clamp_min(EXPECTED_DEPTH_EPS)
+
+
+def covered_depth(expected: torch.Tensor, alpha: torch.Tensor, min_alpha: float) -> torch.Tensor:
+    """``expected`` depth where the render covers a pixel (alpha > ``min_alpha``), 0 (= no depth) elsewhere.
+    Each use names its threshold: evaluation counts any coverage, pictures only clear coverage."""
+    return torch.where(alpha > min_alpha, expected, torch.zeros((), dtype=expected.dtype, device=expected.device))
 
 
 def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds):

@@ -1,6 +1,6 @@
 """The real nuScenes sensor rig (log n015, Singapore) that the synthetic world mounts.
 
-Values from shared/research/data_anchors.md §1.5 (mmdetection3d demo info). Intrinsics are for
+Values of the calibrated_sensor records of nuScenes log n015 (as in mmdetection3d's nuScenes demo info). Intrinsics are for
 1600x900 and are scaled to the chosen resolution with :func:`visionpad.geometry.camera.scale_K`.
 """
 

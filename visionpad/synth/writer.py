@@ -24,6 +24,7 @@ from visionpad.geometry.poses import pose_matrix_np, rotmat_to_quat_np, quat_to_
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json
 from visionpad.occupancy.classes import FREE
 from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
+from visionpad.synth import gt as synth_gt
 from visionpad.synth import occupancy as synth_occ
 from visionpad.synth import rig, world
 
@@ -260,7 +261,7 @@ def _build_scene(args):
                 "prev": toks[i - 1] if i > 0 else "", "next": toks[i + 1] if i + 1 < len(frames) else ""})
         return toks
 
-    gt_dir = root / "visionpad_gt"
+    gt_dir = synth_gt.gt_root(root)
     # LIDAR_TOP at 20 Hz, key frame every 10th tick.
     lidar_frames = [(t0 + k * rig.LIDAR_PERIOD_US, k, k % ticks_per_sample == 0, ".pcd.bin") for k in range(n_ticks)]
     lidar_toks = write_sd(LIDAR_CHANNEL, lidar_frames, "pcd", 0, 0)
@@ -343,8 +344,8 @@ def generate(opt: SynthOptions, progress=None) -> Path:
     names = scene_names(opt.scenes, opt.version, opt.val_fraction)
     if len(names) < opt.scenes:
         raise ValueError(f"at most {len(names)} scenes (official scene names) are available, got {opt.scenes}")
-    for sub in ("visionpad_gt/images", "visionpad_gt/occupancy", "maps", opt.version):
-        (root / sub).mkdir(parents=True, exist_ok=True)
+    for d in (synth_gt.images_dir(root), synth_gt.gt_root(root) / "occupancy", root / "maps", root / opt.version):
+        d.mkdir(parents=True, exist_ok=True)
     S = opt.seed
     jobs = [(opt, i, n) for i, n in enumerate(names)]
     tables = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
@@ -380,7 +381,7 @@ def generate(opt: SynthOptions, progress=None) -> Path:
                       "category": "semantic_prior", "filename": map_fn}]
     for name, rows in tables.items():
         atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
-    atomic_write_json(root / "visionpad_gt" / "README.json",
+    atomic_write_json(synth_gt.readme_path(root),
                       {"about": "VisionPAD synthetic-world ground truth (not part of nuScenes)",
                        "files": GT_README, "options": asdict(opt)})
     logger.info("wrote %d scenes, %d sample_data to %s", len(names), len(tables["sample_data"]), root)
