@@ -24,8 +24,8 @@ test: setup
 	$(BIN)/python -m pytest -q tests
 
 bench: setup
-	$(BIN)/python benchmarks/prep.py
-	$(BIN)/python benchmarks/render.py
+	$(BIN)/python -m benchmarks.prep
+	$(BIN)/python -m benchmarks.render
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

@@ -1,8 +1,8 @@
 """The paper's ablation (Models A-D and the full model) on the synthetic world, >= 3 seeds, judged by
 rendered depth and, with --downstream F, by detection NDS/mAP after fine-tuning (the paper's measure).
 
-  python benchmarks/ablation.py --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
-  python benchmarks/ablation.py --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
+  python -m benchmarks.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
+  python -m benchmarks.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
 
 Each variant is pre-trained on the train scenes of the shards' version (mini_train / train) with the
 same data and seeds, then evaluated on the held-out val scenes (mini_val / val). --downstream F then
@@ -16,20 +16,18 @@ tables; per-run JSON stays in OUT so an interrupted sweep continues where it sto
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.config import make_config  # noqa: E402
-from visionpad.train.evaluate import evaluate  # noqa: E402
-from visionpad.datasets.splits import default_splits  # noqa: E402
-from visionpad.io_utils import cached_json  # noqa: E402
-from visionpad.train.pretrain import run_pretrain  # noqa: E402
+from visionpad.config import make_config
+from visionpad.train.evaluate import evaluate
+from visionpad.datasets.splits import default_splits
+from visionpad.io_utils import cached_json
+from visionpad.train.pretrain import run_pretrain
 
 VARIANTS = {
     "A (3DGS decoder only)": ["opacity_filter=false", "use_velocity=false", "use_photometric=false"],

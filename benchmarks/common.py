@@ -7,13 +7,17 @@ import os
 import resource
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from visionpad.config import Config
 from visionpad.conventions import CAMERA_CHANNELS
 from visionpad.geometry.camera import K_opencv_to_raster
 from visionpad.geometry.poses import pose_matrix_np
+from visionpad.geometry.voxels import voxel_centres
+from visionpad.model.gaussian_decoder import activate
 from visionpad.synth import rig
 
 
@@ -35,31 +39,28 @@ def rig_cameras(width: int, height: int, dtype=torch.float32):
 
 
 def voxel_gaussians(dims=(64, 64, 5), lo=(-54.0, -54.0, -5.0), hi=(54.0, 54.0, 3.0), seed=0, C=16):
-    """A voxel-anchored VisionPAD-like scene: a feature volume and the activations of the decoder."""
+    """A voxel-anchored VisionPAD-like scene: voxel centres, raw decoder outputs and a feature volume."""
     g = torch.Generator().manual_seed(seed)
     X, Y, Z = dims
-    vs = [(h - l) / d for l, h, d in zip(lo, hi, dims)]
-    axes = [torch.tensor(l) + (torch.arange(d) + 0.5) * v for l, d, v in zip(lo, dims, vs)]
-    centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    N = centres.shape[0]
-    raw = torch.randn(N, 3 + 3 + 4 + 1 + 3, generator=g)
+    centres = voxel_centres(lo, hi, dims).reshape(-1, 3)
+    raw = torch.randn(centres.shape[0], 3 + 3 + 4 + 1 + 3, generator=g)
     return centres, raw, torch.randn(1, C, X, Y, Z, generator=g)
 
 
-def decode(centres, raw):
-    """The paper's activations (offset, scale, quaternion, tanh opacity, colour)."""
-    means = centres + (torch.sigmoid(raw[:, :3]) - 0.5) * 0.25
-    scales = 0.1 + 0.4 * torch.sigmoid(raw[:, 3:6])
-    quats = raw[:, 6:10]
-    opac = torch.tanh(raw[:, 10])
-    colors = torch.sigmoid(raw[:, 11:14])
-    return means, quats, scales, opac, colors
+def decode(centres, raw, opacity_filter: bool = True):
+    """The decoder's activations at the paper's constants (the Config defaults); colour sigmoid RGB."""
+    cfg = Config()
+    means, scales, quats, opac = activate(raw, centres, cfg.offset_scale, cfg.scale_min, cfg.scale_max, opacity_filter)
+    return means, quats, scales, opac, torch.sigmoid(raw[:, 11:14])
+
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def run_isolated(args: list[str]) -> dict | None:
-    """Run ``python <this script> args`` in a fresh process; it prints one JSON line last.
-    None when the process died (e.g. killed for memory on this 24 GB machine)."""
-    out = subprocess.run([sys.executable] + args, capture_output=True, text=True)
+    """Run ``python args`` (e.g. ``-m benchmarks.render ...``) from the repository root in a fresh process; it
+    prints one JSON line last. None when the process died (e.g. killed for memory on this 24 GB machine)."""
+    out = subprocess.run([sys.executable] + args, capture_output=True, text=True, cwd=REPO)
     if out.returncode != 0:
         print(f"case {args[1:]} failed with exit {out.returncode}: {out.stderr[-300:]}", file=sys.stderr)
         return None

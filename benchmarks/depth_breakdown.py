@@ -1,7 +1,7 @@
 """Where is the depth error? Pooled per-pixel AbsRel against the synthetic world's exact depth, split by
 ground-truth distance and by static / moving pixels (the world's per-pixel velocity), and per camera.
 
-  python benchmarks/depth_breakdown.py --checkpoint C --shards S [--split mini_val]
+  python -m benchmarks.depth_breakdown --checkpoint C --shards S [--split mini_val]
 
 ``share`` is the bin's part of the pooled AbsRel sum: it says which pixels a better model would have
 to fix. (``visionpad evaluate`` averages per image, as the Monodepth2 protocol does; the pooled figure
@@ -11,19 +11,16 @@ printed here differs from it slightly.)
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.conventions import CAMERA_CHANNELS  # noqa: E402
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader  # noqa: E402
-from visionpad.synth.gt import exact_depth_and_speed, images_dir  # noqa: E402
-from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,  # noqa: E402
+from visionpad.conventions import CAMERA_CHANNELS
+from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
+from visionpad.synth.gt import exact_depth_and_speed, images_dir
+from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,
                                       load_model, rendered_depth)
 
 EDGES_M = (0.5, 4, 8, 12, 16, 20, 24, 30, 36, 48, 80)

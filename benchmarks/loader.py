@@ -3,7 +3,7 @@
   ours       AdjacentFrameDataset (memory-mapped shards, zero-copy JPEG views, cv2 decode)
   per-file   what mmdet3d-style pipelines do: devkit look-ups + cv2.imread per image
   decode     the decode-only limit: cv2.imdecode of the same JPEG bytes already in memory
-  python benchmarks/loader.py --dataroot D --shards S
+  python -m benchmarks.loader --dataroot D --shards S
 """
 
 from __future__ import annotations
@@ -11,18 +11,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.datasets import AdjacentFrameDataset  # noqa: E402
-from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np  # noqa: E402
+from visionpad.datasets import AdjacentFrameDataset
+from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
 
 
 def per_file(nusc, root, sample_tokens_by_view, offsets=(-1, 1)):

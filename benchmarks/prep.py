@@ -12,7 +12,7 @@ an option): it shows what the converter costs when the disk's write-back is take
 Both page-cache states are measured: warm (files just read) and cold (evicted with
 posix_fadvise(DONTNEED) before every measured pass; nuScenes trainval is far larger than RAM, so
 cold is what a real conversion sees). Each figure is the median of --reps passes.
-  python benchmarks/prep.py [--scenes 4 --seconds 4 --reps 3]
+  python -m benchmarks.prep [--scenes 4 --seconds 4 --reps 3]
 """
 
 from __future__ import annotations
@@ -22,17 +22,15 @@ import hashlib
 import os
 import shutil
 import statistics
-import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.prep import PrepOptions, run_prep  # noqa: E402
-from visionpad.synth import SynthOptions, generate  # noqa: E402
+from visionpad.prep import PrepOptions, run_prep
+from visionpad.synth import SynthOptions, generate
 
 
 def upscale_to_nuscenes_size(root: Path, version="v1.0-mini", size=(1600, 900), quality=90) -> None:

@@ -1,27 +1,27 @@
 """Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
 
-  python benchmarks/render.py            # all tables (each case in a fresh process for peak RSS)
-  python benchmarks/render.py --table 4  # one table (4: scaling, 5: compositing loop before / now)
-  python benchmarks/render.py --case X   # one case, prints one JSON line
+  python -m benchmarks.render            # all tables (each case in a fresh process for peak RSS)
+  python -m benchmarks.render --table 4  # one table (4: scaling, 5: compositing loop before / now)
+  python -m benchmarks.render --case X   # one case, prints one JSON line
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import decode, machine, peak_rss_mb, rig_cameras, rss_mb, run_isolated, voxel_gaussians  # noqa: E402
-from nerf_baseline import TinyField, volume_render  # noqa: E402
+from tests.render.oracles import rasterize_with
+from benchmarks.common import decode, machine, peak_rss_mb, rig_cameras, rss_mb, run_isolated, voxel_gaussians
+from benchmarks.nerf_baseline import TinyField, volume_render
 
-from visionpad.render import rasterize  # noqa: E402
-from visionpad.render.reference import render_reference  # noqa: E402
+from visionpad.render import rasterize
+from visionpad.render.reference import render_reference
 
 LO, HI = (-54.0, -54.0, -5.0), (54.0, 54.0, 3.0)
 
@@ -41,18 +41,19 @@ def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_bu
     centres, raw, volume = voxel_gaussians(dims)
     base = rss_mb()
     stats = {}
+    render = rasterize if (chunk_backward, tile_buckets) == ("analytic", True) else functools.partial(
+        rasterize_with, chunk_backward=chunk_backward, tile_buckets=tile_buckets)  # the earlier loops, as oracles
     if name == "ours":
         raw.requires_grad_(True)
 
         def step():
-            stats.clear()  # the counts of one call (they used to add up over the warm-up and every rep)
             m, q, s, o, c = decode(centres, raw)
             if not filt:
-                # ablation: Gaussians with opacity <= 0 zeroed but kept, as the public code does
-                # (a tiny positive opacity, so our opacity > 0 filter does not remove them)
+                # ablation: Gaussians with opacity <= 0 zeroed but kept, as the public code does; the
+                # renderer skips such invisible ones (opacity < 1/255) itself, before any projection
                 o = torch.where(o > 0, o, torch.full_like(o, 1e-9))
-            out = rasterize(m, q, s, o, c, viewmats, Ks, W, H, stats=stats, chunk_backward=chunk_backward,
-                            tile_buckets=tile_buckets, tile_size=tile)
+            out = render(m, q, s, o, c, viewmats, Ks, W, H, tile_size=tile)
+            stats.update(dataclasses.asdict(out.counts))  # the counts of one call
             (out.color.mean() + out.depth.mean() * 1e-3 + out.alpha.mean()).backward()
     elif name == "nerf":
         field = TinyField(volume.shape[1])
@@ -101,7 +102,7 @@ def main():
         print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps,
                               a.chunk_backward, not a.no_buckets, a.tile)))
         return
-    me = [str(Path(__file__).resolve())]
+    me = ["-m", "benchmarks.render"]
     lines = [f"machine: {machine()}", ""]
     if a.table in (4, 5):
         print("\n".join(lines + (scaling_table if a.table == 4 else chunk_backward_table)(me)))

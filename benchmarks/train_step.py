@@ -1,9 +1,8 @@
 """Per-step time broken down by stage, and peak memory, for a preset (results: RESULTS.md).
 
-  python benchmarks/train_step.py --shards S --preset cpu-tiny [--steps 5]
-  python benchmarks/train_step.py --shards S --preset light --steps 1
-  python benchmarks/train_step.py --shards S --raster before --raster now   # the compositing loop, side by side
-  python benchmarks/train_step.py --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
+  python -m benchmarks.train_step --shards S --preset cpu-tiny [--steps 5]
+  python -m benchmarks.train_step --shards S --preset light --steps 1
+  python -m benchmarks.train_step --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
 velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.
@@ -19,17 +18,15 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, peak_rss_mb, rss_mb  # noqa: E402
+from benchmarks.common import machine, peak_rss_mb, rss_mb
 
-from visionpad.config import make_config  # noqa: E402
-from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader  # noqa: E402
-from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
-from visionpad.model import VisionPAD  # noqa: E402
+from visionpad.config import make_config
+from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader
+from visionpad.losses.pretrain import pretrain_losses
+from visionpad.model import VisionPAD
 
 
 def batches(ds, dev):
@@ -41,15 +38,7 @@ def batches(ds, dev):
             yield to_device(batch, dev)
 
 
-RASTER = {"now": {}, "before": dict(chunk_backward="checkpoint", tile_buckets=False)}  # before: sessions 1-3
-
-
-def one(preset, shards, steps, raster="now"):
-    if RASTER[raster]:  # the rasterizer's previous compositing loop, for a side-by-side ratio
-        import functools
-
-        import visionpad.model.visionpad as vp
-        vp.rasterize = functools.partial(vp.rasterize, **RASTER[raster])
+def one(preset, shards, steps):
     cfg = make_config(preset)
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -105,7 +94,7 @@ def one(preset, shards, steps, raster="now"):
         times["backward"].append(t4 - t3)
         times["total"].append(t4 - t0)
     peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
-    return {"preset": preset, "raster": raster, "device": str(dev), "steps": steps,
+    return {"preset": preset, "device": str(dev), "steps": steps,
             **{k: statistics.median(v) for k, v in times.items()},
             "peak_mb": peak}
 
@@ -155,13 +144,11 @@ def main():
     ap.add_argument("--preset", action="append")
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--one", action="store_true")
-    ap.add_argument("--raster", action="append", choices=sorted(RASTER), help="compositing loop(s) (default: now)")
     ap.add_argument("--task", default="pretrain", choices=["pretrain", "detection"])
     a = ap.parse_args()
-    modes = a.raster or ["now"]
     if a.one:
         r = (one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection"
-             else one(a.preset[0], a.shards, a.steps, modes[0]))
+             else one(a.preset[0], a.shards, a.steps))
         print(json.dumps(r))
         return
     print(f"machine: {machine()}\n")
@@ -170,7 +157,8 @@ def main():
         print("| task | preset | device | " + " | ".join(f"{k} s" for k in keys) + " | peak MB |")
         print("|---|---|---|" + "---|" * len(keys) + "---|")
         for p in a.preset or ["cpu-tiny"]:
-            r = subprocess.run([sys.executable, __file__, "--shards", a.shards, "--preset", p, "--steps", str(a.steps),
+            r = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--shards", a.shards, "--preset", p,
+                                "--steps", str(a.steps),
                                 "--one", "--task", "detection"], capture_output=True, text=True)
             if r.returncode:
                 print(f"| detection | {p} | failed: {r.stderr[-200:]!r} |")
@@ -178,20 +166,19 @@ def main():
             d = json.loads(r.stdout.strip().splitlines()[-1])
             print(f"| detection | {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in keys) + f" | {d['peak_mb']:.0f} |")
         return
-    print("| preset | raster | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
+    print("| preset | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
           "losses s | backward s | total s | peak MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for p in a.preset or ["cpu-tiny"]:
-        for mode in modes:
-            r = subprocess.run([sys.executable, __file__, "--shards", a.shards, "--preset", p, "--steps", str(a.steps),
-                                "--one", "--raster", mode], capture_output=True, text=True)
-            if r.returncode:
-                print(f"| {p} | {mode} | failed: {r.stderr[-200:]!r} |")
-                continue
-            d = json.loads(r.stdout.strip().splitlines()[-1])
-            print(f"| {p} | {mode} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in (
-                "data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total"))
-                + f" | {d['peak_mb']:.0f} |")
+        r = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--shards", a.shards, "--preset", p,
+                            "--steps", str(a.steps), "--one"], capture_output=True, text=True)
+        if r.returncode:
+            print(f"| {p} | failed: {r.stderr[-200:]!r} |")
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        print(f"| {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in (
+            "data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total"))
+            + f" | {d['peak_mb']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ pre-trained checkpoint, trains ONLY the velocity head on L_vel (every other weig
 image and photometric terms are switched off, and the paper's isolation keeps L_vel off the rest)
 for --steps at each warp offset, then evaluates the velocity end-point error on held-out scenes.
 
-  python benchmarks/velocity_head_only.py --checkpoint C --shards S [--offsets 1,3,6 --steps 300]
+  python -m benchmarks.velocity_head_only --checkpoint C --shards S [--offsets 1,3,6 --steps 300]
 
 BatchNorm running statistics of the frozen parts keep updating on the same training data, as in
 pre-training. The zero-velocity baseline is what predicting no motion scores; below it means motion is learned.
@@ -13,17 +13,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.config import config_from_dict, make_config  # noqa: E402
-from visionpad.train.evaluate import evaluate  # noqa: E402
-from visionpad.train.checkpoint import load_checkpoint  # noqa: E402
-from visionpad.train.pretrain import run_pretrain  # noqa: E402
+from visionpad.config import config_from_dict, make_config
+from visionpad.train.evaluate import evaluate
+from visionpad.train.checkpoint import load_checkpoint
+from visionpad.train.pretrain import run_pretrain
 
 
 def head_only_config(base: dict, offset: int, steps: int, lr: float, overrides=()):

@@ -1,7 +1,7 @@
 """Can the velocity loss see the true motion? L_vel with the annotated velocity field put in place
 of the velocity head's output, against zero and negated fields, per warp offset.
 
-  python benchmarks/velocity_signal.py --checkpoint C --shards S [--offsets 1,2,3 --samples 25]
+  python -m benchmarks.velocity_signal --checkpoint C --shards S [--offsets 1,2,3 --samples 25]
 
 If L_vel(annotated) is not below L_vel(zero), gradient descent on L_vel cannot find the motion:
 the renders of the (frozen) model are too coarse for the displacement v * dt to change them.
@@ -15,19 +15,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine  # noqa: E402
+from benchmarks.common import machine
 
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader  # noqa: E402
-from visionpad.geometry.voxels import voxel_centres  # noqa: E402
-from visionpad.losses.pretrain import pretrain_losses  # noqa: E402
-from visionpad.train.evaluate import MOVING_MPS, box_voxel_velocities, load_model, moves_across_heading  # noqa: E402
+from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
+from visionpad.geometry.voxels import voxel_centres
+from visionpad.losses.pretrain import pretrain_losses
+from visionpad.train.evaluate import MOVING_MPS, box_voxel_velocities, load_model, moves_across_heading
 
 BOX_GROW = 1.3
 

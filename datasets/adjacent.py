@@ -48,6 +48,7 @@ from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.subsets import select_scenes
 from visionpad.geometry.poses import invert_rigid_np
 from visionpad.occupancy.labels import decode_labels
+from visionpad.prep.index import resolve_split
 
 logger = logging.getLogger(__name__)
 DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
@@ -100,14 +101,8 @@ class AdjacentFrameDataset(IterableDataset):
         m = self.src.meta
         chans = [c for c in CAMERA_CHANNELS if c in set(m.channel)] + sorted(set(m.channel) - set(CAMERA_CHANNELS))
         self.channels = chans
-        names = None
-        if split is not None:
-            from nuscenes.utils.splits import create_splits_scenes
-
-            sp = create_splits_scenes(verbose=False)
-            if split not in sp:
-                raise ValueError(f"unknown split {split!r}; devkit splits: {sorted(sp)}")
-            names = set(sp[split])
+        src = self.src.index.get("source", {})
+        names = resolve_split(split, src.get("dataroot"), src.get("version"))
         if scenes is not None:
             names = set(scenes) if names is None else names & set(scenes)
         scene_ok = np.ones(len(m.token), bool) if names is None else np.isin(m.scene_name, sorted(names))

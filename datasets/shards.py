@@ -12,20 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.fs as pafs
 
 from visionpad.prep import schema
 from visionpad.prep.errors import ShardError
+from visionpad.prep.index import check_file, filesystem, read_index
 
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
-
-
-def _fs_and_path(source: str):
-    if "://" in source:
-        fs, path = pafs.FileSystem.from_uri(source)
-        return fs, path.rstrip("/"), False
-    return pafs.LocalFileSystem(), str(source).rstrip("/"), True
 
 
 @dataclass
@@ -53,15 +46,8 @@ class ShardSource:
         if verify not in ("sha256", "size", "none"):
             raise ValueError(f"verify must be 'sha256', 'size' or 'none', got {verify!r}")
         self.source = source
-        self.fs, self.root, self.local = _fs_and_path(source)
-        try:
-            with self.fs.open_input_stream(f"{self.root}/index.json") as f:
-                self.index = json.loads(f.read())
-        except (FileNotFoundError, OSError) as e:
-            raise ShardError(f"{source}: cannot read index.json ({e})") from e
-        if self.index.get("schema_version") != schema.SCHEMA_VERSION:
-            raise ShardError(f"{source}/index.json: schema_version {self.index.get('schema_version')!r}, "
-                             f"this toolkit reads {schema.SCHEMA_VERSION!r}")
+        self.fs, self.root, self.local = filesystem(source)
+        self.index = read_index(source)
         self.shards = self.index["shards"]
         for sh in self.shards:
             for f in sh["files"].values():
@@ -77,24 +63,9 @@ class ShardSource:
         return f"{self.root}/{name}"
 
     def _check_file(self, f, verify):
-        p = self._path(f["file"])
-        info = self.fs.get_file_info(p)
-        if info.type == pafs.FileType.NotFound:
-            raise ShardError(f"shard file {p} is missing (listed in index.json)")
-        if verify == "none":
-            return
-        if info.size != f["bytes"]:
-            raise ShardError(f"shard file {p}: {info.size} bytes, index.json says {f['bytes']}")
-        if verify == "sha256":
-            h = hashlib.sha256()
-            with self.fs.open_input_stream(p) as s:
-                while True:
-                    b = s.read(8 << 20)
-                    if not b:
-                        break
-                    h.update(b)
-            if h.hexdigest() != f["sha256"]:
-                raise ShardError(f"shard file {p}: sha256 does not match index.json (corrupt or changed)")
+        problem = check_file(self.fs, self._path(f["file"]), f, verify)
+        if problem:
+            raise ShardError(f"shard file {problem}")
 
     def reader(self, shard: int, kind: str = "cams") -> pa.ipc.RecordBatchFileReader:
         key = (shard, kind)

@@ -1,13 +1,17 @@
-"""The shard index (``index.json``, written last) and verification of a shard folder."""
+"""The shard format's one home for reading it: ``index.json`` (written last) from a local folder or any
+pyarrow.fs URI, verification of a shard folder, and the scene names of a split (``resolve_split``) that
+prep, the datasets and evaluation all use. The column schema is ``prep.schema``."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.fs as pafs
 
-from visionpad.io_utils import sha256_file
+from visionpad.io_utils import HASH_CHUNK_BYTES
 from visionpad.prep import schema
 from visionpad.prep.errors import ShardError
 
@@ -16,42 +20,95 @@ REJECTED_NAME = "rejected.jsonl"
 OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz under --occ-root
 
 
+def filesystem(source: Path | str):
+    """(pyarrow filesystem, root path without a trailing slash, is it local) of a folder or a URI (s3://...)."""
+    source = str(source)
+    if "://" in source:
+        fs, path = pafs.FileSystem.from_uri(source)
+        return fs, path.rstrip("/"), False
+    return pafs.LocalFileSystem(), source.rstrip("/"), True
+
+
 def read_index(folder: Path | str) -> dict:
-    p = Path(folder) / INDEX_NAME
-    if not p.exists():
-        raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)")
+    """The parsed index.json of a shard folder or URI, checked for this toolkit's schema version."""
+    fs, root, _ = filesystem(folder)
+    p = f"{root}/{INDEX_NAME}"
     try:
-        idx = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
+        with fs.open_input_stream(p) as f:
+            text = f.read()
+    except (FileNotFoundError, OSError):
+        raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)") from None
+    try:
+        idx = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ShardError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(idx, dict) or not isinstance(idx.get("shards"), list):
+        raise ShardError(f"{p}: not a shard index (expected an object with a 'shards' list)")
     if idx.get("schema_version") != schema.SCHEMA_VERSION:
         raise ShardError(f"{p}: schema_version {idx.get('schema_version')!r}, this toolkit reads {schema.SCHEMA_VERSION!r}")
     return idx
 
 
+def resolve_split(split: str | None, dataroot: str | None = None, version: str | None = None) -> set[str] | None:
+    """Scene names of ``split``: a devkit split (train, val, mini_train, ...) or a name in the dataroot's own
+    ``<version>/splits.json``; None for no split (every scene). ValueError naming both sources otherwise."""
+    if split is None:
+        return None
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = create_splits_scenes(verbose=False)
+    if split in splits:
+        return set(splits[split])
+    custom = Path(dataroot) / version / "splits.json" if dataroot and version else None
+    if custom is not None and custom.exists():
+        data = json.loads(custom.read_text())
+        if split in data:
+            return set(data[split])
+    raise ValueError(f"unknown split {split!r}: not a devkit split ({', '.join(sorted(splits))})"
+                     + (f" nor in {custom}" if custom is not None else ""))
+
+
+def check_file(fs, path: str, record: dict, mode: str = "sha256") -> str | None:
+    """The problem of one shard file against its index record (``mode`` none: exists; size: + byte count;
+    sha256: + content hash), as one line, or None. Shared by ``shards verify`` and every reader."""
+    info = fs.get_file_info(path)
+    if info.type == pafs.FileType.NotFound:
+        return f"{path}: missing (listed in index.json)"
+    if mode == "none":
+        return None
+    if info.size != record["bytes"]:
+        return f"{path}: {info.size} bytes, index.json says {record['bytes']}"
+    if mode == "sha256":
+        h = hashlib.sha256()
+        with fs.open_input_stream(path) as src:
+            while True:
+                b = src.read(HASH_CHUNK_BYTES)
+                if not b:
+                    break
+                h.update(b)
+        if h.hexdigest() != record["sha256"]:
+            return f"{path}: sha256 does not match index.json (file changed or corrupt)"
+    return None
+
+
 def verify(folder: Path | str, hashes: bool = True) -> list[str]:
-    """Every problem of a shard folder as one line each (empty list = healthy)."""
-    folder = Path(folder)
+    """Every problem of a shard folder (local or a URI) as one line each (empty list = healthy)."""
     try:
         idx = read_index(folder)
     except ShardError as e:
         return [str(e)]
+    fs, root, _ = filesystem(folder)
     problems = []
     expected = {"cams": schema.CAM_SCHEMA, "keyframes": schema.KEYFRAME_SCHEMA}
     for sh in idx["shards"]:
         for kind, f in sh["files"].items():
-            p = folder / f["file"]
-            if not p.exists():
-                problems.append(f"{p}: missing (listed in index.json)")
-                continue
-            if p.stat().st_size != f["bytes"]:
-                problems.append(f"{p}: {p.stat().st_size} bytes, index.json says {f['bytes']}")
-                continue
-            if hashes and sha256_file(p) != f["sha256"]:
-                problems.append(f"{p}: sha256 does not match index.json (file changed or corrupt)")
+            p = f"{root}/{f['file']}"
+            problem = check_file(fs, p, f, "sha256" if hashes else "size")
+            if problem:
+                problems.append(problem)
                 continue
             try:
-                with pa.memory_map(str(p), "r") as src:
+                with fs.open_input_file(p) as src:
                     r = pa.ipc.open_file(src)
                     if not r.schema.equals(expected[kind], check_metadata=False):
                         problems.append(f"{p}: schema differs from {schema.SCHEMA_VERSION} {kind} schema")

@@ -19,6 +19,7 @@ import numpy as np
 from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
 from visionpad.prep.errors import PrepError
+from visionpad.prep.index import resolve_split
 
 logger = logging.getLogger(__name__)
 
@@ -50,20 +51,11 @@ def load_nuscenes(dataroot: str, version: str):
 
 
 def split_scene_names(nusc, split: str | None) -> set[str] | None:
-    """Scene names of a devkit split (train/val/mini_train/...), or of dataroot/version/splits.json."""
-    if split is None:
-        return None
-    from nuscenes.utils.splits import create_splits_scenes
-
-    splits = create_splits_scenes(verbose=False)
-    if split in splits:
-        return set(splits[split])
-    custom = Path(nusc.dataroot) / nusc.version / "splits.json"
-    if custom.exists():
-        data = json.loads(custom.read_text())
-        if split in data:
-            return set(data[split])
-    raise PrepError(f"unknown split {split!r}: not a devkit split ({sorted(splits)}) nor in {custom}")
+    """Scene names of a devkit split, or of a name in dataroot/version/splits.json (``index.resolve_split``)."""
+    try:
+        return resolve_split(split, nusc.dataroot, nusc.version)
+    except ValueError as e:
+        raise PrepError(str(e)) from None
 
 
 def _pose(rec) -> list[float]:

@@ -95,7 +95,9 @@ def heldout_before_after(out: Path, checkpoints, shards: str, split: str) -> Pat
         batch = next(iter(StreamingLoader(ds)))
         with torch.no_grad():
             o = model(batch)
-            pretrain_losses(cfg, batch, o)  # fills the photometric residual
+            diag = {}
+            pretrain_losses(cfg, batch, o, diag)
+            o = {**o, **diag}  # the photometric residual, for the picture
         grids.append(preview_grid(batch, o, cfg, ds.channels, f"{name}: held-out {batch['scene_name'][0]} "
                                                                f"{batch['sample_token'][0][:8]}"))
     path = out / "heldout_before_after.png"

@@ -70,9 +70,9 @@ def predict(model, cfg, shards: str, split: str, max_samples: int | None = None,
 
 
 def split_sample_tokens(nusc, split: str) -> list[str]:
-    from nuscenes.utils.splits import create_splits_scenes
+    from visionpad.prep.index import resolve_split
 
-    names = set(create_splits_scenes(verbose=False)[split])
+    names = resolve_split(split, nusc.dataroot, nusc.version)
     scene_name = {s["token"]: s["name"] for s in nusc.scene}
     return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
 

@@ -39,7 +39,9 @@ def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_st
 
         def losses(net, batch):
             o = net(batch)
-            return pretrain_losses(cfg, batch, o), o  # looked up at call time (tests substitute it)
+            diag = {}
+            L = pretrain_losses(cfg, batch, o, diag)  # looked up at call time (tests substitute it)
+            return L, {**o, **diag}
 
         return Task(model, ds, losses, lambda path, batch, o: write_preview(path, batch, o, cfg))
 

@@ -179,3 +179,22 @@ def test_paper_forward_on_gpu():
     with torch.no_grad():
         out = m(batch, with_adjacent=False)
     assert out["color"].shape == (1, 6, 3, 360, 640)
+
+
+def test_per_camera_and_single_warps_agree_when_the_cameras_share_a_frame(batch):
+    """With every adjacent image at camera 0's ego pose and time, the V per-camera target frames are the one
+    frame of the single warp: both paths render the same warped images."""
+    import copy
+
+    b = copy.deepcopy(batch)
+    adj = b["adjacent"][1]
+    adj["T_global_ego"][:] = adj["T_global_ego"][:, :1].clone()
+    adj["timestamp_us"][:] = adj["timestamp_us"][:, :1].clone()
+    outs = []
+    for per_camera in (False, True):
+        cfg, m = _model([f"warp_per_camera={per_camera}"])
+        with torch.no_grad():
+            m.velocity_head.mlp[-1].bias.copy_(torch.tensor([1.5, -0.7]))  # a real warp, not the identity
+            outs.append(m(b)["warped_color"])
+    assert outs[0].shape == outs[1].shape and outs[0].abs().sum() > 0
+    torch.testing.assert_close(outs[0], outs[1], atol=1e-4, rtol=1e-4)

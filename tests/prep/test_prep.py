@@ -213,3 +213,43 @@ def test_shards_info_and_dump_cli(shards, capsys):
     assert {"token", "scene", "channel", "timestamp_us", "is_key_frame", "prev_token", "next_token",
             "K", "T_ego_cam", "T_global_ego"} <= set(first)
     assert np.array(first["T_ego_cam"]).shape == (4, 4)
+
+
+def test_a_split_of_the_dataroots_splits_json_works_in_prep_and_the_dataset_alike(synth_root, tmp_path):
+    """One resolve_split: a name in <dataroot>/<version>/splits.json selects the same scenes in prep, in the
+    dataset (and so in evaluate --split); an unknown name is one error naming both sources."""
+    import json
+    import shutil
+
+    from visionpad.datasets import AdjacentFrameDataset
+
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns(GT_DIR, "samples", "sweeps"))
+    for d in ("samples", "sweeps"):  # the blobs are only linked
+        (root / d).symlink_to(synth_root / d)
+    names = sorted(s["name"] for s in json.loads((root / "v1.0-mini" / "scene.json").read_text()))
+    mine = names[1:3]
+    (root / "v1.0-mini" / "splits.json").write_text(json.dumps({"my_split": mine}))
+    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "all")))
+    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "mine"), split="my_split"))
+    idx = read_index(tmp_path / "mine")
+    assert sorted(n for sh in idx["shards"] for n in sh["scene_names"]) == mine
+    ds = AdjacentFrameDataset(str(tmp_path / "all"), offsets=(), split="my_split", verify="size")
+    assert sorted(ds.scene_names) == mine
+    with pytest.raises(ValueError, match="unknown split 'nosuch': not a devkit split .* nor in .*splits.json"):
+        AdjacentFrameDataset(str(tmp_path / "all"), offsets=(), split="nosuch", verify="size")
+
+
+def test_malformed_index_is_one_error(shards, tmp_path):
+    import shutil
+
+    from visionpad.datasets.shards import ShardSource
+    from visionpad.prep.errors import ShardError
+
+    bad = tmp_path / "bad"
+    shutil.copytree(shards, bad)
+    for text, msg in (('{"schema_version": "visionpad-shards/2", "shards": ', "not valid JSON"),
+                      ("[1, 2]", "not a shard index"), ('{"schema_version": "visionpad-shards/2"}', "not a shard index")):
+        (bad / "index.json").write_text(text)
+        with pytest.raises(ShardError, match=msg):
+            ShardSource(str(bad))

@@ -5,10 +5,11 @@ import torch
 
 from visionpad.render import expected_depth, rasterize
 from visionpad.render.constants import MAX_ALPHA
-from visionpad.render.rasterize import _chunk_alpha, _composite_chunk, _CompositeChunk
+from visionpad.render.rasterize import CHUNK_BUCKETS, _chunk_alpha, composite_chunk
 from visionpad.render.reference import render_reference
 
 from tests.render.helpers import random_scene
+from tests.render.oracles import composite_chunk_autograd, rasterize_with
 
 
 def _compare(scene, bg=False, tile=4, chunk=5, atol=1e-10):
@@ -102,8 +103,8 @@ def test_chunk_analytic_backward_matches_autograd(seed):
         acc, T_out, done_out = fn()
         return (acc * w_acc).sum() + (T_out * w_T).sum(), done_out
 
-    la, done_a = loss(lambda: _CompositeChunk.apply(*diff[:4], diff[4], valid, pix, done))
-    lr, done_r = loss(lambda: _composite_chunk(*diff[:4], valid, pix, diff[4], done))
+    la, done_a = loss(lambda: composite_chunk(*diff[:4], valid, pix, diff[4], done))
+    lr, done_r = loss(lambda: composite_chunk_autograd(*diff[:4], valid, pix, diff[4], done))
     assert torch.equal(done_a, done_r) and (done_a & ~done).any()  # some ray stopped in this chunk
     torch.testing.assert_close(la, lr, atol=1e-12, rtol=0)
     ga = torch.autograd.grad(la, diff)
@@ -125,8 +126,7 @@ def test_chunk_backwards_and_buckets_agree_on_a_dense_scene(mode, buckets):
     for scene, viewmats, Ks, W, H, short_lists in ((dense, viewmats, Ks, W, H, False),
                                                     (tuple(sparse), viewmats2, Ks2, W2, H2, True)):
         _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists)
-    with pytest.raises(ValueError, match="chunk_backward"):
-        rasterize(*dense, viewmats, Ks, W, H, chunk_backward="fast")
+    assert CHUNK_BUCKETS == (2, 4, 8, 16)  # the oracle's bucket sizes are the rasterizer's
 
 
 def _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists):
@@ -136,10 +136,10 @@ def _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists):
 
     def run(**kw):
         params = [t.clone().requires_grad_(True) for t in scene]
-        stats = {}
-        out = rasterize(*params, viewmats, Ks, W, H, tile_size=4, chunk=32, stats=stats, **kw)
+        out = rasterize_with(*params, viewmats, Ks, W, H, tile_size=4, chunk=32, **kw) if kw else \
+            rasterize(*params, viewmats, Ks, W, H, tile_size=4, chunk=32)
         c, d, a = out
-        return out, torch.autograd.grad((c * wc).sum() + (d * wd).sum() + (a * wa).sum(), params), stats
+        return out, torch.autograd.grad((c * wc).sum() + (d * wd).sum() + (a * wa).sum(), params), out.counts
 
     out_a, grad_a, st_a = run()
     out_b, grad_b, st_b = run(chunk_backward=mode, tile_buckets=buckets)
@@ -147,9 +147,9 @@ def _check_loops_agree(scene, viewmats, Ks, W, H, mode, buckets, short_lists):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0, msg=name)
     for a, b, name in zip(grad_a, grad_b, ("means", "quats", "scales", "opacities", "colors")):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
-    assert st_a["tile_intersections"] == st_b["tile_intersections"]
+    assert st_a.tile_intersections == st_b.tile_intersections and st_a.visible_pairs == st_b.visible_pairs
     if not buckets and short_lists:  # bucketing evaluates fewer padded pairs for the same image
-        assert st_a["evaluated_pairs"] < st_b["evaluated_pairs"]
+        assert st_a.evaluated_pairs < st_b.evaluated_pairs
 
 
 def test_gradcheck_float64():

@@ -9,6 +9,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from visionpad.train.checkpoint import load_checkpoint
+
 from tests.train.test_pretrain import TINY
 
 
@@ -53,5 +55,5 @@ def test_two_ranks_gloo(task, shards, det_shards, tmp_path):
     assert sums[0] == sums[1]  # DDP kept the replicas identical
     recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in recs] == [1, 2, 3]
-    ck = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    ck = load_checkpoint(out / "checkpoints" / "last.pt")
     assert ck["step"] == 3 and ck["data"]["world_size"] == 2

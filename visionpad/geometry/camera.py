@@ -33,14 +33,6 @@ def K_opencv_to_raster(K: torch.Tensor) -> torch.Tensor:  # [..., 3, 3]
     return K2
 
 
-def crop_K(K, x0: float, y0: float):
-    """Intrinsics after cropping the image at top-left (x0, y0)."""
-    K2 = K.copy() if isinstance(K, np.ndarray) else K.clone()
-    K2[..., 0, 2] = K[..., 0, 2] - x0
-    K2[..., 1, 2] = K[..., 1, 2] - y0
-    return K2
-
-
 def nearest_view_neighbours(T_ref_cam: torch.Tensor, k: int = 2) -> torch.Tensor:  # [V, 4, 4] -> [V, k]
     """For every camera, the k other cameras whose optical axes (camera +z) are closest in angle:
     on a surround rig these are the left and right neighbours, whose images overlap its edges."""

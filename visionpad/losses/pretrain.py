@@ -31,8 +31,9 @@ def spatial_photometric_loss(cfg: Config, out: dict) -> torch.Tensor:
     return loss
 
 
-def pretrain_losses(cfg: Config, batch: dict, out: dict) -> dict:
-    """Scalar terms and the total. ``out`` is VisionPAD.forward's output."""
+def pretrain_losses(cfg: Config, batch: dict, out: dict, diagnostics: dict | None = None) -> dict:
+    """Scalar terms and the total. ``out`` is VisionPAD.forward's output (never modified); ``diagnostics``, when
+    given, receives per-pixel maps for pictures: ``pc_error [B,V,1,H,W]``, the photometric residual."""
     terms = {}
     terms["img"] = (out["color"] - out["target"]).abs().mean()
     if "warped_color" in out:
@@ -53,7 +54,8 @@ def pretrain_losses(cfg: Config, batch: dict, out: dict) -> dict:
         terms["pc"], diag = photometric_loss(out["target"].flatten(0, 1), src, depth, out["alpha"].flatten(0, 1),
                                              out["K_render"].flatten(0, 1), K_src, T, valid, cfg.ssim_weight,
                                              cfg.pc_alpha_threshold)
-        out["pc_error"] = diag["error"].reshape(B, V, *diag["error"].shape[1:])
+        if diagnostics is not None:
+            diagnostics["pc_error"] = diag["error"].reshape(B, V, *diag["error"].shape[1:])
     if cfg.w_spatial > 0:
         terms["spatial"] = spatial_photometric_loss(cfg, out)
     if cfg.w_smooth > 0:

@@ -36,6 +36,23 @@ def eval_sh(deg: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
     return (res + 0.5).clamp_min(0.0)
 
 
+QUAT_NORM_EPS = 1e-8  # a zero quaternion output normalises to zero instead of NaN
+
+
+def activate(raw: torch.Tensor,      # [..., N, 11+] raw decoder outputs
+             centres: torch.Tensor,  # [N, 3] voxel centres
+             offset_scale: float, scale_min: float, scale_max: float, opacity_filter: bool = True):
+    """The paper's activations: means = centre + (sigmoid - 0.5) offset_scale, scales = min + (max - min)
+    sigmoid, unit quaternions, opacity tanh (or sigmoid for the no-filter ablation). Colour is decoded by
+    the caller (RGB or SH)."""
+    means = centres + (torch.sigmoid(raw[..., 0:3]) - 0.5) * offset_scale
+    scales = scale_min + (scale_max - scale_min) * torch.sigmoid(raw[..., 3:6])
+    q = raw[..., 6:10]
+    quats = q / q.norm(dim=-1, keepdim=True).clamp_min(QUAT_NORM_EPS)
+    opacities = torch.tanh(raw[..., 10]) if opacity_filter else torch.sigmoid(raw[..., 10])
+    return means, scales, quats, opacities
+
+
 class GaussianDecoder(nn.Module):
     """Per-voxel 2-layer MLP -> offset (sigmoid-0.5)*offset_scale, scale min+(max-min)*sigmoid,
     normalised quaternion, opacity tanh (dropped where <= 0 when ``opacity_filter``; plain sigmoid,
@@ -60,11 +77,8 @@ class GaussianDecoder(nn.Module):
     def forward(self, volume: torch.Tensor) -> dict:  # [B, C, X, Y, Z] -> Gaussians with N = X*Y*Z
         B, C = volume.shape[:2]
         raw = self.mlp(volume.reshape(B, C, -1).transpose(1, 2))              # [B, N, P]
-        means = self.centres + (torch.sigmoid(raw[..., 0:3]) - 0.5) * self.offset_scale
-        scales = self.scale_min + (self.scale_max - self.scale_min) * torch.sigmoid(raw[..., 3:6])
-        q = raw[..., 6:10]
-        quats = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        opacities = torch.tanh(raw[..., 10]) if self.opacity_filter else torch.sigmoid(raw[..., 10])
+        means, scales, quats, opacities = activate(raw, self.centres, self.offset_scale, self.scale_min,
+                                                   self.scale_max, self.opacity_filter)
         col = raw[..., 11:].reshape(B, -1, self.n_sh, 3)
         return {"means": means, "quats": quats, "scales": scales, "opacities": opacities,
                 "colors": torch.sigmoid(col[..., 0, :]) if self.sh_degree == 0 else None,

@@ -86,26 +86,23 @@ class VisionPAD(VolumeEncoder):
         B, V = adj["T_global_ego"].shape[:2]
         frozen = {**{n: p.detach() if iso else p for n, p in self.decoder.named_parameters()},
                   **dict(self.decoder.named_buffers())}
-        if cfg.warp_per_camera:
-            # target frame of camera v: the ego frame of its own adjacent image, at its own time
-            T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ adj["T_global_ego"].double()).float()
-            dt = (adj["timestamp_us"] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,V]
-            warped = warp_volume(vol.repeat_interleave(V, 0), velocity.repeat_interleave(V, 0),
-                                 T_ref_tgt.flatten(0, 1), dt.flatten(), cfg.grid_min, cfg.grid_max)
-            gs = functional_call(self.decoder, frozen, (warped,))
-            view = invert_rigid(adj["T_ego_cam"].float())                    # [B,V,4,4] target ego -> camera
-            colors = [self.render(gs, b * V + v, view[b, v:v + 1], K_adj_r[b, v:v + 1]).color[0]
-                      for b in range(B) for v in range(V)]
-            warped_color = torch.stack(colors).reshape(B, V, *colors[0].shape).permute(0, 1, 4, 2, 3)
-        else:
-            # one warp to the time and ego frame of the first camera's adjacent image; every adjacent
-            # camera is placed in that frame through its own ego pose
-            Tg_tgt = adj["T_global_ego"][:, 0]
-            T_ref_tgt = (invert_rigid(T_global_ref.double()) @ Tg_tgt.double()).float()
-            dt = (adj["timestamp_us"][:, 0] - batch["timestamp_us"][:, 0]).double().div(1e6).float()
-            warped = warp_volume(vol, velocity, T_ref_tgt, dt, cfg.grid_min, cfg.grid_max)
-            gs = functional_call(self.decoder, frozen, (warped,))
-            T_tgt_cam = reference_poses(adj["T_global_ego"], adj["T_ego_cam"], Tg_tgt)
-            view = invert_rigid(T_tgt_cam)
-            warped_color = torch.stack([self.render(gs, b, view[b], K_adj_r[b]).color for b in range(B)]).permute(0, 1, 4, 2, 3)
+        # Target frames: each camera's own adjacent image (its ego pose and time: V warps), or one warp to the
+        # first camera's adjacent image with every camera placed in that frame through its own ego pose.
+        groups = [[v] for v in range(V)] if cfg.warp_per_camera else [list(range(V))]
+        G, first = len(groups), [g[0] for g in groups]
+        Tg_tgt = adj["T_global_ego"][:, first]                                          # [B,G,4,4]
+        T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ Tg_tgt.double()).float()
+        dt = (adj["timestamp_us"][:, first] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,G]
+        warped = warp_volume(vol.repeat_interleave(G, 0), velocity.repeat_interleave(G, 0), T_ref_tgt.flatten(0, 1),
+                             dt.flatten(), cfg.grid_min, cfg.grid_max)                  # [B*G,C,X,Y,Z]
+        gs = functional_call(self.decoder, frozen, (warped,))
+        colors = [[None] * V for _ in range(B)]
+        for b in range(B):
+            for gi, g in enumerate(groups):
+                T_tgt_cam = reference_poses(adj["T_global_ego"][b:b + 1, g], adj["T_ego_cam"][b:b + 1, g],
+                                            Tg_tgt[b:b + 1, gi])[0]                     # [len(g),4,4]
+                rendered = self.render(gs, b * G + gi, invert_rigid(T_tgt_cam), K_adj_r[b, g]).color
+                for k, v in enumerate(g):
+                    colors[b][v] = rendered[k]
+        warped_color = torch.stack([torch.stack(c) for c in colors]).permute(0, 1, 4, 2, 3)  # [B,V,3,H,W]
         return {"velocity": velocity, "warped_color": warped_color}

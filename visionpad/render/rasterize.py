@@ -1,35 +1,60 @@
 """Tile-binned, depth-chunked Gaussian compositing: gsplat's semantics in plain PyTorch.
 
-Algorithm (3D Gaussian Splatting, Kerbl et al. 2023, as gsplat implements it): drop Gaussians with opacity <= 0, project the
-(camera, Gaussian) pairs in front of the camera (EWA, low-pass), bin them to small tiles with one
-stable depth sort plus one stable tile sort, then composite the tiles, grouped in buckets of similar
-list length, in chunks of up to ``chunk`` Gaussians, carrying per-pixel transmittance between chunks.
-In backward each chunk is recomputed from its inputs and differentiated in closed form (default) or by
-autograd under ``torch.utils.checkpoint``, so memory stays bounded by one chunk's ``[tiles, K, P]``.
+The algorithm of 3D Gaussian Splatting (Kerbl et al. 2023) as gsplat implements it, in four stages:
+
+1. :func:`project`: the (camera, Gaussian) pairs in front of each camera, EWA-projected with a low-pass;
+2. :func:`bin_to_tiles`: each pair's footprint expanded to the tiles it touches, in one stable depth sort
+   plus one stable tile sort, so every tile holds its pairs front to back;
+3. :func:`composite_tiles`: tiles composited in buckets of similar list length, each in depth chunks of up
+   to ``chunk`` pairs, carrying per-pixel transmittance between chunks. Each chunk's backward recomputes
+   the chunk from its inputs and differentiates it in closed form (:class:`_CompositeChunk`), so memory
+   stays bounded by one chunk's ``[tiles, length, P]``;
+4. :func:`assemble_images`: tiles scattered back into ``[..., V, H, W, D]`` images.
+
+Only invisible Gaussians are skipped here (opacity below one 8-bit level can never show); the paper's
+rule "opacity <= 0 is removed" is the model's (``model/visionpad.py``). Oracles of the chunk (autograd,
+checkpointed autograd) and of the unbucketed loop live in ``tests/render/oracles.py``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import torch
-from torch.utils.checkpoint import checkpoint
 
 from visionpad.precision import full_precision
 from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX_ALPHA, MIN_EXTENT_OPACITY,
                                         TRANSMITTANCE_THRESHOLD)
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
 
-
-CHUNK_BACKWARDS = ("analytic", "checkpoint", "autograd")
 CHUNK_BUCKETS = (2, 4, 8, 16)  # list lengths of the shorter tile buckets (each below ``chunk`` is used)
 
 
-class RenderOutput(NamedTuple):
-    color: torch.Tensor  # [..., V, H, W, D]
-    depth: torch.Tensor  # [..., V, H, W, 1] accumulated camera-z depth sum_i w_i z_i
-    alpha: torch.Tensor  # [..., V, H, W, 1] 1 - final transmittance
+@dataclass
+class RenderCounts:
+    """What one call did (for benchmarks): Gaussians that could be visible, pairs in front of a camera and
+    on screen, (pair, tile) intersections, Gaussian-pixel evaluations (padding included)."""
+
+    gaussians_kept: int = 0
+    visible_pairs: int = 0
+    tile_intersections: int = 0
+    evaluated_pairs: int = 0
+
+
+class RenderOutput(tuple):
+    """(color [..., V, H, W, D], depth [..., V, H, W, 1] accumulated camera-z depth sum_i w_i z_i, alpha
+    [..., V, H, W, 1] = 1 - final transmittance), unpackable as three; ``counts`` (RenderCounts) rides along."""
+
+    def __new__(cls, color, depth, alpha, counts: RenderCounts | None = None):
+        self = super().__new__(cls, (color, depth, alpha))
+        self.counts = counts
+        return self
+
+    color = property(lambda self: self[0])
+    depth = property(lambda self: self[1])
+    alpha = property(lambda self: self[2])
 
 
 def expected_depth(depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
@@ -78,7 +103,7 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
 
 
 def _chunk_alpha(m2d, conic, opac, valid, pix):
-    """Shared by the forward and the analytic backward: dx, dy [t,K,P], exp(-sigma), unclamped alpha,
+    """The chunk's alphas (shapes in :func:`chunk_weights`): dx, dy [t,L,P], exp(-sigma), unclamped alpha,
     clamped and masked alpha, ok (the pair counts)."""
     dx = pix[:, None, :, 0] - m2d[:, :, None, 0]
     dy = pix[:, None, :, 1] - m2d[:, :, None, 1]
@@ -91,34 +116,15 @@ def _chunk_alpha(m2d, conic, opac, valid, pix):
     return dx, dy, e, raw, torch.where(ok, alpha, torch.zeros_like(alpha)), ok
 
 
-def _composite_chunk(m2d, conic, opac, feat, valid, pix, T_in, done_in):
-    """One depth chunk for a set of tiles.
+def chunk_weights(m2d, conic, opac, valid, pix, T_in, done_in):
+    """Compositing weights of one depth chunk of ``L`` pairs for ``t`` tiles of ``P`` pixels.
 
-    m2d [t,K,2], conic [t,K,3], opac [t,K], feat [t,K,F], valid [t,K] (bool), pix [t,P,2] pixel
-    sample coordinates (image frame), T_in [t,P], done_in [t,P] (bool).
-    Returns (acc [t,P,F], T_out [t,P], done_out [t,P]).
-    """
-    _, _, _, _, alpha, ok = _chunk_alpha(m2d, conic, opac, valid, pix)   # [t,K,P]
-    with torch.no_grad():
-        # gsplat: a ray stops before the Gaussian whose next_T would be <= threshold. Transmittance
-        # is monotone along the list, so "next_T > threshold" is a prefix of the chunk.
-        T_after = T_in[:, None] * torch.cumprod(1 - alpha, dim=1)
-        keep = (T_after > TRANSMITTANCE_THRESHOLD) & ~done_in[:, None]
-        stop = (ok & ~keep & ~done_in[:, None]).any(1)
-    a_eff = torch.where(keep, alpha, torch.zeros_like(alpha))
-    one_minus = 1 - a_eff
-    cp = torch.cumprod(one_minus, dim=1)
-    T_before = T_in[:, None] * torch.cat([torch.ones_like(cp[:, :1]), cp[:, :-1]], 1)
-    w = a_eff * T_before                                    # [t,K,P]
-    acc = torch.einsum("tkp,tkf->tpf", w, feat)
-    return acc, T_in * cp[:, -1], done_in | stop
-
-
-def _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in):
-    """:func:`_composite_chunk`'s weights with one cumprod instead of two: the kept pairs are a prefix
-    of the chunk, so there prod(1 - a_eff) = prod(1 - alpha), and beyond it w = 0 and transmittance
-    stays at its last kept value (the minimum over kept positions: cumprod of factors <= 1 only falls).
-    T_before is exact where kept and unused elsewhere."""
+    m2d [t,L,2], conic [t,L,3], opac [t,L], valid [t,L] (bool), pix [t,P,2] pixel sample coordinates,
+    T_in [t,P] transmittance before the chunk, done_in [t,P] (bool, the ray has stopped).
+    A ray stops before the pair whose transmittance after it would be <= TRANSMITTANCE_THRESHOLD
+    (gsplat); transmittance only falls along the list, so the kept pairs are a prefix of the chunk:
+    there prod(1 - a_eff) = prod(1 - alpha), beyond it w = 0 and transmittance stays at its last kept
+    value (the minimum over kept positions). T_before is exact where kept and unused elsewhere."""
     dx, dy, e, raw, alpha, ok = _chunk_alpha(m2d, conic, opac, valid, pix)
     cpa = torch.cumprod(1 - alpha, dim=1)                                  # [t,K,P]
     keep = (T_in[:, None] * cpa > TRANSMITTANCE_THRESHOLD) & ~done_in[:, None]
@@ -129,29 +135,30 @@ def _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in):
 
 
 class _CompositeChunk(torch.autograd.Function):
-    """:func:`_composite_chunk` with a hand-derived backward. Why by hand: autograd through the chunk
-    (recomputed under ``checkpoint``) records ~30 elementwise [t,K,P] ops and a cumprod backward; the
+    """One depth chunk: (acc [t,P,F], T_out [t,P], done_out [t,P]) from :func:`chunk_weights`' inputs and the
+    features feat [t,L,F], with a hand-derived backward. Why by hand: autograd through the chunk
+    (recomputed under ``checkpoint``) records ~30 elementwise [t,L,P] ops and a cumprod backward; the
     closed form needs a few, and it is what gsplat's CUDA backward computes (no library offers it on
-    CPU). Forward saves only the inputs and recomputes alpha in backward, as checkpointing did.
+    CPU). Forward saves only the inputs and recomputes alpha in backward.
 
     With w_k = a_k T_k, G_k = <dL/dacc, f_k> and S_k = sum_{j>k} w_j G_j + T_out dL/dT_out:
     dL/da_k = T_k G_k - S_k / (1 - a_k),  dL/dT_in = (sum_k w_k G_k + T_out dL/dT_out) / T_in,
     dL/df_k = sum_p w_k dL/dacc; sigma's terms are summed over pixels before the per-Gaussian factors.
-    Checked against autograd of :func:`_composite_chunk` and the brute-force reference (tests/render)."""
+    Checked against autograd of the same chunk and the brute-force reference (tests/render)."""
 
     @staticmethod
-    def forward(ctx, m2d, conic, opac, feat, T_in, valid, pix, done_in):
-        _, _, _, _, alpha, ok, keep, T_before, w, cp_last = _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in)
+    def forward(ctx, m2d, conic, opac, feat, valid, pix, T_in, done_in):
+        _, _, _, _, alpha, ok, keep, T_before, w, cp_last = chunk_weights(m2d, conic, opac, valid, pix, T_in, done_in)
         stop = (ok & ~keep & ~done_in[:, None]).any(1)
-        ctx.save_for_backward(m2d, conic, opac, feat, T_in, valid, pix, done_in)
+        ctx.save_for_backward(m2d, conic, opac, feat, valid, pix, T_in, done_in)
         done_out = done_in | stop
         ctx.mark_non_differentiable(done_out)
         return torch.einsum("tkp,tkf->tpf", w, feat), T_in * cp_last, done_out
 
     @staticmethod
     def backward(ctx, g_acc, g_T, _g_done):
-        m2d, conic, opac, feat, T_in, valid, pix, done_in = ctx.saved_tensors
-        dx, dy, e, raw, alpha, ok, keep, T_before, w, cp_last = _fast_weights(m2d, conic, opac, valid, pix, T_in, done_in)
+        m2d, conic, opac, feat, valid, pix, T_in, done_in = ctx.saved_tensors
+        dx, dy, e, raw, alpha, ok, keep, T_before, w, cp_last = chunk_weights(m2d, conic, opac, valid, pix, T_in, done_in)
         one_minus = 1 - alpha                                              # >= 1 - MAX_ALPHA; = 1 - a_eff where kept
         if g_acc is None:
             g_acc = torch.zeros(*T_in.shape, feat.shape[-1], dtype=feat.dtype, device=feat.device)
@@ -175,7 +182,163 @@ class _CompositeChunk(torch.autograd.Function):
         d_conic = torch.stack([0.5 * (sx * dx).sum(-1), (sx * dy).sum(-1), 0.5 * (sy * dy).sum(-1)], -1)
         a, b, c = conic[..., 0], conic[..., 1], conic[..., 2]
         d_m2d = torch.stack([-(a * Sx + b * Sy), -(c * Sy + b * Sx)], -1)
-        return d_m2d, d_conic, d_opac, d_feat, d_T_in, None, None, None
+        return d_m2d, d_conic, d_opac, d_feat, None, None, d_T_in, None
+
+
+
+composite_chunk = _CompositeChunk.apply  # (m2d, conic, opac, feat, valid, pix, T_in, done_in) -> (acc, T_out, done_out)
+
+
+class Projected(NamedTuple):
+    """Stage 1's pairs (camera v of scene b, Gaussian), M of them: indices, 2D means [M,2], 2D covariances
+    [M,2,2], conics [M,3], opacities [M], features [M,D+1] (colour, then camera z)."""
+
+    b: torch.Tensor
+    v: torch.Tensor
+    m2d: torch.Tensor
+    cov2d: torch.Tensor
+    conic: torch.Tensor
+    opac: torch.Tensor
+    feat: torch.Tensor
+    gaussians_kept: int
+
+
+class Tiles(NamedTuple):
+    """Stage 2's lists: ``pairs`` (indices into Projected) sorted by tile id then depth; per active tile
+    (``active`` ids over B x V x tiles_y x tiles_x) its list ``counts`` and ``starts`` into ``pairs``."""
+
+    pairs: torch.Tensor
+    active: torch.Tensor
+    counts: torch.Tensor
+    starts: torch.Tensor
+    tiles_x: int
+    tiles_y: int
+    visible_pairs: int
+
+
+def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [B,N], [B,N,D]
+            viewmats, Ks,                         # [B,V,4,4], [B,V,3,3]
+            width: int, height: int, near: float, far: float) -> Projected:
+    """Stage 1. Pairs are enumerated (b, n) then v; a Gaussian too faint to reach one 8-bit level anywhere is
+    skipped (invisible), pairs with camera z <= near or >= far are culled."""
+    V = viewmats.shape[1]
+    dev = means.device
+    b_idx, n_idx = torch.nonzero(opac >= MIN_EXTENT_OPACITY, as_tuple=True)
+    Mg = b_idx.numel()
+    cov_world = covariance_3d(quats[b_idx, n_idx], scales[b_idx, n_idx])          # [Mg,3,3]
+    pb = b_idx.repeat_interleave(V)
+    pg = torch.arange(Mg, device=dev).repeat_interleave(V)
+    pv = torch.arange(V, device=dev).repeat(Mg)
+    R = viewmats[pb, pv, :3, :3]
+    p_cam = (R @ means[pb, n_idx[pg]][..., None])[..., 0] + viewmats[pb, pv, :3, 3]
+    with torch.no_grad():
+        front = (p_cam[:, 2] > near) & (p_cam[:, 2] < far)
+    sel = torch.nonzero(front, as_tuple=True)[0]
+    pb, pg, pv, p_cam, R = pb[sel], pg[sel], pv[sel], p_cam[sel], R[sel]
+    cov_cam = R @ cov_world[pg] @ R.transpose(-1, -2)
+    m2d, cov2d, conic = project_ewa(p_cam, cov_cam, Ks[pb, pv], width, height)
+    feat = torch.cat([colors[pb, n_idx[pg]], p_cam[:, 2:3]], -1)                 # [M, D+1]
+    return Projected(pb, pv, m2d, cov2d, conic, opac[pb, n_idx[pg]], feat, Mg)
+
+
+@torch.no_grad()
+def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int) -> Tiles:
+    """Stage 2. A pair touches the tiles of the pixels whose sample point (i + 0.5) lies within its
+    opacity-aware extent; lists are front to back (stable depth sort, then stable tile sort)."""
+    ts = tile_size
+    tiles_x, tiles_y = -(-width // ts), -(-height // ts)
+    ext = extent_sigmas(pr.opac)
+    rx = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 0, 0]))
+    ry = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 1, 1]))
+    ix0 = torch.ceil(pr.m2d[:, 0] - rx - 0.5)
+    ix1 = torch.floor(pr.m2d[:, 0] + rx - 0.5)
+    iy0 = torch.ceil(pr.m2d[:, 1] - ry - 0.5)
+    iy1 = torch.floor(pr.m2d[:, 1] + ry - 0.5)
+    on = (ix1 >= 0) & (ix0 <= width - 1) & (iy1 >= 0) & (iy0 <= height - 1) & (ix1 >= ix0) & (iy1 >= iy0)
+    tx0 = (ix0.clamp(0, width - 1) // ts).long()
+    tx1 = (ix1.clamp(0, width - 1) // ts).long()
+    ty0 = (iy0.clamp(0, height - 1) // ts).long()
+    ty1 = (iy1.clamp(0, height - 1) // ts).long()
+    order = torch.nonzero(on, as_tuple=True)[0]
+    order = order[torch.argsort(pr.feat[order, -1].detach(), stable=True)]      # by camera z
+    nx = tx1[order] - tx0[order] + 1
+    ny = ty1[order] - ty0[order] + 1
+    cnt = nx * ny
+    rep = torch.repeat_interleave(order, cnt)
+    start = torch.cumsum(cnt, 0) - cnt
+    local = torch.arange(rep.numel(), device=rep.device) - torch.repeat_interleave(start, cnt)
+    nxr = torch.repeat_interleave(nx, cnt)
+    tx = tx0[rep] + local % nxr
+    ty = ty0[rep] + local // nxr
+    tile_id = ((pr.b[rep] * n_views + pr.v[rep]) * tiles_y + ty) * tiles_x + tx
+    perm = torch.argsort(tile_id, stable=True)
+    active, counts = torch.unique_consecutive(tile_id[perm], return_counts=True)
+    return Tiles(rep[perm], active, counts, torch.cumsum(counts, 0) - counts, tiles_x, tiles_y, int(order.numel()))
+
+
+def composite_tiles(pr: Projected, tl: Tiles, tile_size: int, chunk: int, chunk_fn: Callable = composite_chunk,
+                    buckets=CHUNK_BUCKETS):
+    """Stage 3: (acc [tiles, P, D+1], T [tiles, P], evaluated pairs) of every active tile. Tiles are
+    independent, so they are composited in buckets of similar list length, each with a chunk as long as
+    its longest list (up to ``chunk``): one fixed chunk padded most tiles' short lists (57 % of the
+    evaluated pairs were padding at the cpu-tiny scale, benchmarks/RESULTS.md)."""
+    ts, dev, dt = tile_size, pr.m2d.device, pr.m2d.dtype
+    P, nt, F = ts * ts, tl.active.numel(), pr.feat.shape[-1]
+    loc = torch.arange(P, device=dev)
+    tx_a = (tl.active % tl.tiles_x) * ts
+    ty_a = ((tl.active // tl.tiles_x) % tl.tiles_y) * ts
+    pix = torch.stack([tx_a[:, None] + (loc % ts)[None] + 0.5, ty_a[:, None] + (loc // ts)[None] + 0.5], -1).to(dt)
+    acc = torch.zeros(nt, P, F, dtype=dt, device=dev)
+    T = torch.ones(nt, P, dtype=dt, device=dev)
+    done = torch.zeros(nt, P, dtype=torch.bool, device=dev)
+    counts, starts, pairs = tl.counts, tl.starts, tl.pairs
+    max_count = int(counts.max()) if nt else 0
+    evaluated = 0
+    sizes = [s for s in buckets if s < chunk] + [chunk]
+    lo = 0
+    for i, length in enumerate(sizes):
+        hi = length if i < len(sizes) - 1 else max_count
+        with torch.no_grad():
+            members = torch.nonzero((counts > lo) & (counts <= hi), as_tuple=True)[0]
+        lo = hi
+        if members.numel() == 0:
+            continue
+        ar = torch.arange(length, device=dev)
+        for k0 in range(0, hi, length):
+            with torch.no_grad():
+                live = members[(counts[members] > k0) & ~done[members].all(1)]
+            if live.numel() == 0:
+                break
+            j = k0 + ar[None]                                   # [t,L]
+            valid = j < counts[live, None]
+            gi = pairs[(starts[live, None] + j).clamp(max=pairs.numel() - 1)]
+            d_acc, T_new, done_new = chunk_fn(pr.m2d[gi], pr.conic[gi], pr.opac[gi], pr.feat[gi], valid, pix[live],
+                                              T[live], done[live])
+            evaluated += live.numel() * length * P
+            acc = acc.index_add(0, live, d_acc)
+            T = T.index_copy(0, live, T_new)
+            done = done.index_copy(0, live, done_new)
+    return acc, T, evaluated
+
+
+def assemble_images(acc, T, tl: Tiles, B: int, V: int, width: int, height: int, tile_size: int,
+                    backgrounds=None):
+    """Stage 4: tiles -> (color [B,V,H,W,D], depth [B,V,H,W,1], alpha [B,V,H,W,1])."""
+    ts, F = tile_size, acc.shape[-1]
+    n_tiles = B * V * tl.tiles_y * tl.tiles_x
+    full_acc = torch.zeros(n_tiles, ts * ts, F, dtype=acc.dtype, device=acc.device).index_copy(0, tl.active, acc)
+    full_T = torch.ones(n_tiles, ts * ts, dtype=T.dtype, device=T.device).index_copy(0, tl.active, T)
+
+    def to_image(x, ch):  # [tiles, P, ch] -> [B, V, H, W, ch]
+        x = x.reshape(B, V, tl.tiles_y, tl.tiles_x, ts, ts, ch).permute(0, 1, 2, 4, 3, 5, 6)
+        return x.reshape(B, V, tl.tiles_y * ts, tl.tiles_x * ts, ch)[:, :, :height, :width]
+
+    img = to_image(full_acc, F)
+    Tim = to_image(full_T[..., None], 1)
+    color = img[..., :F - 1]
+    if backgrounds is not None:
+        color = color + Tim * backgrounds.reshape(B, V, 1, 1, F - 1)
+    return color, img[..., F - 1:], 1 - Tim
 
 
 @full_precision
@@ -189,155 +352,41 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               width: int, height: int,
               near: float = 0.01, far: float = 1e10,
               backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32, chunk_backward: str = "analytic", tile_buckets: bool = True,
-              stats: dict | None = None) -> RenderOutput:
+              tile_size: int = 8, chunk: int = 32) -> RenderOutput:
     """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
 
     Pixel (i, j) (column i, row j) is sampled at (i + 0.5, j + 0.5) in ``Ks``' coordinates, as
     gsplat does. nuScenes/OpenCV intrinsics treat integer coordinates as pixel centres: convert them
     once with :func:`visionpad.geometry.camera.K_opencv_to_raster` where cameras are built.
 
-    Semantics (constants in :mod:`visionpad.render.constants`): Gaussians with opacity <= 0 are
-    removed before projection; pairs with camera z <= near or >= far are culled; EWA projection
+    Semantics (constants in :mod:`visionpad.render.constants`): Gaussians with opacity below one 8-bit
+    level are skipped (invisible); pairs with camera z <= near or >= far are culled; EWA projection
     with a 0.3 px^2 low-pass; alpha = min(MAX_ALPHA, o exp(-sigma)); alpha < 1/255 skipped;
     front-to-back over a stable depth sort (ties by Gaussian index); a ray stops before the
     Gaussian that would bring its transmittance to <= 1e-4.
 
     ``depth`` is the accumulated camera-z depth sum_i w_i z_i (the paper's), *not* divided by
     alpha: use :func:`expected_depth` (depth / max(alpha, 1e-10)) for the expected depth.
-    ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given.
-    ``chunk_backward``: "analytic" (closed-form backward of each chunk, recomputed from its inputs),
-    "checkpoint" (the chunk recomputed under ``torch.utils.checkpoint`` and differentiated by
-    autograd) or "autograd" (no recomputation; memory grows with the whole image's pairs). The three
-    give the same gradients up to rounding (tests/render).
-    ``tile_buckets``: composite tiles in buckets of similar list length (fewer padded pairs, more
-    chunk calls; off = one fixed ``chunk`` for every tile, which may suit a GPU better).
-    ``stats`` (optional dict) receives counts for benchmarks: gaussians kept, visible pairs,
-    tile intersections and evaluated Gaussian-pixel pairs.
+    ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given. ``counts`` says what
+    the call did (:class:`RenderCounts`).
     """
+    return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
+                      tile_size, chunk)
+
+
+def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
+               tile_size, chunk, chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS) -> RenderOutput:
+    """:func:`rasterize` with the compositing of a chunk and the bucket sizes as arguments (the tests' oracles)."""
     _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
-    if chunk_backward not in CHUNK_BACKWARDS:
-        raise ValueError(f"chunk_backward must be one of {CHUNK_BACKWARDS}, got {chunk_backward!r}")
     lead = means.shape[:-2]
     N, D, V = means.shape[-2], colors.shape[-1], viewmats.shape[-3]
     B = math.prod(lead) if lead else 1
-    dev, dt = means.device, means.dtype
-    means_f, quats_f, scales_f = means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3)
-    opac_f, colors_f = opacities.reshape(B, N), colors.reshape(B, N, D)
-    view_f, K_f = viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3)
-
-    # 1. opacity filter (the paper's): removed, not zeroed. Pairs are enumerated (b, n) then v.
-    b_idx, n_idx = torch.nonzero(opac_f > 0, as_tuple=True)
-    Mg = b_idx.numel()
-    cov_world = covariance_3d(quats_f[b_idx, n_idx], scales_f[b_idx, n_idx])      # [Mg,3,3]
-    pb = b_idx.repeat_interleave(V)
-    pg = torch.arange(Mg, device=dev).repeat_interleave(V)
-    pv = torch.arange(V, device=dev).repeat(Mg)
-    R = view_f[pb, pv, :3, :3]
-    p_cam = (R @ means_f[pb, n_idx[pg]][..., None])[..., 0] + view_f[pb, pv, :3, 3]
-    with torch.no_grad():
-        front = (p_cam[:, 2] > near) & (p_cam[:, 2] < far) & (opac_f[pb, n_idx[pg]] >= MIN_EXTENT_OPACITY)
-    sel = torch.nonzero(front, as_tuple=True)[0]
-    pb, pg, pv, p_cam, R = pb[sel], pg[sel], pv[sel], p_cam[sel], R[sel]
-    # 2. EWA projection of the surviving pairs
-    cov_cam = R @ cov_world[pg] @ R.transpose(-1, -2)
-    m2d, cov2d, conic = project_ewa(p_cam, cov_cam, K_f[pb, pv], width, height)
-    opac = opac_f[pb, n_idx[pg]]
-    feat = torch.cat([colors_f[pb, n_idx[pg]], p_cam[:, 2:3]], -1)                # [M, D+1]
-    ts = tile_size
-    tiles_x, tiles_y = -(-width // ts), -(-height // ts)
-    with torch.no_grad():
-        ext = extent_sigmas(opac)
-        rx = torch.ceil(ext * torch.sqrt(cov2d[:, 0, 0]))
-        ry = torch.ceil(ext * torch.sqrt(cov2d[:, 1, 1]))
-        # pixel indices whose sample point i + 0.5 lies within [m - r, m + r]
-        ix0 = torch.ceil(m2d[:, 0] - rx - 0.5)
-        ix1 = torch.floor(m2d[:, 0] + rx - 0.5)
-        iy0 = torch.ceil(m2d[:, 1] - ry - 0.5)
-        iy1 = torch.floor(m2d[:, 1] + ry - 0.5)
-        on = (ix1 >= 0) & (ix0 <= width - 1) & (iy1 >= 0) & (iy0 <= height - 1) & (ix1 >= ix0) & (iy1 >= iy0)
-        tx0 = (ix0.clamp(0, width - 1) // ts).long()
-        tx1 = (ix1.clamp(0, width - 1) // ts).long()
-        ty0 = (iy0.clamp(0, height - 1) // ts).long()
-        ty1 = (iy1.clamp(0, height - 1) // ts).long()
-        # 3. binning: stable depth sort, expand to tiles in that order, stable sort by tile id
-        order = torch.nonzero(on, as_tuple=True)[0]
-        order = order[torch.argsort(p_cam[order, 2].detach(), stable=True)]
-        nx = tx1[order] - tx0[order] + 1
-        ny = ty1[order] - ty0[order] + 1
-        cnt = nx * ny
-        rep = torch.repeat_interleave(order, cnt)
-        start = torch.cumsum(cnt, 0) - cnt
-        local = torch.arange(rep.numel(), device=dev) - torch.repeat_interleave(start, cnt)
-        nxr = torch.repeat_interleave(nx, cnt)
-        tx = tx0[rep] + local % nxr
-        ty = ty0[rep] + local // nxr
-        tile_id = ((pb[rep] * V + pv[rep]) * tiles_y + ty) * tiles_x + tx
-        perm = torch.argsort(tile_id, stable=True)
-        isect = rep[perm]
-        tile_sorted = tile_id[perm]
-        active, counts = torch.unique_consecutive(tile_sorted, return_counts=True)
-        starts = torch.cumsum(counts, 0) - counts
-    n_total_tiles = B * V * tiles_y * tiles_x
-    P = ts * ts
-    nt = active.numel()
-    # pixel sample coordinates of every active tile
-    loc = torch.arange(P, device=dev)
-    tx_a = (active % tiles_x) * ts
-    ty_a = ((active // tiles_x) % tiles_y) * ts
-    pix = torch.stack([tx_a[:, None] + (loc % ts)[None] + 0.5, ty_a[:, None] + (loc // ts)[None] + 0.5], -1).to(dt)
-    acc = torch.zeros(nt, P, D + 1, dtype=dt, device=dev)
-    T = torch.ones(nt, P, dtype=dt, device=dev)
-    done = torch.zeros(nt, P, dtype=torch.bool, device=dev)
-    max_count = int(counts.max()) if nt else 0
-    # Tiles are independent, so they are composited in buckets of similar list length, each with a
-    # chunk as long as its longest list (up to ``chunk``): one fixed chunk padded most tiles' short
-    # lists (57 % of the evaluated pairs were padding at the cpu-tiny scale, RESULTS.md).
-    sizes = ([s for s in CHUNK_BUCKETS if s < chunk] if tile_buckets else []) + [chunk]
-    lo = 0
-    for i, K in enumerate(sizes):
-        hi = K if i < len(sizes) - 1 else max_count
-        with torch.no_grad():
-            members = torch.nonzero((counts > lo) & (counts <= hi), as_tuple=True)[0]
-        lo = hi
-        if members.numel() == 0:
-            continue
-        ar = torch.arange(K, device=dev)
-        for k0 in range(0, hi, K):
-            with torch.no_grad():
-                live = members[(counts[members] > k0) & ~done[members].all(1)]
-            if live.numel() == 0:
-                break
-            j = k0 + ar[None]                                   # [t,K]
-            valid = j < counts[live, None]
-            gi = isect[(starts[live, None] + j).clamp(max=isect.numel() - 1)]
-            args = (m2d[gi], conic[gi], opac[gi], feat[gi], valid, pix[live], T[live], done[live])
-            if chunk_backward == "analytic":  # also without grad: its forward is the faster one
-                d_acc, T_new, done_new = _CompositeChunk.apply(*args[:4], args[6], args[4], args[5], args[7])
-            elif chunk_backward == "autograd" or not torch.is_grad_enabled():
-                d_acc, T_new, done_new = _composite_chunk(*args)
-            else:
-                d_acc, T_new, done_new = checkpoint(_composite_chunk, *args, use_reentrant=False)
-            if stats is not None:
-                stats["evaluated_pairs"] = stats.get("evaluated_pairs", 0) + live.numel() * K * P
-            acc = acc.index_add(0, live, d_acc)
-            T = T.index_copy(0, live, T_new)
-            done = done.index_copy(0, live, done_new)
-    if stats is not None:
-        stats.update(gaussians_kept=Mg, visible_pairs=int(order.numel()), tile_intersections=int(isect.numel()))
-    # 4. scatter tiles back into images
-    full_acc = torch.zeros(n_total_tiles, P, D + 1, dtype=dt, device=dev).index_copy(0, active, acc)
-    full_T = torch.ones(n_total_tiles, P, dtype=dt, device=dev).index_copy(0, active, T)
-
-    def to_image(x, ch):  # [tiles, P, ch] -> [B, V, H, W, ch]
-        x = x.reshape(B, V, tiles_y, tiles_x, ts, ts, ch).permute(0, 1, 2, 4, 3, 5, 6)
-        return x.reshape(B, V, tiles_y * ts, tiles_x * ts, ch)[:, :, :height, :width]
-
-    img = to_image(full_acc, D + 1)
-    Tim = to_image(full_T[..., None], 1)
-    color = img[..., :D]
-    if backgrounds is not None:
-        color = color + Tim * backgrounds.reshape(B, V, 1, 1, D)
+    pr = project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3), opacities.reshape(B, N),
+                 colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far)
+    tl = bin_to_tiles(pr, width, height, tile_size, V)
+    acc, T, evaluated = composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets)
+    color, depth, alpha = assemble_images(acc, T, tl, B, V, width, height, tile_size, backgrounds)
     out_shape = tuple(lead) + (V, height, width)
-    return RenderOutput(color.reshape(*out_shape, D), img[..., D:].reshape(*out_shape, 1),
-                        (1 - Tim).reshape(*out_shape, 1))
+    counts = RenderCounts(pr.gaussians_kept, tl.visible_pairs, int(tl.pairs.numel()), evaluated)
+    return RenderOutput(color.reshape(*out_shape, D), depth.reshape(*out_shape, 1), alpha.reshape(*out_shape, 1),
+                        counts)
