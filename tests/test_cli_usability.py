@@ -123,3 +123,40 @@ def test_report_counts_the_whole_training_time_after_a_resume(tmp_path, monkeypa
     assert "4 steps in" in report and "resumed at step 2" in report
     assert "Time per stage in this call: synth reused" in report
     assert (tmp_path / "demo" / "heldout_before_after.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("override, key", [
+    ("tile_size=0", "tile_size"), ("batch_size=0", "batch_size"), ("feat_stride=-1", "feat_stride"),
+    ("grid_max=(24,24,-2)", "grid_max"), ("grid_dims=(0,4,4)", "grid_dims"), ("mask_ratio=1", "mask_ratio"),
+    ("near=0", "near"), ("far=0.05", "far"), ("warmup_steps=-1", "warmup_steps"), ("epochs=-2", "epochs"),
+    ("offsets=(0,1)", "offsets"), ("lr=0", "lr"), ("render_size=(0,5)", "render_size"), ("anchor=frames", "anchor")])
+def test_config_values_are_checked_once_with_the_key_named(override, key):
+    from visionpad.config import PRESETS, ConfigError, make_config
+
+    with pytest.raises(ConfigError, match=key):
+        make_config("cpu-tiny", [override])
+    for p in PRESETS:  # every preset itself is valid
+        make_config(p)
+
+
+def test_every_subcommand_reports_the_projects_errors_in_one_line(tmp_path, capsys):
+    (tmp_path / "index.json").write_text("[1, 2]")
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    cases = [(["pretrain", "--shards", str(tmp_path), "--out", str(tmp_path / "r")], "not a shard index"),
+             (["evaluate", "--checkpoint", str(tmp_path / "foreign.pt"), "--shards", str(tmp_path)], "foreign.pt"),
+             (["render", "--checkpoint", str(tmp_path / "foreign.pt"), "--shards", str(tmp_path), "--out",
+               str(tmp_path / "o")], "foreign.pt")]
+    for argv, msg in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("error: ") and msg in err[-1] and "Traceback" not in "\n".join(err), argv
+
+
+def test_a_full_disk_is_one_line():
+    import errno
+
+    from visionpad.cli.main import one_line_error
+
+    e = OSError(errno.ENOSPC, "No space left on device", "/data/out/shard-00001.cams.arrow")
+    assert one_line_error(e).startswith("no space left on device while writing /data/out/shard-00001.cams.arrow")
+    assert one_line_error(KeyError("x")) is None  # a bug keeps its traceback

@@ -183,15 +183,70 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
             raise ConfigError(f"unknown config key {k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
         changes[k] = _coerce(by_name[k], v.strip())
     cfg = dataclasses.replace(cfg, **changes)
-    if cfg.task not in TASKS:
-        raise ConfigError(f"config key 'task' must be one of {TASKS}, got {cfg.task!r}")
-    if cfg.occ_class_weights not in ("enet", "none"):
-        raise ConfigError(f"config key 'occ_class_weights' must be 'enet' or 'none', got {cfg.occ_class_weights!r}")
-    if not 0 < cfg.subset <= 1:
-        raise ConfigError(f"config key 'subset' must be a fraction in (0, 1], got {cfg.subset}")
-    if not 0 < cfg.labels <= 1:
-        raise ConfigError(f"config key 'labels' must be a fraction in (0, 1], got {cfg.labels}")
+    validate(cfg)
     return cfg
+
+
+POSITIVE_INTS = ("feat_channels", "feat_stride", "voxel_channels", "gs_hidden", "vel_hidden", "tile_size", "batch_size",
+                 "log_every", "det_hidden", "det_top_k", "occ_hidden", "nonfinite_patience")
+NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "preview_every", "ckpt_every",
+                "seed", "subset_seed", "labels_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
+                "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_det_heatmap", "w_det_reg", "w_occ_ce",
+                "w_occ_lovasz", "backbone_drop_path", "vt_convs", "det_min_radius")
+POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max")
+
+
+def validate(cfg: Config) -> None:
+    """Every value's range, checked once with the key named (a bad value is a ConfigError, never a crash later)."""
+    def bad(key, want):
+        raise ConfigError(f"config key {key!r} must be {want}, got {getattr(cfg, key)!r}")
+
+    for k in POSITIVE_INTS:
+        if getattr(cfg, k) < 1:
+            bad(k, "an integer >= 1")
+    for k in NON_NEGATIVE:
+        if getattr(cfg, k) < 0:
+            bad(k, ">= 0")
+    for k in POSITIVE_FLOATS:
+        if not getattr(cfg, k) > 0:
+            bad(k, "> 0")
+    for k in ("input_size", "render_size"):
+        v = getattr(cfg, k)
+        if len(v) != 2 or any(int(x) != x or x < 1 for x in v):
+            bad(k, "(W, H) positive integers")
+    if len(cfg.grid_dims) != 3 or any(int(x) != x or x < 1 for x in cfg.grid_dims):
+        bad("grid_dims", "(X, Y, Z) positive integers")
+    if len(cfg.grid_min) != 3 or len(cfg.grid_max) != 3 or any(hi <= lo for lo, hi in zip(cfg.grid_min, cfg.grid_max)):
+        raise ConfigError(f"config keys 'grid_min' / 'grid_max' must be 3 numbers each with max > min on every axis, "
+                          f"got {cfg.grid_min!r} / {cfg.grid_max!r}")
+    if not cfg.far > cfg.near:
+        bad("far", f"> near ({cfg.near})")
+    if not 0 <= cfg.mask_ratio < 1:
+        bad("mask_ratio", "in [0, 1)")
+    if not 0 <= cfg.scale_min < cfg.scale_max:
+        bad("scale_min", f"in [0, scale_max = {cfg.scale_max})")
+    if not 0 < cfg.min_lr_ratio <= 1:
+        bad("min_lr_ratio", "in (0, 1]")
+    if not 0 <= cfg.ssim_weight <= 1:
+        bad("ssim_weight", "in [0, 1]")
+    if not 0 <= cfg.pc_alpha_threshold < 1:
+        bad("pc_alpha_threshold", "in [0, 1)")
+    if not cfg.offsets or any(int(o) != o or o == 0 for o in cfg.offsets):
+        bad("offsets", "non-zero integers, at least one")
+    if int(cfg.warp_offset) != cfg.warp_offset or cfg.warp_offset == 0:
+        bad("warp_offset", "a non-zero integer")
+    if cfg.anchor not in ("keyframes", "sweeps"):
+        bad("anchor", "'keyframes' or 'sweeps'")
+    if cfg.task not in TASKS:
+        bad("task", f"one of {TASKS}")
+    if cfg.occ_class_weights not in ("enet", "none"):
+        bad("occ_class_weights", "'enet' or 'none'")
+    if not 0 < cfg.subset <= 1:
+        bad("subset", "a fraction in (0, 1]")
+    if not 0 < cfg.labels <= 1:
+        bad("labels", "a fraction in (0, 1]")
+    if not 0 < cfg.det_min_overlap < 1:
+        bad("det_min_overlap", "in (0, 1)")
 
 
 def config_from_dict(d: dict) -> Config:

@@ -36,6 +36,9 @@ def add_arguments(p):
     p.add_argument("--json", default=None, help="write the metrics here")
     p.add_argument("--out", default=None, help="detection/occupancy: folder for the results and pictures")
     p.add_argument("--pictures", type=int, default=4, help="detection/occupancy: samples to draw")
+    from visionpad.cli.training import add_threads_argument
+
+    add_threads_argument(p)
 
 
 def _downstream(task: str):
@@ -54,8 +57,10 @@ def _downstream(task: str):
 def run(args) -> int:
     import sys
 
+    from visionpad.cli.training import apply_threads
     from visionpad.prep.errors import ShardError
 
+    apply_threads(args.threads)
     if args.task in ("detection", "occupancy"):
         evaluate_task, fmt, errors = _downstream(args.task)
         errors = errors + (ShardError,)

@@ -43,4 +43,5 @@ def run(args) -> int:
     keys = ("total", "heatmap", "reg") if args.task == "detection" else ("total", "ce", "lovasz")
     return train_with_bar(f"finetune {args.task}", keys,
                           lambda on_step: run_finetune(cfg, args.shards, args.out, resume=args.resume,
-                                                     overwrite=args.overwrite, on_step=on_step))
+                                                     overwrite=args.overwrite, on_step=on_step),
+                          threads=args.threads)

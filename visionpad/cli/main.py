@@ -90,7 +90,27 @@ def main(argv=None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except Exception as e:  # noqa: BLE001 - the project's own errors, and a full disk, are one line
+        line = one_line_error(e)
+        if line is None:
+            raise
+        print(f"error: {line}", file=sys.stderr)
+        return 2
+
+
+def one_line_error(e: BaseException) -> str | None:
+    """The message of an error this toolkit raised on purpose (its own exception classes: bad input, a corrupt
+    file, a refused resume), or of a full disk; None for anything else (a bug: its traceback is shown)."""
+    import errno
+
+    if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+        return (f"no space left on device while writing {e.filename or 'a file'}; "
+                "files already written were not changed (every write is temp + rename)")
+    if type(e).__module__.startswith("visionpad."):
+        return str(e)
+    return None
 
 
 if __name__ == "__main__":

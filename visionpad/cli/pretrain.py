@@ -38,4 +38,5 @@ def run(args) -> int:
         return 2
     return train_with_bar("pretrain", ("total", "img", "vel", "pc"),
                           lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=args.resume,
-                                                     overwrite=args.overwrite, on_step=on_step))
+                                                     overwrite=args.overwrite, on_step=on_step),
+                          threads=args.threads)

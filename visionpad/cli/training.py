@@ -26,10 +26,30 @@ def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after N optimizer steps (default: epochs decide)")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
     p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
+    add_threads_argument(p)
     p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
 
 
-def train_with_bar(desc: str, keys, train) -> int:
+def add_threads_argument(p) -> None:
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="CPU threads of torch (default: OMP_NUM_THREADS, else torch's own choice); on a machine "
+                        "shared with another heavy job use 1-2: spinning OpenMP threads slow both down many times")
+
+
+def apply_threads(n) -> int:
+    """Set torch's intra-op threads when ``n`` is given; log and return the number in use."""
+    import logging
+
+    import torch
+
+    if n is not None:
+        torch.set_num_threads(n)
+    used = torch.get_num_threads()
+    logging.getLogger("visionpad").info("torch uses %d CPU thread(s)%s", used, "" if n else " (--threads to change)")
+    return used
+
+
+def train_with_bar(desc: str, keys, train, threads=None) -> int:
     """Run ``train(on_step) -> summary`` under a tqdm bar showing ``keys`` of each step's record; the
     project's own errors print as one line and exit 2."""
     from tqdm import tqdm
@@ -39,6 +59,7 @@ def train_with_bar(desc: str, keys, train) -> int:
     from visionpad.train.init import InitError
     from visionpad.train.loop import NonFiniteError
 
+    apply_threads(threads)
     bar = tqdm(desc=desc, unit="step")
 
     def on_step(step, total, rec):
@@ -54,7 +75,8 @@ def train_with_bar(desc: str, keys, train) -> int:
         bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
-    bar.close()
+    finally:
+        bar.close()  # before any error line the caller prints
     print(f"done: {summary['steps']} steps, final loss {summary['final'].get('total', float('nan')):.4f}, "
           f"checkpoints in {summary['out']}/checkpoints")
     return 0
