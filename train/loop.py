@@ -157,7 +157,8 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
             with autocast:
                 L, o = task.losses(net, batch)
             loss = L["total"]
-            finite = bool(torch.isfinite(loss))
+            # a loss without a graph (e.g. every Gaussian filtered out: nothing rendered) cannot step either
+            finite = bool(torch.isfinite(loss)) and loss.requires_grad
             gnorm = torch.tensor(float("nan"))
             if finite:
                 opt.zero_grad(set_to_none=True)
@@ -174,8 +175,8 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
             else:
                 opt.zero_grad(set_to_none=True)
                 bad_in_row += 1
-                logger.warning("step %d: non-finite loss or gradient (loss %s, grad norm %s): step skipped", step,
-                               float(loss.detach()), float(gnorm))
+                logger.warning("step %d: non-finite loss or gradient, or a loss without gradient (loss %s, grad "
+                               "norm %s): step skipped", step, float(loss.detach()), float(gnorm))
                 if bad_in_row >= cfg.nonfinite_patience:
                     checkpoint("last.pt")
                     raise NonFiniteError(f"{bad_in_row} non-finite steps in a row at step {step}; stopped. "

@@ -244,3 +244,32 @@ def test_cuda_matches_cpu():
     gpu = rasterize(*[t.cuda() if isinstance(t, torch.Tensor) else t for t in scene])
     for a, b in zip(cpu, gpu):
         torch.testing.assert_close(a, b.cpu(), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("bad", ["nan_scale", "huge_scale", "nan_quat", "inf_opacity", "huge_colour", "nan_colour"])
+def test_one_bad_gaussian_is_skipped_and_poisons_nothing(bad):
+    means, quats, scales, opac, colors, viewmats, Ks, W, H = random_scene(3, N=12, V=2, W=16, H=12)
+    params = [t.clone() for t in (means, quats, scales, opac, colors)]
+    k = 5
+    if bad == "nan_scale":
+        params[2][k, 0] = float("nan")
+    elif bad == "huge_scale":
+        params[2][k] = 1e20
+    elif bad == "nan_quat":
+        params[1][k, 2] = float("nan")
+    elif bad == "inf_opacity":
+        params[3][k] = float("inf")
+    elif bad == "huge_colour":
+        params[4][k] = 1e38
+    else:
+        params[4][k, 1] = float("nan")
+    p = [t.requires_grad_(True) for t in params]
+    out = rasterize(*p, viewmats, Ks, W, H)
+    keep = torch.arange(12) != k
+    ref = rasterize(*(t[keep] for t in (means, quats, scales, opac, colors)), viewmats, Ks, W, H)
+    for a, b in zip(out, ref):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    (out.color.sum() + out.depth.sum() + out.alpha.sum()).backward()
+    for t in p:
+        assert torch.isfinite(t.grad).all() and (t.grad[k] == 0).all()

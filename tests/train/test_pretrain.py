@@ -93,3 +93,14 @@ def test_a_run_folder_with_an_earlier_run_is_refused_unless_resume_or_overwrite(
     recs = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in recs] == [1, 2] and recs[0]["total"] != 9.0  # the old record is gone, not appended to
     assert not stale.exists()
+
+
+def test_every_gaussian_filtered_out_is_a_skipped_step_not_a_crash(shards, tmp_path):
+    """tanh(-20) < 0: the decoder's opacities are all <= 0 and nothing is rendered, so the loss has no graph.
+    The watchdog counts those steps as non-finite and stops after ``nonfinite_patience`` with a message."""
+    cfg = cfg_for(6, ["opacity_init_bias=-20", "nonfinite_patience=2"])
+    with pytest.raises(NonFiniteError, match="2 non-finite steps in a row"):
+        run_pretrain(cfg, str(shards), str(tmp_path / "r"))
+    rows = [json.loads(l) for l in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["skipped"] for r in rows)  # the stopping step itself raises before its record
+    assert (tmp_path / "r" / "checkpoints" / "last.pt").exists()

@@ -30,6 +30,9 @@ from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
 
 CHUNK_BUCKETS = (2, 4, 8, 16)  # list lengths of the shorter tile buckets (each below ``chunk`` is used)
+# A Gaussian with a scale (metres) or colour this large is a diverged one: its squared covariance or its features
+# would overflow float32 (3.4e38) in projection and compositing. Skipped, like a non-finite one.
+SANE_LIMIT = 1e6
 
 
 @dataclass
@@ -216,6 +219,15 @@ class Tiles(NamedTuple):
     visible_pairs: int
 
 
+def sane_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,...] -> [B,N] bool
+    """Gaussians every parameter of which is finite and whose scale and colour stay below SANE_LIMIT: the
+    rest are skipped (they get zero gradient), so one NaN or overflowing Gaussian cannot poison a step."""
+    ok = torch.isfinite(opac)
+    for t in (means, quats, scales, colors):
+        ok &= torch.isfinite(t).all(-1)
+    return ok & (scales.abs().amax(-1) < SANE_LIMIT) & (colors.abs().amax(-1) < SANE_LIMIT)
+
+
 def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [B,N], [B,N,D]
             viewmats, Ks,                         # [B,V,4,4], [B,V,3,3]
             width: int, height: int, near: float, far: float) -> Projected:
@@ -223,7 +235,9 @@ def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [
     skipped (invisible), pairs with camera z <= near or >= far are culled."""
     V = viewmats.shape[1]
     dev = means.device
-    b_idx, n_idx = torch.nonzero(opac >= MIN_EXTENT_OPACITY, as_tuple=True)
+    with torch.no_grad():
+        usable = (opac >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opac, colors)
+    b_idx, n_idx = torch.nonzero(usable, as_tuple=True)
     Mg = b_idx.numel()
     cov_world = covariance_3d(quats[b_idx, n_idx], scales[b_idx, n_idx])          # [Mg,3,3]
     pb = b_idx.repeat_interleave(V)
@@ -360,8 +374,9 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     once with :func:`visionpad.geometry.camera.K_opencv_to_raster` where cameras are built.
 
     Semantics (constants in :mod:`visionpad.render.constants`): Gaussians with opacity below one 8-bit
-    level are skipped (invisible); pairs with camera z <= near or >= far are culled; EWA projection
-    with a 0.3 px^2 low-pass; alpha = min(MAX_ALPHA, o exp(-sigma)); alpha < 1/255 skipped;
+    level are skipped (invisible), and so are Gaussians with a non-finite parameter or a scale or colour
+    of SANE_LIMIT or more (they get zero gradient instead of spreading NaN); pairs with camera z <= near
+    or >= far are culled; EWA projection with a 0.3 px^2 low-pass; alpha = min(MAX_ALPHA, o exp(-sigma)); alpha < 1/255 skipped;
     front-to-back over a stable depth sort (ties by Gaussian index); a ray stops before the
     Gaussian that would bring its transmittance to <= 1e-4.
 
