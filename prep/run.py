@@ -143,6 +143,8 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
             logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
                            n_kf, occ_root, OCC_MISSING_NAME)
     out = Path(opt.out)
+    if out.exists() and not out.is_dir():
+        raise PrepError(f"--out {str(out)!r} is a file, not a folder for shards")
     out.mkdir(parents=True, exist_ok=True)
     stale = remove_stale_tmp(out)
     if stale:
@@ -199,6 +201,9 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         "shards": shards,
     }
     atomic_write_json(out / INDEX_NAME, index)
+    stale = remove_unlisted_shards(out, {r["name"] for r in results})
+    if stale:
+        logger.info("removed %d shard file(s) of an earlier prep that the new index does not list", stale)
     nbytes = sum(f["bytes"] for s in shards for f in s["files"].values())
     summary = {"scenes": len(scenes), "shards": len(shards), "images": index["num_images"],
                "keyframes": index["num_keyframes"], "rejected": len(rejected), "bytes": nbytes,
@@ -207,6 +212,17 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
                "occ_missing": len(occ_missing)}
     logger.debug("prep done: %s", summary)
     return summary
+
+
+def remove_unlisted_shards(out: Path, names: set[str]) -> int:
+    """Delete ``shard-*`` files (tables and done-records) whose shard the index just written does not list, so
+    a folder re-prepared with other options (fewer shards) holds only what its index describes."""
+    n = 0
+    for p in out.glob("shard-*"):
+        if p.name.split(".", 1)[0] not in names:
+            p.unlink()
+            n += 1
+    return n
 
 
 def format_summary(summary: dict) -> str:

@@ -253,3 +253,18 @@ def test_malformed_index_is_one_error(shards, tmp_path):
         (bad / "index.json").write_text(text)
         with pytest.raises(ShardError, match=msg):
             ShardSource(str(bad))
+
+
+def test_reprep_with_fewer_shards_leaves_only_listed_files_and_out_must_be_a_folder(synth_root, tmp_path):
+    out = tmp_path / "s"
+    run_prep(PrepOptions(dataroot=str(synth_root), out=str(out), shard_size_mb=0.001))  # one scene per shard
+    many = sorted(p.name for p in out.glob("shard-*.arrow"))
+    run_prep(PrepOptions(dataroot=str(synth_root), out=str(out)))                         # one shard
+    idx = read_index(out)
+    listed = {f["file"] for sh in idx["shards"] for f in sh["files"].values()}
+    left = {p.name for p in out.glob("shard-*.arrow")}
+    assert len(many) > 2 and left == listed and len(left) == 2
+    assert {p.name.split(".")[0] for p in out.glob("shard-*.done.json")} == {sh["name"] for sh in idx["shards"]}
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(PrepError, match="is a file, not a folder"):
+        run_prep(PrepOptions(dataroot=str(synth_root), out=str(tmp_path / "file")))
