@@ -3,7 +3,9 @@
   ours       AdjacentFrameDataset (memory-mapped shards, zero-copy JPEG views, cv2 decode)
   per-file   what mmdet3d-style pipelines do: devkit look-ups + cv2.imread per image
   decode     the decode-only limit: cv2.imdecode of the same JPEG bytes already in memory
-  python -m benchmarks.loader --dataroot D --shards S
+  reduced    ours with ``decode_min_size`` (--min-size, default the cpu-tiny input 160x90): JPEGs decoded at 1/2-1/8
+             in the DCT domain; against ours decoding every pixel and resizing to the same size (cv2 INTER_AREA)
+  python -m benchmarks.loader --dataroot D --shards S [--min-size 160x90]
 """
 
 from __future__ import annotations
@@ -54,7 +56,9 @@ def main():
     ap.add_argument("--dataroot", required=True)
     ap.add_argument("--shards", required=True)
     ap.add_argument("--version", default="v1.0-mini")
+    ap.add_argument("--min-size", default="160x90", help="WxH the model reads (the reduced-decode comparison)")
     a = ap.parse_args()
+    min_size = tuple(int(x) for x in a.min_size.lower().split("x"))
     ds = AdjacentFrameDataset(a.shards, shuffle=False, verify="none")
     n = ds.num_samples
     for _ in ds:  # warm the page cache of the shard files (the baselines read warm files too)
@@ -83,6 +87,19 @@ def main():
         for b in bl:
             cv2.imdecode(b, cv2.IMREAD_COLOR)[:, :, ::-1].astype(np.float32) / 255
     dec = n / (time.perf_counter() - t)
+    # the model reads min_size: every pixel decoded then resized, vs decoded reduced (then resized the rest)
+    t = time.perf_counter()
+    for s in ds:
+        for img in s["images"]:
+            cv2.resize(img.permute(1, 2, 0).numpy(), min_size, interpolation=cv2.INTER_AREA)
+    full_resized = n / (time.perf_counter() - t)
+    red = AdjacentFrameDataset(a.shards, shuffle=False, verify="none", decode_min_size=min_size)
+    t = time.perf_counter()
+    for s in red:
+        red_size = tuple(s["images"].shape[-2:])
+        for img in s["images"]:
+            cv2.resize(img.permute(1, 2, 0).numpy(), min_size, interpolation=cv2.INTER_AREA)
+    reduced = n / (time.perf_counter() - t)
     print(f"machine: {machine()}")
     print(f"{n} samples x {len(ds.channels)} cameras x {1 + len(ds.offsets)} frames, images {size[1]}x{size[0]}, 1 process\n")
     print("| loader | samples/s | ours / it |")
@@ -90,6 +107,11 @@ def main():
     print(f"| ours (AdjacentFrameDataset) | {ours:.1f} | 1.00 |")
     print(f"| per-file baseline (devkit get_sample_data + cv2.imread) | {base:.1f} | {ours / base:.2f}x |")
     print(f"| decode-only limit (cv2.imdecode + float, bytes in memory) | {dec:.1f} | {ours / dec:.2f}x |")
+    print(f"\nThe model reads {min_size[0]}x{min_size[1]} (current frames only, resized with INTER_AREA):\n")
+    print("| loader | samples/s | reduced / it |")
+    print("|---|---|---|")
+    print(f"| reduced decode (decode_min_size, images {red_size[1]}x{red_size[0]}) + resize | {reduced:.1f} | 1.00 |")
+    print(f"| every pixel decoded + resize | {full_resized:.1f} | {reduced / full_resized:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,9 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
   (augmentation included: the labels move with the BEV rotation/flip); key frames without labels
   are left out.
 
+``decode_min_size=(W, H)``: each JPEG is decoded at the largest 1/2, 1/4 or 1/8 reduction that still covers
+W x H (the model's input and render sizes) and its ``K`` scaled to match; None decodes every pixel.
+
 Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
 current frame in place of the neighbour (``dt_s`` 0, identity transforms). Pairs never cross scenes.
@@ -46,12 +49,19 @@ from visionpad.datasets import partition
 from visionpad.datasets.augment import AugmentConfig, apply_augment
 from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.subsets import select_scenes
+from visionpad.geometry.camera import scale_K
 from visionpad.geometry.poses import invert_rigid_np
 from visionpad.occupancy.labels import decode_labels
 from visionpad.prep.index import resolve_split
 
 logger = logging.getLogger(__name__)
 DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
+# Decoding a JPEG at 1/2, 1/4 or 1/8 of its size in the DCT domain (libjpeg's scaled IDCT, through OpenCV)
+# skips most of the decode work when the model reads far fewer pixels than the file holds (a 1600x900 nuScenes
+# image for a 160x90 input); the reduced image is ceil(w / f) x ceil(h / f).
+JPEG_REDUCTIONS = (8, 4, 2, 1)
+REDUCED_DECODE_FLAG = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                       8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
 class ResumeMismatch(ValueError):
@@ -69,7 +79,7 @@ class AdjacentFrameDataset(IterableDataset):
                  max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
                  with_boxes: bool = False, with_occupancy: bool = False, verify: str = "sha256",
-                 on_bad_image: str = "skip"):
+                 on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None):
         super().__init__()
         if missing not in ("skip", "mask"):
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -87,6 +97,7 @@ class AdjacentFrameDataset(IterableDataset):
         self.batch_size, self.rank_mode = batch_size, rank_mode
         self.with_lidar, self.with_boxes, self.on_bad_image = with_lidar, with_boxes, on_bad_image
         self.with_occupancy = with_occupancy
+        self.decode_min_size = tuple(decode_min_size) if decode_min_size else None
         if world_size is None or rank is None:
             if torch.distributed.is_available() and torch.distributed.is_initialized():
                 world_size, rank = torch.distributed.get_world_size(), torch.distributed.get_rank()
@@ -225,9 +236,18 @@ class AdjacentFrameDataset(IterableDataset):
         return partition.rank_order(order, self.rank, self.world_size, self.rank_mode)
 
     # ---------------------------------------------------------------- reading
+    def reduction(self, r: int) -> int:
+        """The JPEG decode reduction of image row ``r``: the largest of 1, 2, 4, 8 whose reduced image still covers
+        ``decode_min_size`` (1 without one)."""
+        if self.decode_min_size is None:
+            return 1
+        m, (W, H) = self.src.meta, self.decode_min_size
+        w, h = int(m.width[r]), int(m.height[r])
+        return next(f for f in JPEG_REDUCTIONS if f == 1 or (-(-w // f) >= W and -(-h // f) >= H))
+
     def _decode(self, r: int) -> np.ndarray:  # BGR
         m = self.src.meta
-        img = cv2.imdecode(self.src.jpeg(int(m.shard[r]), int(m.row[r])), cv2.IMREAD_COLOR)
+        img = cv2.imdecode(self.src.jpeg(int(m.shard[r]), int(m.row[r])), REDUCED_DECODE_FLAG[self.reduction(r)])
         if img is None:
             raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {self.src.shard_name(int(m.shard[r]))}")
         return img
@@ -245,7 +265,12 @@ class AdjacentFrameDataset(IterableDataset):
 
     def _frame(self, rows):
         m = self.src.meta
-        return {"images": self._images(rows), "K": m.K[rows].copy(), "T_ego_cam": m.T_ego_cam[rows].copy(),
+        K = m.K[rows].copy()
+        for v, r in enumerate(rows):
+            f = self.reduction(r)
+            if f > 1:  # libjpeg's scaled IDCT averages f x f blocks: the pixel-area resize of scale_K
+                K[v] = scale_K(K[v], 1.0 / f, 1.0 / f)
+        return {"images": self._images(rows), "K": K, "T_ego_cam": m.T_ego_cam[rows].copy(),
                 "T_global_ego": m.T_global_ego[rows].copy(), "timestamp_us": m.timestamp_us[rows].copy(),
                 "token": [str(t) for t in m.token[rows]]}
 

@@ -39,6 +39,8 @@ class CameraMeta:
     K: np.ndarray           # [R, 3, 3] float64
     T_ego_cam: np.ndarray   # [R, 4, 4] float64
     T_global_ego: np.ndarray
+    width: np.ndarray       # [R] int32, of the stored JPEG
+    height: np.ndarray
 
 
 class ShardSource:
@@ -114,7 +116,8 @@ class ShardSource:
                           s("scene_name"), s("sample_token"), s("channel"),
                           pa.concat_arrays(cols["timestamp_us"]).to_numpy(),
                           pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
-                          s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4))
+                          s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4),
+                          pa.concat_arrays(cols["width"]).to_numpy(), pa.concat_arrays(cols["height"]).to_numpy())
 
     def _jpeg_batch(self, shard: int, b: int):
         """(offsets int64 [rows+1], data uint8) views of one record batch's JPEG column, cached:

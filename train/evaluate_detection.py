@@ -43,7 +43,8 @@ def grid_reach_m(cfg) -> float:
 def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
             picture_dir: Path | None = None, checkpoint=None, progress=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size")
+    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size",
+                              decode_min_size=cfg.decode_min_size())
     if checkpoint is not None:
         trained_scenes_scored(checkpoint, ds.scene_names)
     results = {}

@@ -26,7 +26,8 @@ def build_finetune_dataset(cfg: Config, shards: str, rank: int, world: int, veri
     return AdjacentFrameDataset(shards, subset=cfg.labels, subset_seed=cfg.labels_seed, seed=cfg.seed, shuffle=True,
                                 offsets=(), augment=aug, split=resolve_train_split(cfg.train_split, shards),
                                 anchor="keyframes", batch_size=cfg.batch_size, world_size=world, rank=rank,
-                                with_boxes=not occupancy, with_occupancy=occupancy, verify=verify)
+                                with_boxes=not occupancy, with_occupancy=occupancy, verify=verify,
+                                decode_min_size=cfg.decode_min_size())
 
 
 def check_init(cfg: Config) -> None:

@@ -22,6 +22,8 @@ class Config:
     feat_channels: int = 32                # channels of the neck's image features
     feat_stride: int = 8                   # image pixels per feature-map cell
     input_size: tuple = (160, 90)          # (W, H) the backbone sees; images are resized to it
+    reduced_decode: bool = True            # decode JPEGs at 1/2, 1/4 or 1/8 (libjpeg DCT scaling) where the input
+                                           # and render sizes need no more pixels; false = decode every pixel
     mask_ratio: float = 0.3                # backbone-input masking during pre-training (0 = off)
     mask_patch: int = 32                   # size of a masked square, input pixels
     # voxel grid and view transform (ego frame of the current CAM_FRONT image)
@@ -109,6 +111,13 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def decode_min_size(self) -> tuple[int, int] | None:
+        """The smallest (W, H) the model reads an image at (backbone input and render target), for the
+        dataset's reduced JPEG decode; None when ``reduced_decode`` is off."""
+        if not self.reduced_decode:
+            return None
+        return (max(self.input_size[0], self.render_size[0]), max(self.input_size[1], self.render_size[1]))
 
 
 PRESETS = {

@@ -205,3 +205,27 @@ def test_sweep_anchors(shards):
     s = next(iter(sw))
     ts = s["timestamp_us"].numpy()
     assert ts.max() - ts.min() <= 200_000  # the six views of one anchor are close in time
+
+
+def test_reduced_jpeg_decode_matches_an_area_resize_and_scales_K(shards):
+    import cv2
+
+    from visionpad.geometry.camera import scale_K
+
+    full = AdjacentFrameDataset(str(shards), offsets=(1,), shuffle=False, verify="none")
+    small = AdjacentFrameDataset(str(shards), offsets=(1,), shuffle=False, verify="none", decode_min_size=(16, 9))
+    exact = AdjacentFrameDataset(str(shards), offsets=(1,), shuffle=False, verify="none", decode_min_size=(17, 9))
+    a, b, c = next(iter(full)), next(iter(small)), next(iter(exact))
+    H, W = a["images"].shape[-2:]
+    assert (W, H) == (64, 36) and b["images"].shape[-2:] == (9, 16)        # 1/4: ceil(64/4) x ceil(36/4) = 16 x 9
+    assert c["images"].shape[-2:] == (18, 32)                                # 17 px wide needs 1/2
+    for s, f in ((b, 4), (c, 2)):
+        torch.testing.assert_close(s["K"].double(), scale_K(a["K"].double(), 1 / f, 1 / f))
+        for key in ("K",):
+            torch.testing.assert_close(s["adjacent"][1][key].double(), scale_K(a["adjacent"][1][key].double(), 1 / f, 1 / f))
+        # the DCT-domain reduction is a pixel-area average: close to cv2's INTER_AREA resize of the full decode
+        ref = np.stack([cv2.resize(np.ascontiguousarray(x.permute(1, 2, 0).numpy()), (W // f, H // f),
+                                   interpolation=cv2.INTER_AREA) for x in a["images"]])
+        diff = np.abs(s["images"].permute(0, 2, 3, 1).numpy() - ref)
+        assert diff.mean() < 0.03, diff.mean()
+    assert torch.equal(a["T_ego_cam"], b["T_ego_cam"]) and a["token"] == b["token"]
