@@ -63,9 +63,9 @@ def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
     real = tp.pretrain_losses
     calls = {"n": 0}
 
-    def flaky(cfg, batch, out):
+    def flaky(cfg, batch, out, diagnostics=None):
         calls["n"] += 1
-        L = real(cfg, batch, out)
+        L = real(cfg, batch, out, diagnostics)
         if calls["n"] == 2 or calls["n"] >= 4:
             L["total"] = L["total"] * float("nan")
         return L
