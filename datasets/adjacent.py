@@ -38,6 +38,7 @@ good sample at the end, so every rank still yields the same number of samples.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 
 import cv2
 import numpy as np
@@ -87,6 +88,18 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"on_bad_image must be 'skip' or 'raise', got {on_bad_image!r}")
         if anchor not in ("keyframes", "sweeps"):
             raise ValueError(f"anchor must be 'keyframes' or 'sweeps', got {anchor!r}")
+        if int(batch_size) != batch_size or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if int(max_gap_us) != max_gap_us or max_gap_us < 0:
+            raise ValueError(f"max_gap_us must be an integer >= 0, got {max_gap_us!r}")
+        if int(seed) != seed or seed < 0 or int(subset_seed) != subset_seed or subset_seed < 0:
+            raise ValueError(f"seed and subset_seed must be integers >= 0, got {seed!r}, {subset_seed!r}")
+        if any(int(o) != o for o in offsets):
+            raise ValueError(f"offsets must be integers (camera sweeps), got {tuple(offsets)!r}")
+        if world_size is not None and (int(world_size) != world_size or world_size < 1):
+            raise ValueError(f"world_size must be an integer >= 1, got {world_size!r}")
+        if rank is not None and world_size is not None and not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank!r}")
         self.src = ShardSource(source, verify=verify)
         self.offsets = tuple(int(o) for o in offsets)
         if 0 in self.offsets:
@@ -105,6 +118,8 @@ class AdjacentFrameDataset(IterableDataset):
                 world_size, rank = 1, 0
         self.world_size, self.rank = world_size, rank
         self.epoch, self.consumed, self.bad_images = 0, 0, 0
+        self._driven = False                              # StreamingLoader counts consumption itself
+        self._worker_flag = multiprocessing.RawValue("b", 0)  # set by a worker of a plain DataLoader
         self._build(split, scenes)
 
     # ---------------------------------------------------------------- index
@@ -178,6 +193,11 @@ class AdjacentFrameDataset(IterableDataset):
         if self.missing == "skip":
             keep = valid.all((1, 2))
             cur, adj, valid = cur[keep], adj[keep], valid[keep]
+        if not len(cur):
+            why = (f"no adjacent sweep at offsets {self.offsets} within {self.max_gap_us} us for any "
+                   f"{self.anchor[:-1]}" if self.offsets and self.missing == "skip" else "no complete camera set")
+            raise ValueError(f"{self.src.source}: 0 samples from {len(self.scene_tokens)} scene(s) ({why}; "
+                             f"missing='mask' keeps samples without neighbours)")
         self.cur_rows, self.adj_rows, self.adj_valid = cur, adj, valid
         self._kf_index = None
         logger.info("%d samples (%d cameras, offsets %s) from %d scenes", len(cur), V, self.offsets, len(self.scene_tokens))
@@ -212,6 +232,13 @@ class AdjacentFrameDataset(IterableDataset):
                 "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor}
 
     def state_dict(self) -> dict:
+        """The position to resume from: exact after iterating this dataset directly or through
+        ``StreamingLoader``; refused after a plain DataLoader's worker processes iterated it (their progress is
+        invisible here)."""
+        if self._worker_flag.value and not self._driven:
+            raise RuntimeError("state_dict(): DataLoader worker processes iterated this dataset, so this process "
+                               "cannot know how far; use visionpad.datasets.StreamingLoader (exact resume with "
+                               "workers) or iterate the dataset in this process")
         return {**self.identity(), "epoch": self.epoch, "samples_consumed": self.consumed}
 
     def load_state_dict(self, state: dict) -> None:
@@ -220,7 +247,11 @@ class AdjacentFrameDataset(IterableDataset):
         if diff:
             what = ", ".join(f"{k}: saved {state.get(k)!r:.60} vs now {mine[k]!r:.60}" for k in diff)
             raise ResumeMismatch(f"cannot resume: the saved loader state belongs to another configuration ({what})")
-        self.epoch, self.consumed = int(state["epoch"]), int(state["samples_consumed"])
+        consumed = int(state["samples_consumed"])
+        if not 0 <= consumed <= len(self):
+            raise ResumeMismatch(f"cannot resume: the saved loader state has consumed {consumed} samples of an epoch "
+                                 f"of {len(self)} on this rank")
+        self.epoch, self.consumed = int(state["epoch"]), consumed
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch, self.consumed = epoch, 0
@@ -333,6 +364,9 @@ class AdjacentFrameDataset(IterableDataset):
 
     def __iter__(self):
         info = get_worker_info()
+        if info is not None and not self._driven:
+            self._worker_flag.value = 1  # the parent cannot see this worker's progress: its state_dict() refuses
+        count_here = info is None and not self._driven  # direct iteration in this process: count what is handed out
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         order = self.rank_order()
         positions = partition.worker_positions(len(order), self.consumed, wid, nw, self.batch_size)
@@ -349,9 +383,27 @@ class AdjacentFrameDataset(IterableDataset):
                 logger.warning("skipping sample %d: %s", int(order[p]), e)
                 continue
             last = s
+            if count_here:
+                self.consumed += 1
             yield s
         for _ in range(skipped if last is not None else 0):
+            if count_here:
+                self.consumed += 1
             yield last
+        if count_here:  # a whole epoch handed out: the next iteration starts the next one (as StreamingLoader)
+            self.set_epoch(self.epoch + 1)
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        # shared with worker processes while they are being started (fork or spawn); a plain copy gets its own
+        if multiprocessing.context.get_spawning_popen() is None:
+            d["_worker_flag"] = None
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        if self._worker_flag is None:
+            self._worker_flag = multiprocessing.RawValue("b", 0)
 
 
 def _finish_frame(f: dict) -> dict:

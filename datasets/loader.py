@@ -23,11 +23,15 @@ class StreamingLoader:
 
     def __iter__(self):
         ds = self.dataset
-        dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate, **self.kw)
-        for batch in dl:
-            ds.consumed += len(batch["token"])
-            yield batch
-        ds.set_epoch(ds.epoch + 1)
+        ds._driven = True  # this loader counts what the trainer consumed (workers included)
+        try:
+            dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate, **self.kw)
+            for batch in dl:
+                ds.consumed += len(batch["token"])
+                yield batch
+            ds.set_epoch(ds.epoch + 1)
+        finally:
+            ds._driven = False
 
     def state_dict(self) -> dict:
         return self.dataset.state_dict()

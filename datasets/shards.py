@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +51,9 @@ class ShardSource:
         self.source = source
         self.fs, self.root, self.local = filesystem(source)
         self.index = read_index(source)
+        if verify == "none":
+            logging.getLogger(__name__).warning("%s: shard files are read without checking their size or sha256 "
+                                                "(verify='none')", source)
         self.shards = self.index["shards"]
         for sh in self.shards:
             for f in sh["files"].values():

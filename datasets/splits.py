@@ -9,9 +9,9 @@ ALL_SCENES = "all"
 
 def default_splits(shards: str) -> tuple[str | None, str | None]:
     """(train split, val split) of the devkit for the shards' version; (None, None) if it defines none."""
-    from visionpad.datasets.shards import ShardSource
+    from visionpad.prep.index import read_index
 
-    version = ShardSource(shards, verify="size").index["source"].get("version", "")
+    version = read_index(shards)["source"].get("version", "")
     return SPLITS_OF_VERSION.get(version, (None, None))
 
 

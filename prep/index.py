@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import HASH_CHUNK_BYTES
+from visionpad.io_utils import HASH_CHUNK_BYTES, atomic_write_json
 from visionpad.prep import schema
 from visionpad.prep.errors import ShardError
 
@@ -68,9 +69,39 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
                      + (f" nor in {custom}" if custom is not None else ""))
 
 
-def check_file(fs, path: str, record: dict, mode: str = "sha256") -> str | None:
+def _cache_path() -> Path:
+    return Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad")) / "verified.json"
+
+
+_VERIFIED: dict = {}  # this process's verdicts: real path -> [size, mtime_ns, sha256]
+
+
+def _cached_verdicts() -> dict:
+    if not _VERIFIED:
+        try:
+            _VERIFIED.update(json.loads(_cache_path().read_text()))
+        except (OSError, ValueError):
+            pass
+    return _VERIFIED
+
+
+def _remember(key: str, size: int, mtime_ns: int, sha: str) -> None:
+    _VERIFIED[key] = [size, mtime_ns, sha]
+    try:  # best effort: a read-only home only costs a re-hash in the next process
+        p = _cache_path()
+        p.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(p, _VERIFIED, indent=None)
+    except OSError:
+        pass
+
+
+def check_file(fs, path: str, record: dict, mode: str = "sha256", use_cache: bool = True) -> str | None:
     """The problem of one shard file against its index record (``mode`` none: exists; size: + byte count;
-    sha256: + content hash), as one line, or None. Shared by ``shards verify`` and every reader."""
+    sha256: + content hash), as one line, or None. Shared by ``shards verify`` and every reader.
+
+    A local file's sha256 verdict is kept per machine (``$VISIONPAD_CACHE/verified.json``, default
+    ``~/.cache/visionpad``) under its size and modification time, so each file is hashed once until it is
+    rewritten, not by every process that opens it."""
     info = fs.get_file_info(path)
     if info.type == pafs.FileType.NotFound:
         return f"{path}: missing (listed in index.json)"
@@ -79,6 +110,10 @@ def check_file(fs, path: str, record: dict, mode: str = "sha256") -> str | None:
     if info.size != record["bytes"]:
         return f"{path}: {info.size} bytes, index.json says {record['bytes']}"
     if mode == "sha256":
+        local = isinstance(fs, pafs.LocalFileSystem)
+        key = os.path.realpath(path) if local else None
+        if local and use_cache and _cached_verdicts().get(key) == [info.size, info.mtime_ns, record["sha256"]]:
+            return None
         h = hashlib.sha256()
         with fs.open_input_stream(path) as src:
             while True:
@@ -88,6 +123,8 @@ def check_file(fs, path: str, record: dict, mode: str = "sha256") -> str | None:
                 h.update(b)
         if h.hexdigest() != record["sha256"]:
             return f"{path}: sha256 does not match index.json (file changed or corrupt)"
+        if local:
+            _remember(key, info.size, info.mtime_ns, record["sha256"])
     return None
 
 
@@ -103,7 +140,7 @@ def verify(folder: Path | str, hashes: bool = True) -> list[str]:
     for sh in idx["shards"]:
         for kind, f in sh["files"].items():
             p = f"{root}/{f['file']}"
-            problem = check_file(fs, p, f, "sha256" if hashes else "size")
+            problem = check_file(fs, p, f, "sha256" if hashes else "size", use_cache=False)  # always re-hash
             if problem:
                 problems.append(problem)
                 continue

@@ -8,6 +8,8 @@ import pytest
 import torch
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# the per-machine cache of verified shard hashes lives in a fresh folder for every test session
+os.environ["VISIONPAD_CACHE"] = __import__("tempfile").mkdtemp(prefix="visionpad-cache-")
 torch.set_num_threads(2)
 
 TINY = dict(scenes=6, seconds=1.5, width=64, height=36, seed=3, supersample=1, drop_prob=0.08,

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.datasets.shards import ShardSource
+from visionpad.prep.index import read_index
 from visionpad.datasets.splits import default_splits, trained_scenes_scored
 from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
@@ -43,7 +43,7 @@ def grid_reach_m(cfg) -> float:
 def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
             picture_dir: Path | None = None, checkpoint=None, progress=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, verify="size",
+    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, 
                               decode_min_size=cfg.decode_min_size())
     if checkpoint is not None:
         trained_scenes_scored(checkpoint, ds.scene_names)
@@ -138,7 +138,7 @@ def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_di
     if split is None:
         raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_detection_{split}")
-    source = ShardSource(shards, verify="size").index["source"]
+    source = read_index(shards)["source"]
     nusc = NuScenes(source["version"], dataroot or source["dataroot"], verbose=False)
     results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures", checkpoint, progress)
     out_dir.mkdir(parents=True, exist_ok=True)

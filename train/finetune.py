@@ -40,7 +40,7 @@ def model_and_data(cfg: Config, model_cls, shards: str, rank: int, world: int, o
     model = model_cls(cfg)
     if cfg.init != "scratch":
         load_encoder(model, cfg.init, cfg)
-    ds = build_finetune_dataset(cfg, shards, rank, world, verify="sha256" if rank == 0 else "size", occupancy=occupancy)
+    ds = build_finetune_dataset(cfg, shards, rank, world, occupancy=occupancy)
     return model, ds
 
 

@@ -21,7 +21,7 @@ def build_dataset(cfg: Config, shards: str, rank: int, world: int) -> AdjacentFr
                                 offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
                                 anchor=cfg.anchor,
                                 batch_size=cfg.batch_size,
-                                world_size=world, rank=rank, verify="sha256" if rank == 0 else "size",
+                                world_size=world, rank=rank,
                                 decode_min_size=cfg.decode_min_size())
 
 

@@ -20,7 +20,7 @@ from visionpad.train.evaluate import MIN_COVERAGE_ALPHA, load_model
 def render_export(checkpoint, shards: str, out: str, split: str | None = None, max_samples: int | None = None,
                   progress=None) -> int:
     model, cfg = load_model(checkpoint)
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, verify="size",
+    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, 
                               decode_min_size=cfg.decode_min_size())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -63,9 +63,9 @@ def test_missing_neighbours_skip_or_mask(shards):
             assert (a["dt_s"][bad] == 0).all()
             assert torch.allclose(a["T_camadj_cam"][bad], torch.eye(4).expand(int(bad.sum()), 4, 4), atol=1e-6)
     assert invalid > 0
-    # a tolerance below 50 ms leaves no valid pair at all
-    with_tol = AdjacentFrameDataset(str(shards), shuffle=False, max_gap_us=40_000)
-    assert with_tol.num_samples == 0
+    # a tolerance below 50 ms leaves no valid pair at all: an error that says why
+    with pytest.raises(ValueError, match=r"0 samples from 6 scene\(s\) \(no adjacent sweep at offsets \(-1, 1\) within 40000 us"):
+        AdjacentFrameDataset(str(shards), shuffle=False, max_gap_us=40_000)
 
 
 def test_same_order_at_0_and_2_workers(shards):
@@ -229,3 +229,78 @@ def test_reduced_jpeg_decode_matches_an_area_resize_and_scales_K(shards):
         diff = np.abs(s["images"].permute(0, 2, 3, 1).numpy() - ref)
         assert diff.mean() < 0.03, diff.mean()
     assert torch.equal(a["T_ego_cam"], b["T_ego_cam"]) and a["token"] == b["token"]
+
+
+def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_path, monkeypatch):
+    """evaluate/render/every rank open shards with the default sha256 check; a file's verdict is kept under its
+    size and mtime, so a second reader does not hash again, and a rewritten file is hashed and caught."""
+    import shutil
+
+    import visionpad.prep.index as index
+    from visionpad.datasets.shards import ShardSource
+    from visionpad.prep.errors import ShardError
+
+    folder = tmp_path / "s"
+    shutil.copytree(shards, folder)
+    calls = {"n": 0}
+    real = index.hashlib.sha256
+
+    def counting(*a):
+        calls["n"] += 1
+        return real(*a)
+
+    import types
+
+    monkeypatch.setattr(index, "hashlib", types.SimpleNamespace(sha256=counting))  # the checker's hashes only
+    ShardSource(str(folder))
+    first = calls["n"]
+    assert first == sum(len(sh["files"]) for sh in index.read_index(folder)["shards"])
+    ShardSource(str(folder))
+    assert calls["n"] == first                       # cached: size + mtime unchanged
+    victim = sorted(folder.glob("*.cams.arrow"))[0]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    victim.write_bytes(bytes(data))                  # same size, new mtime: hashed again, and refused
+    with pytest.raises(ShardError, match=f"{victim.name}: sha256 does not match"):
+        ShardSource(str(folder))
+    assert index.verify(folder)                      # `shards verify` always re-hashes
+
+
+@pytest.mark.parametrize("kw, msg", [({"batch_size": 0}, "batch_size"), ({"max_gap_us": -1}, "max_gap_us"),
+                                     ({"seed": -1}, "seed"), ({"offsets": (1.5,)}, "offsets"),
+                                     ({"world_size": 2, "rank": 2}, "rank"), ({"world_size": 0, "rank": 0}, "world_size"),
+                                     ({"max_gap_us": 0}, "0 samples")])
+def test_dataset_arguments_are_checked_with_a_message(shards, kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        AdjacentFrameDataset(str(shards), verify="none", **kw)
+
+
+def test_a_loader_state_past_the_end_of_the_epoch_is_refused(shards):
+    from visionpad.datasets.adjacent import ResumeMismatch
+
+    ds = AdjacentFrameDataset(str(shards), verify="none")
+    state = {**ds.state_dict(), "samples_consumed": len(ds) + 1}
+    with pytest.raises(ResumeMismatch, match="consumed"):
+        ds.load_state_dict(state)
+
+
+def test_direct_iteration_is_counted_and_a_plain_worker_dataloader_refuses_state_dict(shards):
+    from torch.utils.data import DataLoader
+
+    from visionpad.datasets.collate import collate
+
+    ds = AdjacentFrameDataset(str(shards), verify="none", seed=3)
+    it = iter(ds)
+    first = [next(it)["token"] for _ in range(3)]
+    state = ds.state_dict()
+    assert state["samples_consumed"] == 3
+    again = AdjacentFrameDataset(str(shards), verify="none", seed=3)
+    again.load_state_dict(state)
+    rest_a = [s["token"] for s in it]
+    rest_b = [s["token"] for s in again]
+    assert rest_a == rest_b and len(first) + len(rest_a) == ds.num_samples  # resumed exactly where it stopped
+    assert ds.epoch == 1 and ds.consumed == 0                             # a full pass starts the next epoch
+    plain = AdjacentFrameDataset(str(shards), verify="none", seed=3)
+    assert len(list(DataLoader(plain, batch_size=1, num_workers=2, collate_fn=collate))) == plain.num_samples
+    with pytest.raises(RuntimeError, match="StreamingLoader"):
+        plain.state_dict()
