@@ -10,11 +10,10 @@ from visionpad.config import make_config
 from visionpad.model.encoder import ENCODER_PREFIXES
 from visionpad.model.occupancy import OccupancyModel, occ_points_in_ref
 from visionpad.occupancy import classes as oc
-from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.finetune import run_finetune
 from visionpad.train.init import InitError, load_encoder
 
-from tests.train.test_finetune import TINY, _pretrain_checkpoint, losses
+from tests.train.test_finetune import TINY, _pretrain_checkpoint, check_exact_resume, losses
 
 OCC = [t for t in TINY if not t.startswith("det_")] + ["occ_hidden=8"]
 
@@ -71,14 +70,7 @@ def test_occupancy_finetune_lowers_the_loss_and_resumes_exactly(occ_shards, tmp_
     rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
     assert "ce" in rec and "lovasz" in rec
     assert list((run / "previews").glob("*.png"))
-    a, b = tmp_path / "a", tmp_path / "b"
-    run_finetune(occ_cfg(steps=5), str(occ_shards), str(a))
-    run_finetune(occ_cfg(steps=2), str(occ_shards), str(b))
-    run_finetune(occ_cfg(steps=5), str(occ_shards), str(b), resume=True)
-    assert losses(a) == losses(b)
-    pa, pb = load_checkpoint(a / "checkpoints" / "last.pt"), load_checkpoint(b / "checkpoints" / "last.pt")
-    for k in pa["model"]:
-        assert torch.equal(pa["model"][k], pb["model"][k]), k
+    check_exact_resume(occ_cfg, occ_shards, tmp_path)
 
 
 def test_evaluate_occupancy_end_to_end_and_cli(occ_shards, det_shards, tmp_path, capsys):

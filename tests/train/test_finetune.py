@@ -94,10 +94,15 @@ def test_finetune_lowers_the_loss_and_resumes_exactly(det_shards, tmp_path):
     assert list((run / "previews").glob("*.png"))
     scenes = json.loads((run / "scenes.json").read_text())["scene_names"]
     assert len(scenes) == 4
+    check_exact_resume(det_cfg, det_shards, tmp_path)
+
+
+def check_exact_resume(make_cfg, shards, tmp_path):
+    """5 steps in one go == 2 steps, then resumed to 5: same losses, same weights."""
     a, b = tmp_path / "a", tmp_path / "b"
-    run_finetune(det_cfg(steps=5), str(det_shards), str(a))
-    run_finetune(det_cfg(steps=2), str(det_shards), str(b))
-    run_finetune(det_cfg(steps=5), str(det_shards), str(b), resume=True)
+    run_finetune(make_cfg(steps=5), str(shards), str(a))
+    run_finetune(make_cfg(steps=2), str(shards), str(b))
+    run_finetune(make_cfg(steps=5), str(shards), str(b), resume=True)
     assert losses(a) == losses(b)
     pa, pb = load_checkpoint(a / "checkpoints" / "last.pt"), load_checkpoint(b / "checkpoints" / "last.pt")
     for k in pa["model"]:
