@@ -16,7 +16,7 @@ import pyarrow as pa
 
 from visionpad.prep import schema
 from visionpad.prep.errors import ShardError
-from visionpad.prep.index import check_file, filesystem, read_index
+from visionpad.prep.index import check_file, filesystem, read_index, save_verdicts
 
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
@@ -58,6 +58,7 @@ class ShardSource:
         for sh in self.shards:
             for f in sh["files"].values():
                 self._check_file(f, verify)
+        save_verdicts()
         self.fingerprint = hashlib.sha256(json.dumps(
             [[f["sha256"] for f in sh["files"].values()] for sh in self.shards]).encode()).hexdigest()[:16]
         self._readers = {}

@@ -87,10 +87,22 @@ def _cached_verdicts() -> dict:
 
 def _remember(key: str, size: int, mtime_ns: int, sha: str) -> None:
     _VERIFIED[key] = [size, mtime_ns, sha]
-    try:  # best effort: a read-only home only costs a re-hash in the next process
+    _VERIFIED_NEW.add(key)
+
+
+_VERIFIED_NEW: set = set()  # verdicts not yet written to the cache file
+
+
+def save_verdicts() -> None:
+    """Write this process's new verdicts to the per-machine cache once, after a batch of ``check_file`` calls
+    (best effort: a read-only home only costs a re-hash in the next process)."""
+    if not _VERIFIED_NEW:
+        return
+    try:
         p = _cache_path()
         p.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(p, _VERIFIED, indent=None)
+        _VERIFIED_NEW.clear()
     except OSError:
         pass
 
@@ -155,4 +167,5 @@ def verify(folder: Path | str, hashes: bool = True) -> list[str]:
                         problems.append(f"{p}: row count differs from index.json ({f['rows']})")
             except pa.ArrowInvalid as e:
                 problems.append(f"{p}: not a readable Arrow IPC file ({e})")
+    save_verdicts()
     return problems

@@ -255,6 +255,10 @@ def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_pa
     ShardSource(str(folder))
     first = calls["n"]
     assert first == sum(len(sh["files"]) for sh in index.read_index(folder)["shards"])
+    import json as _json
+
+    saved = _json.loads(index._cache_path().read_text())   # written once for the batch, for the next process
+    assert all(str(p.resolve()) in saved for p in folder.glob("*.arrow"))
     ShardSource(str(folder))
     assert calls["n"] == first                       # cached: size + mtime unchanged
     victim = sorted(folder.glob("*.cams.arrow"))[0]
