@@ -26,6 +26,9 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
 ``decode_min_size=(W, H)``: each JPEG is decoded at the largest 1/2, 1/4 or 1/8 reduction that still covers
 W x H (the model's input and render sizes) and its ``K`` scaled to match; None decodes every pixel.
 
+``source``: a shard folder or a URI (``s3://bucket/prefix``); a remote source with ``cache_dir`` (default
+``$VISIONPAD_SHARD_CACHE``) is downloaded once into it and read locally from then on (``ShardSource``).
+
 Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
 current frame in place of the neighbour (``dt_s`` 0, identity transforms). Pairs never cross scenes.
@@ -80,7 +83,8 @@ class AdjacentFrameDataset(IterableDataset):
                  max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
                  with_boxes: bool = False, with_occupancy: bool = False, verify: str = "sha256",
-                 on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None):
+                 on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
+                 cache_dir: str | None = None):
         super().__init__()
         if missing not in ("skip", "mask"):
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -100,7 +104,7 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"world_size must be an integer >= 1, got {world_size!r}")
         if rank is not None and world_size is not None and not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank!r}")
-        self.src = ShardSource(source, verify=verify)
+        self.src = ShardSource(source, verify=verify, cache_dir=cache_dir)
         self.offsets = tuple(int(o) for o in offsets)
         if 0 in self.offsets:
             raise ValueError("offsets must be non-zero")

@@ -4,7 +4,6 @@ prep, the datasets and evaluation all use. The column schema is ``prep.schema``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -12,8 +11,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import HASH_CHUNK_BYTES, atomic_write_json
-from visionpad.prep import schema
+from visionpad.io_utils import atomic_write_json, sha256_file
+from visionpad.prep import object_store, schema
 from visionpad.prep.errors import ShardError
 
 INDEX_NAME = "index.json"
@@ -24,9 +23,15 @@ OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz 
 def filesystem(source: Path | str):
     """(pyarrow filesystem, root path without a trailing slash, is it local) of a folder or a URI (s3://...)."""
     source = str(source)
+    if source.startswith("s3://"):
+        fs, path = object_store.s3_filesystem(source)
+        return fs, path, False
     if "://" in source:
-        fs, path = pafs.FileSystem.from_uri(source)
-        return fs, path.rstrip("/"), False
+        try:
+            fs, path = pafs.FileSystem.from_uri(source)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as e:
+            raise ShardError(f"{source}: not a usable filesystem URI ({str(e).splitlines()[0]})") from None
+        return fs, path.rstrip("/"), isinstance(fs, pafs.LocalFileSystem)
     return pafs.LocalFileSystem(), source.rstrip("/"), True
 
 
@@ -35,10 +40,11 @@ def read_index(folder: Path | str) -> dict:
     fs, root, _ = filesystem(folder)
     p = f"{root}/{INDEX_NAME}"
     try:
-        with fs.open_input_stream(p) as f:
-            text = f.read()
-    except (FileNotFoundError, OSError):
-        raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)") from None
+        text = object_store.read_bytes(fs, p)
+    except OSError as e:
+        raise object_store.remote_error(p, e) from None
+    if text is None:
+        raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)")
     try:
         idx = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -114,7 +120,10 @@ def check_file(fs, path: str, record: dict, mode: str = "sha256", use_cache: boo
     A local file's sha256 verdict is kept per machine (``$VISIONPAD_CACHE/verified.json``, default
     ``~/.cache/visionpad``) under its size and modification time, so each file is hashed once until it is
     rewritten, not by every process that opens it."""
-    info = fs.get_file_info(path)
+    try:
+        info = object_store.retry(f"stat {path}", lambda: fs.get_file_info(path))
+    except OSError as e:
+        raise object_store.remote_error(path, e) from None
     if info.type == pafs.FileType.NotFound:
         return f"{path}: missing (listed in index.json)"
     if mode == "none":
@@ -126,18 +135,26 @@ def check_file(fs, path: str, record: dict, mode: str = "sha256", use_cache: boo
         key = os.path.realpath(path) if local else None
         if local and use_cache and _cached_verdicts().get(key) == [info.size, info.mtime_ns, record["sha256"]]:
             return None
-        h = hashlib.sha256()
-        with fs.open_input_stream(path) as src:
-            while True:
-                b = src.read(HASH_CHUNK_BYTES)
-                if not b:
-                    break
-                h.update(b)
-        if h.hexdigest() != record["sha256"]:
+        if local:
+            digest = sha256_file(path)
+        else:
+            try:
+                digest = object_store.remote_sha256(fs, path, info.size)
+            except OSError as e:
+                raise object_store.remote_error(path, e) from None
+        if digest != record["sha256"]:
             return f"{path}: sha256 does not match index.json (file changed or corrupt)"
         if local:
             _remember(key, info.size, info.mtime_ns, record["sha256"])
     return None
+
+
+def open_ipc_source(fs, path: str, size: int):
+    """A random-access source for an Arrow IPC file: a memory map for a local file, and for a remote one a file
+    whose reads are retried (``object_store.RetryingFile``)."""
+    if isinstance(fs, pafs.LocalFileSystem):
+        return pa.memory_map(path, "r")
+    return pa.PythonFile(object_store.RetryingFile(fs, path, size), mode="r")
 
 
 def verify(folder: Path | str, hashes: bool = True) -> list[str]:
@@ -157,7 +174,7 @@ def verify(folder: Path | str, hashes: bool = True) -> list[str]:
                 problems.append(problem)
                 continue
             try:
-                with fs.open_input_file(p) as src:
+                with open_ipc_source(fs, p, f["bytes"]) as src:
                     r = pa.ipc.open_file(src)
                     if not r.schema.equals(expected[kind], check_metadata=False):
                         problems.append(f"{p}: schema differs from {schema.SCHEMA_VERSION} {kind} schema")

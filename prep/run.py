@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -13,7 +14,9 @@ from pathlib import Path
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
 from visionpad.prep import schema
 from visionpad.prep.errors import PrepError
-from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME
+from visionpad.prep.errors import ShardError
+from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME, filesystem
+from visionpad.prep.publish import default_staging, publish
 from visionpad.prep.scan import load_nuscenes, scan
 from visionpad.prep.shard_writer import write_shard
 
@@ -33,6 +36,7 @@ class PrepOptions:
     strict: bool = False                        # a rejected image fails the run instead of being listed
     check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
     occ_root: str | None = None                 # Occ3D gts folder (<scene>/<sample_token>/labels.npz) to carry in
+    staging: str | None = None                  # local folder a remote --out is written in first (default: cache)
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -127,6 +131,10 @@ def _reusable(out: Path, name: str, spec: str) -> dict | None:
 def run_prep(opt: PrepOptions, progress=None) -> dict:
     """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish."""
     t0 = time.time()
+    try:
+        out_fs, out_root, out_local = filesystem(opt.out)
+    except ShardError as e:
+        raise PrepError(f"--out: {e}") from None
     dataroot = Path(opt.dataroot).resolve()
     nusc = load_nuscenes(str(dataroot), opt.version)
     scenes = scan(nusc, opt.split)
@@ -142,7 +150,9 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         if occ_missing:
             logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
                            n_kf, occ_root, OCC_MISSING_NAME)
-    out = Path(opt.out)
+    out = Path(out_root) if out_local else Path(opt.staging or default_staging(str(opt.out)))
+    if not out_local:
+        logger.info("staging %s in %s before upload", opt.out, out)
     if out.exists() and not out.is_dir():
         raise PrepError(f"--out {str(out)!r} is a file, not a folder for shards")
     out.mkdir(parents=True, exist_ok=True)
@@ -204,12 +214,20 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:
         logger.info("removed %d shard file(s) of an earlier prep that the new index does not list", stale)
+    published = None
+    if not out_local:
+        try:
+            published = publish(out, out_fs, out_root, index)
+        except (ShardError, OSError) as e:
+            raise PrepError(f"--out {opt.out}: upload failed ({e}); the staged shards in {out} are kept, and a "
+                            "re-run resumes the upload") from None
+        shutil.rmtree(out)
     nbytes = sum(f["bytes"] for s in shards for f in s["files"].values())
     summary = {"scenes": len(scenes), "shards": len(shards), "images": index["num_images"],
                "keyframes": index["num_keyframes"], "rejected": len(rejected), "bytes": nbytes,
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
                "occ_labelled": index["occupancy"]["labelled_keyframes"] if opt.occ_root else 0,
-               "occ_missing": len(occ_missing)}
+               "occ_missing": len(occ_missing), "published": published}
     logger.debug("prep done: %s", summary)
     return summary
 
@@ -230,6 +248,10 @@ def format_summary(summary: dict) -> str:
     s = (f"{summary['scenes']} scenes -> {summary['shards']} shard(s) ({summary['reused_shards']} kept from an earlier run), "
          f"{summary['images']} images, {summary['keyframes']} key frames, {summary['rejected']} rejected, "
          f"{summary['bytes'] / 2**20:.1f} MB in {summary['seconds']:.1f} s")
+    if summary.get("published"):
+        p = summary["published"]
+        s += (f"; uploaded {p['uploaded_shards']} shard(s) ({p['kept_shards']} already on the store, "
+              f"{p['removed_objects']} stale object(s) removed)")
     if summary.get("occ_labelled") or summary.get("occ_missing"):
         s += f"; Occ3D labels on {summary['occ_labelled']} key frames ({summary['occ_missing']} without)"
     return s

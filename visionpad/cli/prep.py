@@ -5,7 +5,8 @@ and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego fro
 records, and the JPEG bytes. Per key frame: LIDAR_TOP points, annotation boxes and, with --occ-root, the
 Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz, checked: a malformed file is an error; key
 frames without one are listed in occupancy_missing.jsonl, an error with --strict). index.json is
-written last; every file atomically. Re-running resumes: shards whose hash verifies are kept.
+written last; every file atomically. Re-running resumes: shards whose hash verifies are kept. A remote --out
+(s3://bucket/prefix) is written in a local staging folder, then uploaded object by object, index.json last.
 
 Exit codes: 0 ok, 2 bad input (dataroot, version, split, missing files, --strict rejections).
 """
@@ -24,7 +25,11 @@ from visionpad.prep.run import format_summary, parse_image_size
 def add_arguments(p):
     p.add_argument("--dataroot", required=True)
     p.add_argument("--version", default="v1.0-mini")
-    p.add_argument("--out", required=True, help="shard folder to write")
+    p.add_argument("--out", required=True,
+                   help="shard folder to write, or an object-store URI (s3://bucket/prefix; credentials and endpoint "
+                        "from the usual AWS_* variables, see the README)")
+    p.add_argument("--staging", default=None,
+                   help="local folder a remote --out is written in before upload (default: under $VISIONPAD_CACHE)")
     p.add_argument("--split", default=None, help="devkit split (mini_train, val, ...) or a name in splits.json")
     p.add_argument("--workers", type=int, default=1, help="processes writing shards in parallel")
     p.add_argument("--image-size", default="original", help="'original' (bytes passed through) or WxH (re-encoded)")
@@ -41,7 +46,7 @@ def run(args) -> int:
         opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
                           workers=args.workers, image_size=parse_image_size(args.image_size),
                           shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode,
-                          occ_root=args.occ_root)
+                          occ_root=args.occ_root, staging=args.staging)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)
     except PrepError as e:

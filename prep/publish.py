@@ -1,0 +1,68 @@
+"""Upload a finished local shard folder to object storage (``visionpad prep --out s3://bucket/prefix``).
+
+prep writes into a local staging folder first (the same crash-safe writer and resume as a local ``--out``),
+then publishes it: each shard's tables, then its done-record (on the store, a done-record means its tables are
+whole), the rejection lists, and ``index.json`` last, so a reader never sees an index naming objects that are not
+all there. A shard whose done-record on the store equals the local one and whose objects have the expected sizes
+is kept, so a publish interrupted half-way resumes where it stopped. Objects of an earlier prep that the new
+index does not list are deleted after it is written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+from visionpad.prep import object_store
+from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME
+
+logger = logging.getLogger(__name__)
+
+
+def default_staging(uri: str) -> Path:
+    """Where prep stages a remote ``--out`` by default: ``$VISIONPAD_CACHE/prep-staging/<hash of the URI>``."""
+    base = Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad"))
+    return base / "prep-staging" / hashlib.sha256(uri.encode()).hexdigest()[:16]
+
+
+def _on_store(fs, root: str, shard: dict, done_bytes: bytes) -> bool:
+    if object_store.read_bytes(fs, f"{root}/{shard['name']}.done.json") != done_bytes:
+        return False
+    for f in shard["files"].values():
+        info = object_store.retry("stat", lambda p=f"{root}/{f['file']}": fs.get_file_info(p))
+        if info.type != pafs.FileType.File or info.size != f["bytes"]:
+            return False
+    return True
+
+
+def publish(staging: Path, fs, root: str, index: dict, progress=None) -> dict:
+    """Upload ``staging`` (a complete shard folder whose index is ``index``) to ``root`` on ``fs``.
+    Returns counts: shards uploaded / kept, objects removed."""
+    uploaded = kept = 0
+    names = set()
+    for sh in index["shards"]:
+        names.add(sh["name"])
+        done = staging / f"{sh['name']}.done.json"
+        if _on_store(fs, root, sh, done.read_bytes()):
+            kept += 1
+            continue
+        for f in sh["files"].values():
+            object_store.upload_file(fs, staging / f["file"], f"{root}/{f['file']}")
+        object_store.upload_file(fs, done, f"{root}/{done.name}")
+        uploaded += 1
+        if progress:
+            progress(sh["name"])
+    for name in (REJECTED_NAME, OCC_MISSING_NAME, INDEX_NAME):  # the index last
+        object_store.upload_file(fs, staging / name, f"{root}/{name}")
+    removed = 0
+    for name in object_store.list_names(fs, root):
+        if name.startswith("shard-") and name.split(".", 1)[0] not in names:
+            object_store.retry(f"delete {root}/{name}", lambda p=f"{root}/{name}": fs.delete_file(p))
+            removed += 1
+    logger.info("published %s: %d shard(s) uploaded, %d already there, %d stale object(s) removed", root, uploaded,
+                kept, removed)
+    return {"uploaded_shards": uploaded, "kept_shards": kept, "removed_objects": removed}
