@@ -23,6 +23,10 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
   (augmentation included: the labels move with the BEV rotation/flip); key frames without labels
   are left out.
 
+``lidar_depth_size=(W, H)``: ``lidar_depth [V,H,W]`` (float32, 0 = no point), the key frame's LIDAR_TOP points
+projected into every camera at that size (``geometry.lidar``: each image through its own ego pose, nearest point
+per pixel, 1-64 m), for the C+L pre-training term; all zeros on a sweep anchor (no LiDAR sweep at that time).
+
 ``decode_min_size=(W, H)``: each JPEG is decoded at the largest 1/2, 1/4 or 1/8 reduction that still covers
 W x H (the model's input and render sizes) and its ``K`` scaled to match; None decodes every pixel.
 
@@ -54,6 +58,7 @@ from visionpad.datasets.augment import AugmentConfig, apply_augment
 from visionpad.datasets.shards import ShardSource
 from visionpad.datasets.subsets import select_scenes
 from visionpad.geometry.camera import scale_K
+from visionpad.geometry.lidar import LIDAR_DEPTH_MAX_M, LIDAR_DEPTH_MIN_M, T_cam_lidar, lidar_depth_map
 from visionpad.geometry.poses import invert_rigid_np
 from visionpad.occupancy.labels import decode_labels
 from visionpad.prep.index import resolve_split
@@ -84,7 +89,7 @@ class AdjacentFrameDataset(IterableDataset):
                  rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
                  with_boxes: bool = False, with_occupancy: bool = False, verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
-                 cache_dir: str | None = None):
+                 cache_dir: str | None = None, lidar_depth_size: tuple[int, int] | None = None):
         super().__init__()
         if missing not in ("skip", "mask"):
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -114,6 +119,7 @@ class AdjacentFrameDataset(IterableDataset):
         self.batch_size, self.rank_mode = batch_size, rank_mode
         self.with_lidar, self.with_boxes, self.on_bad_image = with_lidar, with_boxes, on_bad_image
         self.with_occupancy = with_occupancy
+        self.lidar_depth_size = tuple(lidar_depth_size) if lidar_depth_size else None
         self.decode_min_size = tuple(decode_min_size) if decode_min_size else None
         if world_size is None or rank is None:
             if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -329,7 +335,8 @@ class AdjacentFrameDataset(IterableDataset):
             rows = np.where(valid, self.adj_rows[index, k], cur_rows)
             adj[o] = {**self._frame(rows), "valid": valid.copy()}
         kf = None
-        if (self.with_lidar or self.with_boxes or self.with_occupancy) and m.is_key_frame[cur_rows[0]]:
+        wants_kf = self.with_lidar or self.with_boxes or self.with_occupancy or self.lidar_depth_size
+        if wants_kf and m.is_key_frame[cur_rows[0]]:
             kf = self._keyframe(str(m.sample[cur_rows[0]]))
         cur, adj, kf, mask = apply_augment(self.augment, cur, adj, kf, rng)
         out = _finish_frame(cur)
@@ -347,6 +354,8 @@ class AdjacentFrameDataset(IterableDataset):
             out["adjacent"][o] = f
         if mask is not None:
             out["backbone_mask"] = torch.from_numpy(mask)
+        if self.lidar_depth_size is not None:
+            out["lidar_depth"] = torch.from_numpy(_lidar_depth(cur, kf, self.lidar_depth_size))
         if kf is not None:
             if self.with_lidar:
                 out["lidar_points"] = torch.from_numpy(np.frombuffer(kf["points"], np.float32).reshape(-1, 5).copy())
@@ -408,6 +417,24 @@ class AdjacentFrameDataset(IterableDataset):
         self.__dict__.update(d)
         if self._worker_flag is None:
             self._worker_flag = multiprocessing.RawValue("b", 0)
+
+
+def _lidar_depth(cur: dict, kf: dict | None, size) -> np.ndarray:
+    """[V, H, W] float32 LiDAR z-depth of each camera at ``size`` = (W, H) (0 = no point; all 0 without a key
+    frame): the key frame's LIDAR_TOP points through each image's own ego pose, within the supervision window."""
+    W, H = size
+    imgs = cur["images"]
+    d = np.zeros((len(imgs), H, W), np.float32)
+    if kf is None:
+        return d
+    pts = np.frombuffer(kf["points"], np.float32).reshape(-1, 5)
+    Tgl, Tel = np.asarray(kf["T_global_ego_lidar"], np.float64), np.asarray(kf["T_ego_lidar"], np.float64)
+    for v, img in enumerate(imgs):
+        h0, w0 = img.shape[:2]
+        K = scale_K(cur["K"][v], W / w0, H / h0)  # as the model resizes its render targets (resize_images)
+        T = T_cam_lidar(cur["T_global_ego"][v], cur["T_ego_cam"][v], Tgl, Tel)
+        d[v] = lidar_depth_map(pts, T, K, W, H, LIDAR_DEPTH_MIN_M, LIDAR_DEPTH_MAX_M)
+    return d
 
 
 def _finish_frame(f: dict) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from torch.utils.data import DataLoader
 
 from visionpad.datasets.adjacent import AdjacentFrameDataset
+from visionpad import threads
 from visionpad.datasets.collate import collate
 
 
@@ -25,7 +26,8 @@ class StreamingLoader:
         ds = self.dataset
         ds._driven = True  # this loader counts what the trainer consumed (workers included)
         try:
-            dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate, **self.kw)
+            dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate,
+                            worker_init_fn=threads.worker_init if self.num_workers else None, **self.kw)
             for batch in dl:
                 ds.consumed += len(batch["token"])
                 yield batch

@@ -12,13 +12,13 @@ import torch
 from visionpad.config import config_from_dict
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.datasets.splits import trained_scenes_scored
-from visionpad.geometry.poses import invert_rigid_np
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.model import VisionPAD
 from visionpad.render import covered_depth
 from visionpad.synth import gt as synth_gt
 from visionpad.train.checkpoint import ResumeError, check_finite, load_checkpoint
-from visionpad.train.metrics import DepthAccumulator, lidar_depth_map, points_in_box, psnr
+from visionpad.geometry.lidar import T_cam_lidar, lidar_depth_map
+from visionpad.train.metrics import DepthAccumulator, points_in_box, psnr
 
 logger = logging.getLogger(__name__)
 MIN_EVAL_DEPTH_M = 0.5
@@ -97,10 +97,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
         Tg = batch["T_global_ego"][0].numpy()
         Tec = batch["T_ego_cam"][0].numpy().astype(np.float64)
         pts = batch["lidar_points"][0].numpy()
-        T_gl = batch["T_global_ego_lidar"][0].numpy() @ batch["T_ego_lidar"][0].numpy().astype(np.float64)
+        Tgl, Tel = batch["T_global_ego_lidar"][0].numpy(), batch["T_ego_lidar"][0].numpy().astype(np.float64)
         for v in range(pred.shape[0]):
-            T_cam_lidar = invert_rigid_np(Tg[v] @ Tec[v]) @ T_gl
-            lid.add(pred[v], lidar_depth_map(pts, T_cam_lidar, K[v], W, H))
+            lid.add(pred[v], lidar_depth_map(pts, T_cam_lidar(Tg[v], Tec[v], Tgl, Tel), K[v], W, H))
             if has_gt:
                 f = gt_dir / f"{batch['token'][0][v]}.npz"
                 if f.exists():

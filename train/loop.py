@@ -19,6 +19,7 @@ from typing import Callable
 import torch
 import torch.distributed as dist
 
+from visionpad import threads
 from visionpad.config import Config, save_config
 from visionpad.datasets import StreamingLoader
 from visionpad.io_utils import remove_stale_tmp
@@ -92,6 +93,8 @@ def run_training(cfg: Config, build_task: Callable, out, resume: bool = False, o
     weights are a function of ``cfg.seed``); returns a summary. ``on_step(step, total, record)`` is called
     after every optimizer step. ``overwrite`` replaces an earlier run in ``out`` (see prepare_run_folder)."""
     rank, world, device = setup_distributed()
+    if device.type == "cpu":
+        threads.configure(cfg.num_workers)  # ranks x (threads + workers) within the machine's cores
     out = Path(out)
     ck_dir = out / "checkpoints"
     if rank == 0:

@@ -40,23 +40,6 @@ class DepthAccumulator:
                 "pixels": self.pixels, "range_m": [self.min, self.max]}
 
 
-def lidar_depth_map(points_lidar: np.ndarray, T_cam_lidar: np.ndarray, K: np.ndarray, width: int, height: int,
-                    min_depth: float = 0.1) -> np.ndarray:
-    """Sparse z-depth [H, W] from LIDAR_TOP points projected with K (OpenCV convention); 0 = no return.
-    Nearest point wins where several land on one pixel."""
-    p = points_lidar[:, :3] @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]
-    p = p[p[:, 2] > min_depth]
-    uv = p @ K.T
-    u = np.round(uv[:, 0] / uv[:, 2]).astype(int)
-    v = np.round(uv[:, 1] / uv[:, 2]).astype(int)
-    ok = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    u, v, z = u[ok], v[ok], p[ok, 2]
-    order = np.argsort(-z)  # far first, so the nearest is written last
-    d = np.zeros((height, width))
-    d[v[order], u[order]] = z[order]
-    return d
-
-
 def psnr(pred: np.ndarray, target: np.ndarray) -> float:
     mse = float(np.mean((pred - target) ** 2))
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))

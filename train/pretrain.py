@@ -22,7 +22,8 @@ def build_dataset(cfg: Config, shards: str, rank: int, world: int) -> AdjacentFr
                                 anchor=cfg.anchor,
                                 batch_size=cfg.batch_size,
                                 world_size=world, rank=rank,
-                                decode_min_size=cfg.decode_min_size())
+                                decode_min_size=cfg.decode_min_size(),
+                                lidar_depth_size=cfg.render_size if cfg.w_lidar_depth > 0 else None)
 
 
 def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None, init_checkpoint=None,

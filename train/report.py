@@ -23,7 +23,8 @@ def machine_description() -> str:
 
 LOSS_NAMES = {"total": "total (weighted sum)", "img": "L_img: image L1, current frame",
               "vel": "L_vel: image L1 of the warped volume, adjacent frame", "pc": "L_pc: photometric consistency",
-              "smooth": "disparity smoothness", "spatial": "cross-camera photometric", "vel_sparsity": "velocity sparsity"}
+              "smooth": "disparity smoothness", "spatial": "cross-camera photometric", "vel_sparsity": "velocity sparsity",
+              "lidar_depth": "LiDAR depth L1 (C+L)"}
 COINCIDE_REL = 0.1  # two loss curves "coincide" when their median relative difference is below 10 %
 
 

@@ -64,6 +64,9 @@ class Config:
     w_spatial: float = 0.0                 # NOT in the paper (0 = its objective): photometric consistency between
                                            # neighbouring cameras of the same frame (GaussianOcc / SurroundDepth);
                                            # needs no static world, so it also constrains objects moving with the ego
+    w_lidar_depth: float = 0.0             # the paper's C+L rows (0 = camera-only, its main setting): L1 between
+                                           # the rendered expected depth and the key frame's LiDAR points
+                                           # projected into each camera, over pixels with a point (key frames only)
     ssim_weight: float = 0.85              # SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)
     pc_alpha_threshold: float = 0.5        # pixels with rendered alpha below this are left out of L_pc
     offsets: tuple = (-1, 1)               # adjacent camera sweeps that L_pc reprojects (-1 = previous, +1 = next)
@@ -200,7 +203,7 @@ POSITIVE_INTS = ("feat_channels", "feat_stride", "voxel_channels", "gs_hidden", 
                  "log_every", "det_hidden", "det_top_k", "occ_hidden", "nonfinite_patience")
 NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "preview_every", "ckpt_every",
                 "seed", "subset_seed", "labels_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
-                "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_det_heatmap", "w_det_reg", "w_occ_ce",
+                "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
                 "w_occ_lovasz", "backbone_drop_path", "vt_convs", "det_min_radius")
 POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max")
 

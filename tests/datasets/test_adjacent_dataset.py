@@ -243,15 +243,13 @@ def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_pa
     folder = tmp_path / "s"
     shutil.copytree(shards, folder)
     calls = {"n": 0}
-    real = index.hashlib.sha256
+    real = index.sha256_file
 
     def counting(*a):
         calls["n"] += 1
         return real(*a)
 
-    import types
-
-    monkeypatch.setattr(index, "hashlib", types.SimpleNamespace(sha256=counting))  # the checker's hashes only
+    monkeypatch.setattr(index, "sha256_file", counting)  # the checker's hashes only
     ShardSource(str(folder))
     first = calls["n"]
     assert first == sum(len(sh["files"]) for sh in index.read_index(folder)["shards"])

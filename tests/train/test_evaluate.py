@@ -7,7 +7,8 @@ import torch
 from visionpad.config import make_config
 from visionpad.model import VisionPAD
 from visionpad.train.checkpoint import save_checkpoint
-from visionpad.train.metrics import DepthAccumulator, depth_errors, lidar_depth_map, points_in_box
+from visionpad.geometry.lidar import lidar_depth_map
+from visionpad.train.metrics import DepthAccumulator, depth_errors, points_in_box
 from visionpad.synth.gt import occupancy_velocity_path
 
 
@@ -34,7 +35,7 @@ def test_lidar_depth_map_nearest_wins_and_matches_loop():
         u, v = int(np.round(20 * x / z + 15.5)), int(np.round(20 * y / z + 9.5))
         if 0 <= u < 32 and 0 <= v < 20 and (ref[v, u] == 0 or z < ref[v, u]):
             ref[v, u] = z
-    np.testing.assert_array_equal(d, ref)
+    np.testing.assert_array_equal(d, ref.astype(np.float32))
 
 
 def test_points_in_box():

@@ -36,17 +36,13 @@ def add_threads_argument(p) -> None:
                         "shared with another heavy job use 1-2: spinning OpenMP threads slow both down many times")
 
 
-def apply_threads(n) -> int:
-    """Set torch's intra-op threads when ``n`` is given; log and return the number in use."""
-    import logging
+def apply_threads(n, num_workers: int = 0) -> int:
+    """Record ``--threads`` for this command (None: the default rule of ``visionpad.threads``), set torch's
+    threads by that rule and log them; returns the number in use."""
+    from visionpad import threads
 
-    import torch
-
-    if n is not None:
-        torch.set_num_threads(n)
-    used = torch.get_num_threads()
-    logging.getLogger("visionpad").info("torch uses %d CPU thread(s)%s", used, "" if n else " (--threads to change)")
-    return used
+    threads.REQUESTED[:] = [n] if n is not None else []
+    return threads.configure(num_workers)
 
 
 def train_with_bar(desc: str, keys, train, threads=None) -> int:
@@ -59,7 +55,9 @@ def train_with_bar(desc: str, keys, train, threads=None) -> int:
     from visionpad.train.init import InitError
     from visionpad.train.loop import NonFiniteError
 
-    apply_threads(threads)
+    from visionpad import threads as thread_budget
+
+    thread_budget.REQUESTED[:] = [threads] if threads is not None else []  # the loop applies it (knows the workers)
     bar = tqdm(desc=desc, unit="step")
 
     def on_step(step, total, rec):

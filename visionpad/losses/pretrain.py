@@ -31,6 +31,19 @@ def spatial_photometric_loss(cfg: Config, out: dict) -> torch.Tensor:
     return loss
 
 
+def lidar_depth_loss(cfg: Config, batch: dict, out: dict) -> torch.Tensor:
+    """C+L: mean |rendered depth - LiDAR depth| over the pixels that hold a projected point (``lidar_depth``
+    [B,V,H,W] at render size, 0 = none: the dataset's ``lidar_depth_size``). The rendered depth composites the far
+    plane behind the Gaussians, ``sum w z + (1 - alpha) far``: the normalised ``sum w z / sum w`` alone is matched
+    just as well by fading every Gaussian out (alpha -> 0, measured: it drove opacity to zero within 40 steps), while
+    this one only reaches a near point by covering the pixel. A batch without any point (sweep anchors have no
+    LiDAR) contributes 0, with the graph kept."""
+    target = batch["lidar_depth"].to(out["depth"].dtype).unsqueeze(2)                        # [B,V,1,H,W]
+    hit = target > 0
+    depth = out["depth"] + (1 - out["alpha"]).clamp_min(0) * cfg.far
+    return ((depth - target).abs() * hit).sum() / hit.sum().clamp_min(1)
+
+
 def pretrain_losses(cfg: Config, batch: dict, out: dict, diagnostics: dict | None = None) -> dict:
     """Scalar terms and the total. ``out`` is VisionPAD.forward's output (never modified); ``diagnostics``, when
     given, receives per-pixel maps for pictures: ``pc_error [B,V,1,H,W]``, the photometric residual."""
@@ -62,7 +75,9 @@ def pretrain_losses(cfg: Config, batch: dict, out: dict, diagnostics: dict | Non
         disp = 1.0 / out["expected_depth"].flatten(0, 1).clamp(cfg.near, cfg.far)
         disp = disp / disp.mean((2, 3), keepdim=True)  # Monodepth2 normalises by the mean disparity
         terms["smooth"] = inverse_depth_smoothness_loss(disp, out["target"].flatten(0, 1))
+    if cfg.w_lidar_depth > 0:
+        terms["lidar_depth"] = lidar_depth_loss(cfg, batch, out)
     weights = {"img": cfg.w_img, "vel": cfg.w_vel, "pc": cfg.w_pc, "smooth": cfg.w_smooth, "spatial": cfg.w_spatial,
-               "vel_sparsity": cfg.w_vel_sparsity}
+               "vel_sparsity": cfg.w_vel_sparsity, "lidar_depth": cfg.w_lidar_depth}
     total = sum(weights[k] * v for k, v in terms.items() if weights[k] != 0)
     return {"total": total, **terms}
