@@ -3,6 +3,7 @@ rendered depth and, with --downstream F, by detection NDS/mAP after fine-tuning 
 
   python -m benchmarks.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
   python -m benchmarks.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
+  python -m benchmarks.ablation --shards S --inputs [--downstream 0.25]   # the paper's CS and C+L rows
 
 Each variant is pre-trained on the train scenes of the shards' version (mini_train / train) with the
 same data and seeds, then evaluated on the held-out val scenes (mini_val / val). --downstream F then
@@ -11,6 +12,11 @@ fine-tunes detection from each pre-trained encoder with the fraction F of the la
 with ``vel_isolated=false`` (the public code: L_vel also trains the volume), because under the
 paper's isolation L_vel cannot change the encoder. Results (mean +- std over seeds) print as Markdown
 tables; per-run JSON stays in OUT so an interrupted sweep continues where it stopped.
+
+--inputs runs, instead of Models A-D, the full model against its two input/supervision variants of the paper's
+detection table: three input frames (the current one and two historical camera sweeps, "CS") and LiDAR depth
+supervision during pre-training ("C+L", ``w_lidar_depth``); the fine-tune keeps the pre-trained model's
+``input_frames``.
 """
 
 from __future__ import annotations
@@ -36,6 +42,12 @@ VARIANTS = {
     "D (B + photometric)": ["use_velocity=false"],
     "full (B + velocity + photometric)": [],
 }
+LIDAR_WEIGHT = 0.05  # the C+L term is an L1 in metres against image terms of ~0.1: this puts it at their scale
+INPUT_VARIANTS = {
+    "full (1 frame, camera only)": [],
+    "full + CS (3 input frames)": ["input_frames=3"],
+    f"full + C+L (w_lidar_depth={LIDAR_WEIGHT})": [f"w_lidar_depth={LIDAR_WEIGHT}"],
+}
 SHARED_GRADIENT_VARIANTS = {  # --downstream only: L_vel reaches the volume and the decoder
     "C' (C, vel_isolated=false)": ["use_photometric=false", "vel_isolated=false"],
     "full' (full, vel_isolated=false)": ["vel_isolated=false"],
@@ -51,16 +63,21 @@ def main():
     ap.add_argument("--loss-preset", default="released-code", help="the demo's weights by default")
     ap.add_argument("--downstream", type=float, default=None, help="label fraction of the detection fine-tune")
     ap.add_argument("--finetune-epochs", type=int, default=3)
+    ap.add_argument("--inputs", action="store_true", help="the full model vs 3 input frames (CS) and LiDAR depth (C+L)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in a.seeds.split(",")]
     train_split, val_split = default_splits(a.shards)
-    variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
+    if a.inputs:
+        variants = INPUT_VARIANTS
+    else:
+        variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
     rows, det_rows = {}, {}
     for name, ov in variants.items():
         for seed in seeds:
-            tag = f"{name.split()[0].replace(chr(39), 'p')}_s{seed}"
+            tag = (f"inputs{list(variants).index(name)}_s{seed}" if a.inputs
+                   else f"{name.split()[0].replace(chr(39), 'p')}_s{seed}")
 
             def pretrain_and_depth(ov=ov, seed=seed, tag=tag):
                 cfg = make_config("cpu-tiny", ov + [f"train_split={train_split}", f"max_steps={a.steps}",
@@ -80,7 +97,8 @@ def main():
                     from visionpad.train.finetune import run_finetune
 
                     rd = out / f"{tag}_det{a.downstream:g}"
-                    cfg = make_config("cpu-tiny", ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
+                    frames = [x for x in ov if x.startswith("input_frames=")]  # the encoder's inputs carry over
+                    cfg = make_config("cpu-tiny", frames + ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
                                                    f"labels={a.downstream}", f"seed={seed}", f"train_split={train_split}",
                                                    f"epochs={a.finetune_epochs}", "preview_every=0", "bev_rot_deg=10",
                                                    "bev_flip=true"])

@@ -5,7 +5,11 @@
   decode     the decode-only limit: cv2.imdecode of the same JPEG bytes already in memory
   reduced    ours with ``decode_min_size`` (--min-size, default the cpu-tiny input 160x90): JPEGs decoded at 1/2-1/8
              in the DCT domain; against ours decoding every pixel and resizing to the same size (cv2 INTER_AREA)
+  inputs     --inputs 800x450,160x90 (1600x900 shards; the light and cpu-tiny input sizes): samples with 3 input
+             frames (current + --history) and 2 adjacent frames, reduced decode vs every pixel decoded, and vs the
+             decode-only limit of the same reduced decode (cv2.imdecode at that reduction, bytes in memory)
   python -m benchmarks.loader --dataroot D --shards S [--min-size 160x90]
+  python -m benchmarks.loader --dataroot D --shards S --inputs 800x450,160x90 [--history 1,2]
 """
 
 from __future__ import annotations
@@ -57,7 +61,11 @@ def main():
     ap.add_argument("--shards", required=True)
     ap.add_argument("--version", default="v1.0-mini")
     ap.add_argument("--min-size", default="160x90", help="WxH the model reads (the reduced-decode comparison)")
+    ap.add_argument("--inputs", default=None, help="WxH,WxH: only the multi-frame reduced-decode table at these sizes")
+    ap.add_argument("--history", default="1,2", help="--inputs: camera sweeps back of the historical input frames")
     a = ap.parse_args()
+    if a.inputs:
+        return inputs_table(a)
     min_size = tuple(int(x) for x in a.min_size.lower().split("x"))
     ds = AdjacentFrameDataset(a.shards, shuffle=False, verify="none")
     n = ds.num_samples
@@ -112,6 +120,50 @@ def main():
     print("|---|---|---|")
     print(f"| reduced decode (decode_min_size, images {red_size[1]}x{red_size[0]}) + resize | {reduced:.1f} | 1.00 |")
     print(f"| every pixel decoded + resize | {full_resized:.1f} | {reduced / full_resized:.2f}x |")
+
+
+def _rate(ds) -> float:
+    t = time.perf_counter()
+    n = sum(1 for _ in ds)
+    return n / (time.perf_counter() - t)
+
+
+def inputs_table(a):
+    from visionpad.datasets.adjacent import REDUCED_DECODE_FLAG
+
+    history = tuple(int(h) for h in a.history.split(","))
+    kw = dict(shuffle=False, verify="none", offsets=(-1, 1), history=history)
+    full = AdjacentFrameDataset(a.shards, **kw)
+    for _ in full:  # warm the page cache
+        pass
+    rows = []
+    for size in a.inputs.split(","):
+        W, H = (int(x) for x in size.lower().split("x"))
+        red = AdjacentFrameDataset(a.shards, decode_min_size=(W, H), **kw)
+        # the decode-only limit of the same reduced decode: the same JPEGs, already in memory
+        blobs = []
+        for i in range(red.num_samples):
+            rs = np.concatenate([red.cur_rows[i], red.adj_rows[i].reshape(-1), red.hist_rows[i].reshape(-1)])
+            blobs.append([(np.frombuffer(bytes(red.src.jpeg(int(red.src.meta.shard[r]), int(red.src.meta.row[r]))),
+                                         np.uint8), REDUCED_DECODE_FLAG[red.reduction(r)]) for r in rs])
+        r_full, r_red = _rate(full), _rate(red)
+        t = time.perf_counter()
+        for bl in blobs:
+            for b, flag in bl:
+                cv2.imdecode(b, flag)[:, :, ::-1].astype(np.float32) / 255
+        r_dec = len(blobs) / (time.perf_counter() - t)
+        s = next(iter(red))
+        rows.append((f"{W}x{H}", f"{s['images'].shape[-1]}x{s['images'].shape[-2]}", r_red, r_full, r_dec))
+    s = next(iter(full))
+    print(f"machine: {machine()}")
+    print(f"{full.num_samples} samples x {len(full.channels)} cameras x (1 current + {len(history)} historical + 2 "
+          f"adjacent) frames, stored {s['images'].shape[-1]}x{s['images'].shape[-2]}, 1 process\n")
+    print("| model input | decoded at | reduced samples/s | every pixel samples/s | decode-only limit samples/s "
+          "| reduced / every pixel | reduced / limit |")
+    print("|---|---|---|---|---|---|---|")
+    for size, dec_at, r_red, r_full, r_dec in rows:
+        print(f"| {size} | {dec_at} | {r_red:.2f} | {r_full:.2f} | {r_dec:.2f} | {r_red / r_full:.2f}x | "
+              f"{r_red / r_dec:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,12 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
   (augmentation included: the labels move with the BEV rotation/flip); key frames without labels
   are left out.
 
+``history=(h1, h2, ...)``: historical input frames, ``history[-h]`` with the same fields as ``adjacent[k]``, ``h``
+camera sweeps back along each camera's own prev chain (the model's ``input_frames`` / ``input_frame_stride``).
+Never across a scene start or a gap: where the chain ends first, the oldest frame it reached stands in (the
+current frame when there is none before it) with ``valid`` False, and its ``dt_s`` / poses are those of the frame
+that stands in, so the geometry stays exact; such samples are kept (history never drops a sample).
+
 ``lidar_depth_size=(W, H)``: ``lidar_depth [V,H,W]`` (float32, 0 = no point), the key frame's LIDAR_TOP points
 projected into every camera at that size (``geometry.lidar``: each image through its own ego pose, nearest point
 per pixel, 1-64 m), for the C+L pre-training term; all zeros on a sweep anchor (no LiDAR sweep at that time).
@@ -89,7 +95,7 @@ class AdjacentFrameDataset(IterableDataset):
                  rank: int | None = None, rank_mode: str = "pad", with_lidar: bool = False,
                  with_boxes: bool = False, with_occupancy: bool = False, verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
-                 cache_dir: str | None = None, lidar_depth_size: tuple[int, int] | None = None):
+                 cache_dir: str | None = None, lidar_depth_size: tuple[int, int] | None = None, history=()):
         super().__init__()
         if missing not in ("skip", "mask"):
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -109,6 +115,9 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"world_size must be an integer >= 1, got {world_size!r}")
         if rank is not None and world_size is not None and not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank!r}")
+        if any(int(h) != h or h < 1 for h in history):
+            raise ValueError(f"history must be positive integers (camera sweeps back), got {tuple(history)!r}")
+        self.history = tuple(sorted(int(h) for h in history))
         self.src = ShardSource(source, verify=verify, cache_dir=cache_dir)
         self.offsets = tuple(int(o) for o in offsets)
         if 0 in self.offsets:
@@ -176,17 +185,7 @@ class AdjacentFrameDataset(IterableDataset):
         cur = cur[order]
         adj = np.full((len(cur), len(self.offsets), V), -1, np.int64)
         for k, o in enumerate(self.offsets):
-            r = cur.copy()
-            ok = np.ones_like(r, bool)
-            step_arr = self.next_row if o > 0 else self.prev_row
-            for _ in range(abs(o)):
-                nr = np.where(ok, step_arr[np.maximum(r, 0)], -1)
-                ok &= nr >= 0
-                gap = np.abs(m.timestamp_us[np.maximum(nr, 0)] - m.timestamp_us[np.maximum(r, 0)])
-                ok &= gap <= self.max_gap_us
-                ok &= m.scene[np.maximum(nr, 0)] == m.scene[np.maximum(r, 0)]
-                r = np.where(ok, nr, -1)
-            adj[:, k] = r
+            adj[:, k] = self._walk(cur, o)[0]
         valid = adj >= 0
         self.occ_class_counts = None
         if self.with_occupancy:
@@ -209,8 +208,30 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"{self.src.source}: 0 samples from {len(self.scene_tokens)} scene(s) ({why}; "
                              f"missing='mask' keeps samples without neighbours)")
         self.cur_rows, self.adj_rows, self.adj_valid = cur, adj, valid
+        # historical input frames: at a scene start (or a gap) the oldest frame reached stands in, marked invalid
+        self.hist_rows = np.zeros((len(cur), len(self.history), V), np.int64)
+        self.hist_valid = np.zeros((len(cur), len(self.history), V), bool)
+        for k, h in enumerate(self.history):
+            self.hist_rows[:, k], self.hist_valid[:, k] = self._walk(cur, -h, stand_in=True)
         self._kf_index = None
         logger.info("%d samples (%d cameras, offsets %s) from %d scenes", len(cur), V, self.offsets, len(self.scene_tokens))
+
+    def _walk(self, cur: np.ndarray, o: int, stand_in: bool = False):
+        """(rows, reached) ``o`` steps along each camera's next (o > 0) or prev chain from rows ``cur``, never
+        across a scene or a gap longer than ``max_gap_us``. Rows not reached are -1, or with ``stand_in`` the last
+        row the walk reached (the oldest available frame; ``cur`` itself when not one step exists)."""
+        m = self.src.meta
+        r = cur.copy()
+        ok = np.ones_like(r, bool)
+        step_arr = self.next_row if o > 0 else self.prev_row
+        for _ in range(abs(o)):
+            nr = np.where(ok, step_arr[np.maximum(r, 0)], -1)
+            ok &= nr >= 0
+            gap = np.abs(m.timestamp_us[np.maximum(nr, 0)] - m.timestamp_us[np.maximum(r, 0)])
+            ok &= gap <= self.max_gap_us
+            ok &= m.scene[np.maximum(nr, 0)] == m.scene[np.maximum(r, 0)]
+            r = np.where(ok, nr, r if stand_in else -1)
+        return r, ok
 
     def _labelled_keyframes(self) -> dict:
         """{sample_token: class counts [18]} of the key frames whose row holds Occ3D labels."""
@@ -239,7 +260,8 @@ class AdjacentFrameDataset(IterableDataset):
         return {"dataset": self.src.fingerprint, "scenes": list(self.scene_tokens), "subset": self.subset,
                 "subset_seed": self.subset_seed, "seed": self.seed, "shuffle": self.shuffle,
                 "offsets": list(self.offsets), "world_size": self.world_size, "batch_size": self.batch_size,
-                "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor}
+                "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor,
+                **({"history": list(self.history)} if self.history else {})}
 
     def state_dict(self) -> dict:
         """The position to resume from: exact after iterating this dataset directly or through
@@ -334,24 +356,20 @@ class AdjacentFrameDataset(IterableDataset):
             valid = self.adj_valid[index, k]
             rows = np.where(valid, self.adj_rows[index, k], cur_rows)
             adj[o] = {**self._frame(rows), "valid": valid.copy()}
+        hist = {}
+        for k, h in enumerate(self.history):
+            hist[-h] = {**self._frame(self.hist_rows[index, k]), "valid": self.hist_valid[index, k].copy()}
         kf = None
         wants_kf = self.with_lidar or self.with_boxes or self.with_occupancy or self.lidar_depth_size
         if wants_kf and m.is_key_frame[cur_rows[0]]:
             kf = self._keyframe(str(m.sample[cur_rows[0]]))
-        cur, adj, kf, mask = apply_augment(self.augment, cur, adj, kf, rng)
+        cur, adj, kf, mask = apply_augment(self.augment, cur, adj, kf, rng, hist)
         out = _finish_frame(cur)
         out.update(scene=str(m.scene[cur_rows[0]]), scene_name=str(m.scene_name[cur_rows[0]]),
                    sample_token=str(m.sample[cur_rows[0]]))
-        out["adjacent"] = {}
-        Tg_c = cur["T_global_ego"] @ cur["T_ego_cam"]
-        for o, a in adj.items():
-            f = _finish_frame(a)
-            Tg_a = a["T_global_ego"] @ a["T_ego_cam"]
-            f["T_camadj_cam"] = torch.from_numpy((invert_rigid_np(Tg_a) @ Tg_c).astype(np.float32))
-            f["T_egoadj_ego"] = torch.from_numpy((invert_rigid_np(a["T_global_ego"]) @ cur["T_global_ego"]).astype(np.float32))
-            f["dt_s"] = torch.from_numpy(((a["timestamp_us"] - cur["timestamp_us"]) / 1e6).astype(np.float32))
-            f["valid"] = torch.from_numpy(a["valid"])
-            out["adjacent"][o] = f
+        out["adjacent"] = {o: _relative_frame(a, cur) for o, a in adj.items()}
+        if self.history:
+            out["history"] = {o: _relative_frame(a, cur) for o, a in hist.items()}
         if mask is not None:
             out["backbone_mask"] = torch.from_numpy(mask)
         if self.lidar_depth_size is not None:
@@ -417,6 +435,18 @@ class AdjacentFrameDataset(IterableDataset):
         self.__dict__.update(d)
         if self._worker_flag is None:
             self._worker_flag = multiprocessing.RawValue("b", 0)
+
+
+def _relative_frame(a: dict, cur: dict) -> dict:
+    """An adjacent or historical frame's fields plus its relation to the current frame, per camera."""
+    f = _finish_frame(a)
+    Tg_c = cur["T_global_ego"] @ cur["T_ego_cam"]
+    Tg_a = a["T_global_ego"] @ a["T_ego_cam"]
+    f["T_camadj_cam"] = torch.from_numpy((invert_rigid_np(Tg_a) @ Tg_c).astype(np.float32))
+    f["T_egoadj_ego"] = torch.from_numpy((invert_rigid_np(a["T_global_ego"]) @ cur["T_global_ego"]).astype(np.float32))
+    f["dt_s"] = torch.from_numpy(((a["timestamp_us"] - cur["timestamp_us"]) / 1e6).astype(np.float32))
+    f["valid"] = torch.from_numpy(a["valid"])
+    return f
 
 
 def _lidar_depth(cur: dict, kf: dict | None, size) -> np.ndarray:

@@ -113,22 +113,25 @@ def _keyframe_extras(kf, A, T_global_ref):
     return kf
 
 
-def apply_augment(cfg: AugmentConfig | None, cur, adj, kf, rng: np.random.Generator):
-    """Augment one sample in place (numpy frames); returns (cur, adj, kf, backbone_mask or None)."""
+def apply_augment(cfg: AugmentConfig | None, cur, adj, kf, rng: np.random.Generator, history=None):
+    """Augment one sample in place (numpy frames); returns (cur, adj, kf, backbone_mask or None). Historical input
+    frames (``history``, a dict like ``adj``) get the same resize, crop and BEV change; the backbone mask is drawn for
+    the current frame's images only."""
+    history = history or {}
     A = np.eye(4)
     mask = None
     if cfg is not None:
         if cfg.out_size is not None:
             s_extra = rng.uniform(*cfg.scale_range)
             fx, fy = (rng.uniform(), rng.uniform()) if cfg.random_crop else (0.5, 0.5)
-            for f in [cur, *adj.values()]:
+            for f in [cur, *adj.values(), *history.values()]:
                 _resize_crop(f, cfg.out_size, s_extra, fx, fy)
         theta = np.deg2rad(rng.uniform(-cfg.bev_rot_deg, cfg.bev_rot_deg)) if cfg.bev_rot_deg else 0.0
         s = rng.uniform(*cfg.bev_scale) if cfg.bev_scale != (1.0, 1.0) else 1.0
         flip_x, flip_y = (bool(f) for f in rng.random(2) < 0.5) if cfg.bev_flip else (False, False)
         if theta or s != 1.0 or flip_x or flip_y:
             A = bev_matrix(theta, s, flip_x, flip_y)
-            for f in [cur, *adj.values()]:
+            for f in [cur, *adj.values(), *history.values()]:
                 _bev(f, A)
         if cfg.mask_ratio > 0:
             mask = _mask(cur["images"], cfg.mask_ratio, cfg.mask_patch, rng)

@@ -26,8 +26,15 @@ class StreamingLoader:
         ds = self.dataset
         ds._driven = True  # this loader counts what the trainer consumed (workers included)
         try:
+            if self.num_workers:
+                threads.before_workers()
+            kw = dict(self.kw)
+            if self.num_workers and ds.src.reads_remotely:
+                # pyarrow's S3 client (the AWS SDK) does not survive a fork: workers that read remote objects
+                # start fresh (spawn) and open their own client from the pickled dataset
+                kw["multiprocessing_context"] = "spawn"
             dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate,
-                            worker_init_fn=threads.worker_init if self.num_workers else None, **self.kw)
+                            worker_init_fn=threads.worker_init if self.num_workers else None, **kw)
             for batch in dl:
                 ds.consumed += len(batch["token"])
                 yield batch

@@ -79,6 +79,11 @@ class ShardSource:
         self._kf_tables = {}
         self.meta = self._load_meta()
 
+    @property
+    def reads_remotely(self) -> bool:
+        """Whether samples are read from the remote store itself (a remote source without a local cache)."""
+        return not self.local and not self._copies
+
     def _path(self, name):
         return f"{self.root}/{name}"
 

@@ -78,7 +78,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     model, cfg = load_model(checkpoint)
     max_depth = max_depth or default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", with_lidar=True, with_boxes=True,
-                              split=split, decode_min_size=cfg.decode_min_size())
+                              split=split, decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
     gt_dir = synth_gt.images_dir(dataroot or ds.src.index["source"]["dataroot"])
     has_gt = gt_dir.is_dir()

@@ -44,7 +44,7 @@ def predict(model, cfg, shards: str, split: str, max_samples: int | None = None,
             picture_dir: Path | None = None, checkpoint=None, progress=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, 
-                              decode_min_size=cfg.decode_min_size())
+                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
     if checkpoint is not None:
         trained_scenes_scored(checkpoint, ds.scene_names)
     results = {}

@@ -60,7 +60,7 @@ def evaluate_occupancy(checkpoint, shards: str, split: str | None = None, out_di
         raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_occupancy_{split}")
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_occupancy=True, 
-                              decode_min_size=cfg.decode_min_size())
+                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
     trained_scenes_scored(checkpoint, ds.scene_names)
     centres = torch.from_numpy(occ3d_voxel_centres().reshape(-1, 3).astype(np.float32))
     whole, reach = OccupancyMetric(), OccupancyMetric()

@@ -27,7 +27,7 @@ def build_finetune_dataset(cfg: Config, shards: str, rank: int, world: int, veri
                                 offsets=(), augment=aug, split=resolve_train_split(cfg.train_split, shards),
                                 anchor="keyframes", batch_size=cfg.batch_size, world_size=world, rank=rank,
                                 with_boxes=not occupancy, with_occupancy=occupancy, verify=verify,
-                                decode_min_size=cfg.decode_min_size())
+                                decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
 
 
 def check_init(cfg: Config) -> None:

@@ -22,7 +22,7 @@ def build_dataset(cfg: Config, shards: str, rank: int, world: int) -> AdjacentFr
                                 anchor=cfg.anchor,
                                 batch_size=cfg.batch_size,
                                 world_size=world, rank=rank,
-                                decode_min_size=cfg.decode_min_size(),
+                                decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets(),
                                 lidar_depth_size=cfg.render_size if cfg.w_lidar_depth > 0 else None)
 
 

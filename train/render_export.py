@@ -21,7 +21,7 @@ def render_export(checkpoint, shards: str, out: str, split: str | None = None, m
                   progress=None) -> int:
     model, cfg = load_model(checkpoint)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, 
-                              decode_min_size=cfg.decode_min_size())
+                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     index = ["token,channel,timestamp_us,scene_name,sample_token,png,npy"]

@@ -32,6 +32,11 @@ class Config:
     grid_dims: tuple = (48, 48, 4)         # (X, Y, Z)
     voxel_channels: int = 32               # channels of the volume V
     vt_convs: int = 2                      # 3D convolutions after lifting image features into the volume
+    input_frames: int = 1                  # frames the encoder sees: the current one plus input_frames - 1 historical
+                                           # camera sweeps (the paper's CS rows: 3 = two historical frames), each
+                                           # encoded in its own ego frame, warped into the current one, fused
+    input_frame_stride: int = 1            # camera sweeps between input frames (1 = consecutive, ~1/12 s, as UniPAD's
+                                           # and VisionPAD's cam_sweeps; 6 ~ one key-frame interval)
     # Gaussian decoder
     gs_hidden: int = 64                    # hidden width of the Gaussian decoder's per-voxel MLP
     sh_degree: int = 0                     # spherical-harmonics degree of the colour (0 = view-independent RGB)
@@ -114,6 +119,10 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def history_offsets(self) -> tuple[int, ...]:
+        """Camera sweeps back of each historical input frame, nearest first (empty for one input frame)."""
+        return tuple(k * self.input_frame_stride for k in range(1, self.input_frames))
 
     def decode_min_size(self) -> tuple[int, int] | None:
         """The smallest (W, H) the model reads an image at (backbone input and render target), for the
@@ -199,8 +208,9 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
     return cfg
 
 
-POSITIVE_INTS = ("feat_channels", "feat_stride", "voxel_channels", "gs_hidden", "vel_hidden", "tile_size", "batch_size",
-                 "log_every", "det_hidden", "det_top_k", "occ_hidden", "nonfinite_patience")
+POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
+                 "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
+                 "nonfinite_patience")
 NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "preview_every", "ckpt_every",
                 "seed", "subset_seed", "labels_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",

@@ -7,7 +7,7 @@ threads, 27 s with one). The rule, per machine:
 
 * the cores are those this process may run on (``sched_getaffinity``, capped by a cgroup v2 ``cpu.max`` quota);
 * each of the ``LOCAL_WORLD_SIZE`` ranks (torchrun sets it) gets ``cores // ranks``;
-* each DataLoader worker runs one thread (torch sets that; ``worker_init`` also limits OpenCV) and is taken from
+* each DataLoader worker runs one thread (torch sets that; ``before_workers`` limits OpenCV) and is taken from
   its rank's share, so the training process keeps ``max(1, share - workers)`` threads;
 * an explicit ``--threads N`` or ``OMP_NUM_THREADS`` is obeyed, with a warning when it oversubscribes the cores.
 """
@@ -71,10 +71,18 @@ def configure(num_workers: int = 0, requested: int | None = None) -> int:
     return n
 
 
-def worker_init(_worker_id: int) -> None:
-    """DataLoader ``worker_init_fn``: one thread per worker for torch and OpenCV (JPEG decode, resize)."""
+def before_workers() -> None:
+    """Call in the parent before DataLoader workers fork: OpenCV (JPEG decode, resize) runs one thread from then on,
+    in the workers, which inherit it, and in this process, which leaves decoding to them. Set here and not in the
+    worker: ``cv2.setNumThreads`` in a forked child waits for the parent's pool threads, which the child does not
+    have, and hangs (seen whenever the parent had used OpenCV before the fork)."""
     import cv2
+
+    cv2.setNumThreads(1)
+
+
+def worker_init(_worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: one torch thread per worker (torch's loop sets it too; kept explicit)."""
     import torch
 
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)

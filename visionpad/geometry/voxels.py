@@ -37,6 +37,24 @@ def sample_volume(volume: torch.Tensor,   # [B, C, X, Y, Z]
     return F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+def _source_points(volume, T_src_tgt, grid_min, grid_max) -> torch.Tensor:
+    """Every target voxel centre q moved into the source frame, ``T_src_tgt q``: [B, X, Y, Z, 3]."""
+    X, Y, Z = volume.shape[2:]
+    q = voxel_centres(grid_min, grid_max, (X, Y, Z), volume.device, volume.dtype)        # [X,Y,Z,3]
+    T = T_src_tgt.to(volume.dtype)
+    return torch.einsum("bij,xyzj->bxyzi", T[:, :3, :3], q) + T[:, None, None, None, :3, 3]
+
+
+@full_precision
+def ego_warp_volume(volume: torch.Tensor,     # [B, C, X, Y, Z] in a source ego frame (e.g. a historical frame's)
+                    T_src_tgt: torch.Tensor,  # [B, 4, 4] target ego frame -> source ego frame
+                    grid_min, grid_max) -> torch.Tensor:
+    """The volume resampled on the target frame's grid (the rigid part of ``warp_volume``): V_tgt(q) =
+    V(T_src_tgt q), trilinear, zeros where q falls outside the source grid. A static scene encoded in the source
+    frame lands where the target frame sees it."""
+    return sample_volume(volume, _source_points(volume, T_src_tgt, grid_min, grid_max), grid_min, grid_max)
+
+
 @full_precision
 def warp_volume(volume: torch.Tensor,      # [B, C, X, Y, Z] in the current ego frame
                 velocity: torch.Tensor,    # [B, 2 or 3, X, Y, Z] m/s in the current ego frame
@@ -45,9 +63,7 @@ def warp_volume(volume: torch.Tensor,      # [B, C, X, Y, Z] in the current ego 
                 grid_min, grid_max) -> torch.Tensor:
     """Backward warp to the target time and ego frame: for every target voxel centre q,
     p = T_cur_tgt q (into the current frame), then V_tgt(q) = V(p - v(p) dt), sampled trilinearly."""
-    B, _, X, Y, Z = volume.shape
-    q = voxel_centres(grid_min, grid_max, (X, Y, Z), volume.device, volume.dtype)        # [X,Y,Z,3]
-    p = torch.einsum("bij,xyzj->bxyzi", T_cur_tgt[:, :3, :3].to(volume.dtype), q) + T_cur_tgt[:, None, None, None, :3, 3]
+    p = _source_points(volume, T_cur_tgt, grid_min, grid_max)
     v = sample_volume(velocity, p, grid_min, grid_max)                                     # [B,2|3,X,Y,Z]
     v = v.permute(0, 2, 3, 4, 1)
     if v.shape[-1] == 2:
