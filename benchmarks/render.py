@@ -1,7 +1,8 @@
 """Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
 
   python -m benchmarks.render            # all tables (each case in a fresh process for peak RSS)
-  python -m benchmarks.render --table 4  # one table (4: scaling, 5: compositing loop before / now)
+  python -m benchmarks.render --table 4  # one table (4: scaling, 5: compositing loop before / now,
+                                         # 6: the PyTorch vs the compiled CPU compositor, 7: time per stage)
   python -m benchmarks.render --case X   # one case, prints one JSON line
 """
 
@@ -35,14 +36,14 @@ def timed(fn, reps):
     return statistics.median(ts)
 
 
-def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_buckets=True, tile=8):
+def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_buckets=True, tile=8, backend="torch"):
     torch.manual_seed(0)
     viewmats, Ks = rig_cameras(W, H)
     centres, raw, volume = voxel_gaussians(dims)
     base = rss_mb()
     stats = {}
-    render = rasterize if (chunk_backward, tile_buckets) == ("analytic", True) else functools.partial(
-        rasterize_with, chunk_backward=chunk_backward, tile_buckets=tile_buckets)  # the earlier loops, as oracles
+    render = functools.partial(rasterize, backend=backend) if (chunk_backward, tile_buckets) == ("analytic", True) \
+        else functools.partial(rasterize_with, chunk_backward=chunk_backward, tile_buckets=tile_buckets)  # oracles
     if name == "ours":
         raw.requires_grad_(True)
 
@@ -76,12 +77,14 @@ def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_bu
             m, q, s, o, c = decode(centres, raw)
             out = rasterize(m, q, s, o, c, viewmats, Ks, W, H)
             (out.color.mean() + out.alpha.mean()).backward()
+    elif name == "stages":
+        return stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks)
     else:
         raise SystemExit(f"unknown case {name}")
     step()  # warm-up
     sec = timed(step, reps)
     return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "chunk_backward": chunk_backward,
-            "tile_buckets": tile_buckets, "seconds": sec,
+            "tile_buckets": tile_buckets, "backend": backend, "seconds": sec,
             "peak_mb": peak_rss_mb() - base, **stats}
 
 
@@ -97,15 +100,17 @@ def main():
     ap.add_argument("--no-buckets", action="store_true")
     ap.add_argument("--tile", type=int, default=8)
     ap.add_argument("--table", type=int, help="only this table")
+    ap.add_argument("--backend", default="torch", help="--case: rasterizer backend (torch | cpp | auto)")
     a = ap.parse_args()
     if a.case:
         print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps,
-                              a.chunk_backward, not a.no_buckets, a.tile)))
+                              a.chunk_backward, not a.no_buckets, a.tile, a.backend)))
         return
     me = ["-m", "benchmarks.render"]
     lines = [f"machine: {machine()}", ""]
-    if a.table in (4, 5):
-        print("\n".join(lines + (scaling_table if a.table == 4 else chunk_backward_table)(me)))
+    tables = {4: scaling_table, 5: chunk_backward_table, 6: backend_table, 7: stage_table}
+    if a.table in tables:
+        print("\n".join(lines + tables[a.table](me)))
         return
     # 1. ours vs the brute-force reference (small scene)
     r = run_isolated(me + ["--case", "reference", "--W", "24", "--H", "14", "--dims", "12,12,3", "--reps", "1"])
@@ -165,6 +170,70 @@ def chunk_backward_table(me):
         lines.append(f"| | {W}x{H} | {dims} | {b['seconds']:.3f} | {c['seconds']:.3f} | {o['seconds']:.3f} | "
                      f"{b['seconds'] / o['seconds']:.2f}x | {b['peak_mb']:.0f} | {o['peak_mb']:.0f} | "
                      f"{b['evaluated_pairs'] / 1e6:.2f}M / {o['evaluated_pairs'] / 1e6:.2f}M |")
+    return lines
+
+
+def backend_table(me):
+    """6. the PyTorch compositor (the definition) vs the compiled CPU compositor, the table-5 scenes, tile 4."""
+    lines = ["| 6. compositor, fwd+bwd, tile 4 | W x H (x6) | voxels | torch s | cpp s | speed-up | torch peak MB "
+             "| cpp peak MB |", "|---|---|---|---|---|---|---|---|"]
+    for W, H, dims in ((96, 54, "48,48,4"), (160, 90, "64,64,5"), (320, 180, "128,128,5")):
+        args = ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "5", "--tile", "4"]
+        t = run_isolated(me + args + ["--backend", "torch"])
+        c = run_isolated(me + args + ["--backend", "cpp"])
+        lines.append(f"| | {W}x{H} | {dims} | {t['seconds']:.3f} | {c['seconds']:.3f} | "
+                     f"{t['seconds'] / c['seconds']:.2f}x | {t['peak_mb']:.0f} | {c['peak_mb']:.0f} |")
+    return lines
+
+
+def stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks):
+    """Median seconds of each rasterizer stage (forward) and of the whole backward, one scene."""
+    import importlib
+
+    from visionpad.render.compiled import composite_tiles_compiled
+
+    R = importlib.import_module("visionpad.render.rasterize")  # the module (the package exports the function)
+
+    raw.requires_grad_(True)
+    V = viewmats.shape[0]
+    t = {k: [] for k in ("decode", "project", "bin_to_tiles", "composite_tiles", "assemble_images", "backward")}
+    for i in range(reps + 1):
+        t0 = time.perf_counter()
+        m, q, s, o, c = decode(centres, raw)
+        keep = o > 0
+        m, q, s, o, c = m[keep], q[keep], s[keep], o[keep], c[keep]
+        t1 = time.perf_counter()
+        pr = R.project(m[None], q[None], s[None], o[None], c[None], viewmats[None], Ks[None], W, H, 0.1, 100.0)
+        t2 = time.perf_counter()
+        tl = R.bin_to_tiles(pr, W, H, tile, V)
+        t3 = time.perf_counter()
+        if backend == "cpp":
+            acc, T, _ = composite_tiles_compiled(pr, tl, tile)
+        else:
+            acc, T, _ = R.composite_tiles(pr, tl, tile, 32)
+        t4 = time.perf_counter()
+        color, depth, alpha = R.assemble_images(acc, T, tl, 1, V, W, H, tile)
+        t5 = time.perf_counter()
+        (color.mean() + depth.mean() * 1e-3 + alpha.mean()).backward()
+        t6 = time.perf_counter()
+        raw.grad = None
+        if i:
+            for k, a, b in zip(t, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6)):
+                t[k].append(b - a)
+    return {"case": "stages", "W": W, "H": H, "dims": list(dims), "backend": backend,
+            **{k: statistics.median(v) for k, v in t.items()}}
+
+
+def stage_table(me):
+    """7. where the time goes: each stage's forward and the whole backward, both compositors, 160x90 x6 with
+    64x64x5 voxels (the table-5 middle scene), tile 4."""
+    keys = ("decode", "project", "bin_to_tiles", "composite_tiles", "assemble_images", "backward")
+    lines = ["| 7. stages, 160x90 x6, 64x64x5 voxels, tile 4 | backend | " + " | ".join(f"{k} s" for k in keys)
+             + " | total s |", "|---|---|" + "---|" * (len(keys) + 1)]
+    for be in ("torch", "cpp"):
+        r = run_isolated(me + ["--case", "stages", "--W", "160", "--H", "90", "--dims", "64,64,5", "--reps", "5",
+                               "--tile", "4", "--backend", be])
+        lines.append(f"| | {be} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + f" | {sum(r[k] for k in keys):.3f} |")
     return lines
 
 

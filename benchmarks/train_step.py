@@ -3,6 +3,7 @@
   python -m benchmarks.train_step --shards S --preset cpu-tiny [--steps 5]
   python -m benchmarks.train_step --shards S --preset light --steps 1
   python -m benchmarks.train_step --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
+  python -m benchmarks.train_step --shards S --preset cpu-tiny --backends torch,cpp   # the compositors side by side
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
 velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.
@@ -145,6 +146,7 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--one", action="store_true")
     ap.add_argument("--task", default="pretrain", choices=["pretrain", "detection"])
+    ap.add_argument("--backends", default="auto", help="rasterizer backends to compare (VISIONPAD_RASTER_BACKEND)")
     a = ap.parse_args()
     if a.one:
         r = (one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection"
@@ -166,19 +168,27 @@ def main():
             d = json.loads(r.stdout.strip().splitlines()[-1])
             print(f"| detection | {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in keys) + f" | {d['peak_mb']:.0f} |")
         return
-    print("| preset | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
+    print("| preset | backend | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
           "losses s | backward s | total s | peak MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    import os
+
     for p in a.preset or ["cpu-tiny"]:
-        r = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--shards", a.shards, "--preset", p,
-                            "--steps", str(a.steps), "--one"], capture_output=True, text=True)
-        if r.returncode:
-            print(f"| {p} | failed: {r.stderr[-200:]!r} |")
-            continue
-        d = json.loads(r.stdout.strip().splitlines()[-1])
-        print(f"| {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in (
-            "data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total"))
-            + f" | {d['peak_mb']:.0f} |")
+        totals = {}
+        for be in a.backends.split(","):
+            r = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--shards", a.shards, "--preset", p,
+                                "--steps", str(a.steps), "--one"], capture_output=True, text=True,
+                               env=dict(os.environ, VISIONPAD_RASTER_BACKEND=be))
+            if r.returncode:
+                print(f"| {p} | {be} | failed: {r.stderr[-200:]!r} |")
+                continue
+            d = json.loads(r.stdout.strip().splitlines()[-1])
+            totals[be] = d["total"]
+            print(f"| {p} | {be} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in (
+                "data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward", "total"))
+                + f" | {d['peak_mb']:.0f} |")
+        if "torch" in totals and "cpp" in totals:
+            print(f"| {p} | step speed-up cpp vs torch | {totals['torch'] / totals['cpp']:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,8 @@ from visionpad.io_utils import atomic_write_bytes
 MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 
 # Config keys that may differ when resuming (they bound or observe the run, not its maths).
-RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "nonfinite_patience"}
+RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "nonfinite_patience",
+                     "raster_backend"}  # the compositors agree to rounding (tests/render)
 
 
 class ResumeError(ValueError):

@@ -1,4 +1,6 @@
-"""The fast rasterizer against the brute-force reference, gradients, gradcheck, degenerate inputs."""
+"""The fast rasterizer against the brute-force reference, gradients, gradcheck, degenerate inputs: every test
+runs with the PyTorch compositor (the definition) and with the compiled CPU compositor (skipped where it cannot
+be built)."""
 
 import pytest
 import torch
@@ -10,6 +12,17 @@ from visionpad.render.reference import render_reference
 
 from tests.render.helpers import random_scene
 from tests.render.oracles import composite_chunk_autograd, rasterize_with
+
+
+@pytest.fixture(autouse=True, params=["torch", "cpp"])
+def backend(request, monkeypatch):
+    if request.param == "cpp":
+        from visionpad.render import compiled
+
+        if compiled.extension() is None:
+            pytest.skip("the compiled CPU compositor cannot be built here")
+    monkeypatch.setenv("VISIONPAD_RASTER_BACKEND", request.param)
+    return request.param
 
 
 def _compare(scene, bg=False, tile=4, chunk=5, atol=1e-10):

@@ -40,7 +40,7 @@ class VisionPAD(VolumeEncoder):
         keep = o > 0 if cfg.opacity_filter else torch.ones_like(o, dtype=torch.bool)
         means, quats, scales, o = gs["means"][b][keep], gs["quats"][b][keep], gs["scales"][b][keep], o[keep]
         Kr = K_opencv_to_raster(Ks)
-        kw = dict(near=cfg.near, far=cfg.far, tile_size=cfg.tile_size)
+        kw = dict(near=cfg.near, far=cfg.far, tile_size=cfg.tile_size, backend=cfg.raster_backend)
         if gs["colors"] is not None:
             return rasterize(means, quats, scales, o, gs["colors"][b][keep], viewmats, Kr, W, H, **kw)
         outs = []

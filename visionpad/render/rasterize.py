@@ -366,7 +366,7 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
               width: int, height: int,
               near: float = 0.01, far: float = 1e10,
               backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32) -> RenderOutput:
+              tile_size: int = 8, chunk: int = 32, backend: str = "auto") -> RenderOutput:
     """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
 
     Pixel (i, j) (column i, row j) is sampled at (i + 0.5, j + 0.5) in ``Ks``' coordinates, as
@@ -384,13 +384,22 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     alpha: use :func:`expected_depth` (depth / max(alpha, 1e-10)) for the expected depth.
     ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given. ``counts`` says what
     the call did (:class:`RenderCounts`).
+
+    ``backend`` chooses stage 3: ``"auto"`` (the compiled CPU compositor on CPU when it builds, else the PyTorch
+    one), ``"torch"`` (the PyTorch compositor, the definition) or ``"cpp"`` (:mod:`visionpad.render.compiled`).
     """
+    from visionpad.render import compiled
+
+    if compiled.resolve(backend, means.device) == "cpp":
+        return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
+                          tile_size, chunk, compiled=True)
     return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
                       tile_size, chunk)
 
 
 def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-               tile_size, chunk, chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS) -> RenderOutput:
+               tile_size, chunk, chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS,
+               compiled: bool = False) -> RenderOutput:
     """:func:`rasterize` with the compositing of a chunk and the bucket sizes as arguments (the tests' oracles)."""
     _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     lead = means.shape[:-2]
@@ -399,7 +408,12 @@ def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, hei
     pr = project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3), opacities.reshape(B, N),
                  colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far)
     tl = bin_to_tiles(pr, width, height, tile_size, V)
-    acc, T, evaluated = composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets)
+    if compiled:
+        from visionpad.render.compiled import composite_tiles_compiled
+
+        acc, T, evaluated = composite_tiles_compiled(pr, tl, tile_size)
+    else:
+        acc, T, evaluated = composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets)
     color, depth, alpha = assemble_images(acc, T, tl, B, V, width, height, tile_size, backgrounds)
     out_shape = tuple(lead) + (V, height, width)
     counts = RenderCounts(pr.gaussians_kept, tl.visible_pairs, int(tl.pairs.numel()), evaluated)
