@@ -72,7 +72,7 @@ class Config:
                                            # neighbouring cameras of the same frame (GaussianOcc / SurroundDepth);
                                            # needs no static world, so it also constrains objects moving with the ego
     w_lidar_depth: float = 0.0             # the paper's C+L rows (0 = camera-only, its main setting): L1 between
-                                           # the rendered expected depth and the key frame's LiDAR points
+                                           # the rendered depth (over the far plane) and the key frame's LiDAR points
                                            # projected into each camera, over pixels with a point (key frames only)
     ssim_weight: float = 0.85              # SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)
     pc_alpha_threshold: float = 0.5        # pixels with rendered alpha below this are left out of L_pc
