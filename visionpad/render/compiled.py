@@ -48,9 +48,14 @@ def extension():
 
             d = _build_dir()
             d.mkdir(parents=True, exist_ok=True)
+            import platform
+
+            # glibc's vector math library (libmvec) for exp on x86-64 Linux; elsewhere the scalar exp is used
+            mvec = ["-lmvec"] if platform.system() == "Linux" and platform.machine() == "x86_64" and \
+                platform.libc_ver()[0] == "glibc" else []
             _STATE["ext"] = cpp_extension.load(
                 name="visionpad_composite", sources=[str(SOURCE)], build_directory=str(d),
-                extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=False)
+                extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp", *mvec], verbose=False)
             logger.info("rasterizer: compiled CPU compositor loaded (%s)", d)
         except Exception as e:  # noqa: BLE001 - no compiler, no ninja, a failed build: fall back, say why once
             _STATE["ext"] = None

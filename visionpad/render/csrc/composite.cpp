@@ -1,11 +1,11 @@
-// Stage 3 of visionpad.render.rasterize (composite_tiles) as one loop per pixel, forward and backward.
+// Stage 3 of visionpad.render.rasterize (composite_tiles) as loops over each tile's list, forward and backward.
 //
 // Why hand-written: on CPU no maintained library composites sorted Gaussian lists (gsplat and the Inria
 // rasterizer are CUDA-only). The PyTorch path evaluates every (pair, pixel) of a padded depth chunk as
 // [tiles, length, pixels] tensors; here each pixel walks its tile's list front to back and stops where its
-// transmittance would fall to TRANSMITTANCE_THRESHOLD, as gsplat's CUDA kernel does. The semantics are the
-// PyTorch path's exactly (same constants, same stop rule, same closed-form backward: see _CompositeChunk in
-// rasterize.py); tests/render/test_compiled.py compares the two, forward and backward.
+// transmittance would fall to TRANSMITTANCE_THRESHOLD, as gsplat's CUDA kernel does (a tile stops when all its
+// pixels have). The semantics are the PyTorch path's exactly (same constants, same stop rule, same closed-form
+// backward: see _CompositeChunk in rasterize.py); tests/render/test_rasterize.py runs every case on both.
 //
 // Tiles are independent and own disjoint ranges of the list entries, so they run in parallel (ATen's
 // parallel_for, i.e. torch's intra-op threads) and the per-entry gradients are written without races; the
@@ -16,51 +16,111 @@
 #include <cmath>
 #include <vector>
 
+#if defined(__GLIBC__) && defined(__x86_64__) && defined(__SSE2__)
+#include <immintrin.h>
+// glibc's vector exp (libmvec, <= 4 ulp): what `omp simd` would call under -ffast-math, called here directly so
+// that the rest of the file keeps IEEE semantics (NaN and infinity comparisons matter in the masks below)
+extern "C" __m128 _ZGVbN4v_expf(__m128);
+extern "C" __m128d _ZGVbN2v_exp(__m128d);
+#define VISIONPAD_LIBMVEC 1
+#endif
+
 namespace {
+
+// y[i] = exp(x[i]) for i < n
+inline void vexp(const float* x, float* y, int64_t n) {
+  int64_t i = 0;
+#ifdef VISIONPAD_LIBMVEC
+  for (; i + 4 <= n; i += 4) _mm_storeu_ps(y + i, _ZGVbN4v_expf(_mm_loadu_ps(x + i)));
+#endif
+  for (; i < n; ++i) y[i] = std::exp(x[i]);
+}
+
+inline void vexp(const double* x, double* y, int64_t n) {
+  int64_t i = 0;
+#ifdef VISIONPAD_LIBMVEC
+  for (; i + 2 <= n; i += 2) _mm_storeu_pd(y + i, _ZGVbN2v_exp(_mm_loadu_pd(x + i)));
+#endif
+  for (; i < n; ++i) y[i] = std::exp(x[i]);
+}
 
 template <typename scalar_t>
 struct Consts {
   scalar_t alpha_threshold, max_alpha, transmittance_threshold;
 };
 
+// Each pixel walks its tile's list front to back (forward) and back to front from its last composited pair
+// (backward). The pixels of a tile run side by side: each list entry's parameters are read once per tile and the
+// per-pixel work is a branch-free loop the compiler vectorises (`omp simd`, libmvec's exp), the conditions of the
+// PyTorch path (sigma >= 0, alpha >= ALPHA_THRESHOLD, the transmittance stop) combined with bitwise & and selects.
+
 template <typename scalar_t>
 void forward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* opac, const scalar_t* feat,
                    const int64_t* pairs, const int64_t* starts, const int64_t* counts, const int64_t* ox,
-                   const int64_t* oy, int64_t nt, int64_t ts, int64_t F, Consts<scalar_t> c, scalar_t* acc,
-                   scalar_t* T_out, int32_t* last_out, int64_t* evaluated) {
+                           const int64_t* oy, int64_t nt, int64_t ts, int64_t F, Consts<scalar_t> c, scalar_t* acc,
+                           scalar_t* T_out, int32_t* last_out, int64_t* evaluated) {
   const int64_t P = ts * ts;
   std::vector<int64_t> eval_per_tile(nt, 0);
   at::parallel_for(0, nt, 1, [&](int64_t t0, int64_t t1) {
+    std::vector<scalar_t> px(P), py(P), T(P), w(P), accl(F * P), sg(P), ns(P), ex(P);
+    std::vector<int32_t> last(P), live(P);
+    scalar_t* sgp = sg.data(); scalar_t* nsp = ns.data(); scalar_t* exp_ = ex.data();
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t s = starts[t], n = counts[t];
-      int64_t ev = 0;
       for (int64_t p = 0; p < P; ++p) {
-        const scalar_t px = scalar_t(ox[t] + p % ts) + scalar_t(0.5);
-        const scalar_t py = scalar_t(oy[t] + p / ts) + scalar_t(0.5);
-        scalar_t* a_out = acc + (t * P + p) * F;
-        for (int64_t f = 0; f < F; ++f) a_out[f] = 0;
-        scalar_t T = 1;
-        int32_t last = 0;
-        for (int64_t k = 0; k < n; ++k) {
-          const int64_t g = pairs[s + k];
-          ++ev;
-          const scalar_t dx = px - m2d[2 * g], dy = py - m2d[2 * g + 1];
-          const scalar_t a = conic[3 * g], b = conic[3 * g + 1], cc = conic[3 * g + 2];
+        px[p] = scalar_t(ox[t] + p % ts) + scalar_t(0.5);
+        py[p] = scalar_t(oy[t] + p / ts) + scalar_t(0.5);
+        T[p] = 1;
+        last[p] = 0;
+        live[p] = 1;
+      }
+      std::fill(accl.begin(), accl.end(), scalar_t(0));
+      int64_t ev = 0, alive = P;
+      scalar_t* pxp = px.data(); scalar_t* pyp = py.data(); scalar_t* Tp = T.data(); scalar_t* wp = w.data();
+      int32_t* lastp = last.data(); int32_t* livep = live.data();
+      for (int64_t k = 0; k < n && alive > 0; ++k) {
+        const int64_t g = pairs[s + k];
+        const scalar_t mx = m2d[2 * g], my = m2d[2 * g + 1];
+        const scalar_t a = conic[3 * g], b = conic[3 * g + 1], cc = conic[3 * g + 2], o = opac[g];
+        const int32_t k1 = int32_t(k + 1);
+#pragma omp simd
+        for (int64_t p = 0; p < P; ++p) {
+          const scalar_t dx = pxp[p] - mx, dy = pyp[p] - my;
           const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + cc * dy * dy) + b * dx * dy;
-          if (!(sigma >= 0)) continue;
-          const scalar_t raw = opac[g] * std::exp(-sigma);
-          const scalar_t alpha = raw < c.max_alpha ? raw : c.max_alpha;
-          if (!(alpha >= c.alpha_threshold)) continue;
-          const scalar_t Tn = T * (1 - alpha);
-          if (Tn <= c.transmittance_threshold) break;  // the ray stops before this pair
-          const scalar_t w = alpha * T;
-          const scalar_t* fg = feat + g * F;
-          for (int64_t f = 0; f < F; ++f) a_out[f] += w * fg[f];
-          T = Tn;
-          last = int32_t(k + 1);
+          sgp[p] = sigma;
+          nsp[p] = -sigma;
         }
-        T_out[t * P + p] = T;
-        last_out[t * P + p] = last;
+        vexp(nsp, exp_, P);
+        int64_t still = 0;
+        // branch-free (bitwise & of the conditions, selects): the loop vectorises
+#pragma omp simd reduction(+ : still)
+        for (int64_t p = 0; p < P; ++p) {
+          const scalar_t raw = o * exp_[p];
+          const scalar_t alpha = raw < c.max_alpha ? raw : c.max_alpha;
+          const int32_t ok = livep[p] & int32_t(sgp[p] >= 0) & int32_t(alpha >= c.alpha_threshold);
+          const scalar_t Tn = Tp[p] * (1 - alpha);
+          const int32_t stop = ok & int32_t(Tn <= c.transmittance_threshold);
+          const int32_t use = ok & (1 - stop);
+          wp[p] = use ? alpha * Tp[p] : scalar_t(0);
+          Tp[p] = use ? Tn : Tp[p];
+          lastp[p] = use ? k1 : lastp[p];
+          livep[p] = livep[p] & (1 - stop);
+          still += livep[p];
+        }
+        ev += alive;  // the pixels still compositing evaluated this pair
+        alive = still;
+        const scalar_t* fg = feat + g * F;
+        for (int64_t f = 0; f < F; ++f) {
+          scalar_t* af = accl.data() + f * P;
+          const scalar_t ff = fg[f];
+#pragma omp simd
+          for (int64_t p = 0; p < P; ++p) af[p] += wp[p] * ff;
+        }
+      }
+      for (int64_t p = 0; p < P; ++p) {
+        for (int64_t f = 0; f < F; ++f) acc[(t * P + p) * F + f] = accl[f * P + p];
+        T_out[t * P + p] = T[p];
+        last_out[t * P + p] = last[p];
       }
       eval_per_tile[t] = ev;
     }
@@ -72,52 +132,86 @@ void forward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* o
 
 template <typename scalar_t>
 void backward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* opac, const scalar_t* feat,
-                    const int64_t* pairs, const int64_t* starts, const int64_t* ox, const int64_t* oy, int64_t nt,
-                    int64_t ts, int64_t F, Consts<scalar_t> c, const scalar_t* T_final, const int32_t* last_in,
-                    const scalar_t* g_acc, const scalar_t* g_T, scalar_t* d_m2d, scalar_t* d_conic, scalar_t* d_opac,
-                    scalar_t* d_feat) {
+                            const int64_t* pairs, const int64_t* starts, const int64_t* ox, const int64_t* oy,
+                            int64_t nt, int64_t ts, int64_t F, Consts<scalar_t> c, const scalar_t* T_final,
+                            const int32_t* last_in, const scalar_t* g_acc, const scalar_t* g_T, scalar_t* d_m2d,
+                            scalar_t* d_conic, scalar_t* d_opac, scalar_t* d_feat) {
   const int64_t P = ts * ts;
   at::parallel_for(0, nt, 1, [&](int64_t t0, int64_t t1) {
+    std::vector<scalar_t> px(P), py(P), T(P), S(P), G(P), wv(P), ga(F * P), sg(P), ns(P), ex(P);
+    std::vector<int32_t> last(P);
+    scalar_t* sgp = sg.data(); scalar_t* nsp = ns.data(); scalar_t* exp_ = ex.data();
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t s = starts[t];
+      int32_t kmax = 0;
       for (int64_t p = 0; p < P; ++p) {
-        const scalar_t px = scalar_t(ox[t] + p % ts) + scalar_t(0.5);
-        const scalar_t py = scalar_t(oy[t] + p / ts) + scalar_t(0.5);
-        const scalar_t* ga = g_acc + (t * P + p) * F;
-        scalar_t T = T_final[t * P + p];
-        scalar_t S = T * g_T[t * P + p];  // sum over later pairs of w_j G_j, plus T_out dL/dT_out
-        for (int64_t k = int64_t(last_in[t * P + p]) - 1; k >= 0; --k) {
-          const int64_t e = s + k, g = pairs[e];
-          const scalar_t dx = px - m2d[2 * g], dy = py - m2d[2 * g + 1];
-          const scalar_t a = conic[3 * g], b = conic[3 * g + 1], cc = conic[3 * g + 2];
+        px[p] = scalar_t(ox[t] + p % ts) + scalar_t(0.5);
+        py[p] = scalar_t(oy[t] + p / ts) + scalar_t(0.5);
+        T[p] = T_final[t * P + p];
+        S[p] = T[p] * g_T[t * P + p];  // sum over later pairs of w_j G_j, plus T_out dL/dT_out
+        last[p] = last_in[t * P + p];
+        kmax = last[p] > kmax ? last[p] : kmax;
+        for (int64_t f = 0; f < F; ++f) ga[f * P + p] = g_acc[(t * P + p) * F + f];
+      }
+      scalar_t* pxp = px.data(); scalar_t* pyp = py.data(); scalar_t* Tp = T.data(); scalar_t* Sp = S.data();
+      scalar_t* Gp = G.data(); scalar_t* wvp = wv.data(); const int32_t* lastp = last.data();
+      for (int64_t k = int64_t(kmax) - 1; k >= 0; --k) {
+        const int64_t e = s + k, g = pairs[e];
+        const scalar_t mx = m2d[2 * g], my = m2d[2 * g + 1];
+        const scalar_t a = conic[3 * g], b = conic[3 * g + 1], cc = conic[3 * g + 2], o = opac[g];
+        const scalar_t* fg = feat + g * F;
+        for (int64_t p = 0; p < P; ++p) Gp[p] = 0;
+        for (int64_t f = 0; f < F; ++f) {
+          const scalar_t* gf = ga.data() + f * P;
+          const scalar_t ff = fg[f];
+#pragma omp simd
+          for (int64_t p = 0; p < P; ++p) Gp[p] += gf[p] * ff;
+        }
+#pragma omp simd
+        for (int64_t p = 0; p < P; ++p) {
+          const scalar_t dx = pxp[p] - mx, dy = pyp[p] - my;
           const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + cc * dy * dy) + b * dx * dy;
-          if (!(sigma >= 0)) continue;
-          const scalar_t ex = std::exp(-sigma);
-          const scalar_t raw = opac[g] * ex;
+          sgp[p] = sigma;
+          nsp[p] = -sigma;
+        }
+        vexp(nsp, exp_, P);
+        scalar_t s_opac = 0, s_c0 = 0, s_c1 = 0, s_c2 = 0, s_mx = 0, s_my = 0;
+#pragma omp simd reduction(+ : s_opac, s_c0, s_c1, s_c2, s_mx, s_my)
+        for (int64_t p = 0; p < P; ++p) {
+          const scalar_t dx = pxp[p] - mx, dy = pyp[p] - my;
+          const scalar_t ex_p = exp_[p];
+          const scalar_t raw = o * ex_p;
           const scalar_t alpha = raw < c.max_alpha ? raw : c.max_alpha;
-          if (!(alpha >= c.alpha_threshold)) continue;
+          const int32_t ok = int32_t(k < lastp[p]) & int32_t(sgp[p] >= 0) & int32_t(alpha >= c.alpha_threshold);
           const scalar_t one_minus = 1 - alpha;
-          const scalar_t T_before = T / one_minus;
+          const scalar_t T_before = Tp[p] / one_minus;
           const scalar_t w = alpha * T_before;
-          const scalar_t* fg = feat + g * F;
-          scalar_t G = 0;
-          scalar_t* df = d_feat + e * F;
-          for (int64_t f = 0; f < F; ++f) {
-            G += ga[f] * fg[f];
-            df[f] += w * ga[f];
-          }
-          const scalar_t d_a = T_before * G - S / one_minus;
-          S += w * G;
-          T = T_before;
-          if (raw <= c.max_alpha) {  // through alpha = min(o exp(-sigma), MAX_ALPHA): unclamped only
-            d_opac[e] += d_a * ex;
-            const scalar_t d_sigma = -d_a * raw;
-            d_conic[3 * e] += scalar_t(0.5) * d_sigma * dx * dx;
-            d_conic[3 * e + 1] += d_sigma * dx * dy;
-            d_conic[3 * e + 2] += scalar_t(0.5) * d_sigma * dy * dy;
-            d_m2d[2 * e] += -d_sigma * (a * dx + b * dy);
-            d_m2d[2 * e + 1] += -d_sigma * (cc * dy + b * dx);
-          }
+          const scalar_t d_a = T_before * Gp[p] - Sp[p] / one_minus;
+          Sp[p] = ok ? Sp[p] + w * Gp[p] : Sp[p];
+          Tp[p] = ok ? T_before : Tp[p];
+          wvp[p] = ok ? w : scalar_t(0);
+          // through alpha = min(o exp(-sigma), MAX_ALPHA): unclamped only
+          const scalar_t d_raw = (ok & int32_t(raw <= c.max_alpha)) ? d_a : scalar_t(0);
+          const scalar_t d_sigma = -d_raw * raw;
+          s_opac += d_raw * ex_p;
+          s_c0 += scalar_t(0.5) * d_sigma * dx * dx;
+          s_c1 += d_sigma * dx * dy;
+          s_c2 += scalar_t(0.5) * d_sigma * dy * dy;
+          s_mx += -d_sigma * (a * dx + b * dy);
+          s_my += -d_sigma * (cc * dy + b * dx);
+        }
+        d_opac[e] = s_opac;
+        d_conic[3 * e] = s_c0;
+        d_conic[3 * e + 1] = s_c1;
+        d_conic[3 * e + 2] = s_c2;
+        d_m2d[2 * e] = s_mx;
+        d_m2d[2 * e + 1] = s_my;
+        for (int64_t f = 0; f < F; ++f) {
+          const scalar_t* gf = ga.data() + f * P;
+          scalar_t sf = 0;
+#pragma omp simd reduction(+ : sf)
+          for (int64_t p = 0; p < P; ++p) sf += wvp[p] * gf[p];
+          d_feat[e * F + f] = sf;
         }
       }
     }
