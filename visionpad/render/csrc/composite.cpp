@@ -44,6 +44,20 @@ inline void vexp(const double* x, double* y, int64_t n) {
   for (; i < n; ++i) y[i] = std::exp(x[i]);
 }
 
+// One list entry over a tile's P pixels: the Mahalanobis term sigma = 0.5 (a dx^2 + c dy^2) + b dx dy of the
+// conic (a, b, c) at each pixel sample, and exp(-sigma) (ns is scratch)
+template <typename scalar_t>
+inline void falloff(const scalar_t* px, const scalar_t* py, int64_t P, scalar_t mx, scalar_t my, scalar_t a,
+                    scalar_t b, scalar_t cc, scalar_t* sigma, scalar_t* ns, scalar_t* ex) {
+#pragma omp simd
+  for (int64_t p = 0; p < P; ++p) {
+    const scalar_t dx = px[p] - mx, dy = py[p] - my;
+    sigma[p] = scalar_t(0.5) * (a * dx * dx + cc * dy * dy) + b * dx * dy;
+    ns[p] = -sigma[p];
+  }
+  vexp(ns, ex, P);
+}
+
 template <typename scalar_t>
 struct Consts {
   scalar_t alpha_threshold, max_alpha, transmittance_threshold;
@@ -83,14 +97,7 @@ void forward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* o
         const scalar_t mx = m2d[2 * g], my = m2d[2 * g + 1];
         const scalar_t a = conic[3 * g], b = conic[3 * g + 1], cc = conic[3 * g + 2], o = opac[g];
         const int32_t k1 = int32_t(k + 1);
-#pragma omp simd
-        for (int64_t p = 0; p < P; ++p) {
-          const scalar_t dx = pxp[p] - mx, dy = pyp[p] - my;
-          const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + cc * dy * dy) + b * dx * dy;
-          sgp[p] = sigma;
-          nsp[p] = -sigma;
-        }
-        vexp(nsp, exp_, P);
+        falloff(pxp, pyp, P, mx, my, a, b, cc, sgp, nsp, exp_);
         int64_t still = 0;
         // branch-free (bitwise & of the conditions, selects): the loop vectorises
 #pragma omp simd reduction(+ : still)
@@ -167,14 +174,7 @@ void backward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* 
 #pragma omp simd
           for (int64_t p = 0; p < P; ++p) Gp[p] += gf[p] * ff;
         }
-#pragma omp simd
-        for (int64_t p = 0; p < P; ++p) {
-          const scalar_t dx = pxp[p] - mx, dy = pyp[p] - my;
-          const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + cc * dy * dy) + b * dx * dy;
-          sgp[p] = sigma;
-          nsp[p] = -sigma;
-        }
-        vexp(nsp, exp_, P);
+        falloff(pxp, pyp, P, mx, my, a, b, cc, sgp, nsp, exp_);
         scalar_t s_opac = 0, s_c0 = 0, s_c1 = 0, s_c2 = 0, s_mx = 0, s_my = 0;
 #pragma omp simd reduction(+ : s_opac, s_c0, s_c1, s_c2, s_mx, s_my)
         for (int64_t p = 0; p < P; ++p) {
