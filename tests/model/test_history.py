@@ -134,3 +134,15 @@ def test_a_three_frame_detection_finetune_runs_from_the_three_frame_pretraining(
     cfg = make_config("cpu-tiny", common + ["task=detection", f"init={ck}", "max_steps=2"])
     summary = run_finetune(cfg, str(det_shards), str(tmp_path / "det"))
     assert summary["steps"] == 2 and np.isfinite(summary["final"]["total"])
+
+
+def test_a_three_frame_occupancy_finetune_and_evaluation_run(occ_shards, tmp_path):
+    from tests.occupancy.test_finetune_occupancy import occ_cfg
+    from visionpad.train.evaluate_occupancy import evaluate_occupancy
+    from visionpad.train.finetune import run_finetune
+
+    cfg = occ_cfg(["input_frames=3", "input_frame_stride=2"], steps=2)
+    summary = run_finetune(cfg, str(occ_shards), str(tmp_path / "occ"))
+    assert summary["steps"] == 2 and np.isfinite(summary["final"]["total"])
+    r = evaluate_occupancy(tmp_path / "occ" / "checkpoints" / "last.pt", str(occ_shards), pictures=0)
+    assert r["frames"] == 3 and r["model_grid"]["voxels_scored"] > 0
