@@ -58,8 +58,9 @@ def extension():
                 extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp", *mvec], verbose=False)
             logger.info("rasterizer: compiled CPU compositor loaded (%s)", d)
         except Exception as e:  # noqa: BLE001 - no compiler, no ninja, a failed build: fall back, say why once
+            last_line = (str(e).strip().splitlines() or [""])[-1][:200]  # a compiler's error ends with the reason
             _STATE["ext"] = None
-            _STATE["why"] = f"{type(e).__name__}: {str(e).strip().splitlines()[-1][:200] if str(e).strip() else ''}"
+            _STATE["why"] = f"{type(e).__name__}: {last_line}"
             logger.warning("rasterizer: compiled CPU compositor unavailable (%s); using the PyTorch compositor",
                            _STATE["why"])
         return _STATE["ext"]
