@@ -93,11 +93,11 @@ class ShardSource:
             raise ShardError(f"shard file {problem}")
 
     def _cached_copy(self, f, verify) -> str:
-        """The local copy of a remote file (downloaded if absent); a cached copy that no longer verifies is
-        downloaded again."""
+        """The local copy of a remote file (downloaded if absent, hashed while downloading); a copy found in the
+        cache is checked like a local file, and one that no longer verifies is downloaded again."""
         for _ in range(2):
-            p = object_store.download_to_cache(self.fs, self._path(f["file"]), f, self.cache_dir)
-            if check_file(pafs.LocalFileSystem(), str(p), f, verify) is None:
+            p, fresh = object_store.download_to_cache(self.fs, self._path(f["file"]), f, self.cache_dir)
+            if fresh or check_file(pafs.LocalFileSystem(), str(p), f, verify) is None:
                 return str(p)
             logging.getLogger(__name__).warning("%s: cached copy of %s does not verify; downloading it again", p,
                                                 self._path(f["file"]))

@@ -168,14 +168,15 @@ def remote_sha256(fs, path: str, size: int) -> str:
     return h.hexdigest()
 
 
-def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> Path:
-    """The local copy of a remote shard file in ``cache_dir``, named by its index sha256 (content-addressed: a
-    changed remote file is a new entry, never a stale hit). Downloaded once (chunked, retried), hashed while
-    written, fsynced and renamed into place; a copy whose bytes do not match is an error and is not kept."""
+def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> tuple[Path, bool]:
+    """(the local copy of a remote shard file in ``cache_dir``, whether it was downloaded now). Named by its index
+    sha256 (content-addressed: a changed remote file is a new entry, never a stale hit). Downloaded once (chunked,
+    retried), hashed while written, fsynced and renamed into place; a copy whose bytes do not match is an error and
+    is not kept, so a fresh download is already verified."""
     cache_dir = Path(cache_dir)
     dest = cache_dir / f"{record['sha256']}.arrow"
     if dest.is_file() and dest.stat().st_size == record["bytes"]:
-        return dest
+        return dest, False
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path_for(dest)
     h = hashlib.sha256()
@@ -198,7 +199,7 @@ def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> Pat
     fsync_dir(cache_dir)
     STATS["downloads"] += 1
     STATS["downloaded_bytes"] += record["bytes"]
-    return dest
+    return dest, True
 
 
 def upload_file(fs, local: Path, path: str) -> None:

@@ -29,7 +29,10 @@ def store():
         make_bucket(endpoint, "vp-bucket")
         yield proxy
     for k, v in saved.items():
-        os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 @pytest.fixture(scope="module")

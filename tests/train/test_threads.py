@@ -65,6 +65,5 @@ def test_loader_workers_run_one_thread(shards):
     cv2.setNumThreads(2)
     cv2.resize(np.zeros((1200, 1600, 3), np.uint8), (800, 600))  # this process's OpenCV pool is running at the fork
     ds = Probe(str(shards), shuffle=False)
-    got = {tuple(t[0]) if isinstance(t[0], (list, tuple)) else tuple(t) for b in StreamingLoader(ds, num_workers=2)
-           for t in [b["threads"]]}
+    got = {tuple(t) for b in StreamingLoader(ds, num_workers=2) for t in b["threads"]}  # one (torch, cv2) per sample
     assert got and all(x == (1, 1) for x in got), got

@@ -1,4 +1,4 @@
-"""Differentiable software 3D Gaussian splatting in pure PyTorch (CPU and CUDA, no compiled ops)."""
+"""Differentiable software 3D Gaussian splatting: pure PyTorch (CPU and CUDA), with an optional compiled CPU compositor."""
 
 from visionpad.render.rasterize import RenderOutput, covered_depth, expected_depth, rasterize
 

@@ -25,6 +25,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from visionpad.precision import full_precision
+from visionpad.render import compiled
 from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX_ALPHA, MIN_EXTENT_OPACITY,
                                         TRANSMITTANCE_THRESHOLD)
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
@@ -388,18 +389,16 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     ``backend`` chooses stage 3: ``"auto"`` (the compiled CPU compositor on CPU when it builds, else the PyTorch
     one), ``"torch"`` (the PyTorch compositor, the definition) or ``"cpp"`` (:mod:`visionpad.render.compiled`).
     """
-    from visionpad.render import compiled
-
     if compiled.resolve(backend, means.device) == "cpp":
         return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-                          tile_size, chunk, compiled=True)
+                          tile_size, chunk, use_compiled=True)
     return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
                       tile_size, chunk)
 
 
 def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
                tile_size, chunk, chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS,
-               compiled: bool = False) -> RenderOutput:
+               use_compiled: bool = False) -> RenderOutput:
     """:func:`rasterize` with the compositing of a chunk and the bucket sizes as arguments (the tests' oracles)."""
     _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     lead = means.shape[:-2]
@@ -408,10 +407,8 @@ def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, hei
     pr = project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3), opacities.reshape(B, N),
                  colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far)
     tl = bin_to_tiles(pr, width, height, tile_size, V)
-    if compiled:
-        from visionpad.render.compiled import composite_tiles_compiled
-
-        acc, T, evaluated = composite_tiles_compiled(pr, tl, tile_size)
+    if use_compiled:
+        acc, T, evaluated = compiled.composite_tiles_compiled(pr, tl, tile_size)
     else:
         acc, T, evaluated = composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets)
     color, depth, alpha = assemble_images(acc, T, tl, B, V, width, height, tile_size, backgrounds)
