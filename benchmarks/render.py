@@ -2,7 +2,8 @@
 
   python -m benchmarks.render            # all tables (each case in a fresh process for peak RSS)
   python -m benchmarks.render --table 4  # one table (4: scaling, 5: compositing loop before / now,
-                                         # 6: the PyTorch vs the compiled CPU compositor, 7: time per stage)
+                                         # 6: the PyTorch vs the compiled CPU path, 7: time per stage,
+                                         # 8: the paper-scale scene with each backend of this device)
   python -m benchmarks.render --case X   # one case, prints one JSON line
 """
 
@@ -36,10 +37,13 @@ def timed(fn, reps):
     return statistics.median(ts)
 
 
-def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_buckets=True, tile=8, backend="torch"):
+def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_buckets=True, tile=8, backend="torch",
+         device="cpu"):
     torch.manual_seed(0)
     viewmats, Ks = rig_cameras(W, H)
     centres, raw, volume = voxel_gaussians(dims)
+    if device != "cpu":
+        viewmats, Ks, centres, raw = (t.to(device) for t in (viewmats, Ks, centres, raw))
     base = rss_mb()
     stats = {}
     render = functools.partial(rasterize, backend=backend) if (chunk_backward, tile_buckets) == ("analytic", True) \
@@ -81,11 +85,22 @@ def case(name, W, H, dims, filt=True, reps=3, chunk_backward="analytic", tile_bu
         return stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks)
     else:
         raise SystemExit(f"unknown case {name}")
-    step()  # warm-up
-    sec = timed(step, reps)
+    if device != "cpu":  # GPU: synchronised timing, peak allocated device memory
+        def synced():
+            step()
+            torch.cuda.synchronize()
+        synced()  # warm-up
+        torch.cuda.reset_peak_memory_stats()
+        start = torch.cuda.memory_allocated()
+        sec = timed(synced, reps)
+        peak = (torch.cuda.max_memory_allocated() - start) / 2**20
+    else:
+        step()  # warm-up
+        sec = timed(step, reps)
+        peak = peak_rss_mb() - base
     return {"case": name, "W": W, "H": H, "dims": list(dims), "filter": filt, "chunk_backward": chunk_backward,
-            "tile_buckets": tile_buckets, "backend": backend, "seconds": sec,
-            "peak_mb": peak_rss_mb() - base, **stats}
+            "tile_buckets": tile_buckets, "backend": backend, "device": device, "seconds": sec, "peak_mb": peak,
+            **stats}
 
 
 def main():
@@ -100,15 +115,16 @@ def main():
     ap.add_argument("--no-buckets", action="store_true")
     ap.add_argument("--tile", type=int, default=8)
     ap.add_argument("--table", type=int, help="only this table")
-    ap.add_argument("--backend", default="torch", help="--case: rasterizer backend (torch | cpp | auto)")
+    ap.add_argument("--backend", default="torch", help="--case: rasterizer backend (torch | cpp | gsplat | auto)")
+    ap.add_argument("--device", default="cpu", help="--case: cpu or cuda")
     a = ap.parse_args()
     if a.case:
         print(json.dumps(case(a.case, a.W, a.H, tuple(int(x) for x in a.dims.split(",")), not a.no_filter, a.reps,
-                              a.chunk_backward, not a.no_buckets, a.tile, a.backend)))
+                              a.chunk_backward, not a.no_buckets, a.tile, a.backend, a.device)))
         return
     me = ["-m", "benchmarks.render"]
     lines = [f"machine: {machine()}", ""]
-    tables = {4: scaling_table, 5: chunk_backward_table, 6: backend_table, 7: stage_table}
+    tables = {4: scaling_table, 5: chunk_backward_table, 6: backend_table, 7: stage_table, 8: paper_scale_table}
     if a.table in tables:
         print("\n".join(lines + tables[a.table](me)))
         return
@@ -203,9 +219,10 @@ def stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks):
         keep = o > 0
         m, q, s, o, c = m[keep], q[keep], s[keep], o[keep], c[keep]
         t1 = time.perf_counter()
-        pr = R.project(m[None], q[None], s[None], o[None], c[None], viewmats[None], Ks[None], W, H, 0.1, 100.0)
+        pr = R.project(m[None], q[None], s[None], o[None], c[None], viewmats[None], Ks[None], W, H, 0.1, 100.0,
+                       use_compiled=backend == "cpp")
         t2 = time.perf_counter()
-        tl = R.bin_to_tiles(pr, W, H, tile, V)
+        tl = R.bin_to_tiles(pr, W, H, tile, V, use_compiled=backend == "cpp")
         t3 = time.perf_counter()
         if backend == "cpp":
             acc, T, _ = composite_tiles_compiled(pr, tl, tile)
@@ -234,6 +251,22 @@ def stage_table(me):
         r = run_isolated(me + ["--case", "stages", "--W", "160", "--H", "90", "--dims", "64,64,5", "--reps", "5",
                                "--tile", "4", "--backend", be])
         lines.append(f"| | {be} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + f" | {sum(r[k] for k in keys):.3f} |")
+    return lines
+
+
+def paper_scale_table(me):
+    """8. the paper's scene size (180x180x5 voxels, 6 cameras at 640x360; the paper: 70 ms / 134 MB on an A100)
+    with each backend of this machine: on CUDA the PyTorch path and gsplat (peak = allocated device memory), on
+    CPU the PyTorch and the compiled path (peak = RSS growth); tile 16 on CUDA (gsplat's), 4 on CPU."""
+    cuda = torch.cuda.is_available()
+    device, pair, tile = ("cuda", ("torch", "gsplat"), 16) if cuda else ("cpu", ("torch", "cpp"), 4)
+    lines = [f"| 8. paper scale, 180x180x5 voxels, 6 cams 640x360, fwd+bwd, {device}, tile {tile} | backend | s | "
+             "peak MB | Gaussians kept |", "|---|---|---|---|---|"]
+    for be in pair:
+        r = run_isolated(me + ["--case", "ours", "--W", "640", "--H", "360", "--dims", "180,180,5", "--reps", "3",
+                               "--tile", str(tile), "--backend", be, "--device", device])
+        lines.append(f"| | {be} | {r['seconds']:.3f} | {r['peak_mb']:.0f} | {r['gaussians_kept']} |" if r else
+                     f"| | {be} | failed | | |")
     return lines
 
 

@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass, fields
 
 
+RASTER_BACKENDS = ("auto", "torch", "cpp", "gsplat")  # visionpad.render.backends explains each
+
 @dataclass
 class Config:
     preset: str = "cpu-tiny"               # the preset these values started from (cpu-tiny | light | paper)
@@ -49,8 +51,8 @@ class Config:
     near: float = 0.1                      # metres: nearest rendered / reprojected depth
     far: float = 100.0                     # metres: farthest
     tile_size: int = 4                     # small tiles waste fewer pixel evaluations on CPU (RESULTS.md)
-    raster_backend: str = "auto"           # compositing: auto (the compiled CPU compositor where it builds, else
-                                           # PyTorch) | torch (the pure-PyTorch definition) | cpp (compiled, required)
+    raster_backend: str = "auto"           # auto (compiled CPU path where it builds, gsplat on CUDA where installed,
+                                           # else PyTorch) | torch (the pure-PyTorch definition) | cpp | gsplat
     # velocity head and warp
     use_velocity: bool = True              # the velocity head and the warped-volume loss L_vel
     vel_hidden: int = 32                   # hidden width of the velocity head
@@ -259,8 +261,8 @@ def validate(cfg: Config) -> None:
         bad("offsets", "non-zero integers, at least one")
     if int(cfg.warp_offset) != cfg.warp_offset or cfg.warp_offset == 0:
         bad("warp_offset", "a non-zero integer")
-    if cfg.raster_backend not in ("auto", "torch", "cpp"):
-        bad("raster_backend", "'auto', 'torch' or 'cpp'")
+    if cfg.raster_backend not in RASTER_BACKENDS:
+        bad("raster_backend", " | ".join(RASTER_BACKENDS))
     if cfg.anchor not in ("keyframes", "sweeps"):
         bad("anchor", "'keyframes' or 'sweeps'")
     if cfg.task not in TASKS:

@@ -1,12 +1,13 @@
-"""The compiled CPU compositor (``csrc/composite.cpp``): stage 3 of the rasterizer as one loop per pixel, built
-at first use with ``torch.utils.cpp_extension`` (the system C++ compiler and ninja; ~40 s on 2 cores) and kept
-per torch version and source hash in ``$VISIONPAD_EXT_CACHE`` (default ``~/.cache/visionpad/extensions``). Never
-required: installing the package needs no compiler, and where none is present (or the build fails) the PyTorch
-compositor runs after a one-line notice.
+"""The compiled CPU rasterizer (``csrc/``): stage 1 (projection, with its backward) and stage 2 (tile binning)
+in ``project.cpp``, stage 3 (compositing) as one loop per pixel in ``composite.cpp``. Built at first use with
+``torch.utils.cpp_extension`` (the system C++ compiler and ninja; ~1 min on 2 cores) and kept per torch version
+and source hash in ``$VISIONPAD_EXT_CACHE`` (default ``~/.cache/visionpad/extensions``). Never required:
+installing the package needs no compiler, and where none is present (or the build fails) the PyTorch path runs
+after a one-line notice.
 
-``backend`` of :func:`visionpad.render.rasterize`: ``"auto"`` (this compositor on CPU when it builds, else the
-PyTorch one), ``"torch"`` (always the PyTorch one, the definition the tests hold every backend to) or ``"cpp"``
-(this one, an error when it cannot be built). ``VISIONPAD_RASTER_BACKEND`` overrides ``"auto"``.
+``backend="cpp"`` of :func:`visionpad.render.rasterize` (and ``"auto"`` on CPU where it builds: see
+:mod:`visionpad.render.backends`). Gradients with respect to the cameras (viewmats, Ks) are the PyTorch
+projection's: where they are asked for, stage 1 runs in PyTorch.
 """
 
 from __future__ import annotations
@@ -19,23 +20,19 @@ from pathlib import Path
 
 import torch
 
-from visionpad.render.constants import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_THRESHOLD
+from visionpad.render.constants import (ALPHA_THRESHOLD, EPS2D, FOV_CLAMP_MARGIN, MAX_ALPHA, QUAT_NORM_EPS,
+                                        TRANSMITTANCE_THRESHOLD)
 
 logger = logging.getLogger(__name__)
-SOURCE = Path(__file__).with_name("csrc") / "composite.cpp"
-BACKENDS = ("auto", "torch", "cpp")
+SOURCES = tuple(Path(__file__).with_name("csrc") / f for f in ("bindings.cpp", "project.cpp", "composite.cpp"))
 _LOCK = threading.Lock()
 _STATE: dict = {}  # "ext": the loaded module or None, "why": the reason it is not available
 
 
-class BackendUnavailable(RuntimeError):
-    pass
-
-
 def _build_dir() -> Path:
     base = Path(os.environ.get("VISIONPAD_EXT_CACHE", Path.home() / ".cache" / "visionpad" / "extensions"))
-    tag = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:12]
-    return base / f"composite-torch{torch.__version__.replace('+', '_')}-{tag}"
+    tag = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + torch.__version__.encode()).hexdigest()[:12]
+    return base / f"raster-torch{torch.__version__.replace('+', '_')}-{tag}"
 
 
 def extension():
@@ -54,34 +51,21 @@ def extension():
             mvec = ["-lmvec"] if platform.system() == "Linux" and platform.machine() == "x86_64" and \
                 platform.libc_ver()[0] == "glibc" else []
             _STATE["ext"] = cpp_extension.load(
-                name="visionpad_composite", sources=[str(SOURCE)], build_directory=str(d),
+                name="visionpad_raster", sources=[str(p) for p in SOURCES], build_directory=str(d),
                 extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp", *mvec], verbose=False)
-            logger.info("rasterizer: compiled CPU compositor loaded (%s)", d)
+            logger.info("rasterizer: compiled CPU rasterizer loaded (%s)", d)
         except Exception as e:  # noqa: BLE001 - no compiler, no ninja, a failed build: fall back, say why once
             last_line = (str(e).strip().splitlines() or [""])[-1][:200]  # a compiler's error ends with the reason
             _STATE["ext"] = None
             _STATE["why"] = f"{type(e).__name__}: {last_line}"
-            logger.warning("rasterizer: compiled CPU compositor unavailable (%s); using the PyTorch compositor",
+            logger.warning("rasterizer: compiled CPU rasterizer unavailable (%s); using the PyTorch one",
                            _STATE["why"])
         return _STATE["ext"]
 
 
-def resolve(backend: str, device: torch.device) -> str:
-    """The backend a call runs with: 'torch' or 'cpp'."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        backend = os.environ.get("VISIONPAD_RASTER_BACKEND", "auto")
-        if backend not in BACKENDS:
-            raise ValueError(f"VISIONPAD_RASTER_BACKEND must be one of {BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        return "cpp" if device.type == "cpu" and extension() is not None else "torch"
-    if backend == "cpp":
-        if device.type != "cpu":
-            raise BackendUnavailable(f"backend 'cpp' runs on CPU tensors only, got {device}")
-        if extension() is None:
-            raise BackendUnavailable(f"backend 'cpp' is unavailable: {_STATE.get('why')}")
-    return backend
+def unavailable_reason() -> str | None:
+    """Why the extension could not be built or loaded (None when it was, or was not tried yet)."""
+    return _STATE.get("why")
 
 
 class _CompositeTiles(torch.autograd.Function):
@@ -128,3 +112,48 @@ def composite_tiles_compiled(pr, tl, tile_size: int):
     acc, T, evaluated = _CompositeTiles.apply(pr.m2d, pr.conic, pr.opac, pr.feat, tl.pairs, tl.starts, tl.counts,
                                               ox, oy, tile_size)
     return acc, T, int(evaluated.item())
+
+
+class _ProjectPairs(torch.autograd.Function):
+    """Stage 1's pairs of the usable Gaussians: means [G,3], quats [G,4], scales [G,3], scene [G] (int64) and the
+    cameras viewmats [B,V,4,4], Ks [B,V,3,3] -> (gauss [M], view [M], m2d [M,2], cov2d [M,2,2], conic [M,3],
+    z [M]); differentiable in means, quats and scales through m2d, conic and z."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, scene, viewmats, Ks, width, height, near, far):
+        args = [t.contiguous() for t in (means, quats, scales, scene, viewmats, Ks)]
+        gauss, view, start, m2d, cov2d, conic, z = extension().project_forward(
+            *args, width, height, near, far, EPS2D, FOV_CLAMP_MARGIN, QUAT_NORM_EPS)
+        ctx.save_for_backward(*args, start, view)
+        ctx.size = (width, height)
+        ctx.mark_non_differentiable(gauss, view, cov2d)
+        return gauss, view, m2d, cov2d, conic, z
+
+    @staticmethod
+    def backward(ctx, _g_gauss, _g_view, g_m2d, _g_cov2d, g_conic, g_z):
+        means, quats, scales, scene, viewmats, Ks, start, view = ctx.saved_tensors
+        M = view.numel()
+        grads = [torch.zeros(M, *s, dtype=means.dtype) if g is None else g.contiguous()
+                 for g, s in ((g_m2d, (2,)), (g_conic, (3,)), (g_z, ()))]
+        d_means, d_quats, d_scales = extension().project_backward(
+            means, quats, scales, scene, viewmats, Ks, start, view, *ctx.size, EPS2D, FOV_CLAMP_MARGIN,
+            QUAT_NORM_EPS, *grads)
+        return d_means, d_quats, d_scales, None, None, None, None, None, None, None
+
+
+def project_pairs(means, quats, scales, scene, viewmats, Ks, width: int, height: int, near: float, far: float):
+    """The compiled stage 1 (see :class:`_ProjectPairs`); the pairs come Gaussian-major, cameras in order, as in
+    :func:`visionpad.render.rasterize.project`."""
+    return _ProjectPairs.apply(means, quats, scales, scene, viewmats, Ks, width, height, float(near), float(far))
+
+
+@torch.no_grad()
+def bin_pairs(m2d, cov2d, opac, z, scene, view, width: int, height: int, tile_size: int, n_views: int,
+              n_scenes: int):
+    """The compiled stage 2: (pairs, active, counts, starts, visible pairs) as
+    :func:`visionpad.render.rasterize.bin_to_tiles`, entry for entry."""
+    n_tiles = n_scenes * n_views * -(-height // tile_size) * -(-width // tile_size)
+    pairs, active, counts, starts, visible = extension().bin_forward(
+        *(t.detach().contiguous() for t in (m2d, cov2d, opac, z, scene, view)), width, height, tile_size, n_views,
+        n_tiles, ALPHA_THRESHOLD)
+    return pairs, active, counts, starts, int(visible.item())

@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from visionpad.precision import full_precision
-from visionpad.render import compiled
+from visionpad.render import backends, compiled, gsplat_backend
 from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX_ALPHA, MIN_EXTENT_OPACITY,
                                         TRANSMITTANCE_THRESHOLD)
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
@@ -231,15 +231,22 @@ def sane_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,
 
 def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [B,N], [B,N,D]
             viewmats, Ks,                         # [B,V,4,4], [B,V,3,3]
-            width: int, height: int, near: float, far: float) -> Projected:
+            width: int, height: int, near: float, far: float, use_compiled: bool = False) -> Projected:
     """Stage 1. Pairs are enumerated (b, n) then v; a Gaussian too faint to reach one 8-bit level anywhere is
-    skipped (invisible), pairs with camera z <= near or >= far are culled."""
+    skipped (invisible), pairs with camera z <= near or >= far are culled. ``use_compiled``: the pairs' projection
+    in the compiled CPU path (:func:`visionpad.render.compiled.project_pairs`), unless camera gradients are wanted."""
     V = viewmats.shape[1]
     dev = means.device
     with torch.no_grad():
         usable = (opac >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opac, colors)
     b_idx, n_idx = torch.nonzero(usable, as_tuple=True)
     Mg = b_idx.numel()
+    if use_compiled and not (torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad)):
+        pg, pv, m2d, cov2d, conic, z = compiled.project_pairs(means[b_idx, n_idx], quats[b_idx, n_idx],
+                                                              scales[b_idx, n_idx], b_idx, viewmats, Ks, width,
+                                                              height, near, far)
+        pb, pn = b_idx[pg], n_idx[pg]
+        return Projected(pb, pv, m2d, cov2d, conic, opac[pb, pn], torch.cat([colors[pb, pn], z[:, None]], -1), Mg)
     cov_world = covariance_3d(quats[b_idx, n_idx], scales[b_idx, n_idx])          # [Mg,3,3]
     pb = b_idx.repeat_interleave(V)
     pg = torch.arange(Mg, device=dev).repeat_interleave(V)
@@ -257,11 +264,18 @@ def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [
 
 
 @torch.no_grad()
-def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int) -> Tiles:
+def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int,
+                 use_compiled: bool = False) -> Tiles:
     """Stage 2. A pair touches the tiles of the pixels whose sample point (i + 0.5) lies within its
-    opacity-aware extent; lists are front to back (stable depth sort, then stable tile sort)."""
+    opacity-aware extent; lists are front to back (stable depth sort, then stable tile sort). ``use_compiled``:
+    the same lists from the compiled CPU path (:func:`visionpad.render.compiled.bin_pairs`)."""
     ts = tile_size
     tiles_x, tiles_y = -(-width // ts), -(-height // ts)
+    if use_compiled:
+        n_scenes = int(pr.b.max()) + 1 if pr.b.numel() else 1
+        pairs, active, counts, starts, visible = compiled.bin_pairs(pr.m2d, pr.cov2d, pr.opac, pr.feat[:, -1], pr.b,
+                                                                    pr.v, width, height, ts, n_views, n_scenes)
+        return Tiles(pairs, active, counts, starts, tiles_x, tiles_y, visible)
     ext = extent_sigmas(pr.opac)
     rx = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 0, 0]))
     ry = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 1, 1]))
@@ -386,10 +400,17 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
     ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given. ``counts`` says what
     the call did (:class:`RenderCounts`).
 
-    ``backend`` chooses stage 3: ``"auto"`` (the compiled CPU compositor on CPU when it builds, else the PyTorch
-    one), ``"torch"`` (the PyTorch compositor, the definition) or ``"cpp"`` (:mod:`visionpad.render.compiled`).
+    ``backend``: ``"auto"`` (the compiled CPU path on CPU when it builds, gsplat on CUDA when installed, else
+    PyTorch), ``"torch"`` (this module, the definition), ``"cpp"`` (:mod:`visionpad.render.compiled`) or
+    ``"gsplat"`` (:mod:`visionpad.render.gsplat_backend`; its alpha clamp is 0.999): see
+    :mod:`visionpad.render.backends`.
     """
-    if compiled.resolve(backend, means.device) == "cpp":
+    chosen = backends.resolve(backend, means.device, means.dtype)
+    if chosen == "gsplat":
+        _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
+        return RenderOutput(*gsplat_backend.rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks,
+                                                             width, height, near, far, backgrounds, tile_size))
+    if chosen == "cpp":
         return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
                           tile_size, chunk, use_compiled=True)
     return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
@@ -405,8 +426,9 @@ def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, hei
     N, D, V = means.shape[-2], colors.shape[-1], viewmats.shape[-3]
     B = math.prod(lead) if lead else 1
     pr = project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3), opacities.reshape(B, N),
-                 colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far)
-    tl = bin_to_tiles(pr, width, height, tile_size, V)
+                 colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far,
+                 use_compiled)
+    tl = bin_to_tiles(pr, width, height, tile_size, V, use_compiled)
     if use_compiled:
         acc, T, evaluated = compiled.composite_tiles_compiled(pr, tl, tile_size)
     else:

@@ -10,7 +10,7 @@
 // Tiles are independent and own disjoint ranges of the list entries, so they run in parallel (ATen's
 // parallel_for, i.e. torch's intra-op threads) and the per-entry gradients are written without races; the
 // caller sums them per pair with index_add (deterministic).
-#include <torch/extension.h>
+#include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
 #include <cmath>
@@ -218,7 +218,7 @@ void backward_tiles(const scalar_t* m2d, const scalar_t* conic, const scalar_t* 
   });
 }
 
-void check(const torch::Tensor& x, const char* name) {
+void check(const at::Tensor& x, const char* name) {
   TORCH_CHECK(x.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(x.is_contiguous(), name, " must be contiguous");
 }
@@ -226,17 +226,16 @@ void check(const torch::Tensor& x, const char* name) {
 }  // namespace
 
 // (acc [nt,P,F], T [nt,P], last [nt,P] int32, evaluated pairs int64)
-std::vector<torch::Tensor> composite_forward(torch::Tensor m2d, torch::Tensor conic, torch::Tensor opac,
-                                             torch::Tensor feat, torch::Tensor pairs, torch::Tensor starts,
-                                             torch::Tensor counts, torch::Tensor ox, torch::Tensor oy,
-                                             int64_t tile_size, double alpha_threshold, double max_alpha,
-                                             double transmittance_threshold) {
+std::vector<at::Tensor> composite_forward(at::Tensor m2d, at::Tensor conic, at::Tensor opac, at::Tensor feat,
+                                          at::Tensor pairs, at::Tensor starts, at::Tensor counts, at::Tensor ox,
+                                          at::Tensor oy, int64_t tile_size, double alpha_threshold, double max_alpha,
+                                          double transmittance_threshold) {
   for (auto* x : {&m2d, &conic, &opac, &feat, &pairs, &starts, &counts, &ox, &oy}) check(*x, "input");
   const int64_t nt = starts.size(0), P = tile_size * tile_size, F = feat.size(1);
-  auto acc = torch::zeros({nt, P, F}, feat.options());
-  auto T = torch::ones({nt, P}, feat.options());
-  auto last = torch::zeros({nt, P}, feat.options().dtype(torch::kInt32));
-  auto evaluated = torch::zeros({1}, feat.options().dtype(torch::kInt64));
+  auto acc = at::zeros({nt, P, F}, feat.options());
+  auto T = at::ones({nt, P}, feat.options());
+  auto last = at::zeros({nt, P}, feat.options().dtype(at::kInt));
+  auto evaluated = at::zeros({1}, feat.options().dtype(at::kLong));
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "composite_forward", [&] {
     Consts<scalar_t> c{scalar_t(alpha_threshold), scalar_t(max_alpha), scalar_t(transmittance_threshold)};
     forward_tiles<scalar_t>(m2d.data_ptr<scalar_t>(), conic.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
@@ -249,19 +248,18 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor m2d, torch::Tensor co
 }
 
 // per list entry: (d_m2d [E,2], d_conic [E,3], d_opac [E], d_feat [E,F])
-std::vector<torch::Tensor> composite_backward(torch::Tensor m2d, torch::Tensor conic, torch::Tensor opac,
-                                              torch::Tensor feat, torch::Tensor pairs, torch::Tensor starts,
-                                              torch::Tensor ox, torch::Tensor oy, int64_t tile_size,
-                                              double alpha_threshold, double max_alpha, double transmittance_threshold,
-                                              torch::Tensor T_final, torch::Tensor last, torch::Tensor g_acc,
-                                              torch::Tensor g_T) {
+std::vector<at::Tensor> composite_backward(at::Tensor m2d, at::Tensor conic, at::Tensor opac, at::Tensor feat,
+                                           at::Tensor pairs, at::Tensor starts, at::Tensor ox, at::Tensor oy,
+                                           int64_t tile_size, double alpha_threshold, double max_alpha,
+                                           double transmittance_threshold, at::Tensor T_final, at::Tensor last,
+                                           at::Tensor g_acc, at::Tensor g_T) {
   for (auto* x : {&m2d, &conic, &opac, &feat, &pairs, &starts, &ox, &oy, &T_final, &last, &g_acc, &g_T})
     check(*x, "input");
   const int64_t nt = starts.size(0), F = feat.size(1), E = pairs.size(0);
-  auto d_m2d = torch::zeros({E, 2}, feat.options());
-  auto d_conic = torch::zeros({E, 3}, feat.options());
-  auto d_opac = torch::zeros({E}, feat.options());
-  auto d_feat = torch::zeros({E, F}, feat.options());
+  auto d_m2d = at::zeros({E, 2}, feat.options());
+  auto d_conic = at::zeros({E, 3}, feat.options());
+  auto d_opac = at::zeros({E}, feat.options());
+  auto d_feat = at::zeros({E, F}, feat.options());
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "composite_backward", [&] {
     Consts<scalar_t> c{scalar_t(alpha_threshold), scalar_t(max_alpha), scalar_t(transmittance_threshold)};
     backward_tiles<scalar_t>(m2d.data_ptr<scalar_t>(), conic.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
@@ -272,9 +270,4 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor m2d, torch::Tensor c
                              d_opac.data_ptr<scalar_t>(), d_feat.data_ptr<scalar_t>());
   });
   return {d_m2d, d_conic, d_opac, d_feat};
-}
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("composite_forward", &composite_forward, "visionpad tile compositing, forward");
-  m.def("composite_backward", &composite_backward, "visionpad tile compositing, backward");
 }
