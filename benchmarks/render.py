@@ -190,8 +190,8 @@ def chunk_backward_table(me):
 
 
 def backend_table(me):
-    """6. the PyTorch compositor (the definition) vs the compiled CPU compositor, the table-5 scenes, tile 4."""
-    lines = ["| 6. compositor, fwd+bwd, tile 4 | W x H (x6) | voxels | torch s | cpp s | speed-up | torch peak MB "
+    """6. the PyTorch path (the definition) vs the compiled CPU path, the table-5 scenes, tile 4."""
+    lines = ["| 6. backend, fwd+bwd, tile 4 | W x H (x6) | voxels | torch s | cpp s | speed-up | torch peak MB "
              "| cpp peak MB |", "|---|---|---|---|---|---|---|---|"]
     for W, H, dims in ((96, 54, "48,48,4"), (160, 90, "64,64,5"), (320, 180, "128,128,5")):
         args = ["--case", "ours", "--W", str(W), "--H", str(H), "--dims", dims, "--reps", "5", "--tile", "4"]
@@ -242,7 +242,7 @@ def stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks):
 
 
 def stage_table(me):
-    """7. where the time goes: each stage's forward and the whole backward, both compositors, 160x90 x6 with
+    """7. where the time goes: each stage's forward and the whole backward, both backends, 160x90 x6 with
     64x64x5 voxels (the table-5 middle scene), tile 4."""
     keys = ("decode", "project", "bin_to_tiles", "composite_tiles", "assemble_images", "backward")
     lines = ["| 7. stages, 160x90 x6, 64x64x5 voxels, tile 4 | backend | " + " | ".join(f"{k} s" for k in keys)

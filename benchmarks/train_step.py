@@ -3,7 +3,7 @@
   python -m benchmarks.train_step --shards S --preset cpu-tiny [--steps 5]
   python -m benchmarks.train_step --shards S --preset light --steps 1
   python -m benchmarks.train_step --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
-  python -m benchmarks.train_step --shards S --preset cpu-tiny --backends torch,cpp   # the compositors side by side
+  python -m benchmarks.train_step --shards S --preset cpu-tiny --backends torch,cpp   # the rasterizer backends side by side
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
 velocity warp + warped renders, losses, backward. Each preset runs in its own process for peak RSS.

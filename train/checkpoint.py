@@ -20,7 +20,7 @@ MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 
 # Config keys that may differ when resuming (they bound or observe the run, not its maths).
 RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "nonfinite_patience",
-                     "raster_backend"}  # the compositors agree to rounding (tests/render)
+                     "raster_backend"}  # torch and cpp agree to rounding, gsplat wherever alpha <= 0.99 (tests/render)
 
 
 class ResumeError(ValueError):

@@ -17,7 +17,7 @@ def test_auto_falls_back_with_one_notice_and_cpp_is_refused_when_it_cannot_build
     monkeypatch.delenv("VISIONPAD_RASTER_BACKEND", raising=False)
     scene = random_scene(0, N=10)
     with caplog.at_level(logging.WARNING, "visionpad.render.compiled"):
-        a = rasterize(*scene, tile_size=4)                       # auto: the PyTorch compositor
+        a = rasterize(*scene, tile_size=4)                       # auto: the PyTorch path
         rasterize(*scene, tile_size=4)
     notices = [r for r in caplog.records if "unavailable" in r.getMessage()]
     assert len(notices) == 1 and "using the PyTorch one" in notices[0].getMessage()
@@ -105,7 +105,7 @@ def test_compiled_binning_equals_pytorch(tile):
 
 
 @needs_extension
-def test_the_model_renders_and_learns_the_same_with_either_compositor(shards):
+def test_the_model_renders_and_learns_the_same_with_either_cpu_backend(shards):
     from visionpad.config import make_config
     from visionpad.datasets import AdjacentFrameDataset, collate
     from visionpad.model import VisionPAD

@@ -1,5 +1,5 @@
 """The fast rasterizer against the brute-force reference, gradients, gradcheck, degenerate inputs: every test
-runs with the PyTorch compositor (the definition) and with the compiled CPU compositor (skipped where it cannot
+runs with the PyTorch path (the definition) and with the compiled CPU path (skipped where it cannot
 be built)."""
 
 import pytest
@@ -20,7 +20,7 @@ def backend(request, monkeypatch):
         from visionpad.render import compiled
 
         if compiled.extension() is None:
-            pytest.skip("the compiled CPU compositor cannot be built here")
+            pytest.skip("the compiled CPU path cannot be built here")
     monkeypatch.setenv("VISIONPAD_RASTER_BACKEND", request.param)
     return request.param
 

@@ -1,4 +1,4 @@
-"""Differentiable software 3D Gaussian splatting: pure PyTorch (CPU and CUDA), with an optional compiled CPU compositor."""
+"""Differentiable software 3D Gaussian splatting: pure PyTorch (CPU, CUDA), an optional compiled CPU path, gsplat on CUDA."""
 
 from visionpad.render.rasterize import RenderOutput, covered_depth, expected_depth, rasterize
 

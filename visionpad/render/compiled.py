@@ -100,7 +100,7 @@ class _CompositeTiles(torch.autograd.Function):
 
 
 def composite_tiles_compiled(pr, tl, tile_size: int):
-    """Stage 3 with the compiled compositor: the same (acc [tiles, P, D+1], T [tiles, P], evaluated pairs) as
+    """Stage 3 compiled: the same (acc [tiles, P, D+1], T [tiles, P], evaluated pairs) as
     :func:`visionpad.render.rasterize.composite_tiles`; ``evaluated`` counts the pairs each pixel visited
     before it stopped (the PyTorch path counts the padded chunks it evaluated)."""
     if tl.active.numel() == 0:  # nothing visible: no graph, exactly as the PyTorch compositor

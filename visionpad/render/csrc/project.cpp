@@ -66,6 +66,20 @@ void covariance(const T* R, const T* s, T* M, T* Sig) {
       Sig[3 * i + j] = M[3 * i] * M[3 * j] + M[3 * i + 1] * M[3 * j + 1] + M[3 * i + 2] * M[3 * j + 2];
 }
 
+// One Gaussian's rotation and world covariance
+template <typename T>
+struct Gauss {
+  T qn[4], r, R[9], M[9], Sig[9];
+};
+
+template <typename T>
+Gauss<T> gaussian(const T* q, const T* s, T quat_eps) {
+  Gauss<T> g;
+  rotation(q, quat_eps, g.qn, g.r, g.R);
+  covariance(g.R, s, g.M, g.Sig);
+  return g;
+}
+
 template <typename T>
 void cam_point(const Cam<T>& c, const T* p, T* pc) {
   for (int i = 0; i < 3; ++i) pc[i] = c.R[3 * i] * p[0] + c.R[3 * i + 1] * p[1] + c.R[3 * i + 2] * p[2] + c.t[i];
@@ -173,9 +187,7 @@ std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::
     at::parallel_for(0, G, 256, [&](int64_t g0, int64_t g1) {
       for (int64_t g = g0; g < g1; ++g) {
         if (st[g + 1] == st[g]) continue;
-        T qn[4], r, R[9], Mm[9], Sig[9];
-        rotation(qp + 4 * g, T(quat_eps), qn, r, R);
-        covariance(R, sp + 3 * g, Mm, Sig);
+        const Gauss<T> ga = gaussian(qp + 4 * g, sp + 3 * g, T(quat_eps));
         int64_t k = st[g];
         for (int64_t v = 0; v < V; ++v) {
           if (!front[g * V + v]) continue;
@@ -183,7 +195,7 @@ std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::
           T pc[3];
           cam_point(c, mp + 3 * g, pc);
           Pair<T> q;
-          project_pair(c, pc, Sig, T(eps2d), q);
+          project_pair(c, pc, ga.Sig, T(eps2d), q);
           gp[k] = g;
           vp[k] = v;
           m2p[2 * k] = q.m[0]; m2p[2 * k + 1] = q.m[1];
@@ -227,9 +239,8 @@ std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at:
     at::parallel_for(0, G, 256, [&](int64_t g0, int64_t g1) {
       for (int64_t g = g0; g < g1; ++g) {
         if (st[g + 1] == st[g]) continue;
-        T qn[4], r, R[9], Mm[9], Sig[9];
-        rotation(qp + 4 * g, T(quat_eps), qn, r, R);
-        covariance(R, sp + 3 * g, Mm, Sig);
+        const Gauss<T> ga = gaussian(qp + 4 * g, sp + 3 * g, T(quat_eps));
+        const T *qn = ga.qn, r = ga.r, *R = ga.R, *Mm = ga.M, *Sig = ga.Sig;
         T dSig[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, dp[3] = {0, 0, 0};
         for (int64_t k = st[g]; k < st[g + 1]; ++k) {
           const Cam<T>& c = cams[sc[g] * V + vw[k]];
