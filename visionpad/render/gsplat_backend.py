@@ -32,7 +32,8 @@ def available() -> bool:
 def rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width: int, height: int, near: float,
                      far: float, backgrounds, tile_size: int):
     """:func:`visionpad.render.rasterize` on CUDA through ``gsplat.rasterization``; the shapes are that function's
-    ([..., N, *] Gaussians, [..., V, *] cameras). Returns (color, depth, alpha, counts) for RenderOutput."""
+    ([..., N, *] Gaussians, [..., V, *] cameras). Returns (color, depth, alpha, counts) for RenderOutput; counts'
+    evaluated_pairs is 0 (gsplat does not report it)."""
     import gsplat
 
     from visionpad.render.rasterize import RenderCounts, sane_gaussians
