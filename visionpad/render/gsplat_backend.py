@@ -20,7 +20,7 @@ import importlib.util
 
 import torch
 
-from visionpad.render.constants import EPS2D, MIN_EXTENT_OPACITY, QUAT_NORM_EPS
+from visionpad.render.constants import EPS2D, QUAT_NORM_EPS
 
 GSPLAT_MAX_ALPHA = 0.999  # gsplat's kernels' clamp (RasterizeToPixels3DGSFwd.cu), for the tests and the docs
 
@@ -36,10 +36,9 @@ def rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, widt
     evaluated_pairs is 0 (gsplat does not report it)."""
     import gsplat
 
-    from visionpad.render.rasterize import RenderCounts, sane_gaussians
+    from visionpad.render.rasterize import RenderCounts, usable_gaussians
 
-    with torch.no_grad():
-        usable = (opacities >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opacities, colors)
+    usable = usable_gaussians(means, quats, scales, opacities, colors)
     u = usable[..., None]
     # skipped Gaussians: a unit quaternion, unit scale, zero opacity and colour, at the origin (gsplat culls them at
     # opacity < 1/255 in its projection; torch.where gives them zero gradient)

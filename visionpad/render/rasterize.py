@@ -229,6 +229,12 @@ def sane_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,
     return ok & (scales.abs().amax(-1) < SANE_LIMIT) & (colors.abs().amax(-1) < SANE_LIMIT)
 
 
+@torch.no_grad()
+def usable_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,...] -> [B,N] bool
+    """The Gaussians every backend renders: sane (:func:`sane_gaussians`) and able to reach one 8-bit level."""
+    return (opac >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opac, colors)
+
+
 def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [B,N], [B,N,D]
             viewmats, Ks,                         # [B,V,4,4], [B,V,3,3]
             width: int, height: int, near: float, far: float, use_compiled: bool = False) -> Projected:
@@ -237,9 +243,7 @@ def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [
     in the compiled CPU path (:func:`visionpad.render.compiled.project_pairs`), unless camera gradients are wanted."""
     V = viewmats.shape[1]
     dev = means.device
-    with torch.no_grad():
-        usable = (opac >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opac, colors)
-    b_idx, n_idx = torch.nonzero(usable, as_tuple=True)
+    b_idx, n_idx = torch.nonzero(usable_gaussians(means, quats, scales, opac, colors), as_tuple=True)
     Mg = b_idx.numel()
     if use_compiled and not (torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad)):
         pg, pv, m2d, cov2d, conic, z = compiled.project_pairs(means[b_idx, n_idx], quats[b_idx, n_idx],
@@ -410,11 +414,8 @@ def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
         _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
         return RenderOutput(*gsplat_backend.rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks,
                                                              width, height, near, far, backgrounds, tile_size))
-    if chosen == "cpp":
-        return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-                          tile_size, chunk, use_compiled=True)
     return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-                      tile_size, chunk)
+                      tile_size, chunk, use_compiled=chosen == "cpp")
 
 
 def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
