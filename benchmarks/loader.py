@@ -129,7 +129,7 @@ def _rate(ds) -> float:
 
 
 def inputs_table(a):
-    from visionpad.datasets.adjacent import REDUCED_DECODE_FLAG
+    from visionpad.datasets.frames import REDUCED_DECODE_FLAG, reduction
 
     history = tuple(int(h) for h in a.history.split(","))
     kw = dict(shuffle=False, verify="none", offsets=(-1, 1), history=history)
@@ -145,7 +145,9 @@ def inputs_table(a):
         for i in range(red.num_samples):
             rs = np.concatenate([red.cur_rows[i], red.adj_rows[i].reshape(-1), red.hist_rows[i].reshape(-1)])
             blobs.append([(np.frombuffer(bytes(red.src.jpeg(int(red.src.meta.shard[r]), int(red.src.meta.row[r]))),
-                                         np.uint8), REDUCED_DECODE_FLAG[red.reduction(r)]) for r in rs])
+                                         np.uint8), REDUCED_DECODE_FLAG[reduction(int(red.src.meta.width[r]),
+                                                                        int(red.src.meta.height[r]), (W, H))])
+                           for r in rs])
         r_full, r_red = _rate(full), _rate(red)
         t = time.perf_counter()
         for bl in blobs:

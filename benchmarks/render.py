@@ -18,12 +18,11 @@ import time
 
 import torch
 
-from tests.render.oracles import rasterize_with
 from benchmarks.common import decode, machine, peak_rss_mb, rig_cameras, rss_mb, run_isolated, voxel_gaussians
 from benchmarks.nerf_baseline import TinyField, volume_render
 
 from visionpad.render import rasterize
-from visionpad.render.reference import render_reference
+from visionpad.render.reference import rasterize_with, render_reference
 
 LO, HI = (-54.0, -54.0, -5.0), (54.0, 54.0, 3.0)
 
@@ -204,11 +203,9 @@ def backend_table(me):
 
 def stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks):
     """Median seconds of each rasterizer stage (forward) and of the whole backward, one scene."""
-    import importlib
+    from visionpad.render import _torch_impl, compiled
 
-    from visionpad.render.compiled import composite_tiles_compiled
-
-    R = importlib.import_module("visionpad.render.rasterize")  # the module (the package exports the function)
+    S = compiled.STAGES if backend == "cpp" else _torch_impl.TORCH_STAGES
 
     raw.requires_grad_(True)
     V = viewmats.shape[0]
@@ -219,17 +216,13 @@ def stage_times(W, H, dims, reps, tile, backend, centres, raw, viewmats, Ks):
         keep = o > 0
         m, q, s, o, c = m[keep], q[keep], s[keep], o[keep], c[keep]
         t1 = time.perf_counter()
-        pr = R.project(m[None], q[None], s[None], o[None], c[None], viewmats[None], Ks[None], W, H, 0.1, 100.0,
-                       use_compiled=backend == "cpp")
+        pr = S.project(m[None], q[None], s[None], o[None], c[None], viewmats[None], Ks[None], W, H, 0.1, 100.0)
         t2 = time.perf_counter()
-        tl = R.bin_to_tiles(pr, W, H, tile, V, use_compiled=backend == "cpp")
+        tl = S.bin_to_tiles(pr, W, H, tile, V)
         t3 = time.perf_counter()
-        if backend == "cpp":
-            acc, T, _ = composite_tiles_compiled(pr, tl, tile)
-        else:
-            acc, T, _ = R.composite_tiles(pr, tl, tile, 32)
+        acc, T, _ = S.composite_tiles(pr, tl, tile, 32)
         t4 = time.perf_counter()
-        color, depth, alpha = R.assemble_images(acc, T, tl, 1, V, W, H, tile)
+        color, depth, alpha = _torch_impl.assemble_images(acc, T, tl, 1, V, W, H, tile)
         t5 = time.perf_counter()
         (color.mean() + depth.mean() * 1e-3 + alpha.mean()).backward()
         t6 = time.perf_counter()

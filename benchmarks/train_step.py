@@ -26,14 +26,14 @@ from benchmarks.common import machine, peak_rss_mb, rss_mb
 
 from visionpad.config import make_config
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader
+from visionpad.datasets import Boxes
 from visionpad.losses.pretrain import pretrain_losses
-from visionpad.model import VisionPAD
+from visionpad.train import build
+from visionpad.train.recipe import to_device
 
 
 def batches(ds, dev):
     """Batches on ``dev`` forever (the dataset restarts when it ends)."""
-    from visionpad.train.loop import to_device
-
     while True:
         for batch in StreamingLoader(ds):
             yield to_device(batch, dev)
@@ -44,7 +44,7 @@ def one(preset, shards, steps):
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
-    model = VisionPAD(cfg).to(dev).train()
+    model = build.pretrain_model(cfg).to(dev).train()
     ds = AdjacentFrameDataset(shards, batch_size=1, verify="none", augment=AugmentConfig(mask_ratio=cfg.mask_ratio))
     times = {k: [] for k in ("data", "backbone", "view_transform", "decoder_render", "warp_render", "losses", "backward",
                              "total")}
@@ -79,7 +79,7 @@ def one(preset, shards, steps):
         with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
             out = model(batch)
             sync(); t2 = time.perf_counter()
-            L = pretrain_losses(cfg, batch, out)
+            L = pretrain_losses(build.loss_spec(cfg), batch, out)
         sync(); t3 = time.perf_counter()
         L["total"].backward()
         sync(); t4 = time.perf_counter()
@@ -102,15 +102,13 @@ def one(preset, shards, steps):
 
 def one_detection(preset, shards, steps):
     from visionpad.detection.targets import batch_targets
-    from visionpad.model.detector import Detector
-    from visionpad.train.finetune import build_finetune_dataset
 
     cfg = make_config(preset, ["task=detection", "init=scratch", "bev_flip=true", "bev_rot_deg=10"])
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
-    model = Detector(cfg).to(dev).train()
-    ds = build_finetune_dataset(cfg, shards, 0, 1, verify="none")
+    model = build.detector(cfg).to(dev).train()
+    ds = build.dataset(cfg, shards, "train", fields=(Boxes(),), verify="none")
     times = {k: [] for k in ("data", "encoder", "head", "losses", "backward", "total")}
     base = rss_mb()
     it = batches(ds, dev)

@@ -1,8 +1,11 @@
-"""Streaming adjacent-frame samples from VisionPAD shards (see :class:`AdjacentFrameDataset`)."""
+"""Streaming adjacent-frame samples from VisionPAD shards (see :class:`AdjacentFrameDataset`); per-task extras in
+:mod:`visionpad.datasets.fields`."""
 
-from visionpad.datasets.adjacent import AdjacentFrameDataset, ResumeMismatch
-from visionpad.datasets.augment import AugmentConfig
-from visionpad.datasets.collate import collate
-from visionpad.datasets.loader import StreamingLoader
+from .adjacent import AdjacentFrameDataset, ResumeMismatch
+from .augment import AugmentConfig
+from .collate import collate
+from .fields import Boxes, LidarDepth, LidarPoints, Occupancy
+from .loader import StreamingLoader
 
-__all__ = ["AdjacentFrameDataset", "AugmentConfig", "ResumeMismatch", "StreamingLoader", "collate"]
+__all__ = ["AdjacentFrameDataset", "AugmentConfig", "Boxes", "LidarDepth", "LidarPoints", "Occupancy",
+           "ResumeMismatch", "StreamingLoader", "collate"]

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from torch.utils.data import DataLoader
 
-from visionpad.datasets.adjacent import AdjacentFrameDataset
 from visionpad import threads
-from visionpad.datasets.collate import collate
+
+from .adjacent import AdjacentFrameDataset
+from .collate import collate
 
 
 class StreamingLoader:

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from visionpad.prep import object_store
-from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME
+from visionpad.shards import store
+from visionpad.shards.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME, ShardIndex, ShardRecord
 
 logger = logging.getLogger(__name__)
 
@@ -29,39 +29,39 @@ def default_staging(uri: str) -> Path:
     return base / "prep-staging" / hashlib.sha256(uri.encode()).hexdigest()[:16]
 
 
-def _on_store(fs, root: str, shard: dict, done_bytes: bytes) -> bool:
-    if object_store.read_bytes(fs, f"{root}/{shard['name']}.done.json") != done_bytes:
+def _on_store(fs, root: str, shard: ShardRecord, done_bytes: bytes) -> bool:
+    if store.read_bytes(fs, f"{root}/{shard.name}.done.json") != done_bytes:
         return False
-    for f in shard["files"].values():
-        info = object_store.retry("stat", lambda p=f"{root}/{f['file']}": fs.get_file_info(p))
-        if info.type != pafs.FileType.File or info.size != f["bytes"]:
+    for f in shard.files.values():
+        info = store.retry("stat", lambda p=f"{root}/{f.file}": fs.get_file_info(p))
+        if info.type != pafs.FileType.File or info.size != f.bytes:
             return False
     return True
 
 
-def publish(staging: Path, fs, root: str, index: dict, progress=None) -> dict:
+def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> dict:
     """Upload ``staging`` (a complete shard folder whose index is ``index``) to ``root`` on ``fs``.
     Returns counts: shards uploaded / kept, objects removed."""
     uploaded = kept = 0
     names = set()
-    for sh in index["shards"]:
-        names.add(sh["name"])
-        done = staging / f"{sh['name']}.done.json"
+    for sh in index.shards:
+        names.add(sh.name)
+        done = staging / f"{sh.name}.done.json"
         if _on_store(fs, root, sh, done.read_bytes()):
             kept += 1
             continue
-        for f in sh["files"].values():
-            object_store.upload_file(fs, staging / f["file"], f"{root}/{f['file']}")
-        object_store.upload_file(fs, done, f"{root}/{done.name}")
+        for f in sh.files.values():
+            store.upload_file(fs, staging / f.file, f"{root}/{f.file}")
+        store.upload_file(fs, done, f"{root}/{done.name}")
         uploaded += 1
         if progress:
-            progress(sh["name"])
+            progress(sh.name)
     for name in (REJECTED_NAME, OCC_MISSING_NAME, INDEX_NAME):  # the index last
-        object_store.upload_file(fs, staging / name, f"{root}/{name}")
+        store.upload_file(fs, staging / name, f"{root}/{name}")
     removed = 0
-    for name in object_store.list_names(fs, root):
+    for name in store.list_names(fs, root):
         if name.startswith("shard-") and name.split(".", 1)[0] not in names:
-            object_store.retry(f"delete {root}/{name}", lambda p=f"{root}/{name}": fs.delete_file(p))
+            store.retry(f"delete {root}/{name}", lambda p=f"{root}/{name}": fs.delete_file(p))
             removed += 1
     logger.info("published %s: %d shard(s) uploaded, %d already there, %d stale object(s) removed", root, uploaded,
                 kept, removed)

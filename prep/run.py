@@ -12,13 +12,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
-from visionpad.prep import schema
-from visionpad.prep.errors import PrepError
-from visionpad.prep.errors import ShardError
-from visionpad.prep.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME, filesystem
-from visionpad.prep.publish import default_staging, publish
-from visionpad.prep.scan import load_nuscenes, scan
-from visionpad.prep.shard_writer import write_shard
+from visionpad.shards import schema, store
+from visionpad.shards.errors import ShardError
+from visionpad.shards.index import (OCC_MISSING_NAME, REJECTED_NAME, FileRecord, OccupancyInfo, ShardIndex,
+                                    ShardRecord, Source, write_index)
+
+from .errors import PrepError
+from .publish import default_staging, publish
+from .scan import load_nuscenes, scan
+from .shard_writer import write_shard
 
 logger = logging.getLogger(__name__)
 PREFLIGHT_SHOW = 5
@@ -132,7 +134,7 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
     """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish."""
     t0 = time.time()
     try:
-        out_fs, out_root, out_local = filesystem(opt.out)
+        out_fs, out_root, out_local = store.filesystem(opt.out)
     except ShardError as e:
         raise PrepError(f"--out: {e}") from None
     dataroot = Path(opt.dataroot).resolve()
@@ -194,23 +196,18 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
-    shards = [{"name": r["name"], "scenes": r["scenes"], "scene_names": r["scene_names"], "files": r["files"]}
-              for r in results]
-    index = {
-        "schema_version": schema.SCHEMA_VERSION,
-        "source": {"dataroot": str(dataroot), "version": opt.version, "split": opt.split},
-        "options": {k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers")},
-        "pixel_centre_convention": "opencv (integer coordinates are pixel centres)",
-        "num_scenes": len(scenes),
-        "num_images": sum(s["files"]["cams"]["rows"] for s in shards),
-        "num_keyframes": sum(s["files"]["keyframes"]["rows"] for s in shards),
-        "num_rejected": len(rejected),
-        "occupancy": None if not opt.occ_root else {
-            "format": "occ3d-nuscenes", "root": str(resolve_occ_root(opt.occ_root)),
-            "labelled_keyframes": sum(res.get("occ_labelled", 0) for res in results), "missing_keyframes": len(occ_missing)},
-        "shards": shards,
-    }
-    atomic_write_json(out / INDEX_NAME, index)
+    shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
+                               {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
+    index = ShardIndex(
+        source=Source(str(dataroot), opt.version, opt.split),
+        options={k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers")},
+        num_scenes=len(scenes), num_images=sum(s.files["cams"].rows for s in shards),
+        num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
+        occupancy=None if not opt.occ_root else OccupancyInfo(
+            "occ3d-nuscenes", str(resolve_occ_root(opt.occ_root)),
+            sum(res.get("occ_labelled", 0) for res in results), len(occ_missing)),
+        shards=shards)
+    write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:
         logger.info("removed %d shard file(s) of an earlier prep that the new index does not list", stale)
@@ -222,11 +219,10 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
             raise PrepError(f"--out {opt.out}: upload failed ({e}); the staged shards in {out} are kept, and a "
                             "re-run resumes the upload") from None
         shutil.rmtree(out)
-    nbytes = sum(f["bytes"] for s in shards for f in s["files"].values())
-    summary = {"scenes": len(scenes), "shards": len(shards), "images": index["num_images"],
-               "keyframes": index["num_keyframes"], "rejected": len(rejected), "bytes": nbytes,
+    summary = {"scenes": len(scenes), "shards": len(shards), "images": index.num_images,
+               "keyframes": index.num_keyframes, "rejected": len(rejected), "bytes": sum(s.nbytes() for s in shards),
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
-               "occ_labelled": index["occupancy"]["labelled_keyframes"] if opt.occ_root else 0,
+               "occ_labelled": index.occupancy.labelled_keyframes if index.occupancy else 0,
                "occ_missing": len(occ_missing), "published": published}
     logger.debug("prep done: %s", summary)
     return summary

@@ -18,8 +18,9 @@ import numpy as np
 
 from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
-from visionpad.prep.errors import PrepError
-from visionpad.prep.index import resolve_split
+from visionpad.shards.splits import resolve_split
+
+from .errors import PrepError
 
 logger = logging.getLogger(__name__)
 
@@ -48,14 +49,6 @@ def load_nuscenes(dataroot: str, version: str):
             return NuScenes(version=version, dataroot=str(root), verbose=False)
     except (AssertionError, FileNotFoundError, KeyError, IndexError, json.JSONDecodeError, Exception) as e:
         raise PrepError(f"nuscenes-devkit could not load {version} from {dataroot}: {type(e).__name__}: {e}") from e
-
-
-def split_scene_names(nusc, split: str | None) -> set[str] | None:
-    """Scene names of a devkit split, or of a name in dataroot/version/splits.json (``index.resolve_split``)."""
-    try:
-        return resolve_split(split, nusc.dataroot, nusc.version)
-    except ValueError as e:
-        raise PrepError(str(e)) from None
 
 
 def _pose(rec) -> list[float]:
@@ -145,7 +138,7 @@ def scan_scene(nusc, scene) -> SceneRecords:
 
 def scan(nusc, split: str | None) -> list[SceneRecords]:
     """Every scene (of ``split``) in name order."""
-    names = split_scene_names(nusc, split)
+    names = resolve_split(split, nusc.dataroot, nusc.version)
     scenes = sorted((s for s in nusc.scene if names is None or s["name"] in names), key=lambda s: s["name"])
     if not scenes:
         raise PrepError(f"no scene of split {split!r} in {nusc.dataroot}/{nusc.version}")

@@ -21,9 +21,11 @@ import numpy as np
 import pyarrow as pa
 
 from visionpad.io_utils import fsync_dir, tmp_path_for
-from visionpad.prep import jpeg, schema
-from visionpad.prep.errors import PrepError
-from visionpad.prep.streaming import Arena, HashingSink, will_need
+from visionpad.shards import schema
+
+from . import jpeg
+from .errors import PrepError
+from .streaming import Arena, HashingSink, will_need
 
 ARENAS = 2                    # batches in flight: one written and hashed while the next is read (3 measured no faster)
 WILLNEED_BATCHES = 3          # batches announced to the kernel ahead of the one being read

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from visionpad.prep.errors import PrepError
+from .errors import PrepError
 
 ARENA_INITIAL_BYTES = 16 << 20
 SYNC_EVERY_BYTES = 16 << 20   # start write-back early so the final fsync has little left to do

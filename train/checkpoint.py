@@ -1,7 +1,6 @@
 """Checkpoints: written atomically (temp + fsync + rename), holding everything an exact resume needs, and
 checksummed: the file is ``MAGIC``, the sha256 of the payload in hex, a newline, then the ``torch.save``
-payload; loading verifies it, so a flipped or truncated byte is refused instead of resumed from. Files
-written before the checksum (a bare torch zip) still load."""
+payload; loading verifies it, so a flipped or truncated byte is refused instead of resumed from."""
 
 from __future__ import annotations
 
@@ -13,14 +12,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from visionpad.config import Config
+from visionpad.config import upgrade_dict
 from visionpad.io_utils import atomic_write_bytes
 
 MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 
-# Config keys that may differ when resuming (they bound or observe the run, not its maths).
-RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "nonfinite_patience",
-                     "raster_backend"}  # torch and cpp agree to rounding, gsplat wherever alpha <= 0.99 (tests/render)
+# Config keys that may differ when resuming (they bound or observe the run, not its maths); raster_backend: torch
+# and cpp agree to rounding, gsplat wherever alpha <= 0.99 (tests/render)
+RESUMABLE_CHANGES = {"max_steps", "log_every", "preview_every", "ckpt_every", "num_workers", "threads",
+                     "nonfinite_patience", "raster_backend"}
 
 
 class ResumeError(ValueError):
@@ -54,12 +54,11 @@ def load_checkpoint(path: Path) -> dict:
     if not path.exists():
         raise ResumeError(f"no checkpoint at {path}")
     data = path.read_bytes()
-    if data.startswith(MAGIC):
-        head, _, payload = data.partition(b"\n")
-        if hashlib.sha256(payload).hexdigest().encode() != head[len(MAGIC):]:
-            raise ResumeError(f"{path}: sha256 of the checkpoint does not match its header (corrupt or truncated file)")
-    else:
-        payload = data  # written before checksums existed
+    if not data.startswith(MAGIC):
+        raise ResumeError(f"{path} is not a VisionPAD checkpoint (no {MAGIC.decode().strip()} header)")
+    head, _, payload = data.partition(b"\n")
+    if hashlib.sha256(payload).hexdigest().encode() != head[len(MAGIC):]:
+        raise ResumeError(f"{path}: sha256 of the checkpoint does not match its header (corrupt or truncated file)")
     try:
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
     except Exception as e:  # a foreign file
@@ -74,10 +73,8 @@ def check_finite(state_dict: dict, path) -> None:
 
 
 def check_compatible(saved_cfg: dict, cfg: dict) -> None:
-    """Refuse to resume under another configuration. A key the checkpoint lacks was added to Config
-    later, with a default that keeps the earlier behaviour, so it counts as that default (as
-    ``config_from_dict`` reads it)."""
-    saved_cfg = {**Config().to_dict(), **saved_cfg}
+    """Refuse to resume under another configuration (the saved one read as ``config.upgrade_dict`` reads it)."""
+    saved_cfg = upgrade_dict(saved_cfg)
     diff = sorted(k for k in set(saved_cfg) | set(cfg) if k not in RESUMABLE_CHANGES and saved_cfg.get(k) != cfg.get(k))
     if diff:
         lines = ", ".join(f"{k}: checkpoint {saved_cfg.get(k)!r} vs now {cfg.get(k)!r}" for k in diff)

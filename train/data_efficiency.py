@@ -26,14 +26,25 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from visionpad.config import make_config
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, cached_json
+from visionpad.shards.index import INDEX_NAME, read_index
+from visionpad.synth import SynthOptions, generate
+
+from ..prep import PrepOptions, run_prep
+from . import build
+from .checkpoint import load_checkpoint, save_checkpoint
+from .demo import DEMO_LOSS_PRESET, DEMO_RECIPE, _synth_done
+from .evaluate import evaluate
+from .evaluate_detection import evaluate_detection
+from .evaluate_occupancy import evaluate_occupancy
+from .finetune import run_finetune
+from .pretrain import run_pretrain
+from .report import machine_description
 
 logger = logging.getLogger(__name__)
-# the demo's pre-training recipe: from scratch on 2 cores the released code's weights, no input masking
-PRETRAIN_RECIPE = ("mask_ratio=0",)
-PRETRAIN_LOSS_PRESET = "released-code"
 TP_COLUMNS = (("mATE", "trans_err"), ("mASE", "scale_err"), ("mAOE", "orient_err"), ("mAVE", "vel_err"),
               ("mAAE", "attr_err"))
 TASKS = ("detection", "occupancy")
@@ -74,20 +85,6 @@ class ExperimentOptions:
 
 
 def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
-    from visionpad.model import VisionPAD
-    from visionpad.prep import PrepOptions, run_prep
-    from visionpad.synth import SynthOptions, generate
-    from visionpad.train.checkpoint import save_checkpoint
-    from visionpad.train.demo import _synth_done
-    from visionpad.train.evaluate import evaluate
-    from visionpad.train.evaluate_detection import evaluate_detection
-    from visionpad.train.evaluate_occupancy import evaluate_occupancy
-    from visionpad.train.finetune import run_finetune
-    from visionpad.train.pretrain import run_pretrain
-    from visionpad.train.report import machine_description
-
-    import torch
-
     stage = stage or (lambda s: logger.info("%s", s))
     if opt.task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {opt.task!r}")
@@ -104,8 +101,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
         stage(f"synth: {opt.scenes} scenes x {opt.seconds} s, all detection classes, v1.0-trainval"
               + (", Occ3D labels" if occupancy else ""))
         generate(sopt)
-    index = shards / "index.json"
-    if not index.exists() or (occupancy and not json.loads(index.read_text()).get("occupancy")):
+    if not (shards / INDEX_NAME).exists() or (occupancy and read_index(shards).occupancy is None):
         stage("prep")
         run_prep(PrepOptions(dataroot=str(root), version="v1.0-trainval", out=str(shards), workers=opt.workers,
                              shard_size_mb=8.0, occ_root=str(root / "gts") if occupancy else None))
@@ -113,12 +109,10 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     # -- pre-training once, on every train scene, no labels
     t0 = time.time()
     pcfg = make_config("cpu-tiny", ["train_split=train", f"max_steps={opt.pretrain_steps}",
-                                    f"schedule_steps={opt.pretrain_steps}", "seed=0", *PRETRAIN_RECIPE],
-                       loss_preset=PRETRAIN_LOSS_PRESET)
+                                    f"schedule_steps={opt.pretrain_steps}", "seed=0", *DEMO_RECIPE],
+                       loss_preset=DEMO_LOSS_PRESET)
     pt_dir = out / "pretrain"
     pt_last = pt_dir / "checkpoints" / "last.pt"
-    from visionpad.train.checkpoint import load_checkpoint
-
     if pt_last.exists() and load_checkpoint(pt_last)["step"] >= opt.pretrain_steps:
         stage(f"pretrain: finished, kept ({pt_last})")
     else:
@@ -128,7 +122,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     torch.manual_seed(pcfg.seed)
     untrained = out / "pretrain_untrained.pt"
     if not untrained.exists():
-        save_checkpoint(untrained, {"model": VisionPAD(pcfg).state_dict(), "config": pcfg.to_dict()})
+        save_checkpoint(untrained, {"model": build.pretrain_model(pcfg).state_dict(), "config": pcfg.to_dict()})
     depth = {k: cached_json(out / f"depth_{k}.json", lambda c=c: evaluate(c, str(shards), split="val"))
              for k, c in (("untrained", untrained), ("pretrained", pt_last))}
     timing["pretrain_s"] = time.time() - t0
@@ -142,9 +136,9 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                 rd = out / "finetune" / tag
                 sched = [f"epochs={opt.epochs}"] if opt.schedule == "epochs" else [f"max_steps={opt.steps}",
                                                                                   f"schedule_steps={opt.steps}"]
-                cfg = make_config("cpu-tiny", [*PRETRAIN_RECIPE, f"task={opt.task}",
+                cfg = make_config("cpu-tiny", [*DEMO_RECIPE, f"task={opt.task}",
                                                f"init={pt_last if init == 'pretrained' else 'scratch'}",
-                                               f"labels={frac}", f"seed={seed}", "train_split=train", "preview_every=0",
+                                               f"subset={frac}", f"seed={seed}", "train_split=train", "preview_every=0",
                                                "log_every=20", *sched, *opt.finetune_overrides])
 
                 def one(cfg=cfg, rd=rd, tag=tag):

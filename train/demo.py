@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import time
@@ -13,21 +12,30 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.io_utils import atomic_write_json
-from visionpad.model import VisionPAD
-from visionpad.prep import PrepOptions, run_prep
+from visionpad.losses.pretrain import pretrain_losses
 from visionpad.synth import SynthOptions, generate
 from visionpad.synth import gt as synth_gt
-from visionpad.train.checkpoint import save_checkpoint
-from visionpad.train.evaluate import evaluate
-from visionpad.train.pretrain import run_pretrain
-from visionpad.train.report import machine_description, plot_losses, write_report
+
+from ..datasets import StreamingLoader
+from ..prep import PrepOptions, run_prep
+from ..prep.run import format_summary
+from . import build
+from .checkpoint import save_checkpoint
+from .evaluate import evaluate, load_model
+from .pretrain import run_pretrain
+from .previews import compare_grids, preview_grid, write_png
+from .report import machine_description, plot_losses, write_report
 
 logger = logging.getLogger(__name__)
 
 
-# No backbone-input masking in the demo: the paper's 32 px patches at 160x90 hide 30 % of each image in
-# 4-5 blocks of 1/15 of the frame (at the paper's 1600x900 they are 1/1450), and from scratch in 1200 steps
-# that costs depth: held-out AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (RESULTS.md).
+# The pre-training recipe from scratch on 2 CPU cores, of the demo and the data-efficiency experiment:
+# * the public code's loss weights (0.15, 0.1, 10, smoothness 1e-3): the photometric term must dominate for geometry
+#   to appear within minutes (README, RESULTS.md);
+# * no backbone-input masking: the paper's 32 px patches at 160x90 hide 30 % of each image in 4-5 blocks of 1/15 of
+#   the frame (at the paper's 1600x900 they are 1/1450), and from scratch in 1200 steps that costs depth: held-out
+#   AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (RESULTS.md).
+DEMO_LOSS_PRESET = "released-code"
 DEMO_RECIPE = ("mask_ratio=0",)
 
 
@@ -40,11 +48,9 @@ class DemoOptions:
     height: int = 90
     cross_traffic: int = 0               # vehicles per scene on a crossing side street (synth option)
     seed: int = 0
-    steps: int = 1200                    # 10.5-14.5 min on 2 cores; AbsRel ratio 0.473 / 0.520 / 0.478 (seeds 0-2)
+    steps: int = 1200                    # AbsRel ratio 0.473 / 0.520 / 0.478 (seeds 0-2, RESULTS.md)
     workers: int = 2
-    # From scratch on 2 CPU cores the photometric term must dominate for geometry to appear within
-    # minutes; the public code's weights (0.15, 0.1, 10, smoothness 1e-3) do that (README, RESULTS.md).
-    loss_preset: str = "released-code"
+    loss_preset: str = DEMO_LOSS_PRESET
     overrides: tuple = ()
 
 
@@ -52,10 +58,7 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     readme = synth_gt.readme_path(root)
     if not readme.exists():
         return False
-    # options added later default to the value that reproduces worlds written before them
-    # (worlds written before the occ3d option have no gts/)
-    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), "occ3d": False,
-             **json.loads(readme.read_text())["options"]}
+    saved = json.loads(readme.read_text())["options"]
     mine = json.loads(json.dumps(asdict(opt)))
     same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
     return same(saved) == same(mine)
@@ -81,22 +84,15 @@ class _NoBar:
 
 def heldout_before_after(out: Path, checkpoints, shards: str, split: str) -> Path:
     """The first sample of ``split`` (never trained on) previewed by each checkpoint, side by side."""
-    from visionpad.datasets import StreamingLoader
-    from visionpad.losses.pretrain import pretrain_losses
-    from visionpad.train.evaluate import load_model
-    from visionpad.train.previews import compare_grids, preview_grid, write_png
-    from visionpad.train.pretrain import build_dataset
-
     grids = []
     for name, ck in checkpoints:
         model, cfg = load_model(ck)
-        ds = build_dataset(dataclasses.replace(cfg, train_split=split, mask_ratio=0.0, bev_rot_deg=0.0), shards, 0, 1)
-        ds.shuffle = False
+        ds = build.dataset(cfg, shards, "view", split=split)
         batch = next(iter(StreamingLoader(ds)))
         with torch.no_grad():
             o = model(batch)
             diag = {}
-            pretrain_losses(cfg, batch, o, diag)
+            pretrain_losses(build.loss_spec(cfg), batch, o, diag)
             o = {**o, **diag}  # the photometric residual, for the picture
         grids.append(preview_grid(batch, o, cfg, ds.channels, f"{name}: held-out {batch['scene_name'][0]} "
                                                                f"{batch['sample_token'][0][:8]}"))
@@ -108,8 +104,6 @@ def heldout_before_after(out: Path, checkpoints, shards: str, split: str) -> Pat
 def run_demo(opt: DemoOptions, on_stage=None, on_step=None, bar=None) -> dict:
     """``on_stage(text)`` gets one line per stage; ``bar(desc, total, unit)`` makes each stage's progress bar
     (tqdm's signature) when that stage starts; ``on_step`` is called after every training step."""
-    from visionpad.prep.run import format_summary
-
     out = Path(opt.out)
     stage = on_stage or (lambda s: logger.info("%s", s))
     make_bar = bar or (lambda desc, total, unit: _NoBar())
@@ -138,7 +132,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None, bar=None) -> dict:
                                    f"seed={opt.seed}", *DEMO_RECIPE] + list(opt.overrides), loss_preset=opt.loss_preset)
     run_dir = out / "run"
     torch.manual_seed(cfg.seed)
-    save_checkpoint(out / "untrained.pt", {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})
+    save_checkpoint(out / "untrained.pt", {"model": build.pretrain_model(cfg).state_dict(), "config": cfg.to_dict()})
     last = run_dir / "checkpoints" / "last.pt"
     resume = last.exists()
     b = make_bar("pretrain", opt.steps, "step")

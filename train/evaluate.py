@@ -4,26 +4,26 @@ rendered-image PSNR/L1, and voxel velocity end-point error against annotated box
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from visionpad.config import config_from_dict
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.datasets.splits import trained_scenes_scored
+from visionpad.geometry.lidar import T_cam_lidar, lidar_depth_map
 from visionpad.geometry.voxels import voxel_centres
-from visionpad.model import VisionPAD
 from visionpad.render import covered_depth
 from visionpad.synth import gt as synth_gt
-from visionpad.train.checkpoint import ResumeError, check_finite, load_checkpoint
-from visionpad.geometry.lidar import T_cam_lidar, lidar_depth_map
-from visionpad.train.metrics import DepthAccumulator, points_in_box, psnr
+
+from ..datasets import Boxes, LidarPoints, StreamingLoader
+from . import build
+from .init import load_trained
+from .metrics import DepthAccumulator, points_in_box, psnr
+from .run_folder import trained_scenes_scored
 
 logger = logging.getLogger(__name__)
 MIN_EVAL_DEPTH_M = 0.5
 MOVING_MPS = 0.5  # boxes faster than this are dynamic for the velocity metric
 MIN_COVERAGE_ALPHA = 1e-3  # a pixel with less rendered alpha has no depth (0, which the metrics cap at their minimum)
+EVAL_FIELDS = (LidarPoints(), Boxes())  # depth against LiDAR, velocity against the annotated boxes
 
 
 def default_max_depth(cfg) -> float:
@@ -34,14 +34,8 @@ def default_max_depth(cfg) -> float:
 
 
 def load_model(checkpoint, device="cpu"):
-    ck = load_checkpoint(Path(checkpoint))
-    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
-        raise ResumeError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
-    check_finite(ck["model"], checkpoint)
-    cfg = config_from_dict(ck["config"])
-    model = VisionPAD(cfg)
-    model.load_state_dict(ck["model"])
-    return model.to(device).eval(), cfg
+    """(VisionPAD in eval mode, config) of a pre-training checkpoint."""
+    return load_trained(checkpoint, "pretrain", device)
 
 
 def rendered_depth(out: dict) -> np.ndarray:
@@ -77,10 +71,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     """Depth, image and velocity metrics of a pre-training checkpoint on ``split``; ``progress()`` per sample."""
     model, cfg = load_model(checkpoint)
     max_depth = max_depth or default_max_depth(cfg)
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", with_lidar=True, with_boxes=True,
-                              split=split, decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
+    ds = build.dataset(cfg, shards, "evaluate", fields=EVAL_FIELDS, split=split)
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    gt_dir = synth_gt.images_dir(dataroot or ds.src.index["source"]["dataroot"])
+    gt_dir = synth_gt.images_dir(dataroot or ds.src.index.source.dataroot)
     has_gt = gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
     # the synthetic world's per-pixel velocity splits exact-GT pixels into static and moving ones

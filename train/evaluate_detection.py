@@ -14,24 +14,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.prep.index import read_index
-from visionpad.datasets.splits import default_splits, trained_scenes_scored
 from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
-from visionpad.io_utils import atomic_write_json
-from visionpad.model.detector import Detector
-from visionpad.io_utils import write_png
-from visionpad.train.detection_pictures import bev_picture, camera_picture, gt_as_detections
+from visionpad.io_utils import atomic_write_json, write_png
+from visionpad.shards.index import read_index
+from visionpad.shards.splits import default_splits, resolve_split
+
+from ..datasets import StreamingLoader
+from . import build
+from .detection_pictures import bev_picture, camera_picture, gt_as_detections
+from .init import load_trained
+from .run_folder import trained_scenes_scored
+from .tasks import DetectionTask
 
 logger = logging.getLogger(__name__)
 TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 
 
 def load_detector(checkpoint, device="cpu"):
-    from visionpad.train.init import load_finetuned
-
-    return load_finetuned(checkpoint, "detection", Detector, device)
+    return load_trained(checkpoint, "detection", device)
 
 
 def grid_reach_m(cfg) -> float:
@@ -43,8 +44,7 @@ def grid_reach_m(cfg) -> float:
 def predict(model, cfg, shards: str, split: str, max_samples: int | None = None, pictures: int = 0,
             picture_dir: Path | None = None, checkpoint=None, progress=None) -> dict:
     """{sample_token: [submission records]} over every key frame of ``split`` in the shards."""
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_boxes=True, 
-                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
+    ds = build.dataset(cfg, shards, "evaluate", fields=DetectionTask.fields, split=split)
     if checkpoint is not None:
         trained_scenes_scored(checkpoint, ds.scene_names)
     results = {}
@@ -71,8 +71,6 @@ def predict(model, cfg, shards: str, split: str, max_samples: int | None = None,
 
 
 def split_sample_tokens(nusc, split: str) -> list[str]:
-    from visionpad.prep.index import resolve_split
-
     names = resolve_split(split, nusc.dataroot, nusc.version)
     scene_name = {s["token"]: s["name"] for s in nusc.scene}
     return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
@@ -138,8 +136,8 @@ def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_di
     if split is None:
         raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_detection_{split}")
-    source = read_index(shards)["source"]
-    nusc = NuScenes(source["version"], dataroot or source["dataroot"], verbose=False)
+    source = read_index(shards).source
+    nusc = NuScenes(source.version, dataroot or source.dataroot, verbose=False)
     results = predict(model, cfg, shards, split, max_samples, pictures, out_dir / "pictures", checkpoint, progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     result_path = out_dir / "results_nusc.json"

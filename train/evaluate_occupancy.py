@@ -12,38 +12,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
-from visionpad.datasets.splits import default_splits, trained_scenes_scored
-from visionpad.io_utils import atomic_write_json
-from visionpad.model.occupancy import OccupancyModel, occ_points_in_ref
-from visionpad.occupancy.classes import FREE, OCC3D_CLASSES, OCC3D_DIMS, SEMANTIC_CLASSES, occ3d_voxel_centres
+from visionpad.io_utils import atomic_write_json, write_png
+from visionpad.model.occupancy import predict_semantics
+from visionpad.occupancy.classes import OCC3D_CLASSES, SEMANTIC_CLASSES, occ3d_voxel_centres
 from visionpad.occupancy.metrics import OccupancyMetric
+from visionpad.shards.splits import default_splits
+
+from ..datasets import StreamingLoader
+from . import build
+from .init import load_trained
+from .occupancy_pictures import camera_side_by_side, side_by_side
+from .run_folder import trained_scenes_scored
+from .tasks import OccupancyTask
 
 logger = logging.getLogger(__name__)
-PREDICT_CHUNK = 131072  # voxels classified per call (memory: chunk x hidden floats)
 
 
 def load_occupancy_model(checkpoint, device="cpu"):
-    from visionpad.train.init import load_finetuned
-
-    return load_finetuned(checkpoint, "occupancy", OccupancyModel, device)
-
-
-@torch.no_grad()
-def predict_semantics(model: OccupancyModel, feats: torch.Tensor,   # [1, hidden, X, Y, Z]
-                      T_ref_occ: torch.Tensor,                        # [1, 4, 4]
-                      centres: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:  # [P, 3] Occ3D grid frame
-    """(labels uint8 [200, 200, 16], inside bool [200, 200, 16]): the argmax class of every Occ3D voxel whose
-    centre lies inside the model's grid, free elsewhere."""
-    pts = occ_points_in_ref(T_ref_occ, centres)[0]
-    inside = model.occ_head.inside(pts)
-    pred = torch.full((len(pts),), FREE, dtype=torch.uint8)
-    idx = torch.nonzero(inside)[:, 0]
-    for a in range(0, len(idx), PREDICT_CHUNK):
-        i = idx[a:a + PREDICT_CHUNK]
-        logits = model.occ_head.classify_points(feats, pts[i][None])[0]
-        pred[i.cpu()] = logits.argmax(-1).to(torch.uint8).cpu()
-    return pred.reshape(OCC3D_DIMS).numpy(), inside.reshape(OCC3D_DIMS).cpu().numpy()
+    return load_trained(checkpoint, "occupancy", device)
 
 
 @torch.no_grad()
@@ -51,16 +37,12 @@ def evaluate_occupancy(checkpoint, shards: str, split: str | None = None, out_di
                        pictures: int = 4, progress=None) -> dict:
     """Score every labelled key frame of ``split`` (default: the version's val split); writes OUT/metrics.json
     and OUT/pictures/*.png (OUT defaults to RUN/eval_occupancy_<split>)."""
-    from visionpad.io_utils import write_png
-    from visionpad.train.occupancy_pictures import camera_side_by_side, side_by_side
-
     model, cfg = load_occupancy_model(checkpoint)
     split = split or default_splits(shards)[1]
     if split is None:
         raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_occupancy_{split}")
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, with_occupancy=True, 
-                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
+    ds = build.dataset(cfg, shards, "evaluate", fields=OccupancyTask.fields, split=split)
     trained_scenes_scored(checkpoint, ds.scene_names)
     centres = torch.from_numpy(occ3d_voxel_centres().reshape(-1, 3).astype(np.float32))
     whole, reach = OccupancyMetric(), OccupancyMetric()

@@ -8,9 +8,12 @@ from pathlib import Path
 
 import torch
 
-from visionpad.config import Config
-from visionpad.model.encoder import ENCODER_FIELDS, ENCODER_PREFIXES
-from visionpad.train.checkpoint import check_finite, load_checkpoint
+from visionpad.config import Config, config_from_dict, upgrade_dict
+from visionpad.model.encoder import ENCODER_PREFIXES
+
+from . import build
+from .build import ENCODER_FIELDS
+from .checkpoint import ResumeError, check_finite, load_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -24,10 +27,13 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     checkpoint keys left out (decoder, velocity head, ...), which are logged. Refused with InitError when
     the encoder's configuration differs (``ENCODER_FIELDS``), when an encoder key is missing on either
     side, or when a shape differs."""
-    ck = load_checkpoint(Path(checkpoint))
+    try:
+        ck = load_checkpoint(Path(checkpoint))
+    except ResumeError as e:  # unreadable, foreign or corrupt: --init refuses it
+        raise InitError(str(e)) from None
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise InitError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
-    saved = {**Config().to_dict(), **ck["config"]}
+    saved = upgrade_dict(ck["config"])
     mine = cfg.to_dict()
     norm = lambda v: tuple(v) if isinstance(v, list) else v
     diff = [f for f in ENCODER_FIELDS if norm(saved.get(f)) != norm(mine[f])]
@@ -54,17 +60,17 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     return dropped
 
 
-def load_finetuned(checkpoint, task: str, model_cls, device="cpu"):
-    """(model in eval mode, config) of a ``task`` fine-tune checkpoint; ValueError for another task's."""
-    from visionpad.config import config_from_dict
-
+def load_trained(checkpoint, task: str, device="cpu"):
+    """(model of ``task`` in eval mode, config) of a checkpoint; InitError for another task's (a pre-training
+    checkpoint for ``task="pretrain"``, a fine-tune's for its task)."""
     ck = load_checkpoint(Path(checkpoint))
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise InitError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
     cfg = config_from_dict(ck["config"])
     if cfg.task != task:
-        raise ValueError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a {task} fine-tune")
+        what = "pre-training checkpoint" if task == "pretrain" else f"{task} fine-tune"
+        raise InitError(f"{checkpoint}: a {cfg.task!r} checkpoint, not a {what}")
     check_finite(ck["model"], checkpoint)
-    model = model_cls(cfg)
+    model = build.model(cfg)
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg

@@ -11,7 +11,9 @@ import torch
 from visionpad.geometry.camera import scale_K
 from visionpad.occupancy.classes import FREE, OCC3D_CLASSES, OCC3D_COLORS_RGB, OCC3D_VOXEL_M, occ3d_voxel_centres
 from visionpad.io_utils import write_png
-from visionpad.train.detection_pictures import CAMERA_PICTURE_SCALE, FONT
+from visionpad.model.occupancy import predict_semantics
+
+from .detection_pictures import CAMERA_PICTURE_SCALE, FONT
 
 BEV_PIXELS_PER_VOXEL = 3
 BACKGROUND_BGR = (30, 30, 30)
@@ -102,8 +104,6 @@ def camera_side_by_side(image_rgb, K, T_cam_occ, pred, gt, channel: str) -> np.n
 
 def write_training_preview(path, batch: dict, out: dict, model, centres: torch.Tensor) -> None:
     """Training preview: BEV of batch element 0, current prediction beside the ground truth."""
-    from visionpad.train.evaluate_occupancy import predict_semantics
-
     pred, _ = predict_semantics(model, out["occ_features"][:1].detach(), batch["T_ref_occ"][:1], centres)
     gt = batch["occupancy"]["semantics"][0].cpu().numpy()
     mask = batch["occupancy"]["mask_camera"][0].cpu().numpy()

@@ -10,18 +10,19 @@ import cv2
 import numpy as np
 import torch
 
-from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.io_utils import atomic_write_bytes
 from visionpad.render import covered_depth
-from visionpad.train.evaluate import MIN_COVERAGE_ALPHA, load_model
+
+from ..datasets import StreamingLoader
+from . import build
+from .evaluate import MIN_COVERAGE_ALPHA, load_model
 
 
 @torch.no_grad()
 def render_export(checkpoint, shards: str, out: str, split: str | None = None, max_samples: int | None = None,
                   progress=None) -> int:
     model, cfg = load_model(checkpoint)
-    ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(1,), missing="mask", split=split, 
-                              decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets())
+    ds = build.dataset(cfg, shards, "evaluate", split=split)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     index = ["token,channel,timestamp_us,scene_name,sample_token,png,npy"]

@@ -3,16 +3,25 @@
 Presets: ``paper`` (the paper's scale; GPU), ``light`` (a single-GPU scale), ``cpu-tiny``
 (trains in minutes on 2 CPU cores, on the synthetic world). Loss-weight presets: ``paper``
 (0.5, 1, 1) and ``released-code`` (0.15, 0.1, 10), the weights of the public rebuttal code.
+
+The config is read in one place, ``visionpad.train.build``, which gives every module and loss the plain
+settings it uses; nothing below the training recipes holds a Config. Renamed keys keep working with a one-line
+notice (``RENAMED``); a config saved before a key existed reads it as the default that reproduces the earlier
+behaviour (``ADDED``), and nothing else is filled in.
 """
 
 from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
+import logging
 from dataclasses import dataclass, fields
 
+from visionpad.io_utils import atomic_write_json
+from visionpad.render.constants import BACKENDS as RASTER_BACKENDS
 
-RASTER_BACKENDS = ("auto", "torch", "cpp", "gsplat")  # visionpad.render.backends explains each
+logger = logging.getLogger(__name__)
 
 @dataclass
 class Config:
@@ -59,9 +68,6 @@ class Config:
     vel_isolated: bool = True              # the paper: L_vel trains only the velocity head; False = the public
                                            # code, where L_vel also reaches the volume and the decoder
     warp_offset: int = 1                   # adjacent frame rendered from the warped volume
-    w_vel_sparsity: float = 0.0            # NOT in the paper (0 = its objective): L1 of the predicted velocity,
-                                           # a static-unless-shown prior (self-supervised scene flow); trains only
-                                           # the velocity head when vel_isolated
     warp_per_camera: bool = False           # exact per-camera target times (V warps + V renders) vs one warp
                                             # at the reference camera's time (moving objects off by v * <=40 ms)
     # losses
@@ -70,22 +76,27 @@ class Config:
     w_vel: float = 1.0                     # weight of L_vel, L1 of the warped volume's render vs the adjacent frame
     w_pc: float = 1.0                      # weight of L_pc, the Monodepth2 photometric consistency
     w_smooth: float = 0.0                  # edge-aware smoothness of the mean-normalised disparity (Monodepth2)
-    w_spatial: float = 0.0                 # NOT in the paper (0 = its objective): photometric consistency between
-                                           # neighbouring cameras of the same frame (GaussianOcc / SurroundDepth);
-                                           # needs no static world, so it also constrains objects moving with the ego
     w_lidar_depth: float = 0.0             # the paper's C+L rows (0 = camera-only, its main setting): L1 between
                                            # the rendered depth (over the far plane) and the key frame's LiDAR points
                                            # projected into each camera, over pixels with a point (key frames only)
     ssim_weight: float = 0.85              # SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)
     pc_alpha_threshold: float = 0.5        # pixels with rendered alpha below this are left out of L_pc
     offsets: tuple = (-1, 1)               # adjacent camera sweeps that L_pc reprojects (-1 = previous, +1 = next)
+    # research terms, NOT in the paper (0 is its objective); measured without a gain here (RESULTS.md, Studies)
+    w_spatial: float = 0.0                 # photometric consistency between neighbouring cameras of the same frame
+                                           # (GaussianOcc / SurroundDepth); also constrains objects moving with the ego
+    w_vel_sparsity: float = 0.0            # L1 of the predicted velocity, a static-unless-shown prior (self-supervised
+                                           # scene flow); trains only the velocity head when vel_isolated
     # training
     seed: int = 0                          # initialisation, data order and augmentation
-    subset: float = 1.0                    # pre-training: fraction of the training scenes (nested, by scene)
-    subset_seed: int = 0                   # the scene order of those fractions
+    subset: float = 1.0                    # fraction of the training scenes (nested, by scene): pre-training's data,
+                                           # a fine-tune's labelled scenes (finetune --labels)
+    subset_seed: int = 0                   # the scene order of those fractions (sha256 of seed:scene_token)
     epochs: int = 12                       # passes over the training samples
     batch_size: int = 1                    # samples per step and process
     num_workers: int = 0                   # DataLoader worker processes per training process
+    threads: int = 0                       # CPU threads of torch per training process (--threads); 0 = the machine's
+                                           # cores shared out over ranks and loader workers (visionpad.threads)
     lr: float = 2e-3                        # cpu-tiny trains from scratch; light/paper use the paper's 2e-4
     backbone_lr_mult: float = 1.0           # paper: 0.1 (its backbone starts from ImageNet weights)
     weight_decay: float = 0.01             # AdamW weight decay
@@ -107,8 +118,6 @@ class Config:
     # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
     task: str = "pretrain"                  # pretrain | detection | occupancy
     init: str = ""                          # fine-tune: "scratch" or the pre-training checkpoint the encoder loads
-    labels: float = 1.0                     # fine-tune: fraction of the labelled training scenes (nested, by scene)
-    labels_seed: int = 0                    # the scene order of those fractions (sha256 of seed:scene_token)
     bev_flip: bool = False                  # fine-tune augmentation: random BEV mirror of x and/or y
     det_hidden: int = 64                    # channels of the BEV detection head
     det_top_k: int = 100                    # peaks decoded per sample (the devkit allows 500)
@@ -157,6 +166,23 @@ class ConfigError(ValueError):
     pass
 
 
+# renamed keys: old name -> new name (the old one is read with a one-line notice)
+RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
+# keys added after the first release, with the value that reproduces what a run saved before them did
+ADDED = {"threads": 0}
+_NOTICED: set = set()
+
+
+def _renamed(key: str) -> str:
+    new = RENAMED.get(key)
+    if new is None:
+        return key
+    if key not in _NOTICED:
+        _NOTICED.add(key)
+        logger.warning("config key %r is deprecated: it is now %r (the same nested scene fraction)", key, new)
+    return new
+
+
 def _coerce(f: dataclasses.Field, text: str):
     typ = f.type if isinstance(f.type, str) else f.type.__name__
     try:
@@ -191,15 +217,16 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
             raise ConfigError(f"unknown loss preset {loss_preset!r}; loss presets: {sorted(LOSS_PRESETS)}")
         cfg = dataclasses.replace(cfg, **LOSS_PRESETS[loss_preset])
     by_name = {f.name: f for f in fields(Config)}
-    changes = {}
+    changes, spelled = {}, {}
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not key=value")
         k, v = item.split("=", 1)
-        k = k.strip().replace("-", "_")
+        given = k.strip().replace("-", "_")
+        k = _renamed(given)
+        if k != given:
+            spelled[k] = given
         if k not in by_name:
-            import difflib
-
             # the key's initials (learning_rate -> lr), substrings (lr -> backbone_lr_mult), close spellings
             initials = "".join(w[0] for w in k.split("_") if w)
             close = list(dict.fromkeys([n for n in by_name if n == initials] +
@@ -208,15 +235,26 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
             raise ConfigError(f"unknown config key {k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
         changes[k] = _coerce(by_name[k], v.strip())
     cfg = dataclasses.replace(cfg, **changes)
-    validate(cfg)
+    try:
+        validate(cfg)
+    except ConfigError as e:  # name a renamed key as the user wrote it
+        msg = str(e)
+        for new, old in spelled.items():
+            msg = msg.replace(f"{new!r}", f"{new!r} (given as {old!r})")
+        raise ConfigError(msg) from None
     return cfg
+
+
+def override_keys(overrides) -> set[str]:
+    """The config keys that ``key=value`` overrides set (renamed keys under their current name)."""
+    return {_renamed(o.split("=", 1)[0].strip().replace("-", "_")) for o in overrides if "=" in o}
 
 
 POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
                  "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
                  "nonfinite_patience")
-NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "preview_every", "ckpt_every",
-                "seed", "subset_seed", "labels_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
+NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "threads", "preview_every",
+                "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
                 "w_occ_lovasz", "backbone_drop_path", "vt_convs", "det_min_radius")
 POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max")
@@ -271,21 +309,32 @@ def validate(cfg: Config) -> None:
         bad("occ_class_weights", "'enet' or 'none'")
     if not 0 < cfg.subset <= 1:
         bad("subset", "a fraction in (0, 1]")
-    if not 0 < cfg.labels <= 1:
-        bad("labels", "a fraction in (0, 1]")
     if not 0 < cfg.det_min_overlap < 1:
         bad("det_min_overlap", "in (0, 1)")
 
 
+def upgrade_dict(d: dict) -> dict:
+    """A saved config (config.json, a checkpoint's) in the current keys: renamed keys under their new names (a
+    fine-tune saved ``labels`` for what is now ``subset``), keys added since with their ``ADDED`` values."""
+    d = dict(d)
+    if "labels" in d:  # the earlier fine-tune fraction; pre-training runs kept theirs in subset
+        labels, labels_seed = d.pop("labels"), d.pop("labels_seed", 0)
+        if d.get("task", "pretrain") != "pretrain":
+            d["subset"], d["subset_seed"] = labels, labels_seed
+    return {**ADDED, **d}
+
+
 def config_from_dict(d: dict) -> Config:
+    """The Config of a saved dict (``upgrade_dict`` first); a missing or unknown key is a ConfigError."""
+    d = upgrade_dict(d)
     by_name = {f.name for f in fields(Config)}
-    unknown = set(d) - by_name
-    if unknown:
-        raise ConfigError(f"unknown config keys {sorted(unknown)}")
+    unknown, missing = set(d) - by_name, by_name - set(d)
+    if unknown or missing:
+        raise ConfigError("not a config of this toolkit: " + ", ".join(
+            x for x in (f"unknown keys {sorted(unknown)}" if unknown else "",
+                        f"missing keys {sorted(missing)}" if missing else "") if x))
     return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def save_config(cfg: Config, path) -> None:
-    from visionpad.io_utils import atomic_write_json
-
     atomic_write_json(path, cfg.to_dict())

@@ -9,7 +9,8 @@ threads, 27 s with one). The rule, per machine:
 * each of the ``LOCAL_WORLD_SIZE`` ranks (torchrun sets it) gets ``cores // ranks``;
 * each DataLoader worker runs one thread (torch sets that; ``before_workers`` limits OpenCV) and is taken from
   its rank's share, so the training process keeps ``max(1, share - workers)`` threads;
-* an explicit ``--threads N`` or ``OMP_NUM_THREADS`` is obeyed, with a warning when it oversubscribes the cores.
+* an explicit ``--threads N`` (config key ``threads`` of a training run) or ``OMP_NUM_THREADS`` is obeyed, with
+  a warning when it oversubscribes the cores.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import logging
 import os
 
 logger = logging.getLogger(__name__)
-REQUESTED: list[int] = []  # --threads N of this process (set by the CLI)
 
 
 def available_cores() -> int:
@@ -46,8 +46,6 @@ def plan(num_workers: int = 0, requested: int | None = None) -> tuple[int, str]:
     """(torch threads for this process, why). See the module docstring for the rule."""
     cores, ranks = available_cores(), local_ranks()
     share = max(1, cores // ranks)
-    if requested is None and REQUESTED:
-        requested = REQUESTED[-1]
     if requested is not None:
         n, why = requested, "--threads"
     elif os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:

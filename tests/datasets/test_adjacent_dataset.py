@@ -9,7 +9,8 @@ import torch
 from tests.devkit_helpers import T_devkit as T
 
 from visionpad.datasets import AdjacentFrameDataset, ResumeMismatch, StreamingLoader, collate
-from visionpad.prep.errors import ShardError
+from visionpad.shards.errors import ShardError
+from visionpad.datasets import Boxes, LidarPoints
 
 
 def tokens(loader_or_ds, n=None):
@@ -137,7 +138,7 @@ def test_equal_counts_across_ranks(shards):
 
 
 def test_collate_adds_batch_dim(shards):
-    ds = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", with_lidar=True, with_boxes=True)
+    ds = AdjacentFrameDataset(str(shards), shuffle=False, verify="none", fields=(LidarPoints(), Boxes()))
     it = iter(ds)
     b = collate([next(it), next(it)])
     assert b["images"].shape[0] == 2 and b["adjacent"][1]["T_camadj_cam"].shape[:2] == (2, len(ds.channels))
@@ -236,9 +237,10 @@ def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_pa
     size and mtime, so a second reader does not hash again, and a rewritten file is hashed and caught."""
     import shutil
 
-    import visionpad.prep.index as index
-    from visionpad.datasets.shards import ShardSource
-    from visionpad.prep.errors import ShardError
+    import visionpad.shards.verify as index
+    from visionpad.datasets.source import ShardSource
+    from visionpad.shards.errors import ShardError
+    from visionpad.shards.index import read_index
 
     folder = tmp_path / "s"
     shutil.copytree(shards, folder)
@@ -252,7 +254,7 @@ def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_pa
     monkeypatch.setattr(index, "sha256_file", counting)  # the checker's hashes only
     ShardSource(str(folder))
     first = calls["n"]
-    assert first == sum(len(sh["files"]) for sh in index.read_index(folder)["shards"])
+    assert first == sum(len(sh.files) for sh in read_index(folder).shards)
     import json as _json
 
     saved = _json.loads(index._cache_path().read_text())   # written once for the batch, for the next process

@@ -13,6 +13,7 @@ from visionpad.detection.submission import SubmissionError, boxes_to_global, che
 from visionpad.detection.targets import box_targets
 from visionpad.io_utils import atomic_write_json
 from visionpad.train.evaluate_detection import score_submission, split_sample_tokens
+from visionpad.datasets import Boxes
 
 # a fine grid (0.25 m cells) so that no two boxes share a cell: the round trip is then exact
 FINE = ((-24.0, -24.0, -1.0), (24.0, 24.0, 7.0), (192, 192, 4))
@@ -20,7 +21,7 @@ REACH_M = 23.0  # the devkit measures range from the LIDAR_TOP ego pose, the gri
 
 
 def _val(det_shards):
-    return AdjacentFrameDataset(str(det_shards), shuffle=False, offsets=(), split="val", with_boxes=True)
+    return AdjacentFrameDataset(str(det_shards), shuffle=False, offsets=(), split="val", fields=(Boxes(),))
 
 
 def test_boxes_come_in_the_cam_front_ego_frame(det_shards, det_nusc):

@@ -93,7 +93,7 @@ def _yawed_camera(yaw_deg, lateral):
 
 def test_spatial_consistency_low_at_true_depth_and_grows_with_scale_error():
     from visionpad.config import make_config
-    from visionpad.losses.pretrain import spatial_photometric_loss
+    from visionpad.losses.research import spatial_photometric_loss
 
     scene = world.make_scene(np.random.default_rng(5), 4.0, seed=5)
     xy, yaw = scene.ego_pose(1.0)
@@ -107,7 +107,8 @@ def test_spatial_consistency_low_at_true_depth_and_grows_with_scale_error():
         out = {"target": torch.stack(imgs)[None], "T_ref_cam": torch.tensor(np.stack(cams), dtype=torch.float32)[None],
                "K_render": torch.tensor(K, dtype=torch.float32).expand(1, 3, 3, 3),
                "expected_depth": torch.where(ok, depth * scale, torch.full_like(depth, 1e3)), "alpha": ok.float()}
-        return float(spatial_photometric_loss(make_config("cpu-tiny"), out))
+        c = make_config("cpu-tiny")
+        return float(spatial_photometric_loss(out, c.near, c.far, c.ssim_weight, c.pc_alpha_threshold))
 
     losses = {s: loss(s) for s in (0.7, 0.85, 1.0, 1.2, 1.5)}
     assert losses[1.0] < 0.05 and losses[1.0] < 0.6 * min(losses[0.85], losses[1.2])  # measured 0.038 vs 0.072

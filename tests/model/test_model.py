@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from visionpad.config import ConfigError, make_config
+from visionpad.config import make_config
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader
 from visionpad.losses.pretrain import pretrain_losses
-from visionpad.model import VisionPAD
 from visionpad.model.backbone import ConvNeXt
+from visionpad.train import build
 
 TINY = ["input_size=(64,36)", "render_size=(48,27)", "grid_dims=(16,16,4)", "voxel_channels=16", "feat_channels=16",
         "vel_hidden=16", "gs_hidden=32"]
@@ -22,7 +22,7 @@ def batch(shards):
 def _model(extra=()):
     torch.manual_seed(0)
     cfg = make_config("cpu-tiny", TINY + list(extra))
-    return cfg, VisionPAD(cfg).train()
+    return cfg, build.pretrain_model(cfg).train()
 
 
 def test_forward_backward_shapes_finite(batch):
@@ -32,7 +32,7 @@ def test_forward_backward_shapes_finite(batch):
     assert out["color"].shape == (B, V, 3, 27, 48) and out["depth"].shape == (B, V, 1, 27, 48)
     assert out["volume"].shape == (B, 16, 16, 16, 4) and out["velocity"].shape == (B, 2, 16, 16, 4)
     assert out["warped_color"].shape == (B, V, 3, 27, 48)
-    L = pretrain_losses(cfg, batch, out)
+    L = pretrain_losses(build.loss_spec(cfg), batch, out)
     assert set(L) == {"total", "img", "vel", "pc"} and all(torch.isfinite(v) for v in L.values())
     L["total"].backward()
     for n, p in m.named_parameters():
@@ -42,7 +42,7 @@ def test_forward_backward_shapes_finite(batch):
 @pytest.mark.parametrize("per_camera", [False, True])
 def test_velocity_loss_updates_only_the_velocity_head(batch, per_camera):
     cfg, m = _model([f"warp_per_camera={per_camera}"])
-    L = pretrain_losses(cfg, batch, m(batch))
+    L = pretrain_losses(build.loss_spec(cfg), batch, m(batch))
     L["vel"].backward(retain_graph=True)
     vel_grads = [p.grad for p in m.velocity_head.parameters()]
     assert any(g is not None and g.abs().sum() > 0 for g in vel_grads)
@@ -61,7 +61,7 @@ def test_velocity_sparsity_is_the_mean_speed_and_trains_only_the_velocity_head(b
     with torch.no_grad():  # a non-zero head, so the L1 has a value and a gradient
         m.velocity_head.mlp[-1].bias.copy_(torch.tensor([0.3, -0.2]))
     out = m(batch)
-    L = pretrain_losses(cfg, batch, out)
+    L = pretrain_losses(build.loss_spec(cfg), batch, out)
     v = out["velocity"].detach()
     brute = sum(abs(float(x)) for x in v.flatten()) / v.numel()
     assert float(L["vel_sparsity"].detach()) == pytest.approx(brute, rel=1e-5)
@@ -73,12 +73,12 @@ def test_velocity_sparsity_is_the_mean_speed_and_trains_only_the_velocity_head(b
         for n, p in mod.named_parameters():
             assert p.grad is None or (p.grad == 0).all(), f"{name}.{n} got gradient from the sparsity term"
     cfg0, m0 = _model()
-    assert "vel_sparsity" not in pretrain_losses(cfg0, batch, m0(batch))  # off by default: the paper's objective
+    assert "vel_sparsity" not in pretrain_losses(build.loss_spec(cfg0), batch, m0(batch))  # off by default: the paper's objective
 
 
 def test_velocity_loss_reaches_the_whole_model_when_not_isolated(batch):
     cfg, m = _model(["vel_isolated=false"])
-    L = pretrain_losses(cfg, batch, m(batch))
+    L = pretrain_losses(build.loss_spec(cfg), batch, m(batch))
     L["vel"].backward()
     for name, mod in (("backbone", m.backbone), ("view_transform", m.view_transform), ("decoder", m.decoder),
                       ("velocity_head", m.velocity_head)):
@@ -113,7 +113,7 @@ def test_ablation_switches(batch):
     for extra, keys in ((["use_velocity=false", "use_photometric=false", "opacity_filter=false"], {"img"}),
                         (["use_velocity=false"], {"img", "pc"}), (["use_photometric=false"], {"img", "vel"})):
         cfg, m = _model(extra)
-        L = pretrain_losses(cfg, batch, m(batch))
+        L = pretrain_losses(build.loss_spec(cfg), batch, m(batch))
         assert set(L) - {"total"} == keys
 
 
@@ -143,33 +143,18 @@ def test_timm_state_dict_loads():
     assert [o.shape[1] for o in outs] == list(dims) and [o.shape[-1] for o in outs] == [16, 8, 4, 2]
 
 
-def test_config_presets_and_overrides(tmp_path):
-    cfg = make_config("cpu-tiny", ["lr=1e-3", "grid_dims=(8,8,2)", "use_velocity=false"], loss_preset="released-code")
-    assert cfg.lr == 1e-3 and cfg.grid_dims == (8, 8, 2) and cfg.use_velocity is False
-    assert (cfg.w_img, cfg.w_vel, cfg.w_pc, cfg.w_smooth) == (0.15, 0.1, 10.0, 0.001)
-    assert (make_config("paper").w_img, make_config("paper").grid_dims) == (0.5, (180, 180, 5))
-    with pytest.raises(ConfigError, match="unknown config key 'lrr'"):
-        make_config("cpu-tiny", ["lrr=1"])
-    with pytest.raises(ConfigError, match=r"'learning_rate' \(did you mean lr\?\)"):  # the initials
-        make_config("cpu-tiny", ["learning_rate=1e-3"])
-    with pytest.raises(ConfigError, match=r"did you mean weight_decay\?"):  # the closest spelling
-        make_config("cpu-tiny", ["weightdecay=0"])
-    with pytest.raises(ConfigError, match="expects int"):
-        make_config("cpu-tiny", ["epochs=abc"])
-    with pytest.raises(ConfigError, match="unknown preset"):
-        make_config("huge")
 
 
 def test_paper_and_light_presets_construct():
     for p, n_min in (("light", 25e6), ("paper", 45e6)):
-        m = VisionPAD(make_config(p))
+        m = build.pretrain_model(make_config(p))
         assert sum(x.numel() for x in m.backbone.parameters()) > n_min
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_paper_forward_on_gpu():
     cfg = make_config("paper")
-    m = VisionPAD(cfg).cuda().eval()
+    m = build.pretrain_model(cfg).cuda().eval()
     B, V = 1, 6
     batch = {"images": torch.rand(B, V, 3, 900, 1600, device="cuda"), "K": torch.eye(3, device="cuda").expand(B, V, 3, 3).clone(),
              "T_ego_cam": torch.eye(4, device="cuda").expand(B, V, 4, 4).clone(),

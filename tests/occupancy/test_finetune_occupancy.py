@@ -8,10 +8,11 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.model.encoder import ENCODER_PREFIXES
-from visionpad.model.occupancy import OccupancyModel, occ_points_in_ref
+from visionpad.model.occupancy import occ_points_in_ref
 from visionpad.occupancy import classes as oc
 from visionpad.train.finetune import run_finetune
 from visionpad.train.init import InitError, load_encoder
+from visionpad.train import build
 
 from tests.train.test_finetune import TINY, _pretrain_checkpoint, check_exact_resume, losses
 
@@ -25,7 +26,7 @@ def occ_cfg(extra=(), steps=4, init="scratch", schedule=16):
 
 def test_head_samples_the_volume_at_the_occ3d_voxel_centres():
     cfg = occ_cfg()
-    m = OccupancyModel(cfg).eval()
+    m = build.occupancy_model(cfg).eval()
     head = m.occ_head
     T = torch.eye(4)[None]
     T[0, :3, 3] = torch.tensor([0.5, -0.3, 0.0])
@@ -48,16 +49,16 @@ def test_head_samples_the_volume_at_the_occ3d_voxel_centres():
 
 def test_init_loads_the_encoder_into_the_occupancy_model(tmp_path):
     pre = _pretrain_checkpoint(tmp_path / "pt.pt")
-    m = OccupancyModel(occ_cfg())
+    m = build.occupancy_model(occ_cfg())
     torch.manual_seed(99)
-    m = OccupancyModel(occ_cfg())
+    m = build.occupancy_model(occ_cfg())
     load_encoder(m, tmp_path / "pt.pt", occ_cfg())
     for k, v in pre.state_dict().items():
         if k.startswith(ENCODER_PREFIXES):
             assert torch.equal(m.state_dict()[k], v), k
     _pretrain_checkpoint(tmp_path / "other.pt", ["voxel_channels=16"])
     with pytest.raises(InitError, match="voxel_channels"):
-        load_encoder(OccupancyModel(occ_cfg()), tmp_path / "other.pt", occ_cfg())
+        load_encoder(build.occupancy_model(occ_cfg()), tmp_path / "other.pt", occ_cfg())
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ from visionpad.datasets import AdjacentFrameDataset, AugmentConfig
 from visionpad.occupancy import classes as oc
 from visionpad.occupancy.labels import OccLabels, labels_path, read_labels, write_labels
 from visionpad.prep import PrepError, PrepOptions, run_prep
+from visionpad.datasets import Boxes, Occupancy
 
 
 def _keyframes(nusc):
@@ -40,7 +41,7 @@ def test_hand_written_occ3d_folder_round_trips_exactly(det_root, det_nusc, tmp_p
     assert [m["sample_token"] for m in missing] == [kfs[0][1]]
     idx = json.loads((out / "index.json").read_text())
     assert idx["occupancy"]["labelled_keyframes"] == len(kfs) - 1 and idx["occupancy"]["root"] == str(gts)
-    ds = AdjacentFrameDataset(str(out), offsets=(), with_occupancy=True, shuffle=False)
+    ds = AdjacentFrameDataset(str(out), offsets=(), fields=(Occupancy(),), shuffle=False)
     assert ds.num_samples == len(kfs) - 1
     want_counts = np.zeros(oc.NUM_CLASSES, np.int64)
     for smp in ds:
@@ -81,12 +82,12 @@ def test_hand_written_occ3d_folder_round_trips_exactly(det_root, det_nusc, tmp_p
 
 def test_shards_without_labels_are_refused_for_occupancy(det_shards):
     with pytest.raises(ValueError, match="no key frame with Occ3D labels .*--occ-root"):
-        AdjacentFrameDataset(str(det_shards), offsets=(), with_occupancy=True)
+        AdjacentFrameDataset(str(det_shards), offsets=(), fields=(Occupancy(),))
 
 
 def test_synthetic_labels_sit_on_the_boxes_and_move_with_the_augmentation(occ_shards, det_root):
     aug = AugmentConfig(bev_rot_deg=30.0, bev_flip=True)
-    ds = AdjacentFrameDataset(str(occ_shards), offsets=(), with_occupancy=True, with_boxes=True, augment=aug,
+    ds = AdjacentFrameDataset(str(occ_shards), offsets=(), fields=(Occupancy(), Boxes()), augment=aug,
                               shuffle=False, seed=5)
     ctr = oc.occ3d_voxel_centres()
     checked = 0

@@ -9,7 +9,8 @@ import pyarrow as pa
 from pyquaternion import Quaternion
 
 from visionpad.prep import PrepOptions, run_prep
-from visionpad.prep.index import read_index, verify
+from visionpad.shards.index import read_index
+from visionpad.shards.verify import verify
 
 
 def _write(root, version):
@@ -62,7 +63,7 @@ def test_foreign_dataroot(tmp_path):
     assert summary["images"] == 22 and summary["keyframes"] == 3 and verify(out) == []
     nusc = NuScenes("v1.0-trainval", str(root), verbose=False)
     idx = read_index(out)
-    with pa.memory_map(str(out / idx["shards"][0]["files"]["cams"]["file"]), "r") as src:
+    with pa.memory_map(str(out / idx.shards[0].files["cams"].file), "r") as src:
         rows = pa.ipc.open_file(src).read_all().to_pylist()
     assert [r["channel"] for r in rows[:1]] == ["CAM_FRONT"]
     for r in rows:
@@ -71,6 +72,6 @@ def test_foreign_dataroot(tmp_path):
         M[:3, :3] = Quaternion(rec["rotation"]).rotation_matrix
         M[:3, 3] = rec["translation"]
         np.testing.assert_allclose(np.reshape(r["T_global_ego"], (4, 4)), M, atol=1e-12)
-    with pa.memory_map(str(out / idx["shards"][0]["files"]["keyframes"]["file"]), "r") as src:
+    with pa.memory_map(str(out / idx.shards[0].files["keyframes"].file), "r") as src:
         kf = pa.ipc.open_file(src).read_all().to_pylist()
     assert all(k["lidar_token"] == "" and k["num_points"] == 0 for k in kf)

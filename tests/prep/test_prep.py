@@ -14,8 +14,9 @@ from tests.devkit_helpers import T_devkit
 
 from visionpad.cli.main import main as cli_main
 from visionpad.prep import PrepError, PrepOptions, run_prep
-from visionpad.prep.dump import iter_dump
-from visionpad.prep.index import read_index, verify
+from visionpad.shards.dump import iter_dump
+from visionpad.shards.index import read_index
+from visionpad.shards.verify import verify
 from visionpad.synth.gt import GT_DIR
 
 
@@ -24,8 +25,8 @@ from visionpad.synth.gt import GT_DIR
 def read_table(folder, kind):
     idx = read_index(folder)
     tables = []
-    for sh in idx["shards"]:
-        with pa.memory_map(str(folder / sh["files"][kind]["file"]), "r") as src:
+    for sh in idx.shards:
+        with pa.memory_map(str(folder / sh.files[kind].file), "r") as src:
             tables.append(pa.ipc.open_file(src).read_all())
     return pa.concat_tables(tables)
 
@@ -81,7 +82,7 @@ def test_no_pair_crosses_a_scene(shards):
             if nb:
                 assert scene_of[nb] == r["scene_token"]
     idx = read_index(shards)
-    seen = [t for sh in idx["shards"] for t in sh["scenes"]]
+    seen = [t for sh in idx.shards for t in sh.scenes]
     assert len(seen) == len(set(seen))  # whole scenes per shard
 
 
@@ -171,7 +172,7 @@ def test_split_filter_uses_devkit_splits(synth_root, tmp_path):
 
     run_prep(PrepOptions(dataroot=str(synth_root), out=str(tmp_path / "v"), split="mini_val"))
     idx = read_index(tmp_path / "v")
-    names = {n for sh in idx["shards"] for n in sh["scene_names"]}
+    names = {n for sh in idx.shards for n in sh.scene_names}
     assert names == set(create_splits_scenes()["mini_val"])
 
 
@@ -233,26 +234,13 @@ def test_a_split_of_the_dataroots_splits_json_works_in_prep_and_the_dataset_alik
     run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "all")))
     run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "mine"), split="my_split"))
     idx = read_index(tmp_path / "mine")
-    assert sorted(n for sh in idx["shards"] for n in sh["scene_names"]) == mine
+    assert sorted(n for sh in idx.shards for n in sh.scene_names) == mine
     ds = AdjacentFrameDataset(str(tmp_path / "all"), offsets=(), split="my_split", verify="size")
     assert sorted(ds.scene_names) == mine
     with pytest.raises(ValueError, match="unknown split 'nosuch': not a devkit split .* nor in .*splits.json"):
         AdjacentFrameDataset(str(tmp_path / "all"), offsets=(), split="nosuch", verify="size")
 
 
-def test_malformed_index_is_one_error(shards, tmp_path):
-    import shutil
-
-    from visionpad.datasets.shards import ShardSource
-    from visionpad.prep.errors import ShardError
-
-    bad = tmp_path / "bad"
-    shutil.copytree(shards, bad)
-    for text, msg in (('{"schema_version": "visionpad-shards/2", "shards": ', "not valid JSON"),
-                      ("[1, 2]", "not a shard index"), ('{"schema_version": "visionpad-shards/2"}', "not a shard index")):
-        (bad / "index.json").write_text(text)
-        with pytest.raises(ShardError, match=msg):
-            ShardSource(str(bad))
 
 
 def test_reprep_with_fewer_shards_leaves_only_listed_files_and_out_must_be_a_folder(synth_root, tmp_path):
@@ -261,10 +249,10 @@ def test_reprep_with_fewer_shards_leaves_only_listed_files_and_out_must_be_a_fol
     many = sorted(p.name for p in out.glob("shard-*.arrow"))
     run_prep(PrepOptions(dataroot=str(synth_root), out=str(out)))                         # one shard
     idx = read_index(out)
-    listed = {f["file"] for sh in idx["shards"] for f in sh["files"].values()}
+    listed = {f.file for sh in idx.shards for f in sh.files.values()}
     left = {p.name for p in out.glob("shard-*.arrow")}
     assert len(many) > 2 and left == listed and len(left) == 2
-    assert {p.name.split(".")[0] for p in out.glob("shard-*.done.json")} == {sh["name"] for sh in idx["shards"]}
+    assert {p.name.split(".")[0] for p in out.glob("shard-*.done.json")} == {sh.name for sh in idx.shards}
     (tmp_path / "file").write_text("x")
     with pytest.raises(PrepError, match="is a file, not a folder"):
         run_prep(PrepOptions(dataroot=str(synth_root), out=str(tmp_path / "file")))

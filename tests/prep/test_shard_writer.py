@@ -8,12 +8,12 @@ import pytest
 import visionpad.prep.shard_writer as sw
 import visionpad.prep.streaming as st
 from visionpad.prep import PrepError, PrepOptions, run_prep
-from visionpad.prep.index import read_index
+from visionpad.shards.index import read_index
 
 
 def _shard_bytes(folder):
     idx = read_index(folder)
-    return {f["file"]: (folder / f["file"]).read_bytes() for sh in idx["shards"] for f in sh["files"].values()}
+    return {f.file: (folder / f.file).read_bytes() for sh in idx.shards for f in sh.files.values()}
 
 
 def test_tiny_arenas_and_one_reader_give_identical_bytes(synth_root, shards, tmp_path, monkeypatch):
@@ -30,11 +30,11 @@ def test_tiny_arenas_and_one_reader_give_identical_bytes(synth_root, shards, tmp
 
 def test_recorded_hash_and_size_are_the_files(shards):
     idx = read_index(shards)
-    for sh in idx["shards"]:
-        for f in sh["files"].values():
-            data = (shards / f["file"]).read_bytes()
-            assert len(data) == f["bytes"]
-            assert hashlib.sha256(data).hexdigest() == f["sha256"]
+    for sh in idx.shards:
+        for f in sh.files.values():
+            data = (shards / f.file).read_bytes()
+            assert len(data) == f.bytes
+            assert hashlib.sha256(data).hexdigest() == f.sha256
 
 
 def test_file_vanishing_after_preflight_is_a_clear_error(synth_root, tmp_path, monkeypatch):

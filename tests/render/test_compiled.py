@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from visionpad.render import backends, compiled, rasterize
+from visionpad.train import build
 from tests.render.helpers import random_scene
 
 
@@ -46,14 +47,14 @@ def _stage_scene():
 
 @needs_extension
 def test_compiled_projection_equals_pytorch_forward_and_backward():
-    from visionpad.render.rasterize import project
+    from visionpad.render._torch_impl import TORCH_STAGES
 
     means, quats, scales, opac, colors, viewmats, Ks, W, H = _stage_scene()
     g = torch.Generator().manual_seed(3)
     res = {}
     for use in (False, True):
         params = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
-        pr = project(*params, viewmats, Ks, W, H, 0.2, 50.0, use_compiled=use)
+        pr = (compiled.STAGES if use else TORCH_STAGES).project(*params, viewmats, Ks, W, H, 0.2, 50.0)
         g.manual_seed(3)
         w = [torch.randn(t.shape, generator=g, dtype=t.dtype) for t in (pr.m2d, pr.conic, pr.feat, pr.opac)]
         loss = sum((t * wt).sum() for t, wt in zip((pr.m2d, pr.conic, pr.feat, pr.opac), w))
@@ -88,7 +89,7 @@ def test_compiled_projection_gradcheck():
 @needs_extension
 @pytest.mark.parametrize("tile", [3, 4, 8])
 def test_compiled_binning_equals_pytorch(tile):
-    from visionpad.render.rasterize import bin_to_tiles, project
+    from visionpad.render._torch_impl import bin_to_tiles, project
 
     for scene in (_stage_scene(), random_scene(13, N=16, V=2, W=12, H=10, ties=True)):
         means, quats, scales, opac, colors, viewmats, Ks, W, H = scene
@@ -97,7 +98,7 @@ def test_compiled_binning_equals_pytorch(tile):
                                                                                 viewmats, Ks))
         pr = project(means, quats, scales, opac, colors, viewmats, Ks, W, H, 0.2, 50.0)
         V = viewmats.shape[1]
-        a, c = bin_to_tiles(pr, W, H, tile, V), bin_to_tiles(pr, W, H, tile, V, use_compiled=True)
+        a, c = bin_to_tiles(pr, W, H, tile, V), compiled.bin_to_tiles(pr, W, H, tile, V)
         assert a.pairs.numel() > 0
         for name in ("pairs", "active", "counts", "starts"):
             assert torch.equal(getattr(a, name), getattr(c, name)), name
@@ -108,7 +109,6 @@ def test_compiled_binning_equals_pytorch(tile):
 def test_the_model_renders_and_learns_the_same_with_either_cpu_backend(shards):
     from visionpad.config import make_config
     from visionpad.datasets import AdjacentFrameDataset, collate
-    from visionpad.model import VisionPAD
 
     tiny = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
             "vel_hidden=8", "gs_hidden=16"]
@@ -116,7 +116,7 @@ def test_the_model_renders_and_learns_the_same_with_either_cpu_backend(shards):
     res = {}
     for be in ("torch", "cpp"):
         torch.manual_seed(0)
-        m = VisionPAD(make_config("cpu-tiny", tiny + [f"raster_backend={be}"])).eval()
+        m = build.pretrain_model(make_config("cpu-tiny", tiny + [f"raster_backend={be}"])).eval()
         o = m(batch)
         (o["color"].mean() + o["expected_depth"].mean() * 1e-2 + o["warped_color"].mean()).backward()
         res[be] = (o, {n: p.grad for n, p in m.named_parameters() if p.grad is not None})

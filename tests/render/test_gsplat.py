@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from visionpad.render import backends, compiled, rasterize
-from visionpad.render.rasterize import project
+from visionpad.render._torch_impl import project as torch_project
 
 from tests.render.helpers import random_scene
 
@@ -33,8 +33,9 @@ def test_projection_equals_gsplats_reference(use_compiled):
     g = torch.Generator().manual_seed(0)
     w = [torch.randn(3, 40, k, generator=g, dtype=means.dtype) for k in (2, 3, 1)]
     ours_p = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
+    project = compiled.project if use_compiled else torch_project
     pr = project(ours_p[0][None], ours_p[1][None], ours_p[2][None], opac[None], colors[None], viewmats[None], Ks[None],
-                 W, H, 0.2, 50.0, use_compiled=use_compiled)
+                 W, H, 0.2, 50.0)
     ref_p = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
     covars, _ = _quat_scale_to_covar_preci(ref_p[1], ref_p[2], compute_preci=False)
     _, m2d, depths, conics, _ = _fully_fused_projection(ref_p[0], covars, viewmats, Ks, W, H, eps2d=0.3,

@@ -7,11 +7,10 @@ import torch
 
 from visionpad.render import expected_depth, rasterize
 from visionpad.render.constants import MAX_ALPHA
-from visionpad.render.rasterize import CHUNK_BUCKETS, _chunk_alpha, composite_chunk
-from visionpad.render.reference import render_reference
+from visionpad.render._torch_impl import CHUNK_BUCKETS, _chunk_alpha, composite_chunk
+from visionpad.render.reference import composite_chunk_autograd, rasterize_with, render_reference
 
 from tests.render.helpers import random_scene
-from tests.render.oracles import composite_chunk_autograd, rasterize_with
 
 
 @pytest.fixture(autouse=True, params=["torch", "cpp"])

@@ -8,10 +8,10 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.geometry.voxels import warp_volume
-from visionpad.model import VisionPAD
 from visionpad.model.view_transform import sample_image_features
 from visionpad.render import rasterize
 from visionpad.train.pretrain import run_pretrain
+from visionpad.train import build
 
 BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
 
@@ -77,7 +77,7 @@ def test_model_networks_run_in_bf16_under_autocast(shards):
     cfg = make_config("cpu-tiny", ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)",
                                    "voxel_channels=8", "feat_channels=8", "vel_hidden=8", "gs_hidden=16"])
     torch.manual_seed(0)
-    model = VisionPAD(cfg)
+    model = build.pretrain_model(cfg)
     seen = {}
 
     def hook(module, inputs, output):

@@ -5,11 +5,12 @@ import pytest
 import torch
 
 from visionpad.config import make_config
-from visionpad.model import VisionPAD
 from visionpad.train.checkpoint import save_checkpoint
 from visionpad.geometry.lidar import lidar_depth_map
 from visionpad.train.metrics import DepthAccumulator, depth_errors, points_in_box
 from visionpad.synth.gt import occupancy_velocity_path
+from visionpad.datasets import Boxes, LidarPoints
+from visionpad.train import build
 
 
 def test_depth_errors_by_hand():
@@ -54,7 +55,7 @@ def ckpt(tmp_path_factory):
     cfg = make_config("cpu-tiny", TINY)
     torch.manual_seed(0)
     p = tmp_path_factory.mktemp("ck") / "m.pt"
-    save_checkpoint(p, {"model": VisionPAD(cfg).state_dict(), "config": cfg.to_dict()})
+    save_checkpoint(p, {"model": build.pretrain_model(cfg).state_dict(), "config": cfg.to_dict()})
     return p
 
 
@@ -88,8 +89,8 @@ def test_box_voxel_velocities_match_the_generators_occupancy(synth_root, shards)
     from visionpad.geometry.poses import invert_rigid_np
     from visionpad.train.evaluate import box_voxel_velocities
 
-    ds = AdjacentFrameDataset(str(shards), shuffle=False, offsets=(1,), missing="mask", with_boxes=True,
-                              with_lidar=True, verify="size")
+    ds = AdjacentFrameDataset(str(shards), shuffle=False, offsets=(1,), missing="mask",
+                              fields=(Boxes(), LidarPoints()), verify="size")
     checked = 0
     for batch in StreamingLoader(ds):
         z = np.load(occupancy_velocity_path(synth_root, batch['sample_token'][0]))

@@ -6,12 +6,12 @@ import pytest
 import torch
 
 from visionpad.config import ConfigError, make_config
-from visionpad.model import VisionPAD
-from visionpad.model.detector import Detector
 from visionpad.model.encoder import ENCODER_PREFIXES
 from visionpad.train.checkpoint import load_checkpoint, save_checkpoint
-from visionpad.train.finetune import build_finetune_dataset, run_finetune
+from visionpad.train.finetune import run_finetune
 from visionpad.train.init import InitError, load_encoder
+from visionpad.datasets import Boxes
+from visionpad.train import build
 
 TINY = ["input_size=(64,36)", "grid_dims=(24,24,4)", "voxel_channels=8", "feat_channels=8", "vel_hidden=8",
         "gs_hidden=16", "det_hidden=16", "warmup_steps=2", "log_every=1", "preview_every=3", "ckpt_every=100",
@@ -30,7 +30,7 @@ def losses(run):
 def _pretrain_checkpoint(path, extra=()):
     cfg = make_config("cpu-tiny", TINY + list(extra))
     torch.manual_seed(cfg.seed)
-    m = VisionPAD(cfg)
+    m = build.pretrain_model(cfg)
     save_checkpoint(path, {"model": m.state_dict(), "config": cfg.to_dict(), "step": 0})
     return m
 
@@ -42,7 +42,7 @@ def test_label_fractions_nest_and_never_hold_a_val_scene(det_shards):
     prev = set()
     sizes = []
     for f in (0.1, 0.25, 0.5, 1.0):
-        ds = build_finetune_dataset(det_cfg([f"labels={f}"]), str(det_shards), 0, 1)
+        ds = build.dataset(det_cfg([f"subset={f}"]), str(det_shards), "train", fields=(Boxes(),))
         names = set(ds.scene_names)
         assert prev <= names and not names & val
         prev = names
@@ -56,13 +56,13 @@ def test_scratch_starts_from_the_pretraining_seed_and_init_loads_every_encoder_k
     pre = _pretrain_checkpoint(tmp_path / "pt.pt")
     cfg = det_cfg()
     torch.manual_seed(cfg.seed)
-    scratch = Detector(cfg)
+    scratch = build.detector(cfg)
     enc = {k: v for k, v in pre.state_dict().items() if k.startswith(ENCODER_PREFIXES)}
     assert len(enc) > 20
     for k, v in enc.items():
         assert torch.equal(scratch.state_dict()[k], v), k
     torch.manual_seed(123)
-    other = Detector(cfg)
+    other = build.detector(cfg)
     assert not torch.equal(other.state_dict()["backbone.stem.0.weight"], enc["backbone.stem.0.weight"])
     dropped = load_encoder(other, tmp_path / "pt.pt", cfg)
     for k, v in enc.items():
@@ -73,15 +73,15 @@ def test_scratch_starts_from_the_pretraining_seed_and_init_loads_every_encoder_k
 def test_init_refuses_a_mismatched_or_foreign_checkpoint(tmp_path):
     _pretrain_checkpoint(tmp_path / "pt.pt", ["voxel_channels=16"])
     with pytest.raises(InitError, match=r"voxel_channels \(checkpoint 16, now 8\)"):
-        load_encoder(Detector(det_cfg()), tmp_path / "pt.pt", det_cfg())
+        load_encoder(build.detector(det_cfg()), tmp_path / "pt.pt", det_cfg())
     ck = load_checkpoint(tmp_path / "pt.pt")
     ck["config"]["voxel_channels"] = 8  # config says 8 but the tensors are 16 wide
     save_checkpoint(tmp_path / "lie.pt", ck)
     with pytest.raises(InitError, match="encoder shapes differ: view_transform"):
-        load_encoder(Detector(det_cfg()), tmp_path / "lie.pt", det_cfg())
+        load_encoder(build.detector(det_cfg()), tmp_path / "lie.pt", det_cfg())
     torch.save({"weights": 1}, tmp_path / "foreign.pt")
     with pytest.raises(InitError, match="not a VisionPAD checkpoint"):
-        load_encoder(Detector(det_cfg()), tmp_path / "foreign.pt", det_cfg())
+        load_encoder(build.detector(det_cfg()), tmp_path / "foreign.pt", det_cfg())
 
 
 @pytest.mark.slow
@@ -153,9 +153,10 @@ def test_checkpoints_are_checksummed_and_non_finite_ones_refused(tmp_path, shard
         (tmp_path / name).write_bytes(bad)
         with pytest.raises(ResumeError, match=rf"{name}: sha256 of the checkpoint does not match"):
             load_checkpoint(tmp_path / name)
-    # a checkpoint written before checksums (a bare torch file) still loads
+    # a file without the header (a bare torch file) is not a checkpoint of this toolkit
     torch.save(ck, tmp_path / "old.pt")
-    assert load_checkpoint(tmp_path / "old.pt")["step"] == 0
+    with pytest.raises(ResumeError, match="old.pt is not a VisionPAD checkpoint"):
+        load_checkpoint(tmp_path / "old.pt")
     # NaN weights: refused by --init, by evaluate, and by name
     ck["model"]["view_transform.out.0.weight" if "view_transform.out.0.weight" in ck["model"] else
                 next(k for k in ck["model"] if k.startswith("view_transform."))].fill_(float("nan"))
@@ -165,7 +166,7 @@ def test_checkpoints_are_checksummed_and_non_finite_ones_refused(tmp_path, shard
     with pytest.raises(ResumeError, match="NaN or inf"):
         load_model(tmp_path / "nan.pt")
     with pytest.raises(ResumeError, match="NaN or inf"):
-        load_encoder(Detector(det_cfg()), tmp_path / "nan.pt", det_cfg())
+        load_encoder(build.detector(det_cfg()), tmp_path / "nan.pt", det_cfg())
     rc = main(["evaluate", "--checkpoint", str(tmp_path / "flip.pt"), "--shards", str(shards)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("error: ") and "sha256" in err[-1]

@@ -7,8 +7,9 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.train.checkpoint import ResumeError, check_compatible, load_checkpoint
-from visionpad.train.loop import NonFiniteError
+from visionpad.train.recipe import NonFiniteError
 from visionpad.train.pretrain import run_pretrain
+import numpy as np
 
 TINY = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
         "vel_hidden=8", "gs_hidden=16", "warmup_steps=2", "log_every=1", "preview_every=2", "ckpt_every=100",
@@ -47,18 +48,20 @@ def test_resume_refused_for_incompatible_config(shards, tmp_path):
         run_pretrain(cfg_for(2), str(shards), str(run))
 
 
-def test_checkpoint_of_an_earlier_version_without_a_new_key_resumes():
+def test_checkpoint_without_a_key_added_since_resumes_and_other_gaps_are_refused():
     cfg = make_config("cpu-tiny").to_dict()
-    older = {k: v for k, v in cfg.items() if k != "w_vel_sparsity"}  # written before the key existed
+    older = {k: v for k, v in cfg.items() if k != "threads"}  # written before config.ADDED's key existed
     check_compatible(older, cfg)
-    with pytest.raises(ResumeError, match="w_vel_sparsity"):  # but a real change of it is refused
-        check_compatible(older, {**cfg, "w_vel_sparsity": 0.1})
+    with pytest.raises(ResumeError, match="w_vel_sparsity"):  # any other missing key is a difference
+        check_compatible({k: v for k, v in cfg.items() if k != "w_vel_sparsity"}, cfg)
+    with pytest.raises(ResumeError, match="w_vel_sparsity"):  # and a real change of it is refused
+        check_compatible(cfg, {**cfg, "w_vel_sparsity": 0.1})
     with pytest.raises(ResumeError, match="mask_ratio"):
         check_compatible(cfg, {**cfg, "mask_ratio": 0.0})
 
 
 def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
-    import visionpad.train.pretrain as tp
+    import visionpad.train.tasks.pretrain as tp
 
     real = tp.pretrain_losses
     calls = {"n": 0}
@@ -104,3 +107,18 @@ def test_every_gaussian_filtered_out_is_a_skipped_step_not_a_crash(shards, tmp_p
     rows = [json.loads(l) for l in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(r["skipped"] for r in rows)  # the stopping step itself raises before its record
     assert (tmp_path / "r" / "checkpoints" / "last.pt").exists()
+
+
+def test_pretrain_with_lidar_depth_trains_the_term(shards, tmp_path):
+    from visionpad.train.pretrain import run_pretrain
+
+    tiny = ["input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,3)", "voxel_channels=8", "feat_channels=8",
+            "vel_hidden=8", "gs_hidden=16", "warmup_steps=0", "log_every=1", "preview_every=0", "ckpt_every=100",
+            "lr=5e-3", "w_lidar_depth=1.0", "w_img=0", "w_vel=0", "w_pc=0", "use_velocity=False",
+            "use_photometric=False", "max_steps=30", "bev_rot_deg=0"]
+    run_pretrain(make_config("cpu-tiny", tiny), str(shards), str(tmp_path / "r"))
+    import json
+
+    recs = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    ld = [r["lidar_depth"] for r in recs if "lidar_depth" in r]
+    assert len(ld) == 30 and np.mean(ld[-5:]) < 0.7 * np.mean(ld[:5])

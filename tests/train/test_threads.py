@@ -13,7 +13,6 @@ from visionpad import threads
 def machine(monkeypatch):
     def set_(cores, ranks=None, omp=None):
         monkeypatch.setattr(threads, "available_cores", lambda: cores)
-        monkeypatch.setattr(threads, "REQUESTED", [])
         for k, v in (("LOCAL_WORLD_SIZE", ranks), ("OMP_NUM_THREADS", omp)):
             if v is None:
                 monkeypatch.delenv(k, raising=False)
@@ -45,8 +44,7 @@ def test_explicit_threads_are_obeyed_and_oversubscription_is_warned(machine, cap
     assert not caplog.text
     old = torch.get_num_threads()
     try:
-        threads.REQUESTED[:] = [1]
-        assert threads.configure(0) == 1 and torch.get_num_threads() == 1
+        assert threads.configure(0, 1) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(old)
 

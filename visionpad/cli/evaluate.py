@@ -41,49 +41,45 @@ def add_arguments(p):
     add_threads_argument(p)
 
 
-def _downstream(task: str):
-    """(evaluate, format, the errors shown as one line) of a fine-tune task."""
-    if task == "detection":
+def _task(args):
+    """(evaluate() -> result, format, the errors shown as one line) of ``--task``."""
+    from visionpad.shards.errors import ShardError
+
+    if args.task == "detection":
         from visionpad.detection.submission import SubmissionError
         from visionpad.train.evaluate_detection import evaluate_detection, format_detection
 
-        return evaluate_detection, format_detection, (SubmissionError, ValueError)
-    from visionpad.occupancy.labels import OccLabelError
-    from visionpad.train.evaluate_occupancy import evaluate_occupancy, format_occupancy
+        return (lambda progress: evaluate_detection(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
+                                                    args.pictures, progress=progress),
+                format_detection, (SubmissionError, ShardError, ValueError))
+    if args.task == "occupancy":
+        from visionpad.occupancy.labels import OccLabelError
+        from visionpad.train.evaluate_occupancy import evaluate_occupancy, format_occupancy
 
-    return evaluate_occupancy, format_occupancy, (OccLabelError, ValueError)
+        return (lambda progress: evaluate_occupancy(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
+                                                    args.pictures, progress=progress),
+                format_occupancy, (OccLabelError, ShardError, ValueError))
+    from visionpad.train.evaluate import evaluate, format_table
+
+    # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError
+    return (lambda progress: evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth,
+                                      progress=progress), format_table, (ShardError, ValueError))
 
 
 def run(args) -> int:
     import sys
 
     from visionpad.cli.training import apply_threads
-    from visionpad.prep.errors import ShardError
 
     apply_threads(args.threads)
-    if args.task in ("detection", "occupancy"):
-        evaluate_task, fmt, errors = _downstream(args.task)
-        errors = errors + (ShardError,)
-        try:
-            with tqdm(desc=f"evaluate {args.task}", unit="sample") as bar:
-                res = evaluate_task(args.checkpoint, args.shards, args.split, args.out, args.max_samples, args.pictures,
-                                    progress=bar.update)
-        except errors as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        print(fmt(res))
-        if args.json:
-            atomic_write_json(args.json, res)
-        return 0
-    from visionpad.train.evaluate import evaluate, format_table
-
+    evaluate, fmt, errors = _task(args)
     try:
-        with tqdm(desc="evaluate depth", unit="sample") as bar:
-            res = evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth, progress=bar.update)
-    except (ShardError, ValueError) as e:  # ResumeError (unreadable, corrupt or non-finite checkpoint) is a ValueError
+        with tqdm(desc=f"evaluate {args.task}", unit="sample") as bar:
+            res = evaluate(bar.update)
+    except errors as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(format_table(res))
+    print(fmt(res))
     if args.json:
         atomic_write_json(args.json, res)
     return 0

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import sys
 
-from visionpad.prep.dump import dump_csv, dump_jsonl, info_rows
-from visionpad.prep.errors import ShardError
-from visionpad.prep.index import verify
+from visionpad.shards.dump import dump_csv, dump_jsonl, info_rows
+from visionpad.shards.errors import ShardError
+from visionpad.shards.verify import verify
 
 
 def add_arguments(p):
@@ -32,19 +32,19 @@ def run(args) -> int:
             return 1 if problems else 0
         if args.action == "info":
             idx, rows = info_rows(args.folder)
-            total = {"shard": "total", "scenes": idx["num_scenes"], "images": idx["num_images"],
-                     "keyframes": idx["num_keyframes"], "MB": round(sum(r["MB"] for r in rows), 2)}
+            total = {"shard": "total", "scenes": idx.num_scenes, "images": idx.num_images,
+                     "keyframes": idx.num_keyframes, "MB": round(sum(r["MB"] for r in rows), 2)}
             cols = ["shard", "scenes", "images", "keyframes", "MB"]
             table = [cols] + [[f"{r[c]:.2f}" if c == "MB" else str(r[c]) for c in cols] for r in rows + [total]]
             widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
             for row in table:  # first column left-aligned, numbers right-aligned
                 print("  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(row, widths))))
-            src = idx["source"]
-            print(f"schema {idx['schema_version']}  source {src['version']}, "
-                  f"{'split ' + src['split'] if src['split'] else 'all scenes'}  rejected images {idx['num_rejected']}")
-            occ = idx.get("occupancy")
-            print(f"occupancy: {occ['labelled_keyframes']} labelled key frame(s), {occ['missing_keyframes']} without "
-                  f"labels ({occ['format']}, from {occ['root']})" if occ else "occupancy: none (prep without --occ-root)")
+            src = idx.source
+            print(f"schema {idx.schema_version}  source {src.version}, "
+                  f"{'split ' + src.split if src.split else 'all scenes'}  rejected images {idx.num_rejected}")
+            occ = idx.occupancy
+            print(f"occupancy: {occ.labelled_keyframes} labelled key frame(s), {occ.missing_keyframes} without "
+                  f"labels ({occ.format}, from {occ.root})" if occ else "occupancy: none (prep without --occ-root)")
             return 0
         try:
             dump_jsonl(args.folder, sys.stdout) if args.format == "jsonl" else dump_csv(args.folder, sys.stdout)

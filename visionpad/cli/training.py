@@ -1,14 +1,14 @@
-"""What the training subcommands share: a progress bar per step and one-line errors (not a subcommand)."""
+"""What the training subcommands share: their run arguments, one rule for flags and key=value overrides, a
+progress bar per step and one-line errors (not a subcommand)."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1 (so a bad value stops before any folder or bar exists)."""
-    import argparse
-
     try:
         v = int(text)
     except ValueError:
@@ -19,7 +19,7 @@ def positive_int(text: str) -> int:
 
 
 def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
-    """--shards, --out, --preset, --max-steps, --resume, --overwrite and key=value overrides."""
+    """--shards, --out, --preset, --max-steps, --resume, --overwrite, --threads and key=value overrides."""
     p.add_argument("--shards", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="cpu-tiny", help=preset_help)
@@ -32,20 +32,45 @@ def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
 
 def add_threads_argument(p) -> None:
     p.add_argument("--threads", type=positive_int, default=None,
-                   help="CPU threads of torch (default: OMP_NUM_THREADS, else torch's own choice); on a machine "
-                        "shared with another heavy job use 1-2: spinning OpenMP threads slow both down many times")
+                   help="CPU threads of torch (default: the cores shared out over ranks and loader workers, or "
+                        "OMP_NUM_THREADS); on a machine shared with another heavy job use 1-2: spinning OpenMP threads "
+                        "slow both down many times")
 
 
-def apply_threads(n, num_workers: int = 0) -> int:
-    """Record ``--threads`` for this command (None: the default rule of ``visionpad.threads``), set torch's
-    threads by that rule and log them; returns the number in use."""
+def run_config(args, flags: dict, loss_preset: str | None = None, flag_names: dict | None = None):
+    """The Config of a training command: preset, loss preset, then its flags as key=value (``flags``: config key ->
+    the flag's value, None when not given; ``--max-steps`` and ``--threads`` are added here), then the overrides. A
+    flag and an override that set one key to different values are refused: neither silently wins. ``flag_names``:
+    config key -> the flag that sets it where the names differ (``subset``: ``--labels``), for the messages."""
+    from visionpad.config import ConfigError, make_config, override_keys
+
+    names = {k: f"--{k.replace('_', '-')}" for k in flags} | {"max_steps": "--max-steps", "threads": "--threads"}
+    names |= flag_names or {}
+    given = {k: v for k, v in {**flags, "max_steps": args.max_steps, "threads": args.threads}.items() if v is not None}
+    try:
+        cfg_flags = make_config(args.preset, [f"{k}={v}" for k, v in given.items()], loss_preset)
+    except ConfigError as e:  # name the flag the user typed
+        msg = str(e)
+        for k in given:
+            msg = msg.replace(f"{k!r}", f"{k!r} ({names[k]})")
+        raise ConfigError(msg) from None
+    cfg = make_config(args.preset, [f"{k}={v}" for k, v in given.items()] + list(args.overrides), loss_preset)
+    clash = [k for k in given if k in override_keys(args.overrides) and getattr(cfg, k) != getattr(cfg_flags, k)]
+    if clash:
+        raise ConfigError("a flag and a key=value override disagree: " + ", ".join(
+            f"{names[k]} {getattr(cfg_flags, k)} vs {k}={getattr(cfg, k)}" for k in clash))
+    return cfg
+
+
+def apply_threads(n) -> int:
+    """Set torch's threads for a command that is not a training run (``--threads``, else the rule of
+    ``visionpad.threads``) and log them; returns the number in use."""
     from visionpad import threads
 
-    threads.REQUESTED[:] = [n] if n is not None else []
-    return threads.configure(num_workers)
+    return threads.configure(0, n)
 
 
-def train_with_bar(desc: str, keys, train, threads=None) -> int:
+def train_with_bar(desc: str, keys, train) -> int:
     """Run ``train(on_step) -> summary`` under a tqdm bar showing ``keys`` of each step's record; the
     project's own errors print as one line and exit 2."""
     from tqdm import tqdm
@@ -53,11 +78,8 @@ def train_with_bar(desc: str, keys, train, threads=None) -> int:
     from visionpad.config import ConfigError
     from visionpad.train.checkpoint import ResumeError
     from visionpad.train.init import InitError
-    from visionpad.train.loop import NonFiniteError
+    from visionpad.train.recipe import NonFiniteError
 
-    from visionpad import threads as thread_budget
-
-    thread_budget.REQUESTED[:] = [threads] if threads is not None else []  # the loop applies it (knows the workers)
     bar = tqdm(desc=desc, unit="step")
 
     def on_step(step, total, rec):

@@ -3,16 +3,18 @@ transform -> volume V [B, C, X, Y, Z] in the reference ego frame (the ego pose o
 CAM_FRONT image; each camera is placed in it through its own ego pose).
 
 Subclasses keep the encoder's parameters at the top level (``backbone.*``, ``neck.*``,
-``view_transform.*``), so a pre-training checkpoint's encoder loads into a fine-tune model by name.
+``view_transform.*``), so a pre-training checkpoint's encoder loads into a fine-tune model by name. The encoder
+takes its plain settings (:class:`EncoderSpec`); ``visionpad.train.build`` makes them from a config.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from visionpad.config import Config
 from visionpad.geometry.camera import scale_K
 from visionpad.geometry.poses import invert_rigid
 from visionpad.geometry.voxels import ego_warp_volume
@@ -20,9 +22,6 @@ from visionpad.model.backbone import ConvNeXt, Neck
 from visionpad.model.view_transform import ViewTransform
 
 ENCODER_PREFIXES = ("backbone.", "neck.", "view_transform.", "history_fusion.")
-# Config fields that fix the encoder's parameters or the meaning of its volume
-ENCODER_FIELDS = ("backbone_depths", "backbone_dims", "feat_channels", "feat_stride", "input_size", "grid_min",
-                  "grid_max", "grid_dims", "voxel_channels", "vt_convs", "input_frames", "input_frame_stride")
 SWEEP_HZ = 12.0  # the time channel of the history fusion counts camera-sweep periods (UVTR's cam_sweep_feq)
 
 
@@ -65,15 +64,34 @@ class HistoryFusion(nn.Module):
         return self.mix(torch.cat(parts, 1))
 
 
+@dataclass(frozen=True)
+class EncoderSpec:
+    """Everything that fixes the encoder's parameters and the meaning of its volume (and the backbone's stochastic
+    depth rate)."""
+
+    backbone_depths: tuple            # ConvNeXt blocks per stage
+    backbone_dims: tuple              # ConvNeXt channels per stage
+    feat_channels: int                # neck output channels
+    feat_stride: int                  # input pixels per feature-map cell
+    input_size: tuple                 # (W, H) the backbone sees
+    grid_min: tuple                   # (x, y, z) metres, reference ego frame
+    grid_max: tuple
+    grid_dims: tuple                  # (X, Y, Z)
+    voxel_channels: int               # C of the volume
+    vt_convs: int = 2                 # 3D convolutions of the view transform
+    history: tuple = ()               # camera sweeps back of each historical input frame (empty: one frame)
+    backbone_drop_path: float = 0.0
+
+
 class VolumeEncoder(nn.Module):
-    def __init__(self, cfg: Config):
+    def __init__(self, spec: EncoderSpec):
         super().__init__()
-        self.cfg = cfg
-        self.backbone = ConvNeXt(cfg.backbone_depths, cfg.backbone_dims, cfg.backbone_drop_path)
-        self.neck = Neck(cfg.backbone_dims, cfg.feat_channels, cfg.feat_stride)
-        self.view_transform = ViewTransform(cfg.feat_channels, cfg.voxel_channels, cfg.grid_min, cfg.grid_max,
-                                            cfg.grid_dims, cfg.vt_convs)
-        self.history_fusion = HistoryFusion(cfg.voxel_channels, cfg.input_frames) if cfg.input_frames > 1 else None
+        self.spec = spec
+        self.backbone = ConvNeXt(spec.backbone_depths, spec.backbone_dims, spec.backbone_drop_path)
+        self.neck = Neck(spec.backbone_dims, spec.feat_channels, spec.feat_stride)
+        self.view_transform = ViewTransform(spec.feat_channels, spec.voxel_channels, spec.grid_min, spec.grid_max,
+                                            spec.grid_dims, spec.vt_convs)
+        self.history_fusion = HistoryFusion(spec.voxel_channels, len(spec.history) + 1) if spec.history else None
 
     def encode(self, images, K, T_ref_cam, backbone_mask=None):
         """images [B,V,3,H,W] at input size -> volume [B,C,X,Y,Z]."""
@@ -83,14 +101,14 @@ class VolumeEncoder(nn.Module):
             x = x * backbone_mask.flatten(0, 1)
         feats = self.neck(self.backbone(x), x.shape[-2:])
         feats = feats.reshape(B, V, *feats.shape[1:])
-        return self.view_transform(feats, self.cfg.feat_stride, T_ref_cam, K)
+        return self.view_transform(feats, self.spec.feat_stride, T_ref_cam, K)
 
     def encode_frame(self, frame: dict, mask=None):
         """One frame's six images (a batch, or one of its ``history[k]``) -> (volume [B,C,X,Y,Z] in that frame's
         own reference ego frame, T_ref_cam [B,V,4,4])."""
         Tg = frame["T_global_ego"]
         T_ref_cam = reference_poses(Tg, frame["T_ego_cam"], Tg[:, 0])
-        img_in, K_in = resize_images(frame["images"], frame["K"], self.cfg.input_size)
+        img_in, K_in = resize_images(frame["images"], frame["K"], self.spec.input_size)
         if mask is not None:
             mask = F.interpolate(mask.flatten(0, 1), size=img_in.shape[-2:], mode="nearest").reshape(
                 *img_in.shape[:2], 1, *img_in.shape[-2:])
@@ -98,19 +116,19 @@ class VolumeEncoder(nn.Module):
 
     def encode_batch(self, batch: dict):
         """A dataset batch -> (volume [B,C,X,Y,Z], T_ref_cam [B,V,4,4]). The backbone mask applies only
-        in training mode (to the current frame). With ``input_frames`` > 1 every historical frame is encoded in
+        in training mode (to the current frame). With historical input frames (``spec.history``) every one is encoded in
         its own reference frame by the same backbone and view transform, warped into the current one with the
         exact relative ego pose (``ego_warp_volume``) and fused (``HistoryFusion``)."""
         volume, T_ref_cam = self.encode_frame(batch, batch.get("backbone_mask") if self.training else None)
         if self.history_fusion is None:
             return volume, T_ref_cam
-        cfg = self.cfg
+        spec = self.spec
         Tg_ref = batch["T_global_ego"][:, 0].double()
         vols, dts = [volume], [torch.zeros(volume.shape[0], device=volume.device)]
-        for k in cfg.history_offsets():
+        for k in spec.history:
             h = batch["history"][-k]
             vol_h, _ = self.encode_frame(h)
             T_h_ref = (invert_rigid(h["T_global_ego"][:, 0].double()) @ Tg_ref).float()   # current ref -> its ref
-            vols.append(ego_warp_volume(vol_h, T_h_ref, cfg.grid_min, cfg.grid_max))
+            vols.append(ego_warp_volume(vol_h, T_h_ref, spec.grid_min, spec.grid_max))
             dts.append(h["dt_s"][:, 0].float())
         return self.history_fusion(vols, torch.stack(dts, 1) * SWEEP_HZ), T_ref_cam

@@ -4,60 +4,101 @@ Frames: the volume lives in the *reference ego frame*, the ego pose of the curre
 camera (CAM_FRONT); every camera is placed in it through its own ego pose
 (``T_ref_cam = inv(T_global_ego[0]) T_global_ego[v] T_ego_cam[v]``), because the six cameras fire
 up to ~43 ms apart. Warped renders for camera v use the ego frame of that camera's adjacent image.
+
+Plain settings (``EncoderSpec``, :class:`DecoderSpec`, :class:`RenderSpec`, :class:`WarpSpec`); a config becomes
+them in ``visionpad.train.build``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch.func import functional_call
 
-from visionpad.config import Config
 from visionpad.geometry.camera import K_opencv_to_raster
 from visionpad.geometry.poses import invert_rigid
 from visionpad.geometry.voxels import warp_volume
-from visionpad.model.encoder import VolumeEncoder, reference_poses, resize_images
+from visionpad.model.encoder import EncoderSpec, VolumeEncoder, reference_poses, resize_images
 from visionpad.model.gaussian_decoder import GaussianDecoder, eval_sh
 from visionpad.model.velocity_head import VelocityHead
 from visionpad.render import expected_depth, rasterize
 
+SH_DIRECTION_EPS = 1e-8  # metres: a Gaussian at the camera centre gets a finite (zero) view direction
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    """The Gaussian decoder's settings (``GaussianDecoder`` documents each activation)."""
+
+    hidden: int = 64
+    sh_degree: int = 0
+    offset_scale: float = 0.25
+    scale_min: float = 0.1
+    scale_max: float = 0.5
+    opacity_filter: bool = True       # tanh opacity, Gaussians <= 0 removed before rendering (paper)
+    opacity_init_bias: float = 0.2
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    size: tuple                       # (W, H) of every render
+    near: float = 0.1
+    far: float = 100.0
+    tile_size: int = 4
+    backend: str = "auto"             # visionpad.render.backends
+
+
+@dataclass(frozen=True)
+class WarpSpec:
+    """The velocity head and the warp of the volume to an adjacent frame."""
+
+    hidden: int = 32                  # velocity head width
+    offset: int = 1                   # the adjacent frame rendered from the warped volume
+    isolated: bool = True             # the paper: L_vel trains only the velocity head
+    per_camera: bool = False          # one warp per camera to its own adjacent image's time and pose
+
 
 class VisionPAD(VolumeEncoder):
-    def __init__(self, cfg: Config):
-        super().__init__(cfg)  # backbone, neck, view transform first: a fine-tune model's encoder with the same
+    def __init__(self, encoder: EncoderSpec, decoder: DecoderSpec, render: RenderSpec, warp: WarpSpec | None):
+        super().__init__(encoder)  # backbone, neck, view transform first: a fine-tune model's encoder with the same
         # seed starts from the same weights
-        self.decoder = GaussianDecoder(cfg.voxel_channels, cfg.gs_hidden, cfg.grid_min, cfg.grid_max, cfg.grid_dims,
-                                       cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
-                                       cfg.opacity_filter, cfg.opacity_init_bias)
-        self.velocity_head = VelocityHead(cfg.voxel_channels, cfg.vel_hidden) if cfg.use_velocity else None
+        self.decoder_spec, self.render_spec, self.warp_spec = decoder, render, warp
+        d = decoder
+        self.decoder = GaussianDecoder(encoder.voxel_channels, d.hidden, encoder.grid_min, encoder.grid_max,
+                                       encoder.grid_dims, d.sh_degree, d.offset_scale, d.scale_min, d.scale_max,
+                                       d.opacity_filter, d.opacity_init_bias)
+        self.velocity_head = VelocityHead(encoder.voxel_channels, warp.hidden) if warp is not None else None
 
     # ----------------------------------------------------------------- parts
     def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor):
         """Render batch element b's Gaussians into cameras viewmats [V,4,4], Ks [V,3,3] (OpenCV K at render
         size). Gaussians with opacity <= 0 are removed here, so they never reach the rasterizer."""
-        cfg = self.cfg
-        W, H = cfg.render_size
+        r = self.render_spec
+        W, H = r.size
         o = gs["opacities"][b]
-        keep = o > 0 if cfg.opacity_filter else torch.ones_like(o, dtype=torch.bool)
+        keep = o > 0 if self.decoder_spec.opacity_filter else torch.ones_like(o, dtype=torch.bool)
         means, quats, scales, o = gs["means"][b][keep], gs["quats"][b][keep], gs["scales"][b][keep], o[keep]
         Kr = K_opencv_to_raster(Ks)
-        kw = dict(near=cfg.near, far=cfg.far, tile_size=cfg.tile_size, backend=cfg.raster_backend)
+        kw = dict(near=r.near, far=r.far, tile_size=r.tile_size, backend=r.backend)
         if gs["colors"] is not None:
             return rasterize(means, quats, scales, o, gs["colors"][b][keep], viewmats, Kr, W, H, **kw)
         outs = []
         for v in range(viewmats.shape[0]):  # view-dependent colour: one camera at a time
             centre = invert_rigid(viewmats[v])[:3, 3]
             d = means - centre
-            col = eval_sh(cfg.sh_degree, gs["sh"][b][keep], d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8))
+            col = eval_sh(self.decoder_spec.sh_degree, gs["sh"][b][keep],
+                          d / d.norm(dim=-1, keepdim=True).clamp_min(SH_DIRECTION_EPS))
             outs.append(rasterize(means, quats, scales, o, col, viewmats[v:v + 1], Kr[v:v + 1], W, H, **kw))
         return type(outs[0])(*(torch.cat(x, 0) for x in zip(*outs)))
 
     # ----------------------------------------------------------------- forward
     def forward(self, batch: dict, with_adjacent: bool = True) -> dict:
-        cfg = self.cfg
+        size = self.render_spec.size
         T_global_ref = batch["T_global_ego"][:, 0]
         volume, T_ref_cam = self.encode_batch(batch)
         gs = self.decoder(volume)
-        target, K_r = resize_images(batch["images"], batch["K"], cfg.render_size)
+        target, K_r = resize_images(batch["images"], batch["K"], size)
         view_r = invert_rigid(T_ref_cam)
         B = volume.shape[0]
         renders = [self.render(gs, b, view_r[b], K_r[b]) for b in range(B)]
@@ -68,19 +109,20 @@ class VisionPAD(VolumeEncoder):
                "expected_depth": expected_depth(depth, alpha), "target": target, "K_render": K_r,
                "T_ref_cam": T_ref_cam}
         if with_adjacent and "adjacent" in batch:
-            out["adjacent"] = {o: dict(zip(("images", "K"), resize_images(a["images"], a["K"], cfg.render_size)))
+            out["adjacent"] = {o: dict(zip(("images", "K"), resize_images(a["images"], a["K"], size)))
                                for o, a in batch["adjacent"].items()}
-            if self.velocity_head is not None and cfg.warp_offset in batch["adjacent"]:
-                out.update(self.warped_renders(volume, batch, T_global_ref, out["adjacent"][cfg.warp_offset]["K"]))
+            warp = self.warp_spec
+            if self.velocity_head is not None and warp.offset in batch["adjacent"]:
+                out.update(self.warped_renders(volume, batch, T_global_ref, out["adjacent"][warp.offset]["K"]))
         return out
 
     def warped_renders(self, volume, batch, T_global_ref, K_adj_r):
         """Velocity -> per-camera backward warp -> decoder (frozen for this path) -> render camera v of the
         adjacent frame. Only the velocity head receives gradients from what this returns, unless
-        ``cfg.vel_isolated`` is False (the public code's behaviour)."""
-        cfg = self.cfg
-        adj = batch["adjacent"][cfg.warp_offset]
-        iso = cfg.vel_isolated
+        ``warp_spec.isolated`` is False (the public code's behaviour)."""
+        warp, grid = self.warp_spec, self.spec
+        adj = batch["adjacent"][warp.offset]
+        iso = warp.isolated
         vol = volume.detach() if iso else volume
         velocity = self.velocity_head(vol)                                   # [B,2,X,Y,Z]
         B, V = adj["T_global_ego"].shape[:2]
@@ -88,13 +130,13 @@ class VisionPAD(VolumeEncoder):
                   **dict(self.decoder.named_buffers())}
         # Target frames: each camera's own adjacent image (its ego pose and time: V warps), or one warp to the
         # first camera's adjacent image with every camera placed in that frame through its own ego pose.
-        groups = [[v] for v in range(V)] if cfg.warp_per_camera else [list(range(V))]
+        groups = [[v] for v in range(V)] if warp.per_camera else [list(range(V))]
         G, first = len(groups), [g[0] for g in groups]
         Tg_tgt = adj["T_global_ego"][:, first]                                          # [B,G,4,4]
         T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ Tg_tgt.double()).float()
         dt = (adj["timestamp_us"][:, first] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,G]
         warped = warp_volume(vol.repeat_interleave(G, 0), velocity.repeat_interleave(G, 0), T_ref_tgt.flatten(0, 1),
-                             dt.flatten(), cfg.grid_min, cfg.grid_max)                  # [B*G,C,X,Y,Z]
+                             dt.flatten(), grid.grid_min, grid.grid_max)                # [B*G,C,X,Y,Z]
         gs = functional_call(self.decoder, frozen, (warped,))
         colors = [[None] * V for _ in range(B)]
         for b in range(B):

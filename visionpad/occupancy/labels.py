@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from visionpad.io_utils import atomic_write_bytes
-from visionpad.occupancy.classes import FREE, LABEL_ARRAYS, NUM_CLASSES, OCC3D_DIMS
+from visionpad.occupancy.classes import LABEL_ARRAYS, NUM_CLASSES, OCC3D_DIMS
 
 
 class OccLabelError(ValueError):
@@ -87,7 +87,3 @@ def write_labels(path: Path | str, labels: OccLabels) -> None:
 def class_counts(labels: OccLabels) -> np.ndarray:
     """Voxels of each label [18] (int64) among the camera-visible ones (the voxels that train and score)."""
     return np.bincount(labels.semantics[labels.mask_camera].ravel(), minlength=NUM_CLASSES).astype(np.int64)
-
-
-def is_occupied(semantics: np.ndarray) -> np.ndarray:
-    return semantics != FREE

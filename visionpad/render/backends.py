@@ -1,6 +1,6 @@
 """Which implementation of the rasterizer a call runs (``backend`` of :func:`visionpad.render.rasterize`).
 
-- ``"torch"``: the pure-PyTorch path (``rasterize.py``), CPU and CUDA: the definition every other backend is
+- ``"torch"``: the pure-PyTorch stages (``_torch_impl.py``), CPU and CUDA: the definition every other backend is
   tested against (``tests/render``).
 - ``"cpp"``: the compiled CPU path (:mod:`visionpad.render.compiled`), CPU tensors; built at first use.
 - ``"gsplat"``: gsplat's CUDA kernels (:mod:`visionpad.render.gsplat_backend`), CUDA tensors; ``pip install
@@ -16,8 +16,8 @@ import os
 
 import torch
 
-from visionpad.config import RASTER_BACKENDS as BACKENDS
 from visionpad.render import compiled, gsplat_backend
+from visionpad.render.constants import BACKENDS
 
 logger = logging.getLogger(__name__)
 _NOTICED: set = set()

@@ -6,8 +6,9 @@ installing the package needs no compiler, and where none is present (or the buil
 after a one-line notice.
 
 ``backend="cpp"`` of :func:`visionpad.render.rasterize` (and ``"auto"`` on CPU where it builds: see
-:mod:`visionpad.render.backends`). Gradients with respect to the cameras (viewmats, Ks) are the PyTorch
-projection's: where they are asked for, stage 1 runs in PyTorch.
+:mod:`visionpad.render.backends`): :data:`STAGES`, stages 1-3 with the PyTorch stages' signatures
+(:class:`visionpad.render._torch_impl.Stages`). Gradients with respect to the cameras (viewmats, Ks) are the
+PyTorch projection's: where they are asked for, stage 1 runs in PyTorch.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ from pathlib import Path
 
 import torch
 
+from visionpad.render import _torch_impl
 from visionpad.render.constants import (ALPHA_THRESHOLD, EPS2D, FOV_CLAMP_MARGIN, MAX_ALPHA, QUAT_NORM_EPS,
                                         TRANSMITTANCE_THRESHOLD)
+from visionpad.render.culling import usable_gaussians
+from visionpad.render.types import Projected, Tiles
 
 logger = logging.getLogger(__name__)
 SOURCES = tuple(Path(__file__).with_name("csrc") / f for f in ("bindings.cpp", "project.cpp", "composite.cpp"))
@@ -99,10 +103,11 @@ class _CompositeTiles(torch.autograd.Function):
         return (*grads, None, None, None, None, None, None)
 
 
-def composite_tiles_compiled(pr, tl, tile_size: int):
+def composite_tiles(pr: Projected, tl: Tiles, tile_size: int, chunk: int = 0):
     """Stage 3 compiled: the same (acc [tiles, P, D+1], T [tiles, P], evaluated pairs) as
-    :func:`visionpad.render.rasterize.composite_tiles`; ``evaluated`` counts the pairs each pixel visited
-    before it stopped (the PyTorch path counts the padded chunks it evaluated)."""
+    :func:`visionpad.render._torch_impl.composite_tiles`; ``evaluated`` counts the pairs each pixel visited
+    before it stopped (the PyTorch path counts the padded chunks it evaluated). ``chunk`` is unused: each pixel
+    walks its whole list."""
     if tl.active.numel() == 0:  # nothing visible: no graph, exactly as the PyTorch compositor
         F = pr.feat.shape[-1]
         z = pr.m2d.new_zeros(0, tile_size * tile_size)
@@ -142,18 +147,35 @@ class _ProjectPairs(torch.autograd.Function):
 
 
 def project_pairs(means, quats, scales, scene, viewmats, Ks, width: int, height: int, near: float, far: float):
-    """The compiled stage 1 (see :class:`_ProjectPairs`); the pairs come Gaussian-major, cameras in order, as in
-    :func:`visionpad.render.rasterize.project`."""
+    """The compiled pairs (see :class:`_ProjectPairs`); they come Gaussian-major, cameras in order, as in
+    :func:`visionpad.render._torch_impl.project`."""
     return _ProjectPairs.apply(means, quats, scales, scene, viewmats, Ks, width, height, float(near), float(far))
 
 
+def project(means, quats, scales, opac, colors, viewmats, Ks, width: int, height: int, near: float,
+            far: float) -> Projected:
+    """Stage 1 compiled, with :func:`visionpad.render._torch_impl.project`'s arguments and result; where camera
+    gradients are asked for, that PyTorch projection runs instead (the compiled backward has none)."""
+    if torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad):
+        return _torch_impl.project(means, quats, scales, opac, colors, viewmats, Ks, width, height, near, far)
+    b_idx, n_idx = torch.nonzero(usable_gaussians(means, quats, scales, opac, colors), as_tuple=True)
+    pg, pv, m2d, cov2d, conic, z = project_pairs(means[b_idx, n_idx], quats[b_idx, n_idx], scales[b_idx, n_idx],
+                                                 b_idx, viewmats, Ks, width, height, near, far)
+    pb, pn = b_idx[pg], n_idx[pg]
+    return Projected(pb, pv, m2d, cov2d, conic, opac[pb, pn], torch.cat([colors[pb, pn], z[:, None]], -1),
+                     b_idx.numel())
+
+
 @torch.no_grad()
-def bin_pairs(m2d, cov2d, opac, z, scene, view, width: int, height: int, tile_size: int, n_views: int,
-              n_scenes: int):
-    """The compiled stage 2: (pairs, active, counts, starts, visible pairs) as
-    :func:`visionpad.render.rasterize.bin_to_tiles`, entry for entry."""
-    n_tiles = n_scenes * n_views * -(-height // tile_size) * -(-width // tile_size)
+def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int) -> Tiles:
+    """Stage 2 compiled: the lists of :func:`visionpad.render._torch_impl.bin_to_tiles`, entry for entry."""
+    tiles_x, tiles_y = -(-width // tile_size), -(-height // tile_size)
+    n_scenes = int(pr.b.max()) + 1 if pr.b.numel() else 1
+    n_tiles = n_scenes * n_views * tiles_y * tiles_x
     pairs, active, counts, starts, visible = extension().bin_forward(
-        *(t.detach().contiguous() for t in (m2d, cov2d, opac, z, scene, view)), width, height, tile_size, n_views,
-        n_tiles, ALPHA_THRESHOLD)
-    return pairs, active, counts, starts, int(visible.item())
+        *(t.detach().contiguous() for t in (pr.m2d, pr.cov2d, pr.opac, pr.feat[:, -1], pr.b, pr.v)), width, height,
+        tile_size, n_views, n_tiles, ALPHA_THRESHOLD)
+    return Tiles(pairs, active, counts, starts, tiles_x, tiles_y, int(visible.item()))
+
+
+STAGES = _torch_impl.Stages(project, bin_to_tiles, composite_tiles)

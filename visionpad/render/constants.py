@@ -27,3 +27,11 @@ EXPECTED_DEPTH_EPS = 1e-10
 
 MIN_EXTENT_OPACITY = ALPHA_THRESHOLD
 """Gaussians with opacity below this can never reach ALPHA_THRESHOLD and are culled."""
+
+SANE_LIMIT = 1e6
+"""A Gaussian with a scale (metres) or colour this large is a diverged one: its squared covariance or its
+features would overflow float32 (3.4e38) in projection and compositing. Skipped, like a non-finite one."""
+
+BACKENDS = ("auto", "torch", "cpp", "gsplat")
+"""The rasterizer's implementations (``rasterize(..., backend=)``, config ``raster_backend``):
+:mod:`visionpad.render.backends` explains each."""

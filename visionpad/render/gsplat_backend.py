@@ -1,6 +1,6 @@
 """``backend="gsplat"``: the rasterizer through gsplat's CUDA kernels (``pip install visionpad[gsplat]``, CUDA).
 
-gsplat is the library whose semantics the PyTorch path reproduces (``rasterize.py``), so this backend is the same
+gsplat is the library whose semantics the PyTorch path reproduces (``_torch_impl.py``), so this backend is the same
 function with the same conventions: pixel (i, j) sampled at (i + 0.5, j + 0.5) in ``Ks``' coordinates, the
 EPS2D low-pass, the FOV clamp, the opacity-aware extent, alpha < 1/255 skipped, a ray stopping before its
 transmittance reaches 1e-4, ``near``/``far`` culling, depth as accumulated camera z sum_i w_i z_i
@@ -21,8 +21,8 @@ import importlib.util
 import torch
 
 from visionpad.render.constants import EPS2D, QUAT_NORM_EPS
-
-GSPLAT_MAX_ALPHA = 0.999  # gsplat's kernels' clamp (RasterizeToPixels3DGSFwd.cu), for the tests and the docs
+from visionpad.render.culling import usable_gaussians
+from visionpad.render.types import RenderCounts, RenderOutput
 
 
 def available() -> bool:
@@ -30,13 +30,10 @@ def available() -> bool:
 
 
 def rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width: int, height: int, near: float,
-                     far: float, backgrounds, tile_size: int):
+                     far: float, backgrounds, tile_size: int) -> RenderOutput:
     """:func:`visionpad.render.rasterize` on CUDA through ``gsplat.rasterization``; the shapes are that function's
-    ([..., N, *] Gaussians, [..., V, *] cameras). Returns (color, depth, alpha, counts) for RenderOutput; counts'
-    evaluated_pairs is 0 (gsplat does not report it)."""
-    import gsplat
-
-    from visionpad.render.rasterize import RenderCounts, usable_gaussians
+    ([..., N, *] Gaussians, [..., V, *] cameras); counts' evaluated_pairs is 0 (gsplat does not report it)."""
+    import gsplat  # optional: imported where this backend runs
 
     usable = usable_gaussians(means, quats, scales, opacities, colors)
     u = usable[..., None]
@@ -57,4 +54,4 @@ def rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, widt
     visible = int((radii > 0).all(-1).sum()) if radii.dim() > 1 else int((radii > 0).sum())
     counts = RenderCounts(gaussians_kept=int(usable.sum()), visible_pairs=visible,
                           tile_intersections=int(meta["flatten_ids"].numel()), evaluated_pairs=0)
-    return rgbd[..., :-1], rgbd[..., -1:], alpha, counts
+    return RenderOutput(rgbd[..., :-1], rgbd[..., -1:], alpha, counts)

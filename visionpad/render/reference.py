@@ -1,13 +1,22 @@
-"""Brute-force reference rasterizer: every pixel, every Gaussian, front to back. Slow and plain.
+"""The rasterizer's slow, obviously-correct stand-ins, to test and benchmark the fast paths against.
 
-Written independently of :mod:`visionpad.render.rasterize` (no tiles, no chunks, no cumprod, no
-bounding boxes) with exactly the documented rules, so that comparing the two tests the fast one.
+* :func:`render_reference`: every pixel, every Gaussian, front to back. Written independently of the stages
+  (no tiles, no chunks, no cumprod, no bounding boxes) with exactly the documented rules, so that comparing
+  the two tests the fast one.
+* :func:`composite_chunk_autograd`: one depth chunk of stage 3 written as plain tensor ops (two cumprods),
+  differentiated by autograd; the analytic backward of ``_torch_impl.composite_chunk`` must match it;
+  :func:`composite_chunk_checkpoint`: the same, recomputed in backward under ``torch.utils.checkpoint``.
+* :func:`rasterize_with`: the PyTorch rasterizer with one of those chunks and/or without tile buckets (one fixed
+  chunk for every tile, the unbucketed loop).
 """
 
 from __future__ import annotations
 
 import torch
+from torch.utils.checkpoint import checkpoint
 
+from visionpad.render import _torch_impl
+from visionpad.render.rendering import validate_inputs
 from visionpad.render.constants import (ALPHA_THRESHOLD, EPS2D, FOV_CLAMP_MARGIN, MAX_ALPHA, QUAT_NORM_EPS,
                                         TRANSMITTANCE_THRESHOLD)
 
@@ -95,3 +104,38 @@ def render_reference(means, quats, scales, opacities, colors, viewmats, Ks, widt
         outs.append([torch.stack(x) for x in zip(*per_cam)])
     color, depth, alpha = (torch.stack(x).reshape(*lead, V, height, width, -1) for x in zip(*outs))
     return color, depth, alpha
+
+
+def composite_chunk_autograd(m2d, conic, opac, feat, valid, pix, T_in, done_in):
+    """(acc [t,P,F], T_out [t,P], done_out [t,P]) of one depth chunk (shapes as ``_torch_impl.chunk_weights``)."""
+    _, _, _, _, alpha, ok = _torch_impl._chunk_alpha(m2d, conic, opac, valid, pix)   # [t,L,P]
+    with torch.no_grad():
+        # a ray stops before the pair whose next transmittance would be <= the threshold (gsplat)
+        T_after = T_in[:, None] * torch.cumprod(1 - alpha, dim=1)
+        keep = (T_after > TRANSMITTANCE_THRESHOLD) & ~done_in[:, None]
+        stop = (ok & ~keep & ~done_in[:, None]).any(1)
+    a_eff = torch.where(keep, alpha, torch.zeros_like(alpha))
+    cp = torch.cumprod(1 - a_eff, dim=1)
+    T_before = T_in[:, None] * torch.cat([torch.ones_like(cp[:, :1]), cp[:, :-1]], 1)
+    w = a_eff * T_before                                                  # [t,L,P]
+    return torch.einsum("tkp,tkf->tpf", w, feat), T_in * cp[:, -1], done_in | stop
+
+
+def composite_chunk_checkpoint(*args):
+    if not torch.is_grad_enabled():
+        return composite_chunk_autograd(*args)
+    return checkpoint(composite_chunk_autograd, *args, use_reentrant=False)
+
+
+CHUNKS = {"analytic": _torch_impl.composite_chunk, "autograd": composite_chunk_autograd,
+          "checkpoint": composite_chunk_checkpoint}
+
+
+def rasterize_with(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near=0.01, far=1e10,
+                   backgrounds=None, tile_size=8, chunk=32, chunk_backward="analytic", tile_buckets=True):
+    """The PyTorch rasterizer with the chunk of ``chunk_backward`` and, unless ``tile_buckets``, one fixed chunk
+    length for every tile (no buckets)."""
+    validate_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
+    stages = _torch_impl.torch_stages(CHUNKS[chunk_backward], _torch_impl.CHUNK_BUCKETS if tile_buckets else ())
+    return _torch_impl.run_stages(stages, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near,
+                                  far, backgrounds, tile_size, chunk)

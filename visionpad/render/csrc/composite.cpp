@@ -27,7 +27,8 @@ extern "C" __m128d _ZGVbN2v_exp(__m128d);
 
 namespace {
 
-// y[i] = exp(x[i]) for i < n
+// y[i] = exp(x[i]) for i < n. One overload per precision and not a template: each calls its own libmvec kernel
+// and SSE intrinsics (4 floats / 2 doubles per vector), so the two bodies share their shape only.
 inline void vexp(const float* x, float* y, int64_t n) {
   int64_t i = 0;
 #ifdef VISIONPAD_LIBMVEC

@@ -13,8 +13,10 @@ import torch
 from tests.s3_server import make_bucket, s3_server
 from visionpad.datasets import AdjacentFrameDataset
 from visionpad.prep import PrepOptions, run_prep
-from visionpad.prep import object_store
-from visionpad.prep.errors import PrepError, ShardError
+from visionpad.prep.errors import PrepError
+from visionpad.shards import store as object_store
+from visionpad.shards.errors import ShardError
+from visionpad.datasets import LidarPoints
 
 pytest.importorskip("moto")
 URI = "s3://vp-bucket/trainval/shards"
@@ -102,12 +104,12 @@ def _same_samples(a, b):
 
 
 def test_dataset_over_s3_reads_what_a_local_folder_reads_through_transient_errors(published, shards, store):
-    local = AdjacentFrameDataset(str(shards), shuffle=False, with_lidar=True)
+    local = AdjacentFrameDataset(str(shards), shuffle=False, fields=(LidarPoints(),))
     store.clear()
     store.fail("GET", "shard-00000.cams.arrow", "503", 2)
     store.fail("GET", "shard-00001.cams.arrow", "reset", 1)
     retries = object_store.STATS["retries"]
-    remote = AdjacentFrameDataset(URI, shuffle=False, with_lidar=True)
+    remote = AdjacentFrameDataset(URI, shuffle=False, fields=(LidarPoints(),))
     assert object_store.STATS["retries"] - retries >= 2  # the 503s were retried and counted
     _same_samples(local, remote)
     # the reset happened; it was recovered (by the client's reconnect or by a counted retry) with the same bytes
@@ -119,11 +121,11 @@ def test_shard_cache_downloads_each_file_once_across_epochs_and_processes(publis
     cache = tmp_path / "cache"
     store.clear()
     first = AdjacentFrameDataset(URI, shuffle=False, cache_dir=str(cache))
-    n_files = sum(len(sh["files"]) for sh in first.src.shards)
+    n_files = sum(len(sh.files) for sh in first.src.shards)
     gets = [p for m, p, _ in store.requests("GET") if ".arrow" in p]
     assert len({p.split("?")[0] for p in gets}) == n_files
     assert sorted(p.name for p in cache.iterdir()) == sorted(
-        f"{f['sha256']}.arrow" for sh in first.src.shards for f in sh["files"].values())
+        f"{f.sha256}.arrow" for sh in first.src.shards for f in sh.files.values())
     store.clear()
     os.environ["VISIONPAD_SHARD_CACHE"] = str(cache)  # the variable every CLI reader honours
     try:

@@ -1,4 +1,5 @@
-"""Read-side helpers for ``visionpad shards info`` and ``visionpad shards dump``."""
+"""What ``visionpad shards info`` and ``visionpad shards dump`` print: a summary row per shard, and one record per
+camera image (everything but the JPEG bytes), from a local folder or a URI."""
 
 from __future__ import annotations
 
@@ -8,28 +9,27 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from visionpad.prep.index import read_index
+from visionpad.shards import store
+from visionpad.shards.index import ShardIndex, read_index
 
 DUMP_COLUMNS = ["token", "scene_name", "channel", "timestamp_us", "is_key_frame", "prev_token", "next_token",
                 "K", "T_ego_cam", "T_global_ego"]
 
 
-def info_rows(folder: Path | str) -> tuple[dict, list[dict]]:
+def info_rows(folder: Path | str) -> tuple[ShardIndex, list[dict]]:
     idx = read_index(folder)
-    rows = []
-    for sh in idx["shards"]:
-        rows.append({"shard": sh["name"], "scenes": len(sh["scenes"]), "images": sh["files"]["cams"]["rows"],
-                     "keyframes": sh["files"]["keyframes"]["rows"],
-                     "MB": round(sum(f["bytes"] for f in sh["files"].values()) / 2**20, 2)})
+    rows = [{"shard": sh.name, "scenes": len(sh.scenes), "images": sh.files["cams"].rows,
+             "keyframes": sh.files["keyframes"].rows, "MB": round(sh.nbytes() / 2**20, 2)} for sh in idx.shards]
     return idx, rows
 
 
 def iter_dump(folder: Path | str):
     """One dict per camera image (no JPEG bytes); matrices as nested lists."""
-    folder = Path(folder)
     idx = read_index(folder)
-    for sh in idx["shards"]:
-        with pa.memory_map(str(folder / sh["files"]["cams"]["file"]), "r") as src:
+    fs, root, _ = store.filesystem(folder)
+    for sh in idx.shards:
+        f = sh.files["cams"]
+        with store.open_ipc_source(fs, f"{root}/{f.file}", f.bytes) as src:
             table = pa.ipc.open_file(src).read_all().select(DUMP_COLUMNS)
             for row in table.to_pylist():
                 row["scene"] = row.pop("scene_name")

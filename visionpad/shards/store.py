@@ -1,4 +1,5 @@
-"""Shards in object storage (``s3://bucket/prefix``, any pyarrow.fs URI) through pyarrow's own clients.
+"""Where shards live: a local folder, or object storage (``s3://bucket/prefix``, any pyarrow.fs URI) through
+pyarrow's own clients (:func:`filesystem`).
 
 Credentials and endpoint come the way pyarrow and the AWS SDK read them: ``AWS_ACCESS_KEY_ID``,
 ``AWS_SECRET_ACCESS_KEY`` (``AWS_SESSION_TOKEN``), ``AWS_DEFAULT_REGION`` / ``AWS_REGION``, ``~/.aws/credentials``
@@ -25,10 +26,11 @@ import random
 import time
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.fs as pafs
 
 from visionpad.io_utils import HASH_CHUNK_BYTES, fsync_dir, tmp_path_for
-from visionpad.prep.errors import ShardError
+from visionpad.shards.errors import ShardError
 
 logger = logging.getLogger(__name__)
 DEFAULT_ATTEMPTS = 6
@@ -46,6 +48,29 @@ S3_BOOL_OPTIONS = ("allow_bucket_creation", "allow_bucket_deletion", "anonymous"
 S3_FLOAT_OPTIONS = ("request_timeout", "connect_timeout")
 
 STATS = {"retries": 0, "downloads": 0, "downloaded_bytes": 0, "uploads": 0, "uploaded_bytes": 0}
+
+
+def filesystem(source: Path | str):
+    """(pyarrow filesystem, root path without a trailing slash, is it local) of a folder or a URI (s3://...)."""
+    source = str(source)
+    if source.startswith("s3://"):
+        fs, path = s3_filesystem(source)
+        return fs, path, False
+    if "://" in source:
+        try:
+            fs, path = pafs.FileSystem.from_uri(source)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as e:
+            raise ShardError(f"{source}: not a usable filesystem URI ({str(e).splitlines()[0]})") from None
+        return fs, path.rstrip("/"), isinstance(fs, pafs.LocalFileSystem)
+    return pafs.LocalFileSystem(), source.rstrip("/"), True
+
+
+def open_ipc_source(fs, path: str, size: int):
+    """A random-access source for an Arrow IPC file: a memory map for a local file, and for a remote one a file
+    whose reads are retried (:class:`RetryingFile`)."""
+    if isinstance(fs, pafs.LocalFileSystem):
+        return pa.memory_map(path, "r")
+    return pa.PythonFile(RetryingFile(fs, path, size), mode="r")
 
 
 def s3_filesystem(uri: str):
@@ -168,19 +193,19 @@ def remote_sha256(fs, path: str, size: int) -> str:
     return h.hexdigest()
 
 
-def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> tuple[Path, bool]:
+def download_to_cache(fs, path: str, record, cache_dir: Path | str) -> tuple[Path, bool]:
     """(the local copy of a remote shard file in ``cache_dir``, whether it was downloaded now). Named by its index
     sha256 (content-addressed: a changed remote file is a new entry, never a stale hit). Downloaded once (chunked,
     retried), hashed while written, fsynced and renamed into place; a copy whose bytes do not match is an error and
     is not kept, so a fresh download is already verified."""
     cache_dir = Path(cache_dir)
-    dest = cache_dir / f"{record['sha256']}.arrow"
-    if dest.is_file() and dest.stat().st_size == record["bytes"]:
+    dest = cache_dir / f"{record.sha256}.arrow"
+    if dest.is_file() and dest.stat().st_size == record.bytes:
         return dest, False
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path_for(dest)
     h = hashlib.sha256()
-    src = RetryingFile(fs, path, record["bytes"])
+    src = RetryingFile(fs, path, record.bytes)
     try:
         with open(tmp, "wb") as out:
             while chunk := src.read(HASH_CHUNK_BYTES):
@@ -188,7 +213,7 @@ def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> tup
                 out.write(chunk)
             out.flush()
             os.fsync(out.fileno())
-        if h.hexdigest() != record["sha256"]:
+        if h.hexdigest() != record.sha256:
             raise ShardError(f"{path}: sha256 of the downloaded object does not match index.json (changed or corrupt)")
         os.replace(tmp, dest)
     except OSError as e:
@@ -198,7 +223,7 @@ def download_to_cache(fs, path: str, record: dict, cache_dir: Path | str) -> tup
         tmp.unlink(missing_ok=True)
     fsync_dir(cache_dir)
     STATS["downloads"] += 1
-    STATS["downloaded_bytes"] += record["bytes"]
+    STATS["downloaded_bytes"] += record.bytes
     return dest, True
 
 

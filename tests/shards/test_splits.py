@@ -4,8 +4,9 @@ import json
 import logging
 
 from visionpad.config import make_config
-from visionpad.datasets.splits import default_splits, resolve_train_split, trained_scenes_scored
-from visionpad.train.pretrain import build_dataset
+from visionpad.shards.splits import default_splits, resolve_train_split
+from visionpad.train import build
+from visionpad.train.run_folder import trained_scenes_scored
 
 
 def test_default_train_split_excludes_val_scenes_and_all_includes_them(shards):
@@ -13,8 +14,8 @@ def test_default_train_split_excludes_val_scenes_and_all_includes_them(shards):
 
     assert default_splits(str(shards)) == ("mini_train", "mini_val")
     assert resolve_train_split("", str(shards)) == "mini_train" and resolve_train_split("all", str(shards)) is None
-    plain = build_dataset(make_config("cpu-tiny"), str(shards), 0, 1)
-    every = build_dataset(make_config("cpu-tiny", ["train_split=all"]), str(shards), 0, 1)
+    plain = build.dataset(make_config("cpu-tiny"), str(shards), "train")
+    every = build.dataset(make_config("cpu-tiny", ["train_split=all"]), str(shards), "train")
     assert not set(plain.scene_names) & set(mini_val)
     assert set(mini_val) <= set(every.scene_names) and len(every.scene_names) == len(plain.scene_names) + 2
 

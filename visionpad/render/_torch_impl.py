@@ -1,4 +1,5 @@
-"""Tile-binned, depth-chunked Gaussian compositing: gsplat's semantics in plain PyTorch.
+"""The rasterizer's stages in plain PyTorch: gsplat's semantics, the definition every other backend is tested
+against (``tests/render``).
 
 The algorithm of 3D Gaussian Splatting (Kerbl et al. 2023) as gsplat implements it, in four stages:
 
@@ -13,97 +14,25 @@ The algorithm of 3D Gaussian Splatting (Kerbl et al. 2023) as gsplat implements 
 
 Only invisible Gaussians are skipped here (opacity below one 8-bit level can never show); the paper's
 rule "opacity <= 0 is removed" is the model's (``model/visionpad.py``). Oracles of the chunk (autograd,
-checkpointed autograd) and of the unbucketed loop live in ``tests/render/oracles.py``.
+checkpointed autograd) and of the unbucketed loop live in :mod:`visionpad.render.reference`.
+
+:class:`Stages` names a backend's stage implementations; :func:`run_stages` runs them in order (the PyTorch
+ones here, the compiled ones of :mod:`visionpad.render.compiled`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import torch
 
-from visionpad.precision import full_precision
-from visionpad.render import backends, compiled, gsplat_backend
-from visionpad.render.constants import (ALPHA_THRESHOLD, EXPECTED_DEPTH_EPS, MAX_ALPHA, MIN_EXTENT_OPACITY,
-                                        TRANSMITTANCE_THRESHOLD)
+from visionpad.render.constants import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_THRESHOLD
+from visionpad.render.culling import usable_gaussians
 from visionpad.render.projection import covariance_3d, extent_sigmas, project_ewa
+from visionpad.render.types import Projected, RenderCounts, RenderOutput, Tiles
 
 CHUNK_BUCKETS = (2, 4, 8, 16)  # list lengths of the shorter tile buckets (each below ``chunk`` is used)
-# A Gaussian with a scale (metres) or colour this large is a diverged one: its squared covariance or its features
-# would overflow float32 (3.4e38) in projection and compositing. Skipped, like a non-finite one.
-SANE_LIMIT = 1e6
-
-
-@dataclass
-class RenderCounts:
-    """What one call did (for benchmarks): Gaussians that could be visible, pairs in front of a camera and
-    on screen, (pair, tile) intersections, Gaussian-pixel evaluations (padding included)."""
-
-    gaussians_kept: int = 0
-    visible_pairs: int = 0
-    tile_intersections: int = 0
-    evaluated_pairs: int = 0
-
-
-class RenderOutput(tuple):
-    """(color [..., V, H, W, D], depth [..., V, H, W, 1] accumulated camera-z depth sum_i w_i z_i, alpha
-    [..., V, H, W, 1] = 1 - final transmittance), unpackable as three; ``counts`` (RenderCounts) rides along."""
-
-    def __new__(cls, color, depth, alpha, counts: RenderCounts | None = None):
-        self = super().__new__(cls, (color, depth, alpha))
-        self.counts = counts
-        return self
-
-    color = property(lambda self: self[0])
-    depth = property(lambda self: self[1])
-    alpha = property(lambda self: self[2])
-
-
-def expected_depth(depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """Expected depth sum w z / sum w = depth / max(alpha, EXPECTED_DEPTH_EPS)."""
-    return depth / alpha.clamp_min(EXPECTED_DEPTH_EPS)
-
-
-def covered_depth(expected: torch.Tensor, alpha: torch.Tensor, min_alpha: float) -> torch.Tensor:
-    """``expected`` depth where the render covers a pixel (alpha > ``min_alpha``), 0 (= no depth) elsewhere.
-    Each use names its threshold: evaluation counts any coverage, pictures only clear coverage."""
-    return torch.where(alpha > min_alpha, expected, torch.zeros((), dtype=expected.dtype, device=expected.device))
-
-
-def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds):
-    lead = means.shape[:-2]
-    N = means.shape[-2] if means.dim() >= 2 else -1
-    def need(t, name, shape):
-        if not isinstance(t, torch.Tensor):
-            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-        exp = tuple(lead) + shape
-        if t.dim() != len(exp) or any(e != -1 and e != s for e, s in zip(exp, t.shape)):
-            raise ValueError(f"{name} must have shape [..., {', '.join(map(str, shape))}] with leading dims "
-                             f"{tuple(lead)} (-1 = any), got {tuple(t.shape)}")
-    if means.dim() < 2 or means.shape[-1] != 3:
-        raise ValueError(f"means must have shape [..., N, 3], got {tuple(means.shape)}")
-    need(quats, "quats", (N, 4))
-    need(scales, "scales", (N, 3))
-    need(opacities, "opacities", (N,))
-    need(colors, "colors", (N, -1))
-    need(viewmats, "viewmats", (-1, 4, 4))
-    V = viewmats.shape[-3]
-    need(Ks, "Ks", (V, 3, 3))
-    if backgrounds is not None:
-        need(backgrounds, "backgrounds", (V, colors.shape[-1]))
-    tensors = {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "colors": colors,
-               "viewmats": viewmats, "Ks": Ks}
-    for name, t in tensors.items():
-        if not t.is_floating_point():
-            raise ValueError(f"{name} must be floating point, got {t.dtype}")
-        if t.dtype != means.dtype:
-            raise ValueError(f"{name} has dtype {t.dtype}, means has {means.dtype}: use one dtype")
-        if t.device != means.device:
-            raise ValueError(f"{name} is on {t.device}, means on {means.device}: use one device")
-    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
-        raise ValueError(f"width and height must be positive ints, got {width!r}, {height!r}")
 
 
 def _chunk_alpha(m2d, conic, opac, valid, pix):
@@ -193,64 +122,15 @@ class _CompositeChunk(torch.autograd.Function):
 composite_chunk = _CompositeChunk.apply  # (m2d, conic, opac, feat, valid, pix, T_in, done_in) -> (acc, T_out, done_out)
 
 
-class Projected(NamedTuple):
-    """Stage 1's pairs (camera v of scene b, Gaussian), M of them: indices, 2D means [M,2], 2D covariances
-    [M,2,2], conics [M,3], opacities [M], features [M,D+1] (colour, then camera z)."""
-
-    b: torch.Tensor
-    v: torch.Tensor
-    m2d: torch.Tensor
-    cov2d: torch.Tensor
-    conic: torch.Tensor
-    opac: torch.Tensor
-    feat: torch.Tensor
-    gaussians_kept: int
-
-
-class Tiles(NamedTuple):
-    """Stage 2's lists: ``pairs`` (indices into Projected) sorted by tile id then depth; per active tile
-    (``active`` ids over B x V x tiles_y x tiles_x) its list ``counts`` and ``starts`` into ``pairs``."""
-
-    pairs: torch.Tensor
-    active: torch.Tensor
-    counts: torch.Tensor
-    starts: torch.Tensor
-    tiles_x: int
-    tiles_y: int
-    visible_pairs: int
-
-
-def sane_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,...] -> [B,N] bool
-    """Gaussians every parameter of which is finite and whose scale and colour stay below SANE_LIMIT: the
-    rest are skipped (they get zero gradient), so one NaN or overflowing Gaussian cannot poison a step."""
-    ok = torch.isfinite(opac)
-    for t in (means, quats, scales, colors):
-        ok &= torch.isfinite(t).all(-1)
-    return ok & (scales.abs().amax(-1) < SANE_LIMIT) & (colors.abs().amax(-1) < SANE_LIMIT)
-
-
-@torch.no_grad()
-def usable_gaussians(means, quats, scales, opac, colors) -> torch.Tensor:  # [B,N,...] -> [B,N] bool
-    """The Gaussians every backend renders: sane (:func:`sane_gaussians`) and able to reach one 8-bit level."""
-    return (opac >= MIN_EXTENT_OPACITY) & sane_gaussians(means, quats, scales, opac, colors)
-
-
 def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [B,N], [B,N,D]
             viewmats, Ks,                         # [B,V,4,4], [B,V,3,3]
-            width: int, height: int, near: float, far: float, use_compiled: bool = False) -> Projected:
+            width: int, height: int, near: float, far: float) -> Projected:
     """Stage 1. Pairs are enumerated (b, n) then v; a Gaussian too faint to reach one 8-bit level anywhere is
-    skipped (invisible), pairs with camera z <= near or >= far are culled. ``use_compiled``: the pairs' projection
-    in the compiled CPU path (:func:`visionpad.render.compiled.project_pairs`), unless camera gradients are wanted."""
+    skipped (invisible), pairs with camera z <= near or >= far are culled."""
     V = viewmats.shape[1]
     dev = means.device
     b_idx, n_idx = torch.nonzero(usable_gaussians(means, quats, scales, opac, colors), as_tuple=True)
     Mg = b_idx.numel()
-    if use_compiled and not (torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad)):
-        pg, pv, m2d, cov2d, conic, z = compiled.project_pairs(means[b_idx, n_idx], quats[b_idx, n_idx],
-                                                              scales[b_idx, n_idx], b_idx, viewmats, Ks, width,
-                                                              height, near, far)
-        pb, pn = b_idx[pg], n_idx[pg]
-        return Projected(pb, pv, m2d, cov2d, conic, opac[pb, pn], torch.cat([colors[pb, pn], z[:, None]], -1), Mg)
     cov_world = covariance_3d(quats[b_idx, n_idx], scales[b_idx, n_idx])          # [Mg,3,3]
     pb = b_idx.repeat_interleave(V)
     pg = torch.arange(Mg, device=dev).repeat_interleave(V)
@@ -268,18 +148,11 @@ def project(means, quats, scales, opac, colors,   # [B,N,3], [B,N,4], [B,N,3], [
 
 
 @torch.no_grad()
-def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int,
-                 use_compiled: bool = False) -> Tiles:
+def bin_to_tiles(pr: Projected, width: int, height: int, tile_size: int, n_views: int) -> Tiles:
     """Stage 2. A pair touches the tiles of the pixels whose sample point (i + 0.5) lies within its
-    opacity-aware extent; lists are front to back (stable depth sort, then stable tile sort). ``use_compiled``:
-    the same lists from the compiled CPU path (:func:`visionpad.render.compiled.bin_pairs`)."""
+    opacity-aware extent; lists are front to back (stable depth sort, then stable tile sort)."""
     ts = tile_size
     tiles_x, tiles_y = -(-width // ts), -(-height // ts)
-    if use_compiled:
-        n_scenes = int(pr.b.max()) + 1 if pr.b.numel() else 1
-        pairs, active, counts, starts, visible = compiled.bin_pairs(pr.m2d, pr.cov2d, pr.opac, pr.feat[:, -1], pr.b,
-                                                                    pr.v, width, height, ts, n_views, n_scenes)
-        return Tiles(pairs, active, counts, starts, tiles_x, tiles_y, visible)
     ext = extent_sigmas(pr.opac)
     rx = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 0, 0]))
     ry = torch.ceil(ext * torch.sqrt(pr.cov2d[:, 1, 1]))
@@ -374,66 +247,36 @@ def assemble_images(acc, T, tl: Tiles, B: int, V: int, width: int, height: int, 
     return color, img[..., F - 1:], 1 - Tim
 
 
-@full_precision
-def rasterize(means: torch.Tensor,      # [..., N, 3] world frame
-              quats: torch.Tensor,      # [..., N, 4] (w, x, y, z), need not be normalised
-              scales: torch.Tensor,     # [..., N, 3] standard deviations along the local axes
-              opacities: torch.Tensor,  # [..., N]
-              colors: torch.Tensor,     # [..., N, D]
-              viewmats: torch.Tensor,   # [..., V, 4, 4] world -> camera (T_cam_world)
-              Ks: torch.Tensor,         # [..., V, 3, 3]
-              width: int, height: int,
-              near: float = 0.01, far: float = 1e10,
-              backgrounds: torch.Tensor | None = None,  # [..., V, D]
-              tile_size: int = 8, chunk: int = 32, backend: str = "auto") -> RenderOutput:
-    """Render every camera of every scene; differentiable w.r.t. all Gaussian parameters.
+class Stages(NamedTuple):
+    """A backend's implementations of stages 1-3 (stage 4 is shared); ``composite_tiles(pr, tiles, tile_size,
+    chunk)`` returns (acc, T, evaluated pairs)."""
 
-    Pixel (i, j) (column i, row j) is sampled at (i + 0.5, j + 0.5) in ``Ks``' coordinates, as
-    gsplat does. nuScenes/OpenCV intrinsics treat integer coordinates as pixel centres: convert them
-    once with :func:`visionpad.geometry.camera.K_opencv_to_raster` where cameras are built.
-
-    Semantics (constants in :mod:`visionpad.render.constants`): Gaussians with opacity below one 8-bit
-    level are skipped (invisible), and so are Gaussians with a non-finite parameter or a scale or colour
-    of SANE_LIMIT or more (they get zero gradient instead of spreading NaN); pairs with camera z <= near
-    or >= far are culled; EWA projection with a 0.3 px^2 low-pass; alpha = min(MAX_ALPHA, o exp(-sigma)); alpha < 1/255 skipped;
-    front-to-back over a stable depth sort (ties by Gaussian index); a ray stops before the
-    Gaussian that would bring its transmittance to <= 1e-4.
-
-    ``depth`` is the accumulated camera-z depth sum_i w_i z_i (the paper's), *not* divided by
-    alpha: use :func:`expected_depth` (depth / max(alpha, 1e-10)) for the expected depth.
-    ``color`` includes ``backgrounds * (1 - alpha)`` when backgrounds are given. ``counts`` says what
-    the call did (:class:`RenderCounts`).
-
-    ``backend``: ``"auto"`` (the compiled CPU path on CPU when it builds, gsplat on CUDA when installed, else
-    PyTorch), ``"torch"`` (this module, the definition), ``"cpp"`` (:mod:`visionpad.render.compiled`) or
-    ``"gsplat"`` (:mod:`visionpad.render.gsplat_backend`; its alpha clamp is 0.999): see
-    :mod:`visionpad.render.backends`.
-    """
-    chosen = backends.resolve(backend, means.device, means.dtype)
-    if chosen == "gsplat":
-        _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
-        return RenderOutput(*gsplat_backend.rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks,
-                                                             width, height, near, far, backgrounds, tile_size))
-    return _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-                      tile_size, chunk, use_compiled=chosen == "cpp")
+    project: Callable
+    bin_to_tiles: Callable
+    composite_tiles: Callable
 
 
-def _rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, backgrounds,
-               tile_size, chunk, chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS,
-               use_compiled: bool = False) -> RenderOutput:
-    """:func:`rasterize` with the compositing of a chunk and the bucket sizes as arguments (the tests' oracles)."""
-    _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
+def torch_stages(chunk_fn: Callable = composite_chunk, buckets=CHUNK_BUCKETS) -> Stages:
+    """The PyTorch stages; another ``chunk_fn`` or ``buckets`` gives the tests' and benchmarks' oracles
+    (:mod:`visionpad.render.reference`)."""
+    return Stages(project, bin_to_tiles,
+                  lambda pr, tl, tile_size, chunk: composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets))
+
+
+TORCH_STAGES = torch_stages()
+
+
+def run_stages(stages: Stages, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far,
+               backgrounds, tile_size, chunk) -> RenderOutput:
+    """Stages 1-4 on inputs already checked (shapes of :func:`visionpad.render.rasterize`)."""
     lead = means.shape[:-2]
     N, D, V = means.shape[-2], colors.shape[-1], viewmats.shape[-3]
     B = math.prod(lead) if lead else 1
-    pr = project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3), opacities.reshape(B, N),
-                 colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4), Ks.reshape(B, V, 3, 3), width, height, near, far,
-                 use_compiled)
-    tl = bin_to_tiles(pr, width, height, tile_size, V, use_compiled)
-    if use_compiled:
-        acc, T, evaluated = compiled.composite_tiles_compiled(pr, tl, tile_size)
-    else:
-        acc, T, evaluated = composite_tiles(pr, tl, tile_size, chunk, chunk_fn, buckets)
+    pr = stages.project(means.reshape(B, N, 3), quats.reshape(B, N, 4), scales.reshape(B, N, 3),
+                        opacities.reshape(B, N), colors.reshape(B, N, D), viewmats.reshape(B, V, 4, 4),
+                        Ks.reshape(B, V, 3, 3), width, height, near, far)
+    tl = stages.bin_to_tiles(pr, width, height, tile_size, V)
+    acc, T, evaluated = stages.composite_tiles(pr, tl, tile_size, chunk)
     color, depth, alpha = assemble_images(acc, T, tl, B, V, width, height, tile_size, backgrounds)
     out_shape = tuple(lead) + (V, height, width)
     counts = RenderCounts(pr.gaussians_kept, tl.visible_pairs, int(tl.pairs.numel()), evaluated)

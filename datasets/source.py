@@ -1,8 +1,9 @@
-"""Read a shard folder (local, memory-mapped; or any pyarrow.fs URI such as s3://...).
+"""``ShardSource``: the dataset's reader of a shard folder (local, memory-mapped; or any pyarrow.fs URI such as
+s3://...), through the shard format package ``visionpad.shards``.
 
 A remote folder is read either in place (every read retried, re-fetched each epoch) or, with a cache directory
 (``cache_dir`` or ``$VISIONPAD_SHARD_CACHE``), through local copies downloaded once and verified while they are
-written, then memory-mapped like a local folder by every later epoch and process (``prep.object_store``).
+written, then memory-mapped like a local folder by every later epoch and process (``shards.store``).
 
 Workers open files lazily (open handles are never pickled); metadata is kept in numpy arrays
 (fixed-width strings, no Python objects) so DataLoader workers do not copy it on access.
@@ -10,8 +11,6 @@ Workers open files lazily (open handles are never pickled); metadata is kept in 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass
@@ -22,9 +21,10 @@ import pyarrow as pa
 
 import pyarrow.fs as pafs
 
-from visionpad.prep import object_store, schema
-from visionpad.prep.errors import ShardError
-from visionpad.prep.index import check_file, filesystem, open_ipc_source, read_index, save_verdicts
+from visionpad.shards import store
+from visionpad.shards.errors import ShardError
+from visionpad.shards.index import FileRecord, read_index
+from visionpad.shards.verify import MODES, check_file, check_table, save_verdicts
 
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
@@ -54,26 +54,24 @@ class CameraMeta:
 
 class ShardSource:
     def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None):
-        if verify not in ("sha256", "size", "none"):
-            raise ValueError(f"verify must be 'sha256', 'size' or 'none', got {verify!r}")
+        if verify not in MODES:
+            raise ValueError(f"verify must be one of {', '.join(MODES)}, got {verify!r}")
         self.source = str(source)
-        self.fs, self.root, self.local = filesystem(source)
+        self.fs, self.root, self.local = store.filesystem(source)
         self.index = read_index(source)
         if verify == "none":
             logging.getLogger(__name__).warning("%s: shard files are read without checking their size or sha256 "
                                                 "(verify='none')", source)
         self.cache_dir = None if self.local else (cache_dir or os.environ.get("VISIONPAD_SHARD_CACHE") or None)
-        self.shards = self.index["shards"]
+        self.shards = self.index.shards
         self._copies = {}  # file name -> verified local copy (a remote source with a cache)
-        for sh in self.shards:
-            for f in sh["files"].values():
-                if self.cache_dir:
-                    self._copies[f["file"]] = self._cached_copy(f, verify)
-                else:
-                    self._check_file(f, verify)
+        for _, _, f in self.index.files():
+            if self.cache_dir:
+                self._copies[f.file] = self._cached_copy(f, verify)
+            else:
+                self._check_file(f, verify)
         save_verdicts()
-        self.fingerprint = hashlib.sha256(json.dumps(
-            [[f["sha256"] for f in sh["files"].values()] for sh in self.shards]).encode()).hexdigest()[:16]
+        self.fingerprint = self.index.fingerprint
         self._readers = {}
         self._jpeg_batches = {}
         self._kf_tables = {}
@@ -87,41 +85,40 @@ class ShardSource:
     def _path(self, name):
         return f"{self.root}/{name}"
 
-    def _check_file(self, f, verify):
-        problem = check_file(self.fs, self._path(f["file"]), f, verify)
+    def _check_file(self, f: FileRecord, verify):
+        problem = check_file(self.fs, self._path(f.file), f, verify)
         if problem:
             raise ShardError(f"shard file {problem}")
 
-    def _cached_copy(self, f, verify) -> str:
+    def _cached_copy(self, f: FileRecord, verify) -> str:
         """The local copy of a remote file (downloaded if absent, hashed while downloading); a copy found in the
         cache is checked like a local file, and one that no longer verifies is downloaded again."""
         for _ in range(2):
-            p, fresh = object_store.download_to_cache(self.fs, self._path(f["file"]), f, self.cache_dir)
+            p, fresh = store.download_to_cache(self.fs, self._path(f.file), f, self.cache_dir)
             if fresh or check_file(pafs.LocalFileSystem(), str(p), f, verify) is None:
                 return str(p)
             logging.getLogger(__name__).warning("%s: cached copy of %s does not verify; downloading it again", p,
-                                                self._path(f["file"]))
+                                                self._path(f.file))
             Path(p).unlink(missing_ok=True)
-        raise ShardError(f"shard file {self._path(f['file'])}: its cached copy in {self.cache_dir} does not verify")
+        raise ShardError(f"shard file {self._path(f.file)}: its cached copy in {self.cache_dir} does not verify")
 
     def reader(self, shard: int, kind: str = "cams") -> pa.ipc.RecordBatchFileReader:
         key = (shard, kind)
         r = self._readers.get(key)
         if r is None:
-            f = self.shards[shard]["files"][kind]
-            p = self._path(f["file"])
+            f = self.shards[shard].files[kind]
+            p = self._path(f.file)
             try:
-                if f["file"] in self._copies:
-                    src = pa.memory_map(self._copies[f["file"]], "r")
+                if f.file in self._copies:
+                    src = pa.memory_map(self._copies[f.file], "r")
                 else:
-                    src = open_ipc_source(self.fs, p, f["bytes"])
+                    src = store.open_ipc_source(self.fs, p, f.bytes)
                 r = pa.ipc.open_file(src)
             except pa.ArrowInvalid as e:
                 raise ShardError(f"shard file {p}: not a readable Arrow IPC file ({e})") from None
             except OSError as e:
-                raise object_store.remote_error(p, e) from None
-            if r.schema.metadata.get(b"schema_version", b"").decode() != schema.SCHEMA_VERSION:
-                raise ShardError(f"shard file {p}: schema_version is not {schema.SCHEMA_VERSION}")
+                raise store.remote_error(p, e) from None
+            check_table(r, p)
             starts = np.cumsum([0] + [r.get_batch(i).num_rows for i in range(r.num_record_batches)])
             self._readers[key] = r = (r, starts)
         return r
@@ -195,4 +192,4 @@ class ShardSource:
         return t
 
     def shard_name(self, shard: int) -> str:
-        return self.shards[shard]["name"]
+        return self.shards[shard].name

@@ -1,0 +1,143 @@
+"""The paper's ablation (Models A-D and the full model) on the synthetic world, >= 3 seeds, judged by
+rendered depth and, with --downstream F, by detection NDS/mAP after fine-tuning (the paper's measure).
+
+  python -m benchmarks.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
+  python -m benchmarks.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
+  python -m benchmarks.ablation --shards S --inputs [--downstream 0.25]   # the paper's CS and C+L rows
+
+Each variant is pre-trained on the train scenes of the shards' version (mini_train / train) with the
+same data and seeds, then evaluated on the held-out val scenes (mini_val / val). --downstream F then
+fine-tunes detection from each pre-trained encoder with the fraction F of the labelled train scenes
+(same schedule, same seed) and scores it with the devkit on the val scenes; two more variants run
+with ``vel_isolated=false`` (the public code: L_vel also trains the volume), because under the
+paper's isolation L_vel cannot change the encoder. Results (mean +- std over seeds) print as Markdown
+tables; per-run JSON stays in OUT so an interrupted sweep continues where it stopped.
+
+--inputs runs, instead of Models A-D, the full model against its two input/supervision variants of the paper's
+detection table: three input frames (the current one and two historical camera sweeps, "CS") and LiDAR depth
+supervision during pre-training ("C+L", ``w_lidar_depth``); the fine-tune keeps the pre-trained model's
+``input_frames``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import machine
+
+from visionpad.config import make_config
+from visionpad.train.evaluate import evaluate
+from visionpad.shards.splits import default_splits
+from visionpad.io_utils import cached_json
+from visionpad.train.pretrain import run_pretrain
+
+VARIANTS = {
+    "A (3DGS decoder only)": ["opacity_filter=false", "use_velocity=false", "use_photometric=false"],
+    "B (+ opacity filter)": ["use_velocity=false", "use_photometric=false"],
+    "C (B + velocity)": ["use_photometric=false"],
+    "D (B + photometric)": ["use_velocity=false"],
+    "full (B + velocity + photometric)": [],
+}
+LIDAR_WEIGHT = 0.05  # the C+L term is an L1 in metres against image terms of ~0.1: this puts it at their scale
+INPUT_VARIANTS = {
+    "full (1 frame, camera only)": [],
+    "full + CS (3 input frames)": ["input_frames=3"],
+    f"full + C+L (w_lidar_depth={LIDAR_WEIGHT})": [f"w_lidar_depth={LIDAR_WEIGHT}"],
+}
+SHARED_GRADIENT_VARIANTS = {  # --downstream only: L_vel reaches the volume and the decoder
+    "C' (C, vel_isolated=false)": ["use_photometric=false", "vel_isolated=false"],
+    "full' (full, vel_isolated=false)": ["vel_isolated=false"],
+}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shards", required=True)
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--out", default="runs/ablation")
+    ap.add_argument("--loss-preset", default="released-code", help="the demo's weights by default")
+    ap.add_argument("--downstream", type=float, default=None, help="label fraction of the detection fine-tune")
+    ap.add_argument("--finetune-epochs", type=int, default=3)
+    ap.add_argument("--inputs", action="store_true", help="the full model vs 3 input frames (CS) and LiDAR depth (C+L)")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = [int(s) for s in a.seeds.split(",")]
+    train_split, val_split = default_splits(a.shards)
+    if a.inputs:
+        variants = INPUT_VARIANTS
+    else:
+        variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
+    rows, det_rows = {}, {}
+    for name, ov in variants.items():
+        for seed in seeds:
+            tag = (f"inputs{list(variants).index(name)}_s{seed}" if a.inputs
+                   else f"{name.split()[0].replace(chr(39), 'p')}_s{seed}")
+
+            def pretrain_and_depth(ov=ov, seed=seed, tag=tag):
+                cfg = make_config("cpu-tiny", ov + [f"train_split={train_split}", f"max_steps={a.steps}",
+                                                    f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"],
+                                  loss_preset=a.loss_preset)
+                t = time.time()
+                run_pretrain(cfg, a.shards, str(out / tag), resume=(out / tag / "checkpoints" / "last.pt").exists(),
+                             overwrite=True)
+                res = evaluate(out / tag / "checkpoints" / "last.pt", a.shards, split=val_split)
+                res["train_seconds"] = time.time() - t
+                return res
+
+            rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
+            if a.downstream:
+                def detection(seed=seed, tag=tag):
+                    from visionpad.train.evaluate_detection import evaluate_detection
+                    from visionpad.train.finetune import run_finetune
+
+                    rd = out / f"{tag}_det{a.downstream:g}"
+                    frames = [x for x in ov if x.startswith("input_frames=")]  # the encoder's inputs carry over
+                    cfg = make_config("cpu-tiny", frames + ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
+                                                   f"subset={a.downstream}", f"seed={seed}", f"train_split={train_split}",
+                                                   f"epochs={a.finetune_epochs}", "preview_every=0", "bev_rot_deg=10",
+                                                   "bev_flip=true"])
+                    run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
+                                 overwrite=True)
+                    r = evaluate_detection(rd / "checkpoints" / "last.pt", a.shards, val_split, pictures=0)
+                    return {"official": r["official"], "clipped": r["clipped"]}
+
+                det_rows.setdefault(name, []).append(cached_json(out / f"{tag}_det{a.downstream:g}.json", detection))
+
+    def ms(vals):
+        vals = [v for v in vals if v is not None]
+        return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}" if vals else "n/a"
+
+    print(f"machine: {machine()}; {a.steps} steps per run, seeds {seeds}, cpu-tiny, loss preset {a.loss_preset}, "
+          f"eval on {val_split}\n")
+    print("| model | AbsRel LiDAR | AbsRel exact GT | RMSE LiDAR m | d<1.25 LiDAR | PSNR dB | vel EPE moving m/s "
+          "| vel EPE static m/s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, rs in rows.items():
+        g = lambda f: ms([f(r) for r in rs])
+        print(f"| {name} | {g(lambda r: r['depth_lidar']['metric']['abs_rel'])} | "
+              f"{g(lambda r: r.get('depth_exact', {}).get('metric', {}).get('abs_rel'))} | "
+              f"{g(lambda r: r['depth_lidar']['metric']['rmse'])} | {g(lambda r: r['depth_lidar']['metric']['a1'])} | "
+              f"{g(lambda r: r['image']['psnr'])} | {g(lambda r: r.get('velocity', {}).get('epe_dynamic'))} | "
+              f"{g(lambda r: r.get('velocity', {}).get('epe_static'))} |")
+    zero = [r["velocity"]["epe_dynamic_zero_baseline"] for rs in rows.values() for r in rs if r.get("velocity")]
+    if zero:
+        print(f"\nzero-velocity baseline EPE on moving voxels: {np.mean(zero):.3f} m/s")
+    if det_rows:
+        print(f"\nDetection after fine-tuning with {a.downstream:g} of the labelled {train_split} scenes, "
+              f"{a.finetune_epochs} epochs, scored on {val_split} (devkit; ranges clipped to the grid / as defined):\n")
+        print("| model | NDS clipped | mAP clipped | NDS official | mAP official |")
+        print("|---|---|---|---|---|")
+        for name, rs in det_rows.items():
+            g = lambda k, m: ms([r[k][m] for r in rs])
+            print(f"| {name} | {g('clipped', 'nds')} | {g('clipped', 'map')} | {g('official', 'nds')} | "
+                  f"{g('official', 'map')} |")
+
+
+if __name__ == "__main__":
+    main()

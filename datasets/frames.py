@@ -1,0 +1,96 @@
+"""Reading one frame (a set of camera images) of a sample: JPEG decode, at a reduced size where the model reads
+fewer pixels, the matching intrinsics, and the tensors of a finished sample.
+
+``read_frame`` returns numpy (HWC uint8 images, float64 poses) for the augmentation; ``finish_frame`` and
+``relative_frame`` turn an augmented frame into the sample's tensors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from visionpad.geometry.camera import scale_K
+from visionpad.geometry.poses import invert_rigid_np
+
+# Decoding a JPEG at 1/2, 1/4 or 1/8 of its size in the DCT domain (libjpeg's scaled IDCT, through OpenCV)
+# skips most of the decode work when the model reads far fewer pixels than the file holds (a 1600x900 nuScenes
+# image for a 160x90 input); the reduced image is ceil(w / f) x ceil(h / f).
+JPEG_REDUCTIONS = (8, 4, 2, 1)
+REDUCED_DECODE_FLAG = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                       8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+class ImageDecodeError(RuntimeError):
+    pass
+
+
+def reduction(width: int, height: int, min_size) -> int:
+    """The JPEG decode reduction of a ``width`` x ``height`` image: the largest of 1, 2, 4, 8 whose reduced image
+    still covers ``min_size`` = (W, H) (1 without one)."""
+    if min_size is None:
+        return 1
+    W, H = min_size
+    return next(f for f in JPEG_REDUCTIONS if f == 1 or (-(-width // f) >= W and -(-height // f) >= H))
+
+
+def _decode(src, r: int, f: int) -> np.ndarray:  # BGR
+    m = src.meta
+    img = cv2.imdecode(src.jpeg(int(m.shard[r]), int(m.row[r])), REDUCED_DECODE_FLAG[f])
+    if img is None:
+        raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {src.shard_name(int(m.shard[r]))}")
+    return img
+
+
+def _images(src, rows, factors):
+    """RGB uint8 [V, H, W, 3]: the BGR->RGB conversion writes straight into the stacked array (no separate
+    stacking copy); a list when the cameras differ in size."""
+    imgs = [_decode(src, r, f) for r, f in zip(rows, factors)]
+    if any(i.shape != imgs[0].shape for i in imgs):
+        return [cv2.cvtColor(i, cv2.COLOR_BGR2RGB) for i in imgs]
+    out = np.empty((len(imgs),) + imgs[0].shape, np.uint8)
+    for v, i in enumerate(imgs):
+        cv2.cvtColor(i, cv2.COLOR_BGR2RGB, dst=out[v])
+    return out
+
+
+def read_frame(src, rows, min_size=None) -> dict:
+    """The images ``rows`` of a ShardSource as numpy: images, K (scaled to any decode reduction), T_ego_cam,
+    T_global_ego, timestamp_us, token."""
+    m = src.meta
+    factors = [reduction(int(m.width[r]), int(m.height[r]), min_size) for r in rows]
+    K = m.K[rows].copy()
+    for v, f in enumerate(factors):
+        if f > 1:  # libjpeg's scaled IDCT averages f x f blocks: the pixel-area resize of scale_K
+            K[v] = scale_K(K[v], 1.0 / f, 1.0 / f)
+    return {"images": _images(src, rows, factors), "K": K, "T_ego_cam": m.T_ego_cam[rows].copy(),
+            "T_global_ego": m.T_global_ego[rows].copy(), "timestamp_us": m.timestamp_us[rows].copy(),
+            "token": [str(t) for t in m.token[rows]]}
+
+
+def finish_frame(f: dict) -> dict:
+    """An augmented numpy frame as tensors: images [V,3,H,W] float32 in [0, 1] (a view of HWC memory; collate makes
+    it contiguous), K [V,3,3] and T_ego_cam [V,4,4] float32, T_global_ego float64, timestamp_us int64, token."""
+    x = f["images"] if isinstance(f["images"], np.ndarray) else np.stack(f["images"])
+    # numpy, single-threaded: torch's intra-op pool made this 10x slower on a loaded 2-core machine
+    x = x.astype(np.float32)
+    x *= np.float32(1.0 / 255.0)
+    return {"images": torch.from_numpy(x).permute(0, 3, 1, 2),
+            "K": torch.from_numpy(f["K"].astype(np.float32)),
+            "T_ego_cam": torch.from_numpy(f["T_ego_cam"].astype(np.float32)),
+            "T_global_ego": torch.from_numpy(f["T_global_ego"]),
+            "timestamp_us": torch.from_numpy(f["timestamp_us"].astype(np.int64)),
+            "token": f["token"]}
+
+
+def relative_frame(a: dict, cur: dict) -> dict:
+    """An adjacent or historical frame's fields plus its relation to the current frame, per camera: T_camadj_cam,
+    T_egoadj_ego [V,4,4], dt_s [V] (seconds, adjacent minus current), valid [V]."""
+    f = finish_frame(a)
+    Tg_c = cur["T_global_ego"] @ cur["T_ego_cam"]
+    Tg_a = a["T_global_ego"] @ a["T_ego_cam"]
+    f["T_camadj_cam"] = torch.from_numpy((invert_rigid_np(Tg_a) @ Tg_c).astype(np.float32))
+    f["T_egoadj_ego"] = torch.from_numpy((invert_rigid_np(a["T_global_ego"]) @ cur["T_global_ego"]).astype(np.float32))
+    f["dt_s"] = torch.from_numpy(((a["timestamp_us"] - cur["timestamp_us"]) / 1e6).astype(np.float32))
+    f["valid"] = torch.from_numpy(a["valid"])
+    return f

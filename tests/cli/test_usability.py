@@ -1,0 +1,106 @@
+"""What a new user meets: help with defaults, `config show`, argument errors before any output, readable
+`shards info`, labelled previews, and a report that counts a resumed run's whole training time."""
+
+import dataclasses
+
+import pytest
+
+from visionpad.cli.main import main
+
+
+def test_config_show_lists_every_key_with_its_meaning(capsys):
+    from visionpad.config import Config
+
+    assert main(["config", "show", "--preset", "light", "lr=1e-4"]) == 0
+    out = capsys.readouterr().out
+    lines = {l.split(" = ")[0]: l for l in out.splitlines() if " = " in l}
+    assert set(lines) == {f.name for f in dataclasses.fields(Config)}
+    assert all("  # " in l for l in lines.values())  # every key says what it is
+    assert lines["lr"].startswith("lr = 0.0001") and lines["grid_dims"].startswith("grid_dims = (128, 128, 5)")
+    assert main(["config", "show", "learning_rate=1"]) == 2
+    assert "did you mean lr" in capsys.readouterr().err
+
+
+def test_help_shows_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["synth", "--help"])
+    assert "(default: 320)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    assert "15-19 min" in capsys.readouterr().out.replace("\n", " ")
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["pretrain", "--subset", "0"], "subset"), (["pretrain", "--subset", "1.5"], "subset"),
+    (["pretrain", "--max-steps", "0"], "expected an integer >= 1"),
+    (["finetune", "--init", "scratch", "--labels", "0"], "labels"),
+    (["pretrain", "learning_rate=1"], "did you mean lr")])
+def test_argument_errors_leave_no_output_folder(argv, msg, shards, tmp_path, capsys):
+    out = tmp_path / "run"
+    try:
+        rc = main([argv[0], "--shards", str(shards), "--out", str(out), *argv[1:]])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    assert rc == 2 and msg in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_shards_info_is_aligned_and_names_the_split(shards, capsys):
+    assert main(["shards", "info", str(shards)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    table = lines[:lines.index(next(l for l in lines if l.startswith("schema")))]
+    assert len({len(l) for l in table}) == 1  # every row as wide as the header
+    assert table[-1].startswith("total") and "split None" not in "\n".join(lines) and "all scenes" in lines[-2]
+    assert main(["shards", "dump", str(shards), "--format", "csv"]) == 0
+    csv_lines = capsys.readouterr().out.splitlines()
+    assert csv_lines[0].startswith("token,scene,channel") or "token" in csv_lines[0].split(",")
+    assert len(csv_lines) > 10
+
+
+
+
+
+
+
+
+
+
+def test_every_subcommand_reports_the_projects_errors_in_one_line(tmp_path, capsys):
+    (tmp_path / "index.json").write_text("[1, 2]")
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    cases = [(["pretrain", "--shards", str(tmp_path), "--out", str(tmp_path / "r")], "not a shard index"),
+             (["evaluate", "--checkpoint", str(tmp_path / "foreign.pt"), "--shards", str(tmp_path)], "foreign.pt"),
+             (["render", "--checkpoint", str(tmp_path / "foreign.pt"), "--shards", str(tmp_path), "--out",
+               str(tmp_path / "o")], "foreign.pt")]
+    for argv, msg in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("error: ") and msg in err[-1] and "Traceback" not in "\n".join(err), argv
+
+
+def test_a_full_disk_is_one_line():
+    import errno
+
+    from visionpad.cli.main import one_line_error
+
+    e = OSError(errno.ENOSPC, "No space left on device", "/data/out/shard-00001.cams.arrow")
+    assert one_line_error(e).startswith("no space left on device while writing /data/out/shard-00001.cams.arrow")
+    assert one_line_error(KeyError("x")) is None  # a bug keeps its traceback
+
+
+def test_a_flag_and_an_override_of_one_key_must_agree_and_threads_are_saved(shards, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "clash"
+    rc = main(["pretrain", "--shards", str(shards), "--out", str(out), "--subset", "0.5", "subset=0.25"])
+    assert rc == 2 and "--subset 0.5 vs subset=0.25" in capsys.readouterr().err and not out.exists()
+    rc = main(["finetune", "--shards", str(shards), "--out", str(out), "--init", "scratch", "--labels", "0.5",
+               "subset=0.25"])
+    assert rc == 2 and "--labels 0.5 vs subset=0.25" in capsys.readouterr().err and not out.exists()
+    ok = tmp_path / "ok"  # agreeing values are fine; --threads is part of the saved run configuration
+    rc = main(["pretrain", "--shards", str(shards), "--out", str(ok), "--subset", "0.5", "--threads", "1",
+               "--max-steps", "1", "subset=0.5", "input_size=(64,36)", "render_size=(32,18)", "grid_dims=(12,12,4)",
+               "voxel_channels=8", "feat_channels=8", "vel_hidden=8", "gs_hidden=16", "preview_every=0"])
+    assert rc == 0
+    saved = json.loads((ok / "config.json").read_text())
+    assert saved["threads"] == 1 and saved["subset"] == 0.5 and saved["max_steps"] == 1

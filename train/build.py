@@ -1,0 +1,97 @@
+"""The one place a Config is read into the plain settings of the modules, losses and datasets (nothing below the
+recipes holds a Config): :func:`encoder_spec` and the models of each task, :func:`loss_spec`, and
+:func:`dataset` (the dataset of a training run, an evaluation, a render or a preview)."""
+
+from __future__ import annotations
+
+from visionpad.config import Config
+from visionpad.losses.pretrain import PretrainLossSpec
+from visionpad.model.detector import Detector
+from visionpad.model.encoder import EncoderSpec
+from visionpad.model.occupancy import OccupancyModel
+from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSpec
+from visionpad.shards.splits import resolve_train_split
+
+from ..datasets import AdjacentFrameDataset, AugmentConfig, LidarDepth
+
+# Config keys that fix the encoder's parameters or the meaning of its volume: a checkpoint's encoder loads only into
+# a model whose values of these are the same (``train.init``)
+ENCODER_FIELDS = ("backbone_depths", "backbone_dims", "feat_channels", "feat_stride", "input_size", "grid_min",
+                  "grid_max", "grid_dims", "voxel_channels", "vt_convs", "input_frames", "input_frame_stride")
+PURPOSES = ("train", "view", "evaluate")
+
+
+def encoder_spec(cfg: Config) -> EncoderSpec:
+    return EncoderSpec(tuple(cfg.backbone_depths), tuple(cfg.backbone_dims), cfg.feat_channels, cfg.feat_stride,
+                       tuple(cfg.input_size), tuple(cfg.grid_min), tuple(cfg.grid_max), tuple(cfg.grid_dims),
+                       cfg.voxel_channels, cfg.vt_convs, cfg.history_offsets(), cfg.backbone_drop_path)
+
+
+def pretrain_model(cfg: Config) -> VisionPAD:
+    decoder = DecoderSpec(cfg.gs_hidden, cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
+                          cfg.opacity_filter, cfg.opacity_init_bias)
+    render = RenderSpec(tuple(cfg.render_size), cfg.near, cfg.far, cfg.tile_size, cfg.raster_backend)
+    warp = WarpSpec(cfg.vel_hidden, cfg.warp_offset, cfg.vel_isolated, cfg.warp_per_camera) if cfg.use_velocity else None
+    return VisionPAD(encoder_spec(cfg), decoder, render, warp)
+
+
+def detector(cfg: Config) -> Detector:
+    return Detector(encoder_spec(cfg), cfg.det_hidden, cfg.det_top_k, cfg.w_det_heatmap, cfg.w_det_reg)
+
+
+def occupancy_model(cfg: Config) -> OccupancyModel:
+    return OccupancyModel(encoder_spec(cfg), cfg.occ_hidden)
+
+
+MODELS = {"pretrain": pretrain_model, "detection": detector, "occupancy": occupancy_model}
+
+
+def model(cfg: Config):
+    """The model of ``cfg.task`` (weights from ``torch``'s current seed)."""
+    return MODELS[cfg.task](cfg)
+
+
+def loss_spec(cfg: Config) -> PretrainLossSpec:
+    return PretrainLossSpec(w_img=cfg.w_img, w_vel=cfg.w_vel, w_pc=cfg.w_pc, w_smooth=cfg.w_smooth,
+                            w_lidar_depth=cfg.w_lidar_depth, w_spatial=cfg.w_spatial,
+                            w_vel_sparsity=cfg.w_vel_sparsity, use_photometric=cfg.use_photometric,
+                            warp_offset=cfg.warp_offset, offsets=tuple(cfg.offsets), ssim_weight=cfg.ssim_weight,
+                            pc_alpha_threshold=cfg.pc_alpha_threshold, near=cfg.near, far=cfg.far)
+
+
+def pretrain_offsets(cfg: Config) -> tuple[int, ...]:
+    """The adjacent frames pre-training reads: L_pc's offsets and the velocity warp's."""
+    return tuple(sorted(set(cfg.offsets) | ({cfg.warp_offset} if cfg.use_velocity else set())))
+
+
+def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | None = None, rank: int = 0,
+            world: int = 1, verify: str = "sha256") -> AdjacentFrameDataset:
+    """The dataset of one purpose, with ``fields`` (the task's extras, ``datasets.fields``):
+
+    * ``train``: the run's training scenes (``train_split``; the nested fraction ``subset`` of them), shuffled by
+      ``seed``, augmented; pre-training reads key frames (or sweeps, ``anchor``) with their adjacent frames (and the
+      LiDAR depth of C+L), a fine-tune its labelled key frames;
+    * ``view``: pre-training samples of ``split`` un-augmented and in order (previews of held-out frames);
+    * ``evaluate``: every key frame of ``split`` in order, no adjacent frames.
+    """
+    if purpose not in PURPOSES:
+        raise ValueError(f"purpose must be one of {PURPOSES}, got {purpose!r}")
+    common = dict(decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets(), verify=verify)
+    pretraining = cfg.task == "pretrain"
+    fields = tuple(fields)
+    if pretraining and cfg.w_lidar_depth > 0 and purpose != "evaluate":
+        fields += (LidarDepth(tuple(cfg.render_size)),)
+    if purpose == "evaluate":
+        return AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, fields=fields, **common)
+    if purpose == "view":
+        return AdjacentFrameDataset(shards, shuffle=False, offsets=pretrain_offsets(cfg), split=split,
+                                    anchor=cfg.anchor, fields=fields, **common)
+    if pretraining:
+        aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, mask_ratio=cfg.mask_ratio, mask_patch=cfg.mask_patch)
+        offsets, anchor = pretrain_offsets(cfg), cfg.anchor
+    else:
+        aug, offsets, anchor = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, bev_flip=cfg.bev_flip), (), "keyframes"
+    return AdjacentFrameDataset(shards, subset=cfg.subset, subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True,
+                                offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
+                                anchor=anchor, batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
+                                **common)

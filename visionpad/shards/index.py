@@ -1,0 +1,220 @@
+"""``index.json``, typed: what prep writes last and every reader reads first.
+
+One dataclass per record, written by :meth:`ShardIndex.to_json` (the key order of the file is the order of the
+fields) and read back by :meth:`ShardIndex.from_json`, which checks every field's presence and type: an index
+that is valid JSON but not a valid index is one :class:`ShardError` naming the field (``shards[0].name: expected a
+string, got 3``), never a ``KeyError`` deep inside a reader.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from visionpad.io_utils import atomic_write_json
+from visionpad.shards import store
+from visionpad.shards.errors import ShardError
+from visionpad.shards.schema import SCHEMA_VERSION
+
+INDEX_NAME = "index.json"
+REJECTED_NAME = "rejected.jsonl"
+OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz under --occ-root
+PIXEL_CENTRES = "opencv (integer coordinates are pixel centres)"
+TABLES = ("cams", "keyframes")                # the two Arrow IPC files of every shard (``schema``)
+
+
+class _Reader:
+    """Typed access to one JSON object, each problem a ShardError naming ``where`` and the field's path."""
+
+    def __init__(self, obj, where: str, path: str = ""):
+        self.where, self.path = where, path
+        if not isinstance(obj, dict):
+            what = f"field {path}: expected an object" if path else "not a shard index (expected an object)"
+            raise ShardError(f"{where}: {what}, got {_kind(obj)}")
+        self.obj = obj
+
+    def _get(self, key: str, types: tuple, what: str, optional: bool = False):
+        name = f"{self.path}.{key}" if self.path else key
+        if key not in self.obj:
+            if optional:
+                return None
+            raise ShardError(f"{self.where}: field {name} is missing")
+        v = self.obj[key]
+        if v is None and optional:
+            return None
+        if isinstance(v, bool) and bool not in types or not isinstance(v, types):
+            raise ShardError(f"{self.where}: field {name}: expected {what}, got {_kind(v)}")
+        return v
+
+    def str(self, key, optional=False) -> str | None:
+        return self._get(key, (str,), "a string", optional)
+
+    def int(self, key) -> int:
+        v = self._get(key, (int,), "an integer >= 0")
+        if v < 0:
+            raise ShardError(f"{self.where}: field {self._name(key)}: expected an integer >= 0, got {v}")
+        return v
+
+    def strings(self, key) -> tuple[str, ...]:
+        v = self._get(key, (list,), "a list of strings")
+        for i, s in enumerate(v):
+            if not isinstance(s, str):
+                raise ShardError(f"{self.where}: field {self._name(key)}[{i}]: expected a string, got {_kind(s)}")
+        return tuple(v)
+
+    def object(self, key, optional=False) -> "_Reader | None":
+        v = self._get(key, (dict,), "an object", optional)
+        return None if v is None else _Reader(v, self.where, self._name(key))
+
+    def objects(self, key) -> list["_Reader"]:
+        v = self._get(key, (list,), "a list of objects")
+        return [_Reader(x, self.where, f"{self._name(key)}[{i}]") for i, x in enumerate(v)]
+
+    def _name(self, key):
+        return f"{self.path}.{key}" if self.path else key
+
+
+def _kind(v) -> str:
+    return "null" if v is None else f"{type(v).__name__} {v!r:.40}"
+
+
+@dataclass(frozen=True)
+class FileRecord:
+    """One Arrow IPC file of a shard: its name (relative to the folder), rows, size and sha256."""
+
+    file: str
+    rows: int
+    bytes: int
+    sha256: str
+
+    @classmethod
+    def read(cls, r: _Reader) -> "FileRecord":
+        sha = r.str("sha256")
+        if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+            raise ShardError(f"{r.where}: field {r.path}.sha256: expected 64 lowercase hex digits, got {sha!r:.70}")
+        return cls(r.str("file"), r.int("rows"), r.int("bytes"), sha)
+
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """Whole scenes in two tables (``TABLES``)."""
+
+    name: str
+    scenes: tuple[str, ...]        # scene tokens
+    scene_names: tuple[str, ...]
+    files: dict                    # table ("cams" | "keyframes") -> FileRecord
+
+    @classmethod
+    def read(cls, r: _Reader) -> "ShardRecord":
+        name, scenes, scene_names = r.str("name"), r.strings("scenes"), r.strings("scene_names")
+        files = r.object("files")
+        return cls(name, scenes, scene_names, {t: FileRecord.read(files.object(t)) for t in TABLES})
+
+    def nbytes(self) -> int:
+        return sum(f.bytes for f in self.files.values())
+
+
+@dataclass(frozen=True)
+class Source:
+    """The nuScenes dataroot the shards were prepared from (``evaluate`` reads its tables through the devkit)."""
+
+    dataroot: str
+    version: str
+    split: str | None
+
+    @classmethod
+    def read(cls, r: _Reader) -> "Source":
+        return cls(r.str("dataroot"), r.str("version"), r.str("split", optional=True))
+
+
+@dataclass(frozen=True)
+class OccupancyInfo:
+    """Occ3D labels carried into the key-frame tables (``prep --occ-root``)."""
+
+    format: str
+    root: str
+    labelled_keyframes: int
+    missing_keyframes: int
+
+    @classmethod
+    def read(cls, r: _Reader) -> "OccupancyInfo":
+        return cls(r.str("format"), r.str("root"), r.int("labelled_keyframes"), r.int("missing_keyframes"))
+
+
+@dataclass(frozen=True)
+class ShardIndex:
+    source: Source
+    options: dict                  # the prep options that shaped the bytes (informational)
+    num_scenes: int
+    num_images: int
+    num_keyframes: int
+    num_rejected: int
+    occupancy: OccupancyInfo | None
+    shards: tuple[ShardRecord, ...]
+    schema_version: str = SCHEMA_VERSION
+    pixel_centre_convention: str = PIXEL_CENTRES
+    # the order of index.json's keys
+    KEY_ORDER = ("schema_version", "source", "options", "pixel_centre_convention", "num_scenes", "num_images",
+                 "num_keyframes", "num_rejected", "occupancy", "shards")
+
+    def to_json(self) -> dict:
+        def plain(v):
+            if isinstance(v, tuple):
+                return [plain(x) for x in v]
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            if hasattr(v, "__dataclass_fields__"):
+                return {f.name: plain(getattr(v, f.name)) for f in fields(v)}
+            return v
+        return {k: plain(getattr(self, k)) for k in self.KEY_ORDER}
+
+    @classmethod
+    def from_json(cls, obj, where: str) -> "ShardIndex":
+        r = _Reader(obj, where)
+        if "shards" not in obj:
+            raise ShardError(f"{where}: not a shard index (no 'shards' list)")
+        version = r._get("schema_version", (str,), "a string")
+        if version != SCHEMA_VERSION:
+            raise ShardError(f"{where}: schema_version {version!r}, this toolkit reads {SCHEMA_VERSION!r}")
+        shards = tuple(ShardRecord.read(s) for s in r.objects("shards"))
+        occ = r.object("occupancy", optional=True)
+        return cls(source=Source.read(r.object("source")), options=dict(r.object("options").obj),
+                   num_scenes=r.int("num_scenes"), num_images=r.int("num_images"),
+                   num_keyframes=r.int("num_keyframes"), num_rejected=r.int("num_rejected"),
+                   occupancy=OccupancyInfo.read(occ) if occ else None, shards=shards,
+                   pixel_centre_convention=r.str("pixel_centre_convention"))
+
+    def files(self):
+        """Every (shard position, table, FileRecord)."""
+        return [(i, t, f) for i, sh in enumerate(self.shards) for t, f in sh.files.items()]
+
+    @property
+    def fingerprint(self) -> str:
+        """16 hex digits of the sha256 over every file's sha256: what a run's loader state and a model card name."""
+        return hashlib.sha256(json.dumps([[f.sha256 for f in sh.files.values()] for sh in self.shards]).encode()
+                              ).hexdigest()[:16]
+
+
+def read_index(folder: Path | str) -> ShardIndex:
+    """The checked index of a shard folder or URI (``s3://...``)."""
+    fs, root, _ = store.filesystem(folder)
+    p = f"{root}/{INDEX_NAME}"
+    try:
+        text = store.read_bytes(fs, p)
+    except OSError as e:
+        raise store.remote_error(p, e) from None
+    if text is None:
+        raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)")
+    try:
+        obj = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ShardError(f"{p}: not valid JSON ({e})") from None
+    return ShardIndex.from_json(obj, p)
+
+
+def write_index(folder: Path, index: ShardIndex) -> None:
+    """Write ``folder/index.json`` atomically: the last file prep writes."""
+    atomic_write_json(Path(folder) / INDEX_NAME, index.to_json())
+

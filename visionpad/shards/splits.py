@@ -1,0 +1,47 @@
+"""Which scenes a split names, the one home of split logic for prep, the datasets, training and evaluation: the
+devkit's splits (``nuscenes.utils.splits``), a dataroot's own ``<version>/splits.json``, and the default
+(train split, val split) of a nuScenes version."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from visionpad.shards.errors import SplitError
+from visionpad.shards.index import read_index
+
+# the devkit's (train split, val split) for each version it defines them for
+SPLITS_OF_VERSION = {"v1.0-mini": ("mini_train", "mini_val"), "v1.0-trainval": ("train", "val")}
+ALL_SCENES = "all"
+
+
+def resolve_split(split: str | None, dataroot: str | None = None, version: str | None = None) -> set[str] | None:
+    """Scene names of ``split``: a devkit split (train, val, mini_train, ...) or a name in the dataroot's own
+    ``<version>/splits.json``; None for no split (every scene). SplitError naming both sources otherwise."""
+    if split is None:
+        return None
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = create_splits_scenes(verbose=False)
+    if split in splits:
+        return set(splits[split])
+    custom = Path(dataroot) / version / "splits.json" if dataroot and version else None
+    if custom is not None and custom.exists():
+        data = json.loads(custom.read_text())
+        if split in data:
+            return set(data[split])
+    raise SplitError(f"unknown split {split!r}: not a devkit split ({', '.join(sorted(splits))})"
+                     + (f" nor in {custom}" if custom is not None else ""))
+
+
+def default_splits(shards: str) -> tuple[str | None, str | None]:
+    """(train split, val split) of the devkit for the shards' version; (None, None) if it defines none."""
+    return SPLITS_OF_VERSION.get(read_index(shards).source.version, (None, None))
+
+
+def resolve_train_split(name: str, shards: str) -> str | None:
+    """The dataset ``split`` of a training run: ``name``; ``"all"`` -> every scene (None); ``""`` -> the
+    devkit's train split of the shards' version, so that a plain run never trains on val scenes."""
+    if name == ALL_SCENES:
+        return None
+    return name or default_splits(shards)[0]
