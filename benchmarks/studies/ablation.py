@@ -1,9 +1,9 @@
 """The paper's ablation (Models A-D and the full model) on the synthetic world, >= 3 seeds, judged by
 rendered depth and, with --downstream F, by detection NDS/mAP after fine-tuning (the paper's measure).
 
-  python -m benchmarks.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
-  python -m benchmarks.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
-  python -m benchmarks.ablation --shards S --inputs [--downstream 0.25]   # the paper's CS and C+L rows
+  python -m benchmarks.studies.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
+  python -m benchmarks.studies.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
+  python -m benchmarks.studies.ablation --shards S --inputs [--downstream 0.25]   # the paper's CS and C+L rows
 
 Each variant is pre-trained on the train scenes of the shards' version (mini_train / train) with the
 same data and seeds, then evaluated on the held-out val scenes (mini_val / val). --downstream F then

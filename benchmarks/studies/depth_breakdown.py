@@ -1,7 +1,7 @@
 """Where is the depth error? Pooled per-pixel AbsRel against the synthetic world's exact depth, split by
 ground-truth distance and by static / moving pixels (the world's per-pixel velocity), and per camera.
 
-  python -m benchmarks.depth_breakdown --checkpoint C --shards S [--split mini_val]
+  python -m benchmarks.studies.depth_breakdown --checkpoint C --shards S [--split mini_val]
 
 ``share`` is the bin's part of the pooled AbsRel sum: it says which pixels a better model would have
 to fix. (``visionpad evaluate`` averages per image, as the Monodepth2 protocol does; the pooled figure

@@ -3,7 +3,7 @@ pre-trained checkpoint, trains ONLY the velocity head on L_vel (every other weig
 image and photometric terms are switched off, and the paper's isolation keeps L_vel off the rest)
 for --steps at each warp offset, then evaluates the velocity end-point error on held-out scenes.
 
-  python -m benchmarks.velocity_head_only --checkpoint C --shards S [--offsets 1,3,6 --steps 300]
+  python -m benchmarks.studies.velocity_head_only --checkpoint C --shards S [--offsets 1,3,6 --steps 300]
 
 BatchNorm running statistics of the frozen parts keep updating on the same training data, as in
 pre-training. The zero-velocity baseline is what predicting no motion scores; below it means motion is learned.

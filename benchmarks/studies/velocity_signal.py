@@ -1,7 +1,7 @@
 """Can the velocity loss see the true motion? L_vel with the annotated velocity field put in place
 of the velocity head's output, against zero and negated fields, per warp offset.
 
-  python -m benchmarks.velocity_signal --checkpoint C --shards S [--offsets 1,2,3 --samples 25]
+  python -m benchmarks.studies.velocity_signal --checkpoint C --shards S [--offsets 1,2,3 --samples 25]
 
 If L_vel(annotated) is not below L_vel(zero), gradient descent on L_vel cannot find the motion:
 the renders of the (frozen) model are too coarse for the displacement v * dt to change them.

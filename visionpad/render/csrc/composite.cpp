@@ -5,7 +5,7 @@
 // [tiles, length, pixels] tensors; here each pixel walks its tile's list front to back and stops where its
 // transmittance would fall to TRANSMITTANCE_THRESHOLD, as gsplat's CUDA kernel does (a tile stops when all its
 // pixels have). The semantics are the PyTorch path's exactly (same constants, same stop rule, same closed-form
-// backward: see _CompositeChunk in rasterize.py); tests/render/test_rasterize.py runs every case on both.
+// backward: see _CompositeChunk in _torch_impl.py); tests/render/test_rasterize.py runs every case on both.
 //
 // Tiles are independent and own disjoint ranges of the list entries, so they run in parallel (ATen's
 // parallel_for, i.e. torch's intra-op threads) and the per-entry gradients are written without races; the
