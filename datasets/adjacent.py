@@ -154,9 +154,9 @@ class AdjacentFrameDataset(IterableDataset):
         candidates = sorted(set(m.scene[scene_ok]))
         if not candidates:
             raise ValueError(f"no scene left in {self.src.source} after split={split!r} scenes={scenes!r}")
-        self.scene_tokens = select_scenes(candidates, self.subset, self.subset_seed)
+        self.scene_tokens = [str(t) for t in select_scenes(candidates, self.subset, self.subset_seed)]
         tok2scene_name = dict(zip(m.scene, m.scene_name))
-        self.scene_names = [tok2scene_name[t] for t in self.scene_tokens]
+        self.scene_names = [str(tok2scene_name[t]) for t in self.scene_tokens]
         logger.info("subset: %d of %d scenes (fraction %.3g, seed %d): %s", len(self.scene_tokens), len(candidates),
                     self.subset, self.subset_seed, ", ".join(sorted(self.scene_names)))
         self.prev_row, self.next_row = sampling.chain_links(m.token, m.prev, m.next)

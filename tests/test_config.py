@@ -59,7 +59,7 @@ def test_a_saved_config_of_the_earlier_keys_reads_into_the_current_ones():
     # a fine-tune config as the first release wrote it: its fraction in labels, no key added since
     earlier = {k: v for k, v in now.items() if k not in ADDED}
     earlier.update(subset=1.0, subset_seed=0, labels=0.25, labels_seed=2)
-    assert config_from_dict(earlier).to_dict() == now
+    assert config_from_dict(earlier).to_dict() == {**now, **ADDED}  # added keys as the earlier runs behaved
     pre = make_config("cpu-tiny", ["subset=0.5"]).to_dict()  # a pre-training run kept its fraction in subset
     assert config_from_dict({**{k: v for k, v in pre.items() if k != "threads"}, "labels": 1.0,
                              "labels_seed": 0}).subset == 0.5

@@ -4,11 +4,13 @@ rendered-image PSNR/L1, and voxel velocity end-point error against annotated box
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from visionpad.geometry.lidar import T_cam_lidar, lidar_depth_map
+from visionpad.io_utils import atomic_write_json
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.render import covered_depth
 from visionpad.synth import gt as synth_gt
@@ -18,6 +20,7 @@ from . import build
 from .init import load_trained
 from .metrics import DepthAccumulator, points_in_box, psnr
 from .run_folder import trained_scenes_scored
+from .tensorboard_log import log_evaluation
 
 logger = logging.getLogger(__name__)
 MIN_EVAL_DEPTH_M = 0.5
@@ -138,6 +141,11 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
                            "epe_across": float(np.mean(epe_across)) if epe_across else None,
                            "epe_across_zero_baseline": float(np.mean(zero_across)) if zero_across else None,
                            "across_voxels": len(epe_across)}
+    run = Path(checkpoint).resolve().parent.parent
+    if (run / "config.json").exists():  # a run's own checkpoint: the run keeps its last depth evaluation
+        atomic_write_json(run / f"eval_depth_{split or 'all'}.json", res)
+        log_evaluation(checkpoint, {k: res[k] for k in res if k.startswith(("depth", "image", "velocity"))},
+                       f"eval/depth/{split or 'all'}/")
     return res
 
 

@@ -25,6 +25,7 @@ from . import build
 from .detection_pictures import bev_picture, camera_picture, gt_as_detections
 from .init import load_trained
 from .run_folder import trained_scenes_scored
+from .tensorboard_log import log_evaluation
 from .tasks import DetectionTask
 
 logger = logging.getLogger(__name__)
@@ -151,6 +152,8 @@ def evaluate_detection(checkpoint, shards: str, split: str | None = None, out_di
     res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
     res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(cfg))
     atomic_write_json(out_dir / "metrics.json", res)
+    log_evaluation(checkpoint, {k: {m: res[k][m] for m in ("nds", "map", "tp_errors")} for k in ("official", "clipped")},
+                   f"eval/detection/{split}/")
     return res
 
 

@@ -23,6 +23,7 @@ from . import build
 from .init import load_trained
 from .occupancy_pictures import camera_side_by_side, side_by_side
 from .run_folder import trained_scenes_scored
+from .tensorboard_log import log_evaluation
 from .tasks import OccupancyTask
 
 logger = logging.getLogger(__name__)
@@ -72,6 +73,8 @@ def evaluate_occupancy(checkpoint, shards: str, split: str | None = None, out_di
            "occ3d": whole.result(), "model_grid": reach.result()}
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "metrics.json", res)
+    log_evaluation(checkpoint, {k: {m: res[k][m] for m in ("miou", "geometry_iou")} for k in ("occ3d", "model_grid")},
+                   f"eval/occupancy/{split}/")
     return res
 
 

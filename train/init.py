@@ -14,6 +14,7 @@ from visionpad.model.encoder import ENCODER_PREFIXES
 from . import build
 from .build import ENCODER_FIELDS
 from .checkpoint import ResumeError, check_finite, load_checkpoint
+from .export import ExportError, is_export, read_export
 
 logger = logging.getLogger(__name__)
 
@@ -22,25 +23,35 @@ class InitError(ValueError):
     pass
 
 
-def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
-    """Copy every encoder tensor (``ENCODER_PREFIXES``) of ``checkpoint`` into ``model``; returns the
-    checkpoint keys left out (decoder, velocity head, ...), which are logged. Refused with InitError when
-    the encoder's configuration differs (``ENCODER_FIELDS``), when an encoder key is missing on either
-    side, or when a shape differs."""
+def _init_source(path) -> tuple[dict, dict]:
+    """(saved encoder config, state dict) of an ``--init`` path: a pre-training checkpoint, or an export
+    (``visionpad export``: its folder or its ``.safetensors`` file)."""
+    if is_export(path):
+        try:
+            return read_export(path)
+        except ExportError as e:
+            raise InitError(str(e)) from None
     try:
-        ck = load_checkpoint(Path(checkpoint))
-    except ResumeError as e:  # unreadable, foreign or corrupt: --init refuses it
+        ck = load_checkpoint(Path(path))
+    except ResumeError as e:  # unreadable, foreign, hostile or corrupt: --init refuses it
         raise InitError(str(e)) from None
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
-        raise InitError(f"{checkpoint}: not a VisionPAD checkpoint (no 'model' and 'config')")
-    saved = upgrade_dict(ck["config"])
+        raise InitError(f"{path}: not a VisionPAD checkpoint (no 'model' and 'config')")
+    return upgrade_dict(ck["config"]), ck["model"]
+
+
+def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
+    """Copy every encoder tensor (``ENCODER_PREFIXES``) of ``checkpoint`` (a pre-training checkpoint or an export)
+    into ``model``; returns the keys left out (decoder, velocity head, ...), which are logged. Refused with InitError
+    when the encoder's configuration differs (``ENCODER_FIELDS``), when an encoder key is missing on either side, or
+    when a shape differs."""
+    saved, state = _init_source(checkpoint)
     mine = cfg.to_dict()
     norm = lambda v: tuple(v) if isinstance(v, list) else v
     diff = [f for f in ENCODER_FIELDS if norm(saved.get(f)) != norm(mine[f])]
     if diff:
         raise InitError(f"{checkpoint}: its encoder differs from this run's in " +
                         ", ".join(f"{f} (checkpoint {saved.get(f)!r}, now {mine[f]!r})" for f in diff))
-    state = ck["model"]
     check_finite({k: v for k, v in state.items() if k.startswith(ENCODER_PREFIXES)}, checkpoint)
     enc = lambda keys: {k for k in keys if k.startswith(ENCODER_PREFIXES)}
     want, have = enc(model.state_dict()), enc(state)

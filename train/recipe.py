@@ -24,6 +24,7 @@ from ..datasets import StreamingLoader
 from .checkpoint import check_compatible, check_finite, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .optim import make_optimizer, make_scheduler
 from .run_folder import RunFolder
+from .tensorboard_log import TensorBoardLog
 
 logger = logging.getLogger(__name__)
 BEST_EMA = 0.9  # smoothing of the training loss that decides best.pt
@@ -84,8 +85,10 @@ class Recipe:
         self.dataset = self.task.build_dataset(cfg, self.rank, self.world)
         self.task.setup(cfg, self.model, self.dataset, self.device)
         self.loader = StreamingLoader(self.dataset, num_workers=cfg.num_workers)
-        sched_total = cfg.schedule_steps or cfg.epochs * len(self.loader)
+        per_epoch = len(self.loader)
+        sched_total = cfg.schedule_steps or cfg.epochs * per_epoch
         self.total = min(sched_total, cfg.max_steps) if cfg.max_steps else sched_total
+        self._announce(sched_total, per_epoch)
         self.opt = make_optimizer(self.model, cfg)
         self.sched = make_scheduler(self.opt, cfg, sched_total)
         self.step, self.best, self.ema, self.elapsed0, self.resumed_from = 0, math.inf, None, 0.0, None
@@ -95,11 +98,27 @@ class Recipe:
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=True)
+        self.tb = TensorBoardLog(self.folder.root, cfg.tensorboard and self.rank == 0,
+                                 purge_step=self.step + 1 if resume else None)
         if self.rank == 0:
             save_config(cfg, self.folder.config)
             self.dataset.save_scene_list(self.folder.scenes)
             if resume:
                 self.folder.truncate_metrics(self.step)
+            self.tb.config(cfg.to_dict())
+
+    def _announce(self, sched_total: int, per_epoch: int) -> None:
+        """Say how many steps run and why; warn when ``max_steps`` asks for more than the schedule has."""
+        cfg = self.cfg
+        why = (f"schedule_steps={cfg.schedule_steps}" if cfg.schedule_steps else
+               f"epochs={cfg.epochs} x {per_epoch} steps per epoch ({self.dataset.num_samples} samples, batch "
+               f"{cfg.batch_size} x {self.world} rank(s))")
+        if cfg.max_steps and cfg.max_steps < sched_total:
+            why = f"max_steps={cfg.max_steps} of a {sched_total}-step schedule ({why})"
+        logger.info("%d training steps: %s", self.total, why)
+        if cfg.max_steps > sched_total:
+            logger.warning("max_steps=%d is more than the schedule's %d steps (%s): %d steps run; set epochs= or "
+                           "schedule_steps= for a longer run", cfg.max_steps, sched_total, why, self.total)
 
     def _resume(self) -> None:
         path = self.folder.checkpoints / "last.pt"
@@ -159,7 +178,7 @@ class Recipe:
         autocast = torch.autocast(self.device.type, dtype=torch.bfloat16) if use_amp else nullcontext()
         self.model.train()
         t_last, n_last, bad_in_row, record = time.time(), 0, 0, {}
-        with open(folder.metrics, "a") if self.rank == 0 else nullcontext() as mfile:
+        with open(folder.metrics, "a") if self.rank == 0 else nullcontext() as mfile, self.tb:
             while self.step < self.total:
                 t_data = time.time()
                 for batch in self.loader:
@@ -189,13 +208,19 @@ class Recipe:
                               "skipped": not finite, "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd,
                               "elapsed_s": self.elapsed()}
                     if self.rank == 0:
-                        if self.step % cfg.log_every == 0 or self.step == self.total:
+                        logged = self.step % cfg.log_every == 0 or self.step == self.total
+                        if logged:
                             record["samples_per_s"] = n_last / max(time.time() - t_last, 1e-9)
                             t_last, n_last = time.time(), 0
                         mfile.write(json.dumps(record) + "\n")
                         mfile.flush()
+                        self.tb.scalars(record, self.step)
+                        if logged:
+                            self.tb.flush()
                         if cfg.preview_every and (self.step % cfg.preview_every == 0 or self.step == 1):
-                            self.task.preview(folder.previews / f"step{self.step:06d}.png", batch, o)
+                            png = folder.previews / f"step{self.step:06d}.png"
+                            self.task.preview(png, batch, o)
+                            self.tb.image("preview", png, self.step)
                         if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
                             self.save("last.pt")
                         if self.ema is not None and self.ema < self.best and self.step >= min(self.total,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 
 from visionpad.io_utils import atomic_write_bytes, remove_stale_tmp
@@ -15,6 +16,7 @@ logger = logging.getLogger(__name__)
 METRICS_NAME = "metrics.jsonl"
 SCENES_NAME = "scenes.json"
 CONFIG_NAME = "config.json"
+TENSORBOARD_NAME = "tensorboard"  # train.tensorboard_log writes its events here
 
 
 class RunFolder:
@@ -39,6 +41,8 @@ class RunFolder:
                 p.unlink()
             for p in self.previews.glob("*.png"):
                 p.unlink()
+        if not resume and (self.root / TENSORBOARD_NAME).is_dir():  # events of an overwritten (or unrecorded) run
+            shutil.rmtree(self.root / TENSORBOARD_NAME)
         self.previews.mkdir(parents=True, exist_ok=True)
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         if remove_stale_tmp(self.checkpoints):

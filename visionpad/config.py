@@ -112,6 +112,7 @@ class Config:
     log_every: int = 10                    # steps between samples/s figures in metrics.jsonl (every step is logged)
     preview_every: int = 50                # steps between preview PNGs (0 = none)
     ckpt_every: int = 50                   # steps between last.pt checkpoints (0 = only at the end)
+    tensorboard: bool = True               # TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])
     bev_rot_deg: float = 0.0               # augmentation: random rotation of the ego frame about z, uniform in +-deg
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
@@ -169,7 +170,7 @@ class ConfigError(ValueError):
 # renamed keys: old name -> new name (the old one is read with a one-line notice)
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
-ADDED = {"threads": 0}
+ADDED = {"threads": 0, "tensorboard": False}
 _NOTICED: set = set()
 
 

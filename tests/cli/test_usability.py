@@ -104,3 +104,48 @@ def test_a_flag_and_an_override_of_one_key_must_agree_and_threads_are_saved(shar
     assert rc == 0
     saved = json.loads((ok / "config.json").read_text())
     assert saved["threads"] == 1 and saved["subset"] == 0.5 and saved["max_steps"] == 1
+
+
+def test_no_help_text_shows_an_argparse_dictionary(capsys):
+    from visionpad.cli.main import COMMANDS
+
+    for argv in [["--help"]] + [[c, "--help"] for c in COMMANDS]:
+        with pytest.raises(SystemExit):
+            main(argv)
+        out = capsys.readouterr().out
+        assert "{'option_strings'" not in out, argv
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "10/25/50/100 % of the labels" in capsys.readouterr().out
+
+
+def test_the_earlier_dump_flag_works_with_a_notice(shards, capsys):
+    assert main(["shards", "dump", str(shards), "--jsonl"]) == 0
+    out = capsys.readouterr()
+    assert "--jsonl is deprecated; use --format jsonl" in out.err
+    import json
+
+    assert json.loads(out.out.splitlines()[0])["channel"] == "CAM_FRONT"
+
+
+def test_a_run_says_how_many_steps_run_and_warns_when_max_steps_exceeds_the_schedule(shards, tmp_path, caplog):
+    import logging
+
+    from tests.train.test_pretrain import TINY
+    from visionpad.config import make_config
+    from visionpad.train.pretrain import run_pretrain
+
+    with caplog.at_level(logging.INFO):
+        s = run_pretrain(make_config("cpu-tiny", [*TINY, "schedule_steps=0", "epochs=1", "max_steps=500"]), str(shards),
+                         str(tmp_path / "r"))
+    msgs = [r.getMessage() for r in caplog.records]
+    per_epoch = s["steps"]
+    assert per_epoch < 500
+    assert any(m.startswith(f"{per_epoch} training steps: epochs=1 x {per_epoch} steps per epoch") for m in msgs), msgs
+    warn = [m for m in msgs if "max_steps=500 is more than the schedule's" in m]
+    assert warn and "epochs=" in warn[0] and "schedule_steps=" in warn[0]
+    subset = next(m for m in msgs if m.startswith("subset: "))
+    import re
+
+    n, total = map(int, re.match(r"subset: (\d+) of (\d+) scenes \(fraction 1, seed 0\)", subset).groups())
+    assert n == total > 1

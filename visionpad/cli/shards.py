@@ -19,10 +19,14 @@ def add_arguments(p):
     p.add_argument("folder")
     p.add_argument("--format", default="jsonl", choices=["jsonl", "csv"],
                    help="dump: JSON lines, or CSV with a header (matrices as JSON text)")
+    p.add_argument("--jsonl", action="store_true", help="deprecated spelling of --format jsonl")
     p.add_argument("--no-hash", action="store_true", help="verify: skip re-hashing (sizes and schema only)")
 
 
 def run(args) -> int:
+    if args.jsonl:
+        print("note: --jsonl is deprecated; use --format jsonl (the default)", file=sys.stderr)
+        args.format = "jsonl"
     try:
         if args.action == "verify":
             problems = verify(args.folder, hashes=not args.no_hash)
