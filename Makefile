@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench gpu-check clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -27,5 +27,12 @@ bench: setup
 	$(BIN)/python -m benchmarks.prep
 	$(BIN)/python -m benchmarks.render
 
+# On a CUDA machine: a venv that sees the machine's own CUDA build of torch, the package with gsplat, then every CUDA
+# path at once (benchmarks/gpu_check.py; writes benchmarks/gpu_check.json and .md). Without a GPU: one line, exit 2.
+gpu-check:
+	$(PY) -m venv --system-site-packages .venv-gpu
+	.venv-gpu/bin/python -m pip install -q -e ".[test,gsplat]"
+	.venv-gpu/bin/python -m benchmarks.gpu_check
+
 clean:
-	rm -rf $(VENV) runs build *.egg-info
+	rm -rf $(VENV) .venv-gpu runs build *.egg-info

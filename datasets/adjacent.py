@@ -96,7 +96,7 @@ class AdjacentFrameDataset(IterableDataset):
                  max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", fields=(), verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
-                 cache_dir: str | None = None, history=(), **deprecated):
+                 cache_dir: str | None = None, history=(), global_batch: int | None = None, **deprecated):
         super().__init__()
         if missing not in MISSING:
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -137,6 +137,11 @@ class AdjacentFrameDataset(IterableDataset):
             else:
                 world_size, rank = 1, 0
         self.world_size, self.rank = world_size, rank
+        self.global_batch = int(global_batch or world_size * batch_size)
+        if self.global_batch % (world_size * batch_size):
+            raise ValueError(f"global batch {self.global_batch} is not a multiple of {world_size} rank(s) x batch size "
+                             f"{batch_size}: no whole number of accumulation steps keeps it")
+        self.per_rank = self.global_batch // world_size  # this rank's share of one optimizer step
         self.epoch, self.consumed, self.bad_images = 0, 0, 0
         self._driven = False                              # StreamingLoader counts consumption itself
         self._worker_flag = multiprocessing.RawValue("b", 0)  # set by a worker of a plain DataLoader
@@ -199,7 +204,12 @@ class AdjacentFrameDataset(IterableDataset):
 
     def __len__(self):
         """Samples this rank yields per epoch (equal on every rank)."""
-        return partition.per_rank_count(len(self.cur_rows), self.world_size, self.rank_mode)
+        return partition.per_rank_count(len(self.cur_rows), self.world_size, self.rank_mode, self.per_rank)
+
+    @property
+    def accumulation(self) -> int:
+        """Batches of ``batch_size`` per optimizer step on this rank (the global batch kept on any number of ranks)."""
+        return self.per_rank // self.batch_size
 
     @property
     def num_samples(self) -> int:
@@ -207,33 +217,56 @@ class AdjacentFrameDataset(IterableDataset):
 
     # ---------------------------------------------------------------- state
     def identity(self) -> dict:
+        """What a saved position is only valid for (the number of ranks is not part of it: the global order and the
+        global batch are)."""
         return {"dataset": self.src.fingerprint, "scenes": list(self.scene_tokens), "subset": self.subset,
                 "subset_seed": self.subset_seed, "seed": self.seed, "shuffle": self.shuffle,
-                "offsets": list(self.offsets), "world_size": self.world_size, "batch_size": self.batch_size,
+                "offsets": list(self.offsets), "global_batch": self.global_batch, "batch_size": self.batch_size,
                 "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor,
                 **({"history": list(self.history)} if self.history else {})}
 
+    def global_consumed(self) -> int:
+        """Epoch positions consumed by all ranks together: whole global batches (one process: every sample)."""
+        if self.world_size == 1:
+            return self.consumed
+        if self.consumed % self.per_rank:
+            raise RuntimeError(f"state_dict(): this rank is {self.consumed % self.per_rank} sample(s) into a global "
+                               f"batch of {self.global_batch}; save between optimizer steps")
+        return self.consumed // self.per_rank * self.global_batch
+
     def state_dict(self) -> dict:
-        """The position to resume from: exact after iterating this dataset directly or through
-        ``StreamingLoader``; refused after a plain DataLoader's worker processes iterated it (their progress is
-        invisible here)."""
+        """The position to resume from, on this or another number of ranks: exact after iterating this dataset
+        directly or through ``StreamingLoader``; refused after a plain DataLoader's worker processes iterated it
+        (their progress is invisible here)."""
         if self._worker_flag.value and not self._driven:
             raise RuntimeError("state_dict(): DataLoader worker processes iterated this dataset, so this process "
                                "cannot know how far; use visionpad.datasets.StreamingLoader (exact resume with "
                                "workers) or iterate the dataset in this process")
-        return {**self.identity(), "epoch": self.epoch, "samples_consumed": self.consumed}
+        return {**self.identity(), "epoch": self.epoch, "global_consumed": self.global_consumed(),
+                "world_size": self.world_size, "samples_consumed": self.consumed}
 
     def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        if "global_consumed" not in state:  # the first release: per-rank counts, global batch = ranks x batch
+            state["global_consumed"] = int(state["samples_consumed"]) * int(state["world_size"])
+            state["global_batch"] = int(state["world_size"]) * int(state["batch_size"])
         mine = self.identity()
         diff = [k for k in mine if state.get(k) != mine[k]]
         if diff:
             what = ", ".join(f"{k}: saved {state.get(k)!r:.60} vs now {mine[k]!r:.60}" for k in diff)
             raise ResumeMismatch(f"cannot resume: the saved loader state belongs to another configuration ({what})")
-        consumed = int(state["samples_consumed"])
-        if not 0 <= consumed <= len(self):
-            raise ResumeMismatch(f"cannot resume: the saved loader state has consumed {consumed} samples of an epoch "
-                                 f"of {len(self)} on this rank")
-        self.epoch, self.consumed = int(state["epoch"]), consumed
+        done, length = int(state["global_consumed"]), len(self) * self.world_size
+        saved_world, saved_count = int(state.get("world_size", 1)), int(state.get("samples_consumed", 0))
+        per_saved = self.global_batch // saved_world if self.global_batch % saved_world == 0 else 0
+        implied = done if saved_world == 1 else (done // self.global_batch * per_saved if per_saved else -1)
+        if implied != saved_count:
+            raise ResumeMismatch(f"cannot resume: the saved loader state is inconsistent ({saved_count} samples "
+                                 f"consumed on each of {saved_world} rank(s), {done} in all)")
+        if not 0 <= done <= length or (self.world_size > 1 and done % self.global_batch):
+            raise ResumeMismatch(f"cannot resume: the saved loader state has consumed {done} samples of an epoch of "
+                                 f"{length} in global batches of {self.global_batch}")
+        self.epoch = int(state["epoch"])
+        self.consumed = done if self.world_size == 1 else done // self.global_batch * self.per_rank
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch, self.consumed = epoch, 0
@@ -244,7 +277,7 @@ class AdjacentFrameDataset(IterableDataset):
 
     def rank_order(self) -> np.ndarray:
         order = partition.epoch_order(len(self.cur_rows), self.seed, self.epoch, self.shuffle)
-        return partition.rank_order(order, self.rank, self.world_size, self.rank_mode)
+        return partition.rank_order(order, self.rank, self.world_size, self.rank_mode, self.per_rank)
 
     # ---------------------------------------------------------------- reading
     def _frame(self, rows):
@@ -299,7 +332,9 @@ class AdjacentFrameDataset(IterableDataset):
         positions = partition.worker_positions(len(order), self.consumed, wid, nw, self.batch_size)
         last, skipped = None, 0
         for p in positions:
-            rng = np.random.default_rng([self.seed, self.epoch, int(p) * self.world_size + self.rank])
+            # keyed by the epoch position, so a sample is augmented alike on any number of ranks
+            gp = partition.global_position(int(p), self.rank, self.world_size, self.per_rank)
+            rng = np.random.default_rng([self.seed, self.epoch, gp])
             try:
                 s = self.build_sample(int(order[p]), rng)
             except ImageDecodeError as e:

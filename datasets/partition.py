@@ -1,18 +1,24 @@
 """Epoch order, rank split and worker split as pure functions of (seed, epoch, rank, worker).
 
-Contract (so that DDP never hangs and resume is exact):
-* ``epoch_order``: a permutation of range(n) from (seed, epoch) only.
-* ``rank_order``: every rank gets the same number of samples. ``pad`` (default) extends the
-  order by repeating it from the start until it divides by world_size; ``drop`` cuts the tail.
-  Rank r takes positions r, r + W, r + 2W, ...
-* ``worker_positions``: a rank's remaining order (after ``consumed`` samples) is cut into chunks
-  of ``batch_size``; worker w takes chunks w, w + nw, ... A DataLoader that fetches batches
-  from its workers round-robin therefore yields exactly the rank order, for any worker count.
+Contract (so that DDP never hangs, resume is exact, and a run may resume on another number of ranks):
+* ``epoch_order``: a permutation of range(n) from (seed, epoch) only: the *global* order, the same on any number
+  of ranks.
+* The order is consumed in global batches of ``world * per_rank`` samples (``per_rank`` = a rank's share of one
+  optimizer step: its batch size times its gradient-accumulation steps). ``pad`` (default) extends the order by
+  repeating it from the start until it is a whole number of global batches; ``drop`` cuts the tail. Within global
+  batch j, rank r takes the contiguous block ``[j*G + r*per_rank, j*G + (r+1)*per_rank)`` (``rank_order``). So
+  after k optimizer steps the first k*G positions are consumed whatever the number of ranks was, and a run saved
+  with N ranks continues on M ranks from global position k*G as long as the global batch G stays the same.
+* ``worker_positions``: a rank's remaining order (after ``consumed`` samples) is cut into chunks of
+  ``batch_size``; worker w takes chunks w, w + nw, ... A DataLoader that fetches batches from its workers
+  round-robin therefore yields exactly the rank order, for any worker count.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+MODES = ("pad", "drop")
 
 
 def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
@@ -21,23 +27,30 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng([seed, epoch]).permutation(n).astype(np.int64)
 
 
-def rank_order(order: np.ndarray, rank: int, world_size: int, mode: str = "pad") -> np.ndarray:
+def epoch_length(n: int, global_batch: int, mode: str = "pad") -> int:
+    """Positions of an epoch of ``n`` samples consumed in whole global batches (``pad``: up, ``drop``: down)."""
+    if mode not in MODES:
+        raise ValueError(f"rank split mode must be 'pad' or 'drop', got {mode!r}")
+    return -(-n // global_batch) * global_batch if mode == "pad" else (n // global_batch) * global_batch
+
+
+def rank_order(order: np.ndarray, rank: int, world_size: int, mode: str = "pad", per_rank: int = 1) -> np.ndarray:
+    """The positions of ``order`` that ``rank`` consumes, in order (its block of every global batch)."""
     n = len(order)
     if n == 0:
         return order
-    if mode == "pad":
-        total = -(-n // world_size) * world_size
-        order = np.resize(order, total)  # repeats from the start
-    elif mode == "drop":
-        total = (n // world_size) * world_size
-        order = order[:total]
-    else:
-        raise ValueError(f"rank split mode must be 'pad' or 'drop', got {mode!r}")
-    return order[rank::world_size]
+    total = epoch_length(n, world_size * per_rank, mode)
+    order = np.resize(order, total) if mode == "pad" else order[:total]  # resize repeats from the start
+    return order.reshape(-1, world_size, per_rank)[:, rank].reshape(-1)
 
 
-def per_rank_count(n: int, world_size: int, mode: str = "pad") -> int:
-    return -(-n // world_size) if mode == "pad" else n // world_size
+def per_rank_count(n: int, world_size: int, mode: str = "pad", per_rank: int = 1) -> int:
+    return epoch_length(n, world_size * per_rank, mode) // world_size
+
+
+def global_position(p: int, rank: int, world_size: int, per_rank: int = 1) -> int:
+    """The epoch position of a rank's p-th sample (its identity for per-sample randomness, on any number of ranks)."""
+    return (p // per_rank) * world_size * per_rank + rank * per_rank + p % per_rank
 
 
 def worker_positions(n_rank: int, consumed: int, worker: int, num_workers: int, batch_size: int) -> np.ndarray:

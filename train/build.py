@@ -65,12 +65,13 @@ def pretrain_offsets(cfg: Config) -> tuple[int, ...]:
 
 
 def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | None = None, rank: int = 0,
-            world: int = 1, verify: str = "sha256") -> AdjacentFrameDataset:
+            world: int = 1, verify: str = "sha256", global_batch: int | None = None) -> AdjacentFrameDataset:
     """The dataset of one purpose, with ``fields`` (the task's extras, ``datasets.fields``):
 
     * ``train``: the run's training scenes (``train_split``; the nested fraction ``subset`` of them), shuffled by
       ``seed``, augmented; pre-training reads key frames (or sweeps, ``anchor``) with their adjacent frames (and the
-      LiDAR depth of C+L), a fine-tune its labelled key frames;
+      LiDAR depth of C+L), a fine-tune its labelled key frames; consumed in global batches of ``global_batch``
+      (default ``cfg.global_batch``, else ranks x ``batch_size``);
     * ``view``: pre-training samples of ``split`` un-augmented and in order (previews of held-out frames);
     * ``evaluate``: every key frame of ``split`` in order, no adjacent frames.
     """
@@ -94,4 +95,4 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
     return AdjacentFrameDataset(shards, subset=cfg.subset, subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True,
                                 offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
                                 anchor=anchor, batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
-                                **common)
+                                global_batch=global_batch or cfg.global_batch or None, **common)

@@ -3,9 +3,13 @@
 
 from __future__ import annotations
 
+import datetime
+import fcntl
 import json
 import logging
+import os
 import shutil
+import socket
 from pathlib import Path
 
 from visionpad.io_utils import atomic_write_bytes, remove_stale_tmp
@@ -17,6 +21,51 @@ METRICS_NAME = "metrics.jsonl"
 SCENES_NAME = "scenes.json"
 CONFIG_NAME = "config.json"
 TENSORBOARD_NAME = "tensorboard"  # train.tensorboard_log writes its events here
+LOCK_NAME = ".lock"
+
+
+class RunLocked(RuntimeError):
+    """Another process holds the run folder."""
+
+
+class FolderLock:
+    """An exclusive ``flock`` on RUN/.lock, held while the run lives. The kernel drops it when the holding process
+    ends in any way (kill -9 included), so a lock left by a dead run is simply taken, with a notice naming it; the
+    file says who holds it (host, pid, start time) for the message a second job gets. flock works across processes
+    of one machine and, on NFSv4 and most cluster file systems, across machines."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = self._holder()
+            os.close(self.fd)
+            raise RunLocked(f"{path.parent} is in use by {holder} ({path}): one run per folder; wait for it, stop it, "
+                            "or choose another --out") from None
+        left = self._holder()
+        if left != "an unknown process":
+            logger.warning("%s: taking over the lock left by %s, which no longer holds it", path.parent, left)
+        info = {"host": socket.gethostname(), "pid": os.getpid(),
+                "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, (json.dumps(info) + "\n").encode(), 0)
+        os.fsync(self.fd)
+
+    def _holder(self) -> str:
+        try:
+            info = json.loads(os.pread(self.fd, 4096, 0).decode() or "{}")
+            return f"pid {info['pid']} on {info['host']} since {info['started']}"
+        except (ValueError, KeyError, OSError):
+            return "an unknown process"
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.ftruncate(self.fd, 0)  # nobody holds it: the next run takes it without a notice
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
 
 
 class RunFolder:
@@ -27,6 +76,11 @@ class RunFolder:
         self.metrics = self.root / METRICS_NAME
         self.scenes = self.root / SCENES_NAME
         self.config = self.root / CONFIG_NAME
+
+    def lock(self) -> FolderLock:
+        """Hold RUN/.lock (RunLocked naming the holder when another process has it)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        return FolderLock(self.root / LOCK_NAME)
 
     def prepare(self, resume: bool, overwrite: bool) -> None:
         """A new run starts in an empty run folder: one that holds an earlier run's records (metrics.jsonl or a

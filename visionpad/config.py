@@ -93,7 +93,10 @@ class Config:
                                            # a fine-tune's labelled scenes (finetune --labels)
     subset_seed: int = 0                   # the scene order of those fractions (sha256 of seed:scene_token)
     epochs: int = 12                       # passes over the training samples
-    batch_size: int = 1                    # samples per step and process
+    batch_size: int = 1                    # samples per forward pass and process
+    global_batch: int = 0                  # samples per optimizer step over all ranks, kept by gradient accumulation
+                                           # (global_batch / (ranks x batch_size) passes per step); 0 = ranks x batch_size
+                                           # at the run's start. A resume on other ranks keeps the checkpoint's
     num_workers: int = 0                   # DataLoader worker processes per training process
     threads: int = 0                       # CPU threads of torch per training process (--threads); 0 = the machine's
                                            # cores shared out over ranks and loader workers (visionpad.threads)
@@ -170,7 +173,7 @@ class ConfigError(ValueError):
 # renamed keys: old name -> new name (the old one is read with a one-line notice)
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
-ADDED = {"threads": 0, "tensorboard": False}
+ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0}
 _NOTICED: set = set()
 
 
@@ -254,7 +257,8 @@ def override_keys(overrides) -> set[str]:
 POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
                  "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
                  "nonfinite_patience")
-NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "threads", "preview_every",
+NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "threads", "global_batch",
+                "preview_every",
                 "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
                 "w_occ_lovasz", "backbone_drop_path", "vt_convs", "det_min_radius")

@@ -149,3 +149,34 @@ def test_a_run_says_how_many_steps_run_and_warns_when_max_steps_exceeds_the_sche
 
     n, total = map(int, re.match(r"subset: (\d+) of (\d+) scenes \(fraction 1, seed 0\)", subset).groups())
     assert n == total > 1
+
+
+def test_the_gpu_check_says_in_one_line_that_it_needs_a_gpu():
+    import subprocess
+    import sys
+
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here: make gpu-check runs the check itself")
+    r = subprocess.run([sys.executable, "-m", "benchmarks.gpu_check"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "no CUDA device" in r.stderr
+
+
+def test_resume_alone_takes_overrides_after_it_and_resume_auto_is_a_mode():
+    import argparse
+
+    from visionpad.cli.training import add_run_arguments, resume_mode
+
+    p = argparse.ArgumentParser()
+    add_run_arguments(p)
+    base = ["--shards", "S", "--out", "O"]
+    args = p.parse_args(base + ["--resume", "lr=1e-3"])
+    assert resume_mode(args) is True and args.overrides == ["lr=1e-3"]
+    args = p.parse_args(base + ["--resume", "auto", "lr=1e-3"])
+    assert resume_mode(args) == "auto" and args.overrides == ["lr=1e-3"]
+    assert resume_mode(p.parse_args(base)) is False
+    from visionpad.config import ConfigError
+
+    with pytest.raises(ConfigError, match="did you mean --resume auto"):
+        resume_mode(p.parse_args(base + ["auto"]))

@@ -23,8 +23,9 @@ class Task:
         """The model, after the recipe seeded torch (its initial weights are a function of ``cfg.seed``)."""
         return build.model(cfg)
 
-    def build_dataset(self, cfg: Config, rank: int, world: int):
-        return build.dataset(cfg, self.shards, "train", fields=self.fields, rank=rank, world=world)
+    def build_dataset(self, cfg: Config, rank: int, world: int, global_batch: int | None = None):
+        return build.dataset(cfg, self.shards, "train", fields=self.fields, rank=rank, world=world,
+                             global_batch=global_batch)
 
     def setup(self, cfg: Config, model, dataset, device) -> None:
         """Called once model and dataset exist (on the run's device); the config the losses and previews use."""

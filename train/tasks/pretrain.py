@@ -28,8 +28,8 @@ class PretrainTask(Task):
             model.load_state_dict(load_checkpoint(Path(self.init_checkpoint))["model"])
         return model
 
-    def build_dataset(self, cfg, rank, world):
-        ds = super().build_dataset(cfg, rank, world)
+    def build_dataset(self, cfg, rank, world, global_batch=None):
+        ds = super().build_dataset(cfg, rank, world, global_batch)
         if len(ds) == 0:
             raise ValueError(f"{self.shards}: no training sample (subset {cfg.subset}, split {cfg.train_split!r})")
         return ds

@@ -32,17 +32,18 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from visionpad.cli.training import run_config, train_with_bar
+    from visionpad.cli.training import resume_mode, run_config, train_with_bar
     from visionpad.config import ConfigError, override_keys
     from visionpad.train.finetune import run_finetune
     from visionpad.train.tasks import TASKS
 
     task = args.task or (None if "task" in override_keys(args.overrides) else "detection")
     try:
+        resume = resume_mode(args)
         cfg = run_config(args, {"task": task, "init": args.init, "subset": args.labels}, flag_names={"subset": "--labels"})
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return train_with_bar(f"finetune {cfg.task}", TASKS[cfg.task].progress_keys,
-                          lambda on_step: run_finetune(cfg, args.shards, args.out, resume=args.resume,
+                          lambda on_step: run_finetune(cfg, args.shards, args.out, resume=resume,
                                                      overwrite=args.overwrite, on_step=on_step))

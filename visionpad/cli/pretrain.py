@@ -22,16 +22,17 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from visionpad.cli.training import run_config, train_with_bar
+    from visionpad.cli.training import resume_mode, run_config, train_with_bar
     from visionpad.config import ConfigError
     from visionpad.train.pretrain import run_pretrain
     from visionpad.train.tasks import PretrainTask
 
     try:
+        resume = resume_mode(args)
         cfg = run_config(args, {"subset": args.subset}, args.loss_preset)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return train_with_bar("pretrain", PretrainTask.progress_keys,
-                          lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=args.resume,
+                          lambda on_step: run_pretrain(cfg, args.shards, args.out, resume=resume,
                                                      overwrite=args.overwrite, on_step=on_step))

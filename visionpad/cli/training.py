@@ -24,7 +24,9 @@ def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="cpu-tiny", help=preset_help)
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after N optimizer steps (default: epochs decide)")
-    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoints/last.pt exactly")
+    p.add_argument("--resume", action="store_true",
+                   help="continue OUT/checkpoints/last.pt exactly (on any number of ranks that divides the global "
+                        "batch); --resume auto: continue it when it exists, else start (for requeued jobs)")
     p.add_argument("--overwrite", action="store_true", help="start again in an OUT that holds an earlier run")
     add_threads_argument(p)
     p.add_argument("overrides", nargs="*", help="config key=value overrides (unknown keys are errors)")
@@ -70,15 +72,30 @@ def apply_threads(n) -> int:
     return threads.configure(0, n)
 
 
+def resume_mode(args):
+    """``--resume`` as run_training takes it: False, True, or "auto" for ``--resume auto`` (argparse hands the word
+    ``auto`` to the overrides, since ``--resume`` alone may be followed by key=value overrides)."""
+    if "auto" in args.overrides:
+        if not args.resume:
+            from visionpad.config import ConfigError
+
+            raise ConfigError("'auto' is not key=value: did you mean --resume auto?")
+        args.overrides = [o for o in args.overrides if o != "auto"]
+        return "auto"
+    return bool(args.resume)
+
+
 def train_with_bar(desc: str, keys, train) -> int:
     """Run ``train(on_step) -> summary`` under a tqdm bar showing ``keys`` of each step's record; the
-    project's own errors print as one line and exit 2."""
+    project's own errors print as one line and exit 2; a run stopped by a preemption signal exits 75
+    (``EXIT_PREEMPTED``) after its checkpoint is written."""
     from tqdm import tqdm
 
     from visionpad.config import ConfigError
     from visionpad.train.checkpoint import ResumeError
     from visionpad.train.init import InitError
-    from visionpad.train.recipe import NonFiniteError
+    from visionpad.train.recipe import EXIT_PREEMPTED, NonFiniteError, Preempted
+    from visionpad.train.run_folder import RunLocked
 
     bar = tqdm(desc=desc, unit="step")
 
@@ -91,7 +108,11 @@ def train_with_bar(desc: str, keys, train) -> int:
 
     try:
         summary = train(on_step)
-    except (ResumeError, NonFiniteError, InitError, ConfigError, ValueError) as e:
+    except Preempted as e:
+        bar.close()
+        print(f"preempted: {e}", file=sys.stderr)
+        return EXIT_PREEMPTED
+    except (ResumeError, NonFiniteError, InitError, ConfigError, RunLocked, ValueError) as e:
         bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
