@@ -4,8 +4,8 @@
 from .adjacent import AdjacentFrameDataset, ResumeMismatch
 from .augment import AugmentConfig
 from .collate import collate
-from .fields import Boxes, LidarDepth, LidarPoints, Occupancy
+from .fields import Boxes, LidarDepth, LidarPoints, MapLayers, Occupancy
 from .loader import StreamingLoader
 
-__all__ = ["AdjacentFrameDataset", "AugmentConfig", "Boxes", "LidarDepth", "LidarPoints", "Occupancy",
+__all__ = ["AdjacentFrameDataset", "AugmentConfig", "Boxes", "LidarDepth", "LidarPoints", "MapLayers", "Occupancy",
            "ResumeMismatch", "StreamingLoader", "collate"]

@@ -124,3 +124,59 @@ class LidarDepth(SampleField):
                 T = T_cam_lidar(cur["T_global_ego"][v], cur["T_ego_cam"][v], Tgl, Tel)
                 d[v] = lidar_depth_map(pts, T, K, W, H, LIDAR_DEPTH_MIN_M, LIDAR_DEPTH_MAX_M)
         out["lidar_depth"] = torch.from_numpy(d)
+
+
+def map_elements(row_elements) -> list:
+    """The key-frame table's ``map_elements`` (a list of {layer, token, rings}) as ``map.raster.MapElement`` items."""
+    from visionpad.map.raster import MapElement
+
+    return [MapElement(e["layer"], e["token"], tuple(np.asarray(r, np.float64).reshape(-1, 2) for r in e["rings"]))
+            for e in row_elements]
+
+
+@dataclass(frozen=True)
+class MapLayers(SampleField):
+    """``map``: the key frame's map layers rasterised on ``canvas`` (``visionpad.map.canvas``) in the augmented
+    reference ego frame, after the BEV augmentation (the stored vectors are moved, then drawn, so rotations and flips
+    are exact): ``masks`` uint8 [K, X, Y] (``map.classes.MAP_CLASSES``), ``uniad_things`` uint8 [3, X, Y] (UniAD's
+    thing classes after its overlap filter), ``in_grid`` bool [X, Y] (cells whose centre lies inside the model's grid
+    ``grid_min``/``grid_max``); ``T_ref_mapref`` [4, 4] maps the stored vectors' frame into the reference frame.
+    Key frames without map vectors are left out; none at all is an error naming the missing map files."""
+
+    canvas: object          # visionpad.map.canvas.Canvas
+    grid_min: tuple
+    grid_max: tuple
+    name = "map"
+
+    def select(self, src, samples):
+        info = src.index.map
+        if info is not None and self.canvas.reach_m > info.patch_half_m + 1e-6:
+            raise ValueError(f"{src.source}: the map canvas reaches {self.canvas.reach_m:.1f} m from the ego, the "
+                             f"shards store map patches of +-{info.patch_half_m:g} m")
+        mapped = set()
+        for s in range(len(src.shards)):
+            t = src.keyframe_table(s)
+            for tok, loc in zip(t.column("sample_token").to_pylist(), t.column("map_location").to_pylist()):
+                if loc:
+                    mapped.add(tok)
+        src.drop_handles()
+        m = src.meta
+        has = np.array([str(m.sample[r]) in mapped and bool(m.is_key_frame[r]) for r in samples[:, 0]], bool)
+        if not has.any():
+            missing = ", ".join(info.missing) if info is not None and info.missing else "maps/expansion/<location>.json"
+            raise ValueError(f"{src.source}: no key frame among the selected scenes has map vectors (missing map "
+                             f"expansion file: {missing}); add it to the dataroot and run visionpad prep again")
+        if not has.all():
+            logger.info("map: %d of %d samples have no map vectors and are left out", int((~has).sum()), len(has))
+        return has, {}
+
+    def add(self, out, cur, kf, where):
+        from visionpad.map.raster import transform_elements
+        from visionpad.map.targets import channel_masks, uniad_thing_masks
+
+        T = invert_rigid_np(cur["T_global_ego"][0]) @ np.asarray(kf["map_T_global_ref"], np.float64).reshape(4, 4)
+        els = transform_elements(map_elements(kf["map_elements"]), T)
+        out["map"] = {"masks": torch.from_numpy(channel_masks(els, self.canvas)),
+                      "uniad_things": torch.from_numpy(uniad_thing_masks(els, self.canvas)),
+                      "in_grid": torch.from_numpy(self.canvas.inside(self.grid_min, self.grid_max))}
+        out["T_ref_mapref"] = torch.from_numpy(T.astype(np.float32))

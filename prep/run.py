@@ -14,10 +14,11 @@ from pathlib import Path
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
-from visionpad.shards.index import (OCC_MISSING_NAME, REJECTED_NAME, FileRecord, OccupancyInfo, ShardIndex,
-                                    ShardRecord, Source, write_index)
+from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
+                                    OccupancyInfo, ShardIndex, ShardRecord, Source, write_index)
 
 from .errors import PrepError
+from .map_vectors import MAP_PATCH_HALF_M, map_file
 from .publish import default_staging, publish
 from .scan import load_nuscenes, scan
 from .shard_writer import write_shard
@@ -35,7 +36,8 @@ class PrepOptions:
     workers: int = 1
     image_size: tuple[int, int] | None = None   # None = original bytes passed through
     shard_size_mb: float = 512.0                # whole scenes are grouped until a shard reaches this
-    strict: bool = False                        # a rejected image fails the run instead of being listed
+    strict: bool = False                        # a rejected image, or a location without its map expansion file,
+                                                # fails the run instead of being listed
     check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
     occ_root: str | None = None                 # Occ3D gts folder (<scene>/<sample_token>/labels.npz) to carry in
     staging: str | None = None                  # local folder a remote --out is written in first (default: cache)
@@ -92,6 +94,21 @@ def _attach_occupancy(scenes, occ_root: Path) -> list[dict]:
                 kf["occ_file"], kf["occ_bytes"] = "", 0
                 missing.append({"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(p)})
     return missing
+
+
+def _attach_maps(scenes, dataroot: Path) -> tuple[dict, list[dict]]:
+    """({location: {"file", "sha256", "patch_half_m"}} of the map files present, the key frames whose location has
+    none)."""
+    maps, missing = {}, []
+    for sc in scenes:
+        for kf in sc.keyframes:
+            loc = kf["map_location"]
+            p = map_file(dataroot, loc)
+            if loc not in maps and p.is_file():
+                maps[loc] = {"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
+            if loc not in maps:
+                missing.append({"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(p)})
+    return maps, missing
 
 
 def _plan(scenes, sizes, target_bytes) -> list[list]:
@@ -152,6 +169,14 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         if occ_missing:
             logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
                            n_kf, occ_root, OCC_MISSING_NAME)
+    maps, map_missing = _attach_maps(scenes, dataroot)
+    if map_missing:
+        files = sorted({m["expected"] for m in map_missing})
+        if opt.strict:
+            raise PrepError(f"--strict: {len(map_missing)} key frame(s) have no map expansion (missing "
+                            f"{', '.join(files)})")
+        logger.warning("%d key frame(s) have no map expansion (missing %s; listed in %s): the map task cannot use "
+                       "them", len(map_missing), ", ".join(files), MAP_MISSING_NAME)
     out = Path(out_root) if out_local else Path(opt.staging or default_staging(str(opt.out)))
     if not out_local:
         logger.info("staging %s in %s before upload", opt.out, out)
@@ -166,13 +191,16 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
     for i, group in enumerate(_plan(scenes, sizes, opt.shard_size_mb * 2**20)):
         name = f"shard-{i:05d}"
         scenes_json = [{"token": s.token, "name": s.name, "cams": s.cams, "keyframes": s.keyframes} for s in group]
-        spec = _spec_hash(scenes_json, fmt_opts)
+        group_maps = {loc: maps[loc] for loc in sorted({kf["map_location"] for s in group for kf in s.keyframes})
+                      if loc in maps}
+        spec = _spec_hash(scenes_json, {**fmt_opts, "maps": {k: (v["sha256"], v["patch_half_m"])
+                                                            for k, v in group_maps.items()}})
         rec = _reusable(out, name, spec)
         if rec is not None:
             reused.append(rec)
             continue
         jobs.append({"name": name, "out": str(out), "dataroot": str(dataroot), "scenes": scenes_json, "spec": spec,
-                     "image_size": opt.image_size, "check_decode": opt.check_decode})
+                     "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps})
     if reused:
         logger.info("resuming: %d shard(s) verified and kept, %d to write", len(reused), len(jobs))
     results = list(reused)
@@ -196,6 +224,7 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
+    atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in map_missing).encode())
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
     index = ShardIndex(
@@ -206,6 +235,10 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         occupancy=None if not opt.occ_root else OccupancyInfo(
             "occ3d-nuscenes", str(resolve_occ_root(opt.occ_root)),
             sum(res.get("occ_labelled", 0) for res in results), len(occ_missing)),
+        map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(sorted(maps)),
+                    tuple(maps[k]["sha256"] for k in sorted(maps)),
+                    tuple(sorted({m["expected"] for m in map_missing})),
+                    sum(res.get("map_keyframes", 0) for res in results), len(map_missing)),
         shards=shards)
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
@@ -223,7 +256,8 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
                "keyframes": index.num_keyframes, "rejected": len(rejected), "bytes": sum(s.nbytes() for s in shards),
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
                "occ_labelled": index.occupancy.labelled_keyframes if index.occupancy else 0,
-               "occ_missing": len(occ_missing), "published": published}
+               "occ_missing": len(occ_missing), "map_keyframes": index.map.labelled_keyframes,
+               "map_missing": len(map_missing), "published": published}
     logger.debug("prep done: %s", summary)
     return summary
 
@@ -250,4 +284,6 @@ def format_summary(summary: dict) -> str:
               f"{p['removed_objects']} stale object(s) removed)")
     if summary.get("occ_labelled") or summary.get("occ_missing"):
         s += f"; Occ3D labels on {summary['occ_labelled']} key frames ({summary['occ_missing']} without)"
+    if summary.get("map_keyframes") or summary.get("map_missing"):
+        s += f"; map vectors on {summary['map_keyframes']} key frames ({summary['map_missing']} without)"
     return s

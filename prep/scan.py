@@ -109,13 +109,17 @@ def scan_scene(nusc, scene) -> SceneRecords:
             })
             out.files.append((sd["filename"], sd["token"], "camera"))
     attr_name = {a["token"]: a["name"] for a in nusc.attribute}
+    location = nusc.get("log", scene["log_token"])["location"]
+    pose_of = {c["token"]: c["T_global_ego"] for c in out.cams if c["is_key_frame"]}
     for i, s in enumerate(samples):
         lidar_tok = s["data"].get(LIDAR_CHANNEL, "")
         rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],
                "timestamp_us": int(s["timestamp"]), "prev_sample": s["prev"], "next_sample": s["next"],
                "cam_channels": channels, "cam_tokens": [s["data"][ch] for ch in channels],
                "lidar_token": lidar_tok, "lidar_filename": "",
-               "lidar_T_ego_lidar": np.eye(4).reshape(-1).tolist(), "lidar_T_global_ego": np.eye(4).reshape(-1).tolist()}
+               "lidar_T_ego_lidar": np.eye(4).reshape(-1).tolist(), "lidar_T_global_ego": np.eye(4).reshape(-1).tolist(),
+               # the map patch's frame: the first camera's key-frame ego pose (``prep.map_vectors``)
+               "map_location": location, "map_T_global_ref": pose_of.get(s["data"].get(channels[0], ""), [])}
         if lidar_tok:
             sd = nusc.get("sample_data", lidar_tok)
             rec["lidar_T_ego_lidar"] = _pose(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))

@@ -180,11 +180,23 @@ def _occupancy(kf: dict) -> tuple[bytes, list]:
         raise PrepError(str(e)) from None
 
 
+def _map(kf: dict, job: dict) -> tuple[str, list, list]:
+    """(location, planar frame [16], elements) of a key frame; ("", identity, []) without a map file for it."""
+    from .map_vectors import patches_for, planar_pose
+
+    info = job.get("maps", {}).get(kf.get("map_location", ""))
+    if info is None or not kf.get("map_T_global_ref"):
+        return "", np.eye(4).reshape(-1).tolist(), []
+    P = planar_pose(np.asarray(kf["map_T_global_ref"]).reshape(4, 4))
+    els = patches_for(job["dataroot"], kf["map_location"], info["sha256"]).elements(P, info["patch_half_m"])
+    return kf["map_location"], P.reshape(-1).tolist(), els
+
+
 KEYFRAME_INPUT_ONLY = ("lidar_filename", "occ_file", "occ_bytes")  # scan fields that are not columns
 
 
 def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
-    labelled = [0]
+    labelled, mapped = [0], [0]
 
     def process(arena: Arena, batch):
         rows = []
@@ -197,13 +209,15 @@ def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
             row["num_points"] = n // 20
             row["occ_labels"], row["occ_class_counts"] = _occupancy(kf)
             labelled[0] += bool(row["occ_labels"])
+            row["map_location"], row["map_T_global_ref"], row["map_elements"] = _map(kf, job)
+            mapped[0] += bool(row["map_location"])
             rows.append(row)
         return rows, arena.array()
 
     kfs = [(kf, root / kf["lidar_filename"] if kf["lidar_filename"] else None)
            for sc in job["scenes"] for kf in sc["keyframes"]]
     rec = _write_table(path, schema.KEYFRAME_SCHEMA, "points", _chunks(kfs, schema.KEYFRAME_BATCH_ROWS), process)
-    return rec, labelled[0]
+    return rec, labelled[0], mapped[0]
 
 
 def write_shard(job: dict) -> dict:
@@ -219,7 +233,7 @@ def write_shard(job: dict) -> dict:
     files = {
         "cams": _write_cams(out / f"{name}.cams.arrow", root, job, rejected),
     }
-    files["keyframes"], labelled = _write_keyframes(out / f"{name}.keyframes.arrow", root, job)
+    files["keyframes"], labelled, mapped = _write_keyframes(out / f"{name}.keyframes.arrow", root, job)
     return {"name": name, "spec": job["spec"], "scenes": [s["token"] for s in job["scenes"]],
             "scene_names": [s["name"] for s in job["scenes"]], "files": files, "rejected": rejected,
-            "occ_labelled": labelled}
+            "occ_labelled": labelled, "map_keyframes": mapped}

@@ -7,7 +7,9 @@ from __future__ import annotations
 from visionpad.config import Config
 from visionpad.losses.pretrain import PretrainLossSpec
 from visionpad.model.detector import Detector
+from visionpad.map.canvas import parse_canvas
 from visionpad.model.encoder import EncoderSpec
+from visionpad.model.map_model import MapModel
 from visionpad.model.occupancy import OccupancyModel
 from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSpec
 from visionpad.shards.splits import resolve_train_split
@@ -43,7 +45,11 @@ def occupancy_model(cfg: Config) -> OccupancyModel:
     return OccupancyModel(encoder_spec(cfg), cfg.occ_hidden)
 
 
-MODELS = {"pretrain": pretrain_model, "detection": detector, "occupancy": occupancy_model}
+def map_model(cfg: Config) -> MapModel:
+    return MapModel(encoder_spec(cfg), parse_canvas(cfg.map_canvas), cfg.map_hidden)
+
+
+MODELS = {"pretrain": pretrain_model, "detection": detector, "occupancy": occupancy_model, "map": map_model}
 
 
 def model(cfg: Config):

@@ -1,15 +1,16 @@
-"""The data-efficiency experiment (the paper's Table 5 protocol) as one resumable command, for detection
-or for semantic occupancy (``task``).
+"""The data-efficiency experiment (the paper's Table 5 protocol) as one resumable command, for detection,
+semantic occupancy or BEV map segmentation (``task``).
 
-1. A ``v1.0-trainval`` synthetic world with all ten detection classes (val scenes follow the devkit's
-   val split) and, for occupancy, its Occ3D labels, prepared into shards.
+1. A ``v1.0-trainval`` synthetic world with all ten detection classes and its map expansion (val scenes follow the
+   devkit's val split) and, for occupancy, its Occ3D labels, prepared into shards.
 2. Pre-training once on every train scene (no labels), cpu-tiny.
 3. Fine-tuning at each label fraction from the pre-trained encoder and from scratch (the same seeded
    initialisation otherwise), for every seed, with the same schedule policy for every run:
    ``epochs`` = the same number of passes over each fraction's scenes (the paper's protocol), or
    ``steps`` = the same number of optimizer steps.
 4. On the val scenes: detection, ``DetectionEval`` (official ranges, and clipped to the grid's reach);
-   occupancy, the Occ3D mIoU (inside the model's grid, and over the whole Occ3D grid); and the
+   occupancy, the Occ3D mIoU (inside the model's grid, and over the whole Occ3D grid); map, BEVFusion's mIoU and
+   UniAD's lanes IoU (inside the model's grid, and over the whole canvas); and the
    pre-trained encoder's rendered depth vs an untrained one's.
 
 Every finished piece is kept in OUT (world, shards, runs, per-run metrics JSON): re-running the
@@ -39,6 +40,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .demo import DEMO_LOSS_PRESET, DEMO_RECIPE, _synth_done
 from .evaluate import evaluate
 from .evaluate_detection import evaluate_detection
+from .evaluate_map import evaluate_map
 from .evaluate_occupancy import evaluate_occupancy
 from .finetune import run_finetune
 from .pretrain import run_pretrain
@@ -47,14 +49,18 @@ from .report import machine_description
 logger = logging.getLogger(__name__)
 TP_COLUMNS = (("mATE", "trans_err"), ("mASE", "scale_err"), ("mAOE", "orient_err"), ("mAVE", "vel_err"),
               ("mAAE", "attr_err"))
-TASKS = ("detection", "occupancy")
+TASKS = ("detection", "occupancy", "map")
 # per task: (result views: key, what it scores), the headline metrics (verdicts and plot), the tag prefix
 VIEWS = {"detection": (("clipped", "class ranges clipped to the grid's reach (the model cannot see farther)"),
                        ("official", "detection_cvpr_2019 as defined (ranges up to 50 m)")),
          "occupancy": (("model_grid", "camera-visible voxels inside the model's grid (it cannot see farther)"),
-                       ("occ3d", "camera-visible voxels of the whole Occ3D grid (outside the model's grid: free)"))}
-HEADLINE = {"detection": ("NDS", "mAP"), "occupancy": ("mIoU", "IoU_geo")}
-TAG = {"detection": "det", "occupancy": "occ"}
+                       ("occ3d", "camera-visible voxels of the whole Occ3D grid (outside the model's grid: free)")),
+         "map": (("model_grid", "canvas cells inside the model's grid (it cannot see farther)"),
+                 ("whole_canvas", "the whole canvas (outside the model's grid nothing is predicted)"))}
+HEADLINE = {"detection": ("NDS", "mAP"), "occupancy": ("mIoU", "IoU_geo"), "map": ("mIoU", "lanes_IoU")}
+TAG = {"detection": "det", "occupancy": "occ", "map": "map"}
+EVALUATE = {"detection": evaluate_detection, "occupancy": evaluate_occupancy, "map": evaluate_map}
+MAP_CLASS_COLUMNS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "divider")
 
 
 def task_metrics(task: str, m: dict) -> dict:
@@ -62,13 +68,17 @@ def task_metrics(task: str, m: dict) -> dict:
     if task == "detection":
         return {"NDS": m["nds"], "mAP": m["map"], **{name: m["tp_errors"][k] for name, k in TP_COLUMNS
                                                     if k in m["tp_errors"]}}
+    if task == "map":
+        b, u = m["bevfusion"], m["uniad"]["iou"]
+        return {"mIoU": b["miou"], "lanes_IoU": u["lanes"], "drivable_IoU_uniad": u["drivable"],
+                **{c: b["iou_per_class"][c] for c in MAP_CLASS_COLUMNS}}
     return {"mIoU": m["miou"], "IoU_geo": m["geometry_iou"], "IoU_free": m["free_iou"]}
 
 
 @dataclass
 class ExperimentOptions:
     out: str = "runs/data_efficiency"
-    task: str = "detection"           # detection | occupancy
+    task: str = "detection"           # detection | occupancy | map
     scenes: int = 24                  # 6 val + 18 train: 10 % of the train scenes is 2 scenes
     seconds: float = 4.0
     width: int = 160
@@ -148,7 +158,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                                      overwrite=True)
                     train_s = time.time() - t
                     ck = rd / "checkpoints" / "last.pt"
-                    r = (evaluate_occupancy if occupancy else evaluate_detection)(ck, str(shards), "val", pictures=2)
+                    r = EVALUATE[opt.task](ck, str(shards), "val", pictures=2)
                     return {"steps": s["steps"], "train_s": train_s, **{k: r[k] for k, _ in VIEWS[opt.task]},
                             "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"]}
 
@@ -244,7 +254,8 @@ def write_report(res: dict, path: Path) -> None:
     sched = (f"{o['epochs']} epochs over each fraction's scenes (same epochs for every fraction)"
              if o["schedule"] == "epochs" else f"{o['steps']} steps for every fraction")
     png = f"{HEADLINE[task][0].lower()}_vs_labels.png"
-    what = "detection" if task == "detection" else "semantic occupancy (Occ3D format)"
+    what = {"detection": "detection", "occupancy": "semantic occupancy (Occ3D format)",
+            "map": "BEV map segmentation (nuScenes map expansion)"}[task]
     lines = [f"# Data efficiency: {what} fine-tuning from the pre-trained encoder vs from scratch", "",
              f"Machine: {res['machine']}. World: v1.0-trainval synthetic, {o['scenes']} scenes x {o['seconds']} s at "
              f"{o['width']}x{o['height']}, all ten detection classes; val scenes = the devkit's val split.",

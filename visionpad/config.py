@@ -120,7 +120,7 @@ class Config:
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
     # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
-    task: str = "pretrain"                  # pretrain | detection | occupancy
+    task: str = "pretrain"                  # pretrain | detection | occupancy | map
     init: str = ""                          # fine-tune: "scratch" or the pre-training checkpoint the encoder loads
     bev_flip: bool = False                  # fine-tune augmentation: random BEV mirror of x and/or y
     det_hidden: int = 64                    # channels of the BEV detection head
@@ -133,6 +133,11 @@ class Config:
     occ_class_weights: str = "enet"         # enet (1 / ln(1.02 + class frequency) over the labelled scenes) | none
     w_occ_ce: float = 1.0                  # weight of the occupancy cross-entropy
     w_occ_lovasz: float = 0.0               # optional Lovasz-softmax term (a surrogate of 1 - IoU per class)
+    map_canvas: str = "bevfusion"           # map task's BEV canvas: bevfusion ([-50, 50] m at 0.5 m) | uniad (200 x 200
+                                            # over 102.4 m) | HALF:CELL metres (visionpad.map.canvas)
+    map_hidden: int = 32                    # channels of the map segmentation head
+    w_map: float = 1.0                      # weight of the map head's sigmoid focal loss
+    map_focal_gamma: float = 2.0            # focal exponent (BEVFusion's segmentation head: 2; 0 = plain BCE)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -173,7 +178,8 @@ class ConfigError(ValueError):
 # renamed keys: old name -> new name (the old one is read with a one-line notice)
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
-ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0}
+ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0, "map_canvas": "bevfusion", "map_hidden": 32,
+         "w_map": 1.0, "map_focal_gamma": 2.0}
 _NOTICED: set = set()
 
 
@@ -208,7 +214,7 @@ def _coerce(f: dataclasses.Field, text: str):
         raise ConfigError(f"config key {f.name!r} expects {typ}, got {text!r}") from None
 
 
-TASKS = ("pretrain", "detection", "occupancy")
+TASKS = ("pretrain", "detection", "occupancy", "map")
 
 
 def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None) -> Config:
@@ -256,12 +262,12 @@ def override_keys(overrides) -> set[str]:
 
 POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
                  "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
-                 "nonfinite_patience")
+                 "map_hidden", "nonfinite_patience")
 NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "threads", "global_batch",
                 "preview_every",
                 "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
-                "w_occ_lovasz", "backbone_drop_path", "vt_convs", "det_min_radius")
+                "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius")
 POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max")
 
 
@@ -316,6 +322,12 @@ def validate(cfg: Config) -> None:
         bad("subset", "a fraction in (0, 1]")
     if not 0 < cfg.det_min_overlap < 1:
         bad("det_min_overlap", "in (0, 1)")
+    from visionpad.map.canvas import parse_canvas
+
+    try:
+        parse_canvas(cfg.map_canvas)
+    except ValueError as e:
+        raise ConfigError(f"config key 'map_canvas': {e}") from None
 
 
 def upgrade_dict(d: dict) -> dict:

@@ -59,6 +59,16 @@ with 0.4 m voxels in the ego frame of the key frame's LIDAR_TOP sample_data (its
 Models predict in the reference ego frame; ``T_ref_occ = inv(T_global_ref) @ T_global_ego(LIDAR_TOP)``
 maps the labels' voxel centres into it (``datasets.adjacent``). See ``visionpad.occupancy.classes``.
 
+Map layers
+----------
+The map expansion's geometry is stored per key frame in the planar *map reference frame*: the key frame's CAM_FRONT
+ego pose with z, roll and pitch dropped (x, y, yaw), x forward, y left (``prep.map_vectors``); the dataset moves the
+vectors into the (augmented) reference ego frame with ``T_ref_mapref`` and rasterises them on a BEV canvas indexed
+``[X, Y]`` like the voxel grid, cell (i, j) centred at ``(x_min + (i + 0.5) * cell, y_min + (j + 0.5) * cell)``
+(``visionpad.map.canvas``). The public code uses other frames for the same geometry: BEVFusion takes the patch in the
+LIDAR_TOP sensor's pose (its masks ``[C, x, y]`` in the lidar frame, x right and y forward on nuScenes' rig), UniAD
+in the LIDAR_TOP key frame's ego pose, rotated to image axes.
+
 Time
 ----
 Timestamps are integer microseconds (int64); time differences for velocities are seconds (float).

@@ -50,7 +50,7 @@ def test_every_missing_or_ill_typed_field_is_one_error_naming_it(shards, tmp_pat
     paths = [p for p, _ in _paths(raw)]
     assert "shards[0].files.cams.sha256" in paths and "source.version" in paths
     for path, value in _paths(raw):
-        if path in ("schema_version", "shards", "source.split", "occupancy"):  # by value; "not a shard index"; optional
+        if path in ("schema_version", "shards", "source.split", "occupancy", "map"):  # by value; not an index; optional
             continue
         missing, wrong = copy.deepcopy(raw), copy.deepcopy(raw)
         _edit(missing, path, lambda parent, k: parent.pop(k))
@@ -69,7 +69,7 @@ def test_every_missing_or_ill_typed_field_is_one_error_naming_it(shards, tmp_pat
 def test_a_valid_json_that_is_not_an_index_is_one_line_from_every_command(shards, tmp_path, capsys):
     bad = tmp_path / "bad"
     shutil.copytree(shards, bad)
-    (bad / "index.json").write_text('{"schema_version": "visionpad-shards/2", "shards": [{"name": 3}]}')
+    (bad / "index.json").write_text('{"schema_version": "visionpad-shards/3", "shards": [{"name": 3}]}')
     cfg = make_config("cpu-tiny")
     ck = tmp_path / "untrained.pt"
     save_checkpoint(ck, {"model": build.pretrain_model(cfg).state_dict(), "config": cfg.to_dict()})
@@ -88,8 +88,8 @@ def test_a_valid_json_that_is_not_an_index_is_one_line_from_every_command(shards
 def test_malformed_index_is_one_error(shards, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(shards, bad)
-    for text, msg in (('{"schema_version": "visionpad-shards/2", "shards": ', "not valid JSON"),
-                      ("[1, 2]", "not a shard index"), ('{"schema_version": "visionpad-shards/2"}', "not a shard index")):
+    for text, msg in (('{"schema_version": "visionpad-shards/3", "shards": ', "not valid JSON"),
+                      ("[1, 2]", "not a shard index"), ('{"schema_version": "visionpad-shards/3"}', "not a shard index")):
         (bad / "index.json").write_text(text)
         with pytest.raises(ShardError, match=msg):
             ShardSource(str(bad))

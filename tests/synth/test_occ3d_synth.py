@@ -18,10 +18,14 @@ def _rig(w=64, h=36):
 
 
 def _one_building():
-    """The ego at the origin, standing; one building 18-22 m ahead, 10 m wide, 8 m tall."""
+    """The ego at the origin, standing on a straight street along x; one building 18-22 m ahead, 10 m wide, 8 m
+    tall."""
+    from visionpad.synth import street_map as sm
+
     z3 = np.zeros((1, 3))
+    street = sm.street_layout(sm.RoadFrame((0.0, 0.0), 0.0, np.inf), -100.0, 100.0, None)
     return world.Scene(0.0, 0.0, np.zeros(2), 0.0, np.array([[20.0, 0.0, 4.0]]), np.array([[10.0, 4.0, 8.0]]),
-                       np.zeros(1), z3, np.array([world.KIND_BUILDING]), np.full((1, 3), 0.5), 0, 1)
+                       np.zeros(1), z3, np.array([world.KIND_BUILDING]), np.full((1, 3), 0.5), 0, 1, street)
 
 
 def idx(x, y, z):  # the voxel whose centre is nearest (x, y, z)

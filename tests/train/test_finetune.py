@@ -18,9 +18,17 @@ TINY = ["input_size=(64,36)", "grid_dims=(24,24,4)", "voxel_channels=8", "feat_c
         "bev_rot_deg=10", "bev_flip=true", "lr=3e-3"]
 
 
-def det_cfg(extra=(), steps=4, init="scratch", schedule=16):
-    return make_config("cpu-tiny", TINY + ["task=detection", f"init={init}", f"max_steps={steps}",
-                                           f"schedule_steps={schedule}", *extra])
+def cfg_maker(task: str, *head):
+    """``make(extra, steps, init, schedule)`` -> a tiny fine-tune config of ``task`` (``head``: its head's keys)."""
+    base = TINY if task == "detection" else [t for t in TINY if not t.startswith("det_")] + list(head)
+
+    def make(extra=(), steps=4, init="scratch", schedule=16):
+        return make_config("cpu-tiny", base + [f"task={task}", f"init={init}", f"max_steps={steps}",
+                                               f"schedule_steps={schedule}", *extra])
+    return make
+
+
+det_cfg = cfg_maker("detection")
 
 
 def losses(run):
@@ -95,6 +103,31 @@ def test_finetune_lowers_the_loss_and_resumes_exactly(det_shards, tmp_path):
     scenes = json.loads((run / "scenes.json").read_text())["scene_names"]
     assert len(scenes) == 4
     check_exact_resume(det_cfg, det_shards, tmp_path)
+
+
+def check_init_loads_the_encoder(make_model, make_cfg, tmp_path):
+    """--init copies every encoder tensor of a pre-training checkpoint into a fine-tune model and refuses one whose
+    encoder differs."""
+    pre = _pretrain_checkpoint(tmp_path / "pt.pt")
+    torch.manual_seed(99)
+    m = make_model(make_cfg())
+    load_encoder(m, tmp_path / "pt.pt", make_cfg())
+    for k, v in pre.state_dict().items():
+        if k.startswith(ENCODER_PREFIXES):
+            assert torch.equal(m.state_dict()[k], v), k
+    _pretrain_checkpoint(tmp_path / "other.pt", ["voxel_channels=16"])
+    with pytest.raises(InitError, match="voxel_channels"):
+        load_encoder(make_model(make_cfg()), tmp_path / "other.pt", make_cfg())
+
+
+def check_loss_falls(cfg, shards, run, ratio: float, terms=()) -> None:
+    """A 16-step fine-tune: the last 4 losses sum to under ``ratio`` x the first 4; ``terms`` are logged; previews."""
+    run_finetune(cfg, str(shards), str(run))
+    L = losses(run)
+    assert len(L) == 16 and sum(L[-4:]) < ratio * sum(L[:4]), L
+    rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert all(t in rec for t in terms), rec
+    assert list((run / "previews").glob("*.png"))
 
 
 def check_exact_resume(make_cfg, shards, tmp_path):

@@ -23,8 +23,12 @@ class Task:
         """The model, after the recipe seeded torch (its initial weights are a function of ``cfg.seed``)."""
         return build.model(cfg)
 
+    def dataset_fields(self, cfg: Config) -> tuple:
+        """The dataset fields of this task's samples under ``cfg`` (default: ``fields``)."""
+        return self.fields
+
     def build_dataset(self, cfg: Config, rank: int, world: int, global_batch: int | None = None):
-        return build.dataset(cfg, self.shards, "train", fields=self.fields, rank=rank, world=world,
+        return build.dataset(cfg, self.shards, "train", fields=self.dataset_fields(cfg), rank=rank, world=world,
                              global_batch=global_batch)
 
     def setup(self, cfg: Config, model, dataset, device) -> None:

@@ -1,11 +1,11 @@
 """The data-efficiency experiment in one command (the paper's protocol at CPU scale):
 
-synth a v1.0-trainval world with all ten detection classes (and Occ3D labels for --task occupancy) ->
-prep -> pre-train once on the train scenes (no labels) -> fine-tune --task (detection, occupancy) at each
-label fraction from the pre-trained encoder and from scratch, for every seed -> DetectionEval / the Occ3D
-mIoU on the val scenes -> OUT/report.md (table, verdict per fraction), OUT/nds_vs_labels.png or
-OUT/miou_vs_labels.png, OUT/results.json. Re-running continues where it stopped. OUT defaults to
-runs/data_efficiency (detection) or runs/data_efficiency_occupancy.
+synth a v1.0-trainval world with all ten detection classes and its map expansion (and Occ3D labels for --task
+occupancy) -> prep -> pre-train once on the train scenes (no labels) -> fine-tune --task (detection, occupancy, map)
+at each label fraction from the pre-trained encoder and from scratch, for every seed -> DetectionEval / the Occ3D
+mIoU / BEVFusion's map mIoU and UniAD's lanes IoU on the val scenes -> OUT/report.md (table, verdict per fraction),
+OUT/nds_vs_labels.png or OUT/miou_vs_labels.png, OUT/results.json. Re-running continues where it stopped. OUT
+defaults to runs/data_efficiency (detection), runs/data_efficiency_occupancy or runs/data_efficiency_map.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ def add_arguments(p):
     from visionpad.train.data_efficiency import ExperimentOptions
 
     d = ExperimentOptions()
-    p.add_argument("--task", default=d.task, choices=["detection", "occupancy"])
-    p.add_argument("--out", default=None, help="default runs/data_efficiency (detection), runs/data_efficiency_occupancy")
+    p.add_argument("--task", default=d.task, choices=["detection", "occupancy", "map"])
+    p.add_argument("--out", default=None, help="default runs/data_efficiency (detection), runs/data_efficiency_<task>")
     p.add_argument("--scenes", type=int, default=d.scenes, help="train + val scenes (a quarter are val)")
     p.add_argument("--seconds", type=float, default=d.seconds)
     p.add_argument("--width", type=int, default=d.width)
@@ -50,7 +50,7 @@ def run(args) -> int:
     if not all(0 < f <= 1 for f in fr):
         print(f"error: every label fraction must be in (0, 1], got {fr}", file=sys.stderr)
         return 2
-    out = args.out or ("runs/data_efficiency" if args.task == "detection" else "runs/data_efficiency_occupancy")
+    out = args.out or ("runs/data_efficiency" if args.task == "detection" else f"runs/data_efficiency_{args.task}")
     opt = ExperimentOptions(out=out, task=args.task, scenes=args.scenes, seconds=args.seconds, width=args.width,
                             height=args.height, pretrain_steps=args.pretrain_steps, fractions=fr, seeds=seeds,
                             schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers,

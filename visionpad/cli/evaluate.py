@@ -16,6 +16,12 @@ BEV and camera pictures in OUT/pictures. OUT defaults to RUN/eval_detection_<spl
 classes (classes absent from the ground truth are listed, not averaged), geometry IoU; over the whole
 Occ3D grid and inside the model's grid; BEV and camera pictures in OUT/pictures (Occ3D colours).
 OUT defaults to RUN/eval_occupancy_<split>.
+
+--task map (map fine-tunes; shards of a dataroot with maps/expansion/<location>.json): every mapped key frame of
+--split on the run's canvas -> the BEVFusion protocol (IoU per class at thresholds 0.35-0.65 and the best of them,
+mean over the classes) and the UniAD protocol (lanes IoU = the union of divider, ped-crossing and contour masks at
+0.5; drivable IoU), over the whole canvas and inside the model's grid (classes absent from the ground truth are
+listed, not averaged); BEV and camera pictures in OUT/pictures. OUT defaults to RUN/eval_map_<split>.
 """
 
 from __future__ import annotations
@@ -27,15 +33,15 @@ from visionpad.io_utils import atomic_write_json
 
 
 def add_arguments(p):
-    p.add_argument("--task", default="depth", choices=["depth", "detection", "occupancy"])
+    p.add_argument("--task", default="depth", choices=["depth", "detection", "occupancy", "map"])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--shards", required=True)
     p.add_argument("--split", default=None, help="devkit split of the evaluation scenes (e.g. mini_val)")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--max-depth", type=float, default=None, help="depth cap (default from the grid)")
     p.add_argument("--json", default=None, help="write the metrics here")
-    p.add_argument("--out", default=None, help="detection/occupancy: folder for the results and pictures")
-    p.add_argument("--pictures", type=int, default=4, help="detection/occupancy: samples to draw")
+    p.add_argument("--out", default=None, help="detection/occupancy/map: folder for the results and pictures")
+    p.add_argument("--pictures", type=int, default=4, help="detection/occupancy/map: samples to draw")
     from visionpad.cli.training import add_threads_argument
 
     add_threads_argument(p)
@@ -59,6 +65,11 @@ def _task(args):
         return (lambda progress: evaluate_occupancy(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
                                                     args.pictures, progress=progress),
                 format_occupancy, (OccLabelError, ShardError, ValueError))
+    if args.task == "map":
+        from visionpad.train.evaluate_map import evaluate_map, format_map
+
+        return (lambda progress: evaluate_map(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
+                                              args.pictures, progress=progress), format_map, (ShardError, ValueError))
     from visionpad.train.evaluate import evaluate, format_table
 
     # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError

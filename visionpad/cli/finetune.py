@@ -3,6 +3,7 @@
   visionpad finetune --task detection --shards S --init runs/pt/checkpoints/last.pt --labels 0.1 --out runs/det10
   visionpad finetune --task detection --shards S --init scratch --labels 0.1 --out runs/det10-scratch
   visionpad finetune --task occupancy --shards S --init runs/pt/checkpoints/last.pt --labels 0.1 --out runs/occ10
+  visionpad finetune --task map --shards S --init runs/pt/checkpoints/last.pt --labels 0.1 --out runs/map10
 
 --init loads every encoder tensor (backbone, neck, view transform) of a pre-training checkpoint and
 refuses one whose encoder differs; 'scratch' starts from the same seeded initialisation. --labels F
@@ -11,14 +12,15 @@ them). The preset and key=value overrides must give the encoder of the --init ch
 override of the same key must agree. Writes OUT/config.json, OUT/scenes.json, OUT/metrics.jsonl,
 OUT/previews/*.png (detection: BEV boxes and heatmap; occupancy: BEV of prediction and ground truth) and
 OUT/checkpoints/{last,best}.pt; --resume continues exactly. torchrun works as for pretrain. Occupancy needs
-shards prepared with --occ-root.
+shards prepared with --occ-root; map needs shards of a dataroot with the map expansion (maps/expansion/*.json), its
+canvas is config key map_canvas (bevfusion | uniad | HALF:CELL).
 """
 
 from __future__ import annotations
 
 import sys
 
-TASK_CHOICES = ("detection", "occupancy")  # train.tasks.FINETUNE_TASKS (listed here: --help imports no torch)
+TASK_CHOICES = ("detection", "occupancy", "map")  # train.tasks.FINETUNE_TASKS (listed here: --help imports no torch)
 
 
 def add_arguments(p):

@@ -49,6 +49,10 @@ def run(args) -> int:
             occ = idx.occupancy
             print(f"occupancy: {occ.labelled_keyframes} labelled key frame(s), {occ.missing_keyframes} without "
                   f"labels ({occ.format}, from {occ.root})" if occ else "occupancy: none (prep without --occ-root)")
+            mp = idx.map
+            print(f"map: {mp.labelled_keyframes} key frame(s) with vectors (+-{mp.patch_half_m:g} m patches of "
+                  f"{', '.join(mp.locations) or 'no location'}), {mp.missing_keyframes} without"
+                  + (f" (missing {', '.join(mp.missing)})" if mp.missing else "") if mp else "map: none")
             return 0
         try:
             dump_jsonl(args.folder, sys.stdout) if args.format == "jsonl" else dump_csv(args.folder, sys.stdout)

@@ -21,6 +21,7 @@ from visionpad.shards.schema import SCHEMA_VERSION
 INDEX_NAME = "index.json"
 REJECTED_NAME = "rejected.jsonl"
 OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz under --occ-root
+MAP_MISSING_NAME = "map_missing.jsonl"        # key frames whose location has no maps/expansion/<location>.json
 PIXEL_CENTRES = "opencv (integer coordinates are pixel centres)"
 TABLES = ("cams", "keyframes")                # the two Arrow IPC files of every shard (``schema``)
 
@@ -50,6 +51,9 @@ class _Reader:
 
     def str(self, key, optional=False) -> str | None:
         return self._get(key, (str,), "a string", optional)
+
+    def number(self, key) -> float:
+        return float(self._get(key, (int, float), "a number"))
 
     def int(self, key) -> int:
         v = self._get(key, (int,), "an integer >= 0")
@@ -144,6 +148,24 @@ class OccupancyInfo:
 
 
 @dataclass(frozen=True)
+class MapInfo:
+    """The map expansion carried into the key-frame tables (``prep`` reads it when the dataroot has it)."""
+
+    format: str
+    patch_half_m: float                # the square BEV patch stored around each key frame
+    locations: tuple[str, ...]         # the map files read (maps/expansion/<location>.json) ...
+    sha256: tuple[str, ...]            # ... and their sha256
+    missing: tuple[str, ...]           # the files expected but absent (their key frames carry no map)
+    labelled_keyframes: int
+    missing_keyframes: int
+
+    @classmethod
+    def read(cls, r: _Reader) -> "MapInfo":
+        return cls(r.str("format"), r.number("patch_half_m"), r.strings("locations"), r.strings("sha256"),
+                   r.strings("missing"), r.int("labelled_keyframes"), r.int("missing_keyframes"))
+
+
+@dataclass(frozen=True)
 class ShardIndex:
     source: Source
     options: dict                  # the prep options that shaped the bytes (informational)
@@ -153,11 +175,12 @@ class ShardIndex:
     num_rejected: int
     occupancy: OccupancyInfo | None
     shards: tuple[ShardRecord, ...]
+    map: MapInfo | None = None
     schema_version: str = SCHEMA_VERSION
     pixel_centre_convention: str = PIXEL_CENTRES
     # the order of index.json's keys
     KEY_ORDER = ("schema_version", "source", "options", "pixel_centre_convention", "num_scenes", "num_images",
-                 "num_keyframes", "num_rejected", "occupancy", "shards")
+                 "num_keyframes", "num_rejected", "occupancy", "map", "shards")
 
     def to_json(self) -> dict:
         def plain(v):
@@ -177,13 +200,16 @@ class ShardIndex:
             raise ShardError(f"{where}: not a shard index (no 'shards' list)")
         version = r._get("schema_version", (str,), "a string")
         if version != SCHEMA_VERSION:
-            raise ShardError(f"{where}: schema_version {version!r}, this toolkit reads {SCHEMA_VERSION!r}")
+            raise ShardError(f"{where}: schema_version {version!r}, this toolkit reads {SCHEMA_VERSION!r} "
+                             "(run visionpad prep again to convert the dataroot)")
         shards = tuple(ShardRecord.read(s) for s in r.objects("shards"))
         occ = r.object("occupancy", optional=True)
+        mp = r.object("map", optional=True)
         return cls(source=Source.read(r.object("source")), options=dict(r.object("options").obj),
                    num_scenes=r.int("num_scenes"), num_images=r.int("num_images"),
                    num_keyframes=r.int("num_keyframes"), num_rejected=r.int("num_rejected"),
                    occupancy=OccupancyInfo.read(occ) if occ else None, shards=shards,
+                   map=MapInfo.read(mp) if mp else None,
                    pixel_centre_convention=r.str("pixel_centre_convention"))
 
     def files(self):

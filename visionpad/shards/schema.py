@@ -2,13 +2,13 @@
 
 A shard is two uncompressed Arrow IPC *files* (memory-mappable) holding whole scenes:
 ``<name>.cams.arrow`` (one row per camera image, key frames and sweeps) and
-``<name>.keyframes.arrow`` (one row per key frame: LIDAR_TOP points, annotation boxes and, with
-``prep --occ-root``, the Occ3D occupancy labels).
+``<name>.keyframes.arrow`` (one row per key frame: LIDAR_TOP points, annotation boxes, the map expansion's
+vectors around the key frame when the dataroot has it, and, with ``prep --occ-root``, the Occ3D occupancy labels).
 """
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "visionpad-shards/2"  # 2: the key-frame table gained occ_labels, occ_class_counts
+SCHEMA_VERSION = "visionpad-shards/3"  # 2: the key-frame table gained occ_labels, occ_class_counts; 3: map_*
 CAM_BATCH_ROWS = 32
 KEYFRAME_BATCH_ROWS = 16
 
@@ -54,6 +54,13 @@ BOX_TYPE = pa.struct([
     ("num_lidar_pts", pa.int32()),
 ])
 
+MAP_ELEMENT_TYPE = pa.struct([
+    ("layer", pa.string()),              # visionpad.map.classes.STORED_LAYERS
+    ("token", pa.string()),              # the devkit record's token ("" for a derived contour)
+    ("rings", pa.list_(pa.list_(pa.float32()))),  # flat x, y, x, y, ... metres in map_T_global_ref's frame:
+                                                  # a polygon's exterior then its holes, or one polyline
+])
+
 KEYFRAME_SCHEMA = pa.schema([
     ("sample_token", pa.string()),
     ("scene_token", pa.string()),
@@ -72,4 +79,8 @@ KEYFRAME_SCHEMA = pa.schema([
     ("occ_labels", pa.large_binary()),   # the key frame's Occ3D labels.npz bytes as the user's file holds them
                                          # (compressed npz: semantics, mask_lidar, mask_camera); empty = no labels
     ("occ_class_counts", pa.list_(pa.int64())),  # [18] camera-visible voxels per Occ3D label; [] = no labels
+    ("map_location", pa.string()),       # the log's location; "" = no map expansion file for it
+    ("map_T_global_ref", mat4),          # the planar frame of map_elements: the key frame's first-camera ego pose
+                                         # with z, roll and pitch dropped (identity without a map)
+    ("map_elements", pa.list_(MAP_ELEMENT_TYPE)),  # the map inside the BEV patch (prep.map_vectors)
 ], metadata={"schema_version": SCHEMA_VERSION})

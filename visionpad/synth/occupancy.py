@@ -23,10 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from visionpad.occupancy import classes as oc
-from visionpad.synth import rig, world
+from visionpad.synth import rig, street_map, world
 
-ROAD_HALF_WIDTH_M = 7.0       # lanes at +-3.5 m and parked cars at +-6 m stand on the driveable surface
-SIDEWALK_OUTER_M = 10.0       # barriers, cones, pedestrians and cycles stand on the sidewalk (7-10 m)
 CAST_CHUNK_RAYS = 8192        # rays per ray-caster call (its memory is rays x boxes)
 # a hit point lies "inside" its voxel within this slack (metres), for float round-off on the faces
 INSIDE_SLACK_M = 1e-6
@@ -37,21 +35,16 @@ def kind_label(kind: int) -> int:
     return oc.MANMADE if cat is None else oc.CATEGORY_TO_OCC3D[cat]
 
 
-def lateral_offset(scene: world.Scene, xy: np.ndarray) -> np.ndarray:  # [P, 2] global -> [P] metres, left +
-    """Signed distance from the ego's path (a circle of radius speed / yaw_rate, or a line)."""
-    tan0 = np.array([np.cos(scene.start_yaw), np.sin(scene.start_yaw)])
-    nrm0 = np.array([-tan0[1], tan0[0]])
-    if abs(scene.yaw_rate) < 1e-9 or scene.speed <= 0:
-        return (xy - scene.start_xy) @ nrm0
-    r = scene.speed / scene.yaw_rate
-    centre = scene.start_xy + r * nrm0
-    return r - np.sign(r) * np.linalg.norm(xy - centre, axis=1)
+GROUND_LABEL = {street_map.ASPHALT: oc.DRIVEABLE_SURFACE, street_map.SIDEWALK: oc.SIDEWALK,
+                street_map.TERRAIN: oc.TERRAIN}
 
 
-def ground_label(lateral: np.ndarray) -> np.ndarray:
-    a = np.abs(lateral)
-    return np.where(a <= ROAD_HALF_WIDTH_M, oc.DRIVEABLE_SURFACE,
-                    np.where(a <= SIDEWALK_OUTER_M, oc.SIDEWALK, oc.TERRAIN)).astype(np.uint8)
+def ground_label(scene: world.Scene, xy: np.ndarray) -> np.ndarray:  # [P, 2] global -> [P] uint8 Occ3D labels
+    cls = scene.layout.ground_class(xy) if scene.layout is not None else np.full(len(xy), street_map.TERRAIN)
+    out = np.full(cls.shape, oc.TERRAIN, np.uint8)
+    for c, label in GROUND_LABEL.items():
+        out[cls == c] = label
+    return out
 
 
 def semantics(scene: world.Scene, t: float, T_global_ego: np.ndarray) -> np.ndarray:
@@ -65,7 +58,7 @@ def semantics(scene: world.Scene, t: float, T_global_ego: np.ndarray) -> np.ndar
     layer = np.nonzero(np.abs(glob_z[0, 0]) <= v / 2)[0]
     if len(layer):
         g = ctr[:, :, layer[0], :2].reshape(-1, 2) @ T_global_ego[:2, :2].T + T_global_ego[:2, 3]
-        sem[:, :, layer[0]] = ground_label(lateral_offset(scene, g)).reshape(X, Y)
+        sem[:, :, layer[0]] = ground_label(scene, g).reshape(X, Y)
     # boxes in the ego frame; each tested only on the block of voxels its bounding circle covers
     T_eg = np.linalg.inv(T_global_ego)
     centres = scene.centers(t) @ T_eg[:3, :3].T + T_eg[:3, 3]

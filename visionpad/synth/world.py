@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from visionpad.synth import street_map as sm
 from visionpad.synth.texture import fbm
 
 # Object kinds; categories are real nuScenes names (sample_annotation.category_name).
@@ -47,9 +48,10 @@ KIND_LABEL = {KIND_BUILDING: LABEL_STRUCTURE, KIND_VEHICLE: LABEL_VEHICLE,
                                             KIND_MOTORCYCLE)}, KIND_CONE: LABEL_BARRIER}
 
 HIT_SKY, HIT_GROUND = -2, -1
-LANE_OFFSET_M = 3.5  # lateral offset of the traffic lanes from the ego path
-CROSS_HALF_WIDTH_M = 7.0   # half width of the side street kept free of buildings and parked cars
-CROSS_LANE_OFFSET_M = 1.75  # lanes of the side street, either side of its centre line
+LANE_OFFSET_M = sm.LANE_WIDTH_M  # lateral offset of the traffic lanes from the ego path
+CROSS_HALF_WIDTH_M = sm.CROSS_HALF_WIDTH_M    # half width of the side street kept free of buildings and parked cars
+CROSS_LANE_OFFSET_M = sm.CROSS_LANE_OFFSET_M  # lanes of the side street, either side of its centre line
+SIDE_STREET_STREAM = 104729  # the random stream of a side street without crossing traffic (its own: the rest stays)
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 AMBIENT = 0.45
 # Rays are cast with d = R @ K^-1 [u, v, 1], whose camera z is 1, so the ray parameter is the
@@ -73,6 +75,8 @@ class Scene:
     color: np.ndarray       # [M, 3] RGB in [0, 1]
     seed: int
     ground_seed: int
+    layout: sm.StreetLayout | None = None  # the street map (synth.street_map): painted ground, map JSON, Occ3D
+                                           # ground; None = open terrain
 
     def ego_pose(self, t: float) -> tuple[np.ndarray, float]:
         """Ego (x, y) and yaw at scene time t (unicycle, constant speed and yaw rate)."""
@@ -90,7 +94,7 @@ class Scene:
 
 
 def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_traffic: int = 0,
-               all_classes: bool = False) -> Scene:
+               all_classes: bool = False, side_street: bool = False, start_xy=None) -> Scene:
     """Lay out a street: buildings, parked cars, traffic in both lanes, pedestrians, barriers, and
     ``cross_traffic`` vehicles on a side street that crosses ahead of the ego's path.
 
@@ -99,10 +103,15 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
     temporal loss can see it; crossing traffic moves across the epipolar lines and can be seen.
     With ``cross_traffic=0`` and ``all_classes=False`` the random stream, and so the world, is the same
     as before either option. ``all_classes`` adds the other nuScenes detection classes (see
-    :func:`_add_detection_classes`) from a random stream of their own."""
+    :func:`_add_detection_classes`) from a random stream of their own. ``side_street`` (without crossing traffic)
+    puts a side street anywhere from a quarter of the ego's path to 14 m beyond it, from a stream of its own.
+    ``start_xy`` places the scene (the writer gives the scenes of one map disjoint cells); the draw it replaces is
+    kept, so the rest of the world does not move in its own frame. Objects beside the road keep out of a side street
+    (buildings, parked cars, barriers, and with ``all_classes`` the parked row, cycles and cones)."""
     speed = float(rng.uniform(3.0, 8.0))
     yaw_rate = float(rng.uniform(-0.01, 0.01))
-    start_xy = rng.uniform(300.0, 1500.0, size=2)
+    drawn_xy = rng.uniform(300.0, 1500.0, size=2)
+    start_xy = drawn_xy if start_xy is None else np.asarray(start_xy, float)
     start_yaw = float(rng.uniform(-np.pi, np.pi))
     tmp = Scene(speed, yaw_rate, start_xy, start_yaw, *([np.zeros((0, 3))] * 2), np.zeros(0),
                 np.zeros((0, 3)), np.zeros(0, int), np.zeros((0, 3)), seed, seed)
@@ -132,6 +141,8 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
     # the side street: beyond the ego's last position (so no crossing vehicle ever meets the ego)
     # and within ~20 m of it (inside the cpu-tiny grid); buildings and parked cars leave it free
     cross_s = length + float(rng.uniform(6.0, 14.0)) if cross_traffic else None
+    if cross_s is None and side_street:
+        cross_s = float(np.random.default_rng([seed, SIDE_STREET_STREAM]).uniform(0.25 * length, length + 14.0))
     in_street = (lambda a, b: cross_s is not None and a < cross_s + CROSS_HALF_WIDTH_M and b > cross_s - CROSS_HALF_WIDTH_M)
     for side in (-1, 1):
         s = s_lo
@@ -154,8 +165,9 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
             add(rng.uniform(s_lo, s_hi), side * rng.uniform(8.0, 9.5), [0.6, 0.6, rng.uniform(1.6, 1.85)],
                 KIND_PEDESTRIAN, rng.uniform(0.1, 0.9, 3), vel_along=walk)
         for _ in range(int(rng.integers(1, 3))):  # barriers on the kerb, beyond the parked cars
-            add(rng.uniform(s_lo, s_hi), side * rng.uniform(7.6, 7.9), [0.5, 2.0, 1.0], KIND_BARRIER,
-                np.array([0.9, 0.5, 0.1]))
+            s, lat = rng.uniform(s_lo, s_hi), side * rng.uniform(7.6, 7.9)
+            if not in_street(s - 1.0, s + 1.0):
+                add(s, lat, [0.5, 2.0, 1.0], KIND_BARRIER, np.array([0.9, 0.5, 0.1]))
     # traffic at constant velocity in the neighbouring lanes (the ego drives on the path itself, so
     # no vehicle ever overlaps it): same direction on the right, oncoming on the left
     for _ in range(int(rng.integers(3, 7))):
@@ -174,15 +186,19 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=np.pi / 2, vel_across=v)
     if all_classes:
         def fits(s, lateral, wlh, yaw_off):
+            if abs(lateral) > sm.ROAD_HALF_WIDTH_M and in_street(s - wlh[1] / 2, s + wlh[1] / 2):
+                return False  # beside the road, but in the side street
             xy, _, nrm, yaw = frame_at(s)
             mine = _rectangle(xy + lateral * nrm, wlh, yaw + yaw_off)
             return not any(footprints_overlap(mine, _rectangle(np.asarray(c[:2]), w, y))
                            for c, w, y in zip(centers, sizes, yaws))
 
         _add_detection_classes(np.random.default_rng([seed, 7919]), add, fits, s_lo, s_hi, speed)
+    layout = sm.street_layout(sm.RoadFrame.of_path(start_xy, start_yaw, speed, yaw_rate), -sm.MAP_BEHIND_M,
+                              length + sm.MAP_AHEAD_M, cross_s)
     return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),
                  np.array(yaws, float), np.array(vels, float), np.array(kinds, int), np.array(colors, float),
-                 seed, seed + 17)
+                 seed, seed + 17, layout)
 
 
 def _jittered(rng, kind):
@@ -333,11 +349,7 @@ def shade(scene: Scene, hit: np.ndarray, local: np.ndarray, axis: np.ndarray, di
         rgb[sky] = (1 - e) * np.array([0.78, 0.82, 0.9]) + e * np.array([0.35, 0.55, 0.85])
     gr = hit == HIT_GROUND
     if gr.any():
-        x, y = local[gr, 0], local[gr, 1]
-        n1 = fbm(x, y, scene.ground_seed, 0.08, 2)[:, None]
-        n2 = fbm(x, y, scene.ground_seed + 1, 1.2, 3)[:, None]
-        base = (1 - n1) * np.array([0.33, 0.33, 0.35]) + n1 * np.array([0.45, 0.42, 0.33])
-        rgb[gr] = base * (0.55 + 0.9 * n2) * (AMBIENT + (1 - AMBIENT) * SUN[2])
+        rgb[gr] = ground_colour(scene, local[gr, :2]) * (AMBIENT + (1 - AMBIENT) * SUN[2])
     bx = hit >= 0
     if bx.any():
         h = hit[bx]
@@ -362,6 +374,26 @@ def shade(scene: Scene, hit: np.ndarray, local: np.ndarray, axis: np.ndarray, di
         lam = AMBIENT + (1 - AMBIENT) * np.clip(nrm @ SUN, 0, 1)
         rgb[bx] = col * lam[:, None]
     return np.clip(rgb, 0.0, 1.0)
+
+
+# ground materials (street_map surface codes): base colour and how strongly the fine noise modulates it
+TERRAIN_RGB = (np.array([0.30, 0.37, 0.18]), np.array([0.44, 0.37, 0.24]))  # grass and soil, mixed by coarse noise
+SURFACE_RGB = {sm.SIDEWALK: (np.array([0.60, 0.58, 0.54]), 0.45), sm.ASPHALT: (np.array([0.25, 0.25, 0.27]), 0.7),
+               sm.PAINT_WHITE: (np.array([0.86, 0.86, 0.83]), 0.15), sm.PAINT_YELLOW: (np.array([0.86, 0.68, 0.16]), 0.15)}
+
+
+def ground_colour(scene: Scene, xy: np.ndarray) -> np.ndarray:  # [P, 2] global -> [P, 3] unlit RGB
+    """The street map's materials (terrain, sidewalk, asphalt, white and yellow paint), each textured with value
+    noise so that every surface has the texture photometric losses need."""
+    x, y = xy[:, 0], xy[:, 1]
+    n1 = fbm(x, y, scene.ground_seed, 0.08, 2)[:, None]
+    n2 = fbm(x, y, scene.ground_seed + 1, 1.2, 3)[:, None]
+    out = ((1 - n1) * TERRAIN_RGB[0] + n1 * TERRAIN_RGB[1]) * (0.55 + 0.9 * n2)
+    code = scene.layout.surface(xy) if scene.layout is not None else np.full(len(xy), sm.TERRAIN)  # no street
+    for c, (base, amount) in SURFACE_RGB.items():
+        m = code == c
+        out[m] = base * (1 - amount / 2 + amount * n2[m])
+    return out
 
 
 def velocity_of(scene: Scene, hit: np.ndarray) -> np.ndarray:  # [P] -> [P, 3]

@@ -1,7 +1,9 @@
 """Write the synthetic world as a nuScenes v1.0 dataroot that the real devkit loads.
 
 Layout: ``<dataroot>/<version>/*.json`` (the 13 tables), ``samples/`` and ``sweeps/`` (camera
-JPEGs, LIDAR_TOP ``.pcd.bin``), ``maps/<md5>.png``; semantic occupancy in the Occ3D-nuScenes layout,
+JPEGs, LIDAR_TOP ``.pcd.bin``), ``maps/<md5>.png``; the map expansion v1.3,
+``maps/expansion/<location>.json`` (``synth.street_map``: the scenes of one location on disjoint cells of its
+map, ``scene_origin``); semantic occupancy in the Occ3D-nuScenes layout,
 ``<dataroot>/gts/<scene_name>/<sample_token>/labels.npz`` (see ``visionpad.synth.occupancy``). Ground
 truth that neither has lives beside the tables, in ``<dataroot>/visionpad_gt/`` (see ``GT_README``).
 """
@@ -26,7 +28,7 @@ from visionpad.occupancy.classes import FREE
 from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
 from visionpad.synth import gt as synth_gt
 from visionpad.synth import occupancy as synth_occ
-from visionpad.synth import rig, world
+from visionpad.synth import rig, street_map, world
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +52,9 @@ MOVING_SPEED_MPS = 0.2
 CALIB_ROT_JITTER_RAD = np.deg2rad(0.2)
 CALIB_TRANS_JITTER_M = 0.01
 TRIGGER_JITTER_US = 300
+MAX_SPEED_MPS = 8.0          # world.make_scene's fastest ego
+MAP_MARGIN_M = 20.0          # between the map extents of two scenes of one location
+MAP_ORIGIN_M = 500.0         # the first cell's corner, from the map frame's origin
 
 GT_README = {
     "images/<sample_data_token>.npz": {
@@ -88,6 +93,8 @@ class SynthOptions:
     all_classes: bool = False    # add the other nuScenes detection classes (world._add_detection_classes)
     val_fraction: float = 0.25   # v1.0-trainval only: share of the scenes named from the devkit's val split
     occ3d: bool = True           # write gts/<scene>/<sample>/labels.npz (Occ3D-nuScenes format, ~1.3 s per key frame)
+    side_streets: float = 0.5    # share of the scenes with a side street (every scene with cross_traffic has one)
+    map_expansion: bool = True   # write maps/expansion/<location>.json (nuScenes map expansion v1.3)
     workers: int = 1
 
 
@@ -113,6 +120,23 @@ def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) 
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
     return (names + extra)[:n]
+
+
+def scene_cell_m(seconds: float) -> float:
+    """Side of the square map cell one scene occupies: its map reaches MAP_BEHIND_M behind the start, the path plus
+    MAP_AHEAD_M ahead, and the side street SIDE_STREET_LEN_M across, in any direction from the start."""
+    reach = max(street_map.MAP_BEHIND_M, MAX_SPEED_MPS * seconds + street_map.MAP_AHEAD_M)
+    return float(np.ceil(2 * (reach + street_map.SIDE_STREET_LEN_M + MAP_MARGIN_M) / 100.0) * 100.0)
+
+
+def scene_origin(idx: int, n_scenes: int, seconds: float) -> np.ndarray:
+    """Start point [2] of scene ``idx``: the centre of its own cell on its location's map, so that no two scenes of
+    one location share any part of the map (scene idx is at location idx % 4, slot idx // 4, row-major)."""
+    per_loc = -(-n_scenes // len(LOCATIONS))
+    cols = max(1, int(np.ceil(np.sqrt(per_loc))))
+    slot = idx // len(LOCATIONS)
+    cell = scene_cell_m(seconds)
+    return MAP_ORIGIN_M + cell * (np.array([slot % cols, slot // cols], float) + 0.5)
 
 
 def _pose_record(tok: str, T: np.ndarray, ts: int | None = None) -> dict:
@@ -201,14 +225,23 @@ def occ3d_labels(scene, tsec, T_ge, calib, opt: SynthOptions) -> OccLabels:
                      synth_occ.camera_mask(scene, tsec, T_ge, cams, occupied))
 
 
+def world_scene(opt: SynthOptions, idx: int) -> tuple[world.Scene, np.random.Generator]:
+    """Scene ``idx`` of the world ``opt`` describes, and its random stream (which goes on to the sensors)."""
+    rng = np.random.default_rng([opt.seed, idx])
+    side = opt.cross_traffic > 0 or np.random.default_rng([opt.seed, idx, world.SIDE_STREET_STREAM]).random() < \
+        opt.side_streets
+    scene = world.make_scene(rng, opt.seconds, seed=opt.seed * 1000 + idx, cross_traffic=opt.cross_traffic,
+                             all_classes=opt.all_classes, side_street=side,
+                             start_xy=scene_origin(idx, opt.scenes, opt.seconds))
+    return scene, rng
+
+
 def _build_scene(args):
     """Generate one scene: write its blobs and ground truth, return its table rows."""
     opt, idx, name = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     S = opt.seed
-    rng = np.random.default_rng([S, idx])
-    scene = world.make_scene(rng, opt.seconds, seed=S * 1000 + idx, cross_traffic=opt.cross_traffic,
-                             all_classes=opt.all_classes)
+    scene, rng = world_scene(opt, idx)
     root = Path(opt.out)
     rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
                             "instance", "sample_annotation")}
@@ -335,7 +368,9 @@ def _build_scene(args):
         rows["instance"].append({"token": inst_tok, "category_token": token(S, "category", world.KIND_CATEGORY[kind]),
                                  "nbr_annotations": len(anns), "first_annotation_token": toks[0],
                                  "last_annotation_token": toks[-1]})
-    return rows
+    street = street_map.empty_map()
+    street_map.add_scene(street, scene.layout, lambda *parts: token(S, "map", idx, *parts))
+    return rows, (location, street)
 
 
 def generate(opt: SynthOptions, progress=None) -> Path:
@@ -344,26 +379,35 @@ def generate(opt: SynthOptions, progress=None) -> Path:
     names = scene_names(opt.scenes, opt.version, opt.val_fraction)
     if len(names) < opt.scenes:
         raise ValueError(f"at most {len(names)} scenes (official scene names) are available, got {opt.scenes}")
-    for d in (synth_gt.images_dir(root), synth_gt.gt_root(root) / "occupancy", root / "maps", root / opt.version):
+    for d in (synth_gt.images_dir(root), synth_gt.gt_root(root) / "occupancy", root / "maps" / "expansion",
+              root / opt.version):
         d.mkdir(parents=True, exist_ok=True)
     S = opt.seed
     jobs = [(opt, i, n) for i, n in enumerate(names)]
     tables = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
                               "instance", "sample_annotation")}
+    maps: dict[str, dict] = {}
+
+    def collect(result):
+        rows, (location, street) = result
+        for k, v in rows.items():
+            tables[k].extend(v)
+        js = maps.setdefault(location, street_map.empty_map())
+        for k, v in street.items():
+            if isinstance(v, list) and k != "canvas_edge":
+                js[k].extend(v)
+            elif isinstance(v, dict):
+                js[k].update(v)
+        if progress:
+            progress()
+
     if opt.workers > 1:
         with ProcessPoolExecutor(opt.workers) as ex:
-            results = ex.map(_build_scene, jobs)
-            for rows in results:
-                for k, v in rows.items():
-                    tables[k].extend(v)
-                if progress:
-                    progress()
+            for result in ex.map(_build_scene, jobs):
+                collect(result)
     else:
         for job in jobs:
-            for k, v in _build_scene(job).items():
-                tables[k].extend(v)
-            if progress:
-                progress()
+            collect(_build_scene(job))
     tables["category"] = [{"token": token(S, "category", c), "name": c, "description": c, "index": i}
                           for i, c in enumerate(CATEGORIES)]
     tables["attribute"] = [{"token": token(S, "attribute", a), "name": a, "description": a} for a in ATTRIBUTES]
@@ -379,6 +423,10 @@ def generate(opt: SynthOptions, progress=None) -> Path:
     atomic_write_bytes(root / map_fn, png)
     tables["map"] = [{"token": token(S, "map", 0), "log_tokens": [l["token"] for l in tables["log"]],
                       "category": "semantic_prior", "filename": map_fn}]
+    if opt.map_expansion:
+        for location, js in maps.items():
+            street_map.finish_map(js, MAP_ORIGIN_M)
+            atomic_write_json(root / "maps" / "expansion" / f"{location}.json", js, indent=None)
     for name, rows in tables.items():
         atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
     atomic_write_json(synth_gt.readme_path(root),
