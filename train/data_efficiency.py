@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -108,6 +109,13 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                         width=opt.width, height=opt.height, seed=opt.world_seed, supersample=1, all_classes=True,
                         occ_voxel=1.0, occ3d=occupancy, workers=opt.workers)
     if not _synth_done(root, sopt):
+        stale = [p for p in (shards, out / "pretrain", out / "pretrain_untrained.pt", out / "finetune",
+                             *out.glob("depth_*.json")) if p.exists()]
+        if stale:  # everything after the world is derived from it: a new world starts them again
+            stage(f"the world of {out} is rebuilt (other options or toolkit): removing what was derived from the "
+                  f"earlier one ({', '.join(p.name for p in stale)})")
+            for p in stale:
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
         stage(f"synth: {opt.scenes} scenes x {opt.seconds} s, all detection classes, v1.0-trainval"
               + (", Occ3D labels" if occupancy else ""))
         generate(sopt)

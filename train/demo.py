@@ -15,6 +15,7 @@ from visionpad.io_utils import atomic_write_json
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.synth import SynthOptions, generate
 from visionpad.synth import gt as synth_gt
+from visionpad.synth.writer import WORLD_VERSION
 
 from ..datasets import StreamingLoader
 from ..prep import PrepOptions, run_prep
@@ -58,7 +59,10 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     readme = synth_gt.readme_path(root)
     if not readme.exists():
         return False
-    saved = json.loads(readme.read_text())["options"]
+    saved_readme = json.loads(readme.read_text())
+    if saved_readme.get("world_version", 1) != WORLD_VERSION:  # the same options make another world now
+        return False
+    saved = saved_readme["options"]
     mine = json.loads(json.dumps(asdict(opt)))
     same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
     return same(saved) == same(mine)

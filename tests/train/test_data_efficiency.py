@@ -48,6 +48,36 @@ def test_tiny_experiment_end_to_end(tmp_path):
     assert "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
     again = run_experiment(opt)  # everything is kept: a re-run reads it back
     assert json.dumps(again["runs"]) == json.dumps(res["runs"])
+    # a world written by an earlier toolkit (no world_version): rebuilt, and nothing derived from it is reused;
+    # the map task on the same world
+    readme = out / "data" / "synth" / "visionpad_gt" / "README.json"
+    r = json.loads(readme.read_text())
+    r.pop("world_version")
+    readme.write_text(json.dumps(r))
+    (out / "finetune" / "marker").write_text("derived from the earlier world")
+    res = run_experiment(ExperimentOptions(**{**opt.__dict__, "task": "map"}))
+    assert not (out / "finetune" / "marker").exists() and json.loads(readme.read_text())["world_version"] >= 2
+    assert len(res["runs"]) == 4 and all(0 <= r["model_grid"]["bevfusion"]["miou"] <= 1 for r in res["runs"])
+    assert (out / "miou_vs_labels.png").exists() and "lanes_IoU" in (out / "report.md").read_text()
+
+
+def test_map_summary_uses_the_map_views_and_leaves_absent_classes_out():
+    runs = []
+    for (f, init), vals in {(0.5, "pretrained"): [0.40, 0.44], (0.5, "scratch"): [0.20, 0.22]}.items():
+        for s, v in enumerate(vals):
+            b = {"miou": v, "iou_per_class": {"drivable_area": v + 0.3, "ped_crossing": v / 2, "walkway": v,
+                                              "stop_line": None if s else 0.01, "carpark_area": None,
+                                              "divider": v / 3}}
+            u = {"iou": {"lanes": v / 4, "drivable": v + 0.2}}
+            runs.append({"fraction": f, "init": init, "seed": s, "model_grid": {"bevfusion": b, "uniad": u},
+                         "whole_canvas": {"bevfusion": {**b, "miou": v / 2}, "uniad": u}})
+    res = {"options": {"task": "map"}, "runs": runs}
+    s = summarise(res)
+    assert s[(0.5, "pretrained")]["mIoU"][0] == pytest.approx(0.42) and s[(0.5, "scratch")]["lanes_IoU"][0] == \
+        pytest.approx(0.0525)
+    assert "stop_line" not in s[(0.5, "scratch")] and "walkway" in s[(0.5, "scratch")]  # absent in a run: no column
+    assert summarise(res, "whole_canvas")[(0.5, "scratch")]["mIoU"][0] == pytest.approx(0.105)
+    assert "**helps**" in verdicts(res)[0] and "lanes_IoU" in verdicts(res, metric="lanes_IoU")[0]
 
 
 def test_occupancy_summary_uses_the_occupancy_views():

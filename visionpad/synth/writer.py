@@ -52,6 +52,8 @@ MOVING_SPEED_MPS = 0.2
 CALIB_ROT_JITTER_RAD = np.deg2rad(0.2)
 CALIB_TRANS_JITTER_M = 0.01
 TRIGGER_JITTER_US = 300
+WORLD_VERSION = 2            # what a given set of options generates: 2 = the street map (painted ground, map
+                             # expansion, disjoint scene cells); worlds written before it carry none (version 1)
 MAX_SPEED_MPS = 8.0          # world.make_scene's fastest ego
 MAP_MARGIN_M = 20.0          # between the map extents of two scenes of one location
 MAP_ORIGIN_M = 500.0         # the first cell's corner, from the map frame's origin
@@ -431,6 +433,6 @@ def generate(opt: SynthOptions, progress=None) -> Path:
         atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
     atomic_write_json(synth_gt.readme_path(root),
                       {"about": "VisionPAD synthetic-world ground truth (not part of nuScenes)",
-                       "files": GT_README, "options": asdict(opt)})
+                       "world_version": WORLD_VERSION, "files": GT_README, "options": asdict(opt)})
     logger.info("wrote %d scenes, %d sample_data to %s", len(names), len(tables["sample_data"]), root)
     return root
