@@ -2,7 +2,7 @@
 
   python -m benchmarks.train_step --shards S --preset cpu-tiny [--steps 5]
   python -m benchmarks.train_step --shards S --preset light --steps 1
-  python -m benchmarks.train_step --shards S --task detection --preset cpu-tiny   # a detection fine-tune step
+  python -m benchmarks.train_step --shards S --task detection --preset cpu-tiny   # a detection (or map) fine-tune step
   python -m benchmarks.train_step --shards S --preset cpu-tiny --backends torch,cpp   # the rasterizer backends side by side
 
 Stages: data (loader), backbone (+neck), view transform, decoder + render (current frame),
@@ -26,7 +26,6 @@ from benchmarks.common import machine, peak_rss_mb, rss_mb
 
 from visionpad.config import make_config
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoader
-from visionpad.datasets import Boxes
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.train import build
 from visionpad.train.recipe import to_device
@@ -100,15 +99,29 @@ def one(preset, shards, steps):
             "peak_mb": peak}
 
 
-def one_detection(preset, shards, steps):
+def _head_and_losses(task, cfg, model, dev):
+    """(head(volume) -> outputs, losses(outputs, batch) -> dict) of a fine-tune task."""
+    if task == "map":
+        from visionpad.losses.map import map_losses
+
+        return model.map_head, lambda out, b: map_losses(out, b["map"]["masks"], b["map"]["in_grid"],
+                                                         cfg.map_focal_gamma, cfg.w_map)
     from visionpad.detection.targets import batch_targets
 
-    cfg = make_config(preset, ["task=detection", "init=scratch", "bev_flip=true", "bev_rot_deg=10"])
+    return model.det_head, lambda out, b: model.det_head.losses(out, batch_targets(
+        b["boxes"], cfg.grid_min, cfg.grid_max, cfg.grid_dims, cfg.det_min_overlap, cfg.det_min_radius, device=dev))
+
+
+def one_finetune(preset, shards, steps, task="detection"):
+    from visionpad.train.tasks import TASKS
+
+    cfg = make_config(preset, [f"task={task}", "init=scratch", "bev_flip=true", "bev_rot_deg=10"])
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
-    model = build.detector(cfg).to(dev).train()
-    ds = build.dataset(cfg, shards, "train", fields=(Boxes(),), verify="none")
+    model = build.model(cfg).to(dev).train()
+    head, task_losses = _head_and_losses(task, cfg, model, dev)
+    ds = build.dataset(cfg, shards, "train", fields=TASKS[task](shards).dataset_fields(cfg), verify="none")
     times = {k: [] for k in ("data", "encoder", "head", "losses", "backward", "total")}
     base = rss_mb()
     it = batches(ds, dev)
@@ -119,11 +132,9 @@ def one_detection(preset, shards, steps):
         with torch.autocast("cuda", dtype=torch.bfloat16) if dev.type == "cuda" else torch.autocast("cpu", enabled=False):
             vol, _ = model.encode_batch(batch)
             sync(); t2 = time.perf_counter()
-            out = model.det_head(vol)
+            out = head(vol)
             sync(); t3 = time.perf_counter()
-            tg = batch_targets(batch["boxes"], cfg.grid_min, cfg.grid_max, cfg.grid_dims, cfg.det_min_overlap,
-                               cfg.det_min_radius, device=dev)
-            L = model.det_head.losses(out, tg)
+            L = task_losses(out, batch)
         sync(); t4 = time.perf_counter()
         L["total"].backward()
         sync(); t5 = time.perf_counter()
@@ -133,7 +144,7 @@ def one_detection(preset, shards, steps):
         for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0)):
             times[k].append(v)
     peak = (torch.cuda.max_memory_allocated() / 2**20) if dev.type == "cuda" else peak_rss_mb() - base
-    return {"preset": preset, "task": "detection", "device": str(dev), "steps": steps,
+    return {"preset": preset, "task": task, "device": str(dev), "steps": steps,
             **{k: statistics.median(v) for k, v in times.items()}, "peak_mb": peak}
 
 
@@ -143,28 +154,28 @@ def main():
     ap.add_argument("--preset", action="append")
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--one", action="store_true")
-    ap.add_argument("--task", default="pretrain", choices=["pretrain", "detection"])
+    ap.add_argument("--task", default="pretrain", choices=["pretrain", "detection", "map"])
     ap.add_argument("--backends", default="auto", help="rasterizer backends to compare (VISIONPAD_RASTER_BACKEND)")
     a = ap.parse_args()
     if a.one:
-        r = (one_detection(a.preset[0], a.shards, a.steps) if a.task == "detection"
+        r = (one_finetune(a.preset[0], a.shards, a.steps, a.task) if a.task != "pretrain"
              else one(a.preset[0], a.shards, a.steps))
         print(json.dumps(r))
         return
     print(f"machine: {machine()}\n")
-    if a.task == "detection":
+    if a.task != "pretrain":
         keys = ("data", "encoder", "head", "losses", "backward", "total")
         print("| task | preset | device | " + " | ".join(f"{k} s" for k in keys) + " | peak MB |")
         print("|---|---|---|" + "---|" * len(keys) + "---|")
         for p in a.preset or ["cpu-tiny"]:
             r = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--shards", a.shards, "--preset", p,
                                 "--steps", str(a.steps),
-                                "--one", "--task", "detection"], capture_output=True, text=True)
+                                "--one", "--task", a.task], capture_output=True, text=True)
             if r.returncode:
-                print(f"| detection | {p} | failed: {r.stderr[-200:]!r} |")
+                print(f"| {a.task} | {p} | failed: {r.stderr[-200:]!r} |")
                 continue
             d = json.loads(r.stdout.strip().splitlines()[-1])
-            print(f"| detection | {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in keys) + f" | {d['peak_mb']:.0f} |")
+            print(f"| {a.task} | {p} | {d['device']} | " + " | ".join(f"{d[k]:.3f}" for k in keys) + f" | {d['peak_mb']:.0f} |")
         return
     print("| preset | backend | device | data s | backbone s | view transform s | decoder+render s | warp+render s | "
           "losses s | backward s | total s | peak MB |")

@@ -180,3 +180,22 @@ def test_the_written_world_has_its_map_and_the_ego_drives_on_the_road(nusc, synt
         assert on["drivable_area"] and on["road_segment"] and not on["walkway"], on
         # on a lane, or in an intersection (which has no lanes)
         assert on["lane"] or maps[loc].get("road_segment", on["road_segment"])["is_intersection"], on
+
+
+def test_a_side_street_only_removes_what_stands_in_it():
+    """With a side street (and no crossing traffic) every object is one of the street-less world's, and every object
+    that goes is a building, parked car or off-road object inside the side street's band."""
+    for seed in range(6):
+        for all_classes in (False, True):
+            plain = world.make_scene(np.random.default_rng(seed), 4.0, seed=seed, all_classes=all_classes)
+            side = world.make_scene(np.random.default_rng(seed), 4.0, seed=seed, all_classes=all_classes,
+                                    side_street=True)
+            key = lambda sc: {tuple(np.round(np.r_[c, w, sc.kind[i]], 6)) for i, (c, w) in
+                              enumerate(zip(sc.center0, sc.size_wlh))}
+            kept, base = key(side), key(plain)
+            assert kept <= base and len(kept) < len(base)
+            s, lat = side.layout.frame.to_road(
+                np.array([k[:2] for k in base - kept]))
+            half = np.array([max(k[3], k[4]) / 2 for k in base - kept])   # half the longer footprint side
+            near = np.abs(s - side.layout.cross_s) < sm.CROSS_HALF_WIDTH_M + half + 0.5
+            assert near.all() and (np.abs(lat) > 5.0).all(), (seed, all_classes)

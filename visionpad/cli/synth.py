@@ -1,8 +1,9 @@
 """Write the embedded synthetic world as a nuScenes v1.0 dataroot.
 
 The real nuscenes-devkit loads it (NuScenes(version, dataroot)); semantic occupancy is written in the
-Occ3D-nuScenes layout (gts/<scene>/<sample_token>/labels.npz, for `visionpad prep --occ-root`); ground
-truth that neither has (metric depth, velocity) is written beside the tables in visionpad_gt/.
+Occ3D-nuScenes layout (gts/<scene>/<sample_token>/labels.npz, for `visionpad prep --occ-root`), the street map
+as the nuScenes map expansion v1.3 (maps/expansion/<location>.json, read by the devkit's NuScenesMap); ground
+truth that none of these has (metric depth, velocity) is written beside the tables in visionpad_gt/.
 Deterministic for a seed.
 """
 
@@ -30,6 +31,10 @@ def add_arguments(p):
                    help="add trucks, buses, trailers, construction vehicles, cycles and cones (all 10 detection classes)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction,
                    help="v1.0-trainval: share of scenes named from the devkit's val split")
+    p.add_argument("--side-streets", type=float, default=d.side_streets,
+                   help="share of the scenes with a side street, its intersection, zebra crossings and stop lines")
+    p.add_argument("--no-map-expansion", action="store_true",
+                   help="do not write maps/expansion/*.json (a dataroot without the map expansion)")
     p.add_argument("--no-occ3d", action="store_true",
                    help="skip the Occ3D labels (gts/): they cost ~1.3 s per key frame")
     p.add_argument("--workers", type=int, default=1)
@@ -40,7 +45,7 @@ def run(args) -> int:
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
                        all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
-                       workers=args.workers)
+                       side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

@@ -151,14 +151,21 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
             depth = rng.uniform(6.0, 12.0)
             h = rng.uniform(5.0, 16.0)
             lat = side * (rng.uniform(12.0, 16.0) + depth / 2)
-            if not in_street(s, s + ln):
-                add(s + ln / 2, lat, [depth, ln, h], KIND_BUILDING, rng.uniform(0.35, 0.85, 3))
+            if not cross_traffic or not in_street(s, s + ln):  # the draws as for parked cars (below)
+                color = rng.uniform(0.35, 0.85, 3)
+                if not in_street(s, s + ln):
+                    add(s + ln / 2, lat, [depth, ln, h], KIND_BUILDING, color)
             s += ln + rng.uniform(1.0, 5.0)
         s = s_lo
         while s < s_hi:  # parked cars
-            if rng.random() < 0.6 and not in_street(s - 2.5, s + 2.5):
-                add(s, side * rng.uniform(5.6, 6.4), [rng.uniform(1.7, 2.0), rng.uniform(3.9, 4.8), rng.uniform(1.4, 1.7)],
-                    KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=rng.uniform(-0.05, 0.05))
+            # a crossing-traffic world skips the draws of a car its side street removes (its stream since it exists);
+            # a side street alone removes the car after its draws, so the rest of the world stays as without it
+            if rng.random() < 0.6 and (not cross_traffic or not in_street(s - 2.5, s + 2.5)):
+                lat = side * rng.uniform(5.6, 6.4)
+                wlh = [rng.uniform(1.7, 2.0), rng.uniform(3.9, 4.8), rng.uniform(1.4, 1.7)]
+                color, yaw_off = rng.uniform(0.05, 0.95, 3), rng.uniform(-0.05, 0.05)
+                if not in_street(s - 2.5, s + 2.5):
+                    add(s, lat, wlh, KIND_VEHICLE, color, yaw_off=yaw_off)
             s += rng.uniform(6.0, 12.0)
         for _ in range(int(rng.integers(2, 5))):  # pedestrians on the sidewalk
             walk = rng.choice([0.0, 1.2, -1.2])
@@ -185,15 +192,25 @@ def make_scene(rng: np.random.Generator, duration_s: float, seed: int, cross_tra
         add(cross_s + lane * CROSS_LANE_OFFSET_M, lat0, [rng.uniform(1.8, 2.0), rng.uniform(4.0, 4.8), rng.uniform(1.45, 1.75)],
             KIND_VEHICLE, rng.uniform(0.05, 0.95, 3), yaw_off=np.pi / 2, vel_across=v)
     if all_classes:
-        def fits(s, lateral, wlh, yaw_off):
-            if abs(lateral) > sm.ROAD_HALF_WIDTH_M and in_street(s - wlh[1] / 2, s + wlh[1] / 2):
-                return False  # beside the road, but in the side street
-            xy, _, nrm, yaw = frame_at(s)
-            mine = _rectangle(xy + lateral * nrm, wlh, yaw + yaw_off)
-            return not any(footprints_overlap(mine, _rectangle(np.asarray(c[:2]), w, y))
-                           for c, w, y in zip(centers, sizes, yaws))
+        withheld = []  # footprints of objects a side street keeps out: still "taken", so the rest is placed as without it
 
-        _add_detection_classes(np.random.default_rng([seed, 7919]), add, fits, s_lo, s_hi, speed)
+        def footprint(s, lateral, wlh, yaw_off):
+            xy, _, nrm, yaw = frame_at(s)
+            return _rectangle(xy + lateral * nrm, wlh, yaw + yaw_off)
+
+        def fits(s, lateral, wlh, yaw_off):
+            mine = footprint(s, lateral, wlh, yaw_off)
+            return not any(footprints_overlap(mine, _rectangle(np.asarray(c[:2]), w, y))
+                           for c, w, y in zip(centers, sizes, yaws)) and \
+                not any(footprints_overlap(mine, r) for r in withheld)
+
+        def place(s, lateral, wlh, kind, color, yaw_off=0.0, vel_along=0.0):
+            if abs(lateral) > sm.ROAD_HALF_WIDTH_M and in_street(s - wlh[1] / 2, s + wlh[1] / 2):
+                withheld.append(footprint(s, lateral, wlh, yaw_off))  # beside the road, but in the side street
+            else:
+                add(s, lateral, wlh, kind, color, yaw_off=yaw_off, vel_along=vel_along)
+
+        _add_detection_classes(np.random.default_rng([seed, 7919]), place, fits, s_lo, s_hi, speed)
     layout = sm.street_layout(sm.RoadFrame.of_path(start_xy, start_yaw, speed, yaw_rate), -sm.MAP_BEHIND_M,
                               length + sm.MAP_AHEAD_M, cross_s)
     return Scene(speed, yaw_rate, start_xy, start_yaw, np.array(centers, float), np.array(sizes, float),
@@ -376,9 +393,10 @@ def shade(scene: Scene, hit: np.ndarray, local: np.ndarray, axis: np.ndarray, di
     return np.clip(rgb, 0.0, 1.0)
 
 
-# ground materials (street_map surface codes): base colour and how strongly the fine noise modulates it
+# ground materials (street_map surface codes): base colour and how strongly the fine noise modulates it; asphalt and
+# sidewalk keep the texture depth of the earlier uniform ground (x 0.55-1.45), which the photometric losses learn from
 TERRAIN_RGB = (np.array([0.30, 0.37, 0.18]), np.array([0.44, 0.37, 0.24]))  # grass and soil, mixed by coarse noise
-SURFACE_RGB = {sm.SIDEWALK: (np.array([0.60, 0.58, 0.54]), 0.45), sm.ASPHALT: (np.array([0.25, 0.25, 0.27]), 0.7),
+SURFACE_RGB = {sm.SIDEWALK: (np.array([0.58, 0.56, 0.52]), 0.9), sm.ASPHALT: (np.array([0.30, 0.30, 0.32]), 0.9),
                sm.PAINT_WHITE: (np.array([0.86, 0.86, 0.83]), 0.15), sm.PAINT_YELLOW: (np.array([0.86, 0.68, 0.16]), 0.15)}
 
 
