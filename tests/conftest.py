@@ -46,12 +46,13 @@ def shards(synth_root, tmp_path_factory):
     return out
 
 
-# a small v1.0-trainval world with all ten detection classes (built only by the tests that use it)
+# a small v1.0-trainval world with all ten detection classes (built only by the tests that use it); no side
+# streets: in 1.5 s scenes a side street takes most of the sidewalk (barriers, cycles) out of the one val scene
 
 
 DET_WORLD = dict(version="v1.0-trainval", scenes=5, seconds=1.5, width=64, height=36, seed=11, supersample=1,
                  drop_prob=0.0, occ_min=(-8.0, -8.0, -2.0), occ_max=(8.0, 8.0, 4.0), occ_voxel=2.0,
-                 all_classes=True, val_fraction=0.2)
+                 all_classes=True, val_fraction=0.2, side_streets=0.0)
 
 
 @pytest.fixture(scope="session")

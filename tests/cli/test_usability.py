@@ -48,9 +48,11 @@ def test_argument_errors_leave_no_output_folder(argv, msg, shards, tmp_path, cap
 def test_shards_info_is_aligned_and_names_the_split(shards, capsys):
     assert main(["shards", "info", str(shards)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    table = lines[:lines.index(next(l for l in lines if l.startswith("schema")))]
+    schema = next(l for l in lines if l.startswith("schema"))
+    table = lines[:lines.index(schema)]
     assert len({len(l) for l in table}) == 1  # every row as wide as the header
-    assert table[-1].startswith("total") and "split None" not in "\n".join(lines) and "all scenes" in lines[-2]
+    assert table[-1].startswith("total") and "split None" not in "\n".join(lines) and "all scenes" in schema
+    assert any(l.startswith("map: ") for l in lines[lines.index(schema):])
     assert main(["shards", "dump", str(shards), "--format", "csv"]) == 0
     csv_lines = capsys.readouterr().out.splitlines()
     assert csv_lines[0].startswith("token,scene,channel") or "token" in csv_lines[0].split(",")

@@ -77,7 +77,7 @@ def test_ground_truth_through_the_whole_chain_scores_ap_1(det_shards, det_nusc, 
     atomic_write_json(path, make_submission(results))
     m = score_submission(det_nusc, path, "val", tmp_path / "eval", clip_range_m=REACH_M)
     present = m["classes_present"]
-    assert len(present) >= 6, m["gt_boxes_per_class"]
+    assert len(present) >= 6, str(m["gt_boxes_per_class"])
     for c in present:
         assert m["ap_per_class"][c] == pytest.approx(1.0), (c, m["ap_per_class"])
     for c in present:  # the devkit's mean TP errors count an absent class as 1

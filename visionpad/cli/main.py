@@ -19,7 +19,7 @@ COMMANDS = {
     "render": ("render", "export rendered RGB and depth"),
     "export": ("export", "a pre-trained encoder as safetensors + a model card, for finetune --init"),
     "demo": ("demo", "synth -> prep -> pretrain -> evaluate -> report.md"),
-    "data-efficiency": ("data_efficiency", "pre-trained vs scratch detection or occupancy at 10/25/50/100 %% of the labels"),
+    "data-efficiency": ("data_efficiency", "pre-trained vs scratch detection, occupancy or map at 10/25/50/100 %% of the labels"),
     "config": ("config", "show every config key of a preset with its value and meaning"),
 }
 
