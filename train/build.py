@@ -31,7 +31,8 @@ def encoder_spec(cfg: Config) -> EncoderSpec:
 
 def pretrain_model(cfg: Config) -> VisionPAD:
     decoder = DecoderSpec(cfg.gs_hidden, cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
-                          cfg.opacity_filter, cfg.opacity_init_bias)
+                          cfg.opacity_filter, cfg.opacity_init_bias, cfg.gs_per_anchor, cfg.gs_mean,
+                          cfg.gs_fixed_scale if cfg.gs_scale == "fixed" else None, cfg.gs_rotation == "fixed")
     render = RenderSpec(tuple(cfg.render_size), cfg.near, cfg.far, cfg.tile_size, cfg.raster_backend)
     warp = WarpSpec(cfg.vel_hidden, cfg.warp_offset, cfg.vel_isolated, cfg.warp_per_camera) if cfg.use_velocity else None
     return VisionPAD(encoder_spec(cfg), decoder, render, warp)

@@ -56,6 +56,12 @@ class Config:
     scale_max: float = 0.5                 # metres
     opacity_filter: bool = True            # tanh opacity, Gaussians <= 0 removed (paper); false = sigmoid, all kept
     opacity_init_bias: float = 0.2         # initial bias of the opacity output (tanh(0.2) = 0.2 at the start)
+    gs_per_anchor: int = 1                 # Gaussians per voxel anchor, 1-4 (paper: 1; its Table 5: more do not help)
+    gs_mean: str = "offset"                # offset (paper: from the anchor, within +-offset_scale / 2) | absolute
+                                           # (regressed anywhere in the grid, the paper's Table 5 ablation)
+    gs_scale: str = "learnable"            # learnable (in [scale_min, scale_max]) | fixed (gs_fixed_scale)
+    gs_fixed_scale: float = 0.4            # metres, every axis of every Gaussian when gs_scale=fixed (Table 5: 0.4)
+    gs_rotation: str = "learnable"         # learnable (unit quaternion) | fixed (identity, axis-aligned Gaussians)
     render_size: tuple = (96, 54)          # (W, H)
     near: float = 0.1                      # metres: nearest rendered / reprojected depth
     far: float = 100.0                     # metres: farthest
@@ -179,7 +185,8 @@ class ConfigError(ValueError):
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
 ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0, "map_canvas": "bevfusion", "map_hidden": 32,
-         "w_map": 1.0, "map_focal_gamma": 2.0}
+         "w_map": 1.0, "map_focal_gamma": 2.0, "gs_per_anchor": 1, "gs_mean": "offset", "gs_scale": "learnable",
+         "gs_fixed_scale": 0.4, "gs_rotation": "learnable"}
 _NOTICED: set = set()
 
 
@@ -268,7 +275,7 @@ NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_wo
                 "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
                 "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius")
-POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max")
+POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max", "gs_fixed_scale")
 
 
 def validate(cfg: Config) -> None:
@@ -300,6 +307,13 @@ def validate(cfg: Config) -> None:
         bad("mask_ratio", "in [0, 1)")
     if not 0 <= cfg.scale_min < cfg.scale_max:
         bad("scale_min", f"in [0, scale_max = {cfg.scale_max})")
+    from visionpad.model.gaussian_decoder import MAX_PER_ANCHOR, MEANS, ROTATIONS, SCALES
+
+    if int(cfg.gs_per_anchor) != cfg.gs_per_anchor or not 1 <= cfg.gs_per_anchor <= MAX_PER_ANCHOR:
+        bad("gs_per_anchor", f"an integer in 1..{MAX_PER_ANCHOR}")
+    for k, allowed in (("gs_mean", MEANS), ("gs_scale", SCALES), ("gs_rotation", ROTATIONS)):
+        if getattr(cfg, k) not in allowed:
+            bad(k, " | ".join(allowed))
     if not 0 < cfg.min_lr_ratio <= 1:
         bad("min_lr_ratio", "in (0, 1]")
     if not 0 <= cfg.ssim_weight <= 1:

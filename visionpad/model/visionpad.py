@@ -38,6 +38,10 @@ class DecoderSpec:
     scale_max: float = 0.5
     opacity_filter: bool = True       # tanh opacity, Gaussians <= 0 removed before rendering (paper)
     opacity_init_bias: float = 0.2
+    per_anchor: int = 1               # Gaussians per voxel (paper: 1; its Table 5 tries 2-4)
+    mean: str = "offset"              # offset | absolute (gaussian_decoder.MEANS)
+    fixed_scale: float | None = None  # metres for every axis (gs_scale=fixed); None = learnable in [scale_min, scale_max]
+    fixed_rotation: bool = False      # identity quaternion for every Gaussian (gs_rotation=fixed)
 
 
 @dataclass(frozen=True)
@@ -67,7 +71,8 @@ class VisionPAD(VolumeEncoder):
         d = decoder
         self.decoder = GaussianDecoder(encoder.voxel_channels, d.hidden, encoder.grid_min, encoder.grid_max,
                                        encoder.grid_dims, d.sh_degree, d.offset_scale, d.scale_min, d.scale_max,
-                                       d.opacity_filter, d.opacity_init_bias)
+                                       d.opacity_filter, d.opacity_init_bias, d.per_anchor, d.mean,
+                                       d.fixed_scale, d.fixed_rotation)
         self.velocity_head = VelocityHead(encoder.voxel_channels, warp.hidden) if warp is not None else None
 
     # ----------------------------------------------------------------- parts
