@@ -13,6 +13,13 @@ Preemption: SIGTERM and SIGUSR1 (SLURM's warning before a time limit) make every
 writes ``last.pt`` and the run stops with :class:`Preempted` (the CLI exits with ``EXIT_PREEMPTED``, 75). A second
 signal during the save changes nothing (the write is atomic either way). ``resume="auto"`` (``--resume auto``)
 continues a folder's last.pt when it has one, else starts; a torchrun restart (``--max-restarts``) resumes that way.
+
+Validation (``eval_every``): every N steps and at the last one, rank 0 writes the model to RUN/validation/model.pt
+and scores it with the task's own evaluation (``train.validation``, the code ``visionpad evaluate`` runs) on a fixed set
+of key frames (``eval_split``, ``eval_max_samples``); the ``val_*`` values join that step's metrics.jsonl line and
+TensorBoard, best.pt is then the best validated step (``Validator.metric`` and its direction) instead of the lowest
+smoothed training loss, and ``early_stop_patience`` validations without improvement end the run (last.pt written).
+The best value and the count since it are part of the checkpoint, so a resumed run goes on with its history.
 """
 
 from __future__ import annotations
@@ -34,11 +41,13 @@ from visionpad import threads
 from visionpad.config import Config, save_config
 
 from ..datasets import StreamingLoader
+from visionpad.shards.splits import default_splits
 from .checkpoint import (ResumeError, check_compatible, check_finite, load_checkpoint, rng_state, save_checkpoint,
                          set_rng_state)
 from .optim import make_optimizer, make_scheduler
 from .run_folder import RunFolder, RunLocked
 from .tensorboard_log import TensorBoardLog
+from .validation import VALIDATORS
 
 logger = logging.getLogger(__name__)
 BEST_EMA = 0.9  # smoothing of the training loss that decides best.pt
@@ -157,6 +166,7 @@ class Recipe:
         self.opt = make_optimizer(self.model, cfg)
         self.sched = make_scheduler(self.opt, cfg, sched_total)
         self.step, self.best, self.ema, self.elapsed0, self.resumed_from = 0, math.inf, None, 0.0, None
+        self.best_val, self.evals_since_best, self.stopped_early = None, 0, False
         if ck is not None:
             self._resume(ck, last)
         self.net = self.model
@@ -222,6 +232,7 @@ class Recipe:
         self.loader.load_state_dict(ck["data"])
         set_rng_state(ck["rng"])
         self.step, self.best, self.ema = ck["step"], ck["best"], ck["ema"]
+        self.best_val, self.evals_since_best = ck.get("best_val"), int(ck.get("evals_since_best", 0))
         self.elapsed0, self.resumed_from = float(ck["elapsed_s"]), self.step
         saved_world = (ck.get("data") or {}).get("world_size", self.world)
         logger.info("resumed at step %d (epoch %d, %d samples into it)%s", self.step, self.dataset.epoch,
@@ -248,7 +259,7 @@ class Recipe:
         state = {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                  "scheduler": self.sched.state_dict(), "data": self.loader.state_dict(), "rng": rng_state(),
                  "config": self.cfg.to_dict(), "step": self.step, "best": self.best, "ema": self.ema,
-                 "elapsed_s": self.elapsed()}
+                 "best_val": self.best_val, "evals_since_best": self.evals_since_best, "elapsed_s": self.elapsed()}
         save_checkpoint(self.folder.checkpoints / name, state)
 
     # ----------------------------------------------------------------- preemption
@@ -352,6 +363,9 @@ class Recipe:
                                   **terms, "grad_norm": float(gnorm), "skipped": not finite,
                                   "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd, "elapsed_s": self.elapsed(),
                                   "world_size": self.world, "accumulation": self.accumulation}
+                        due = cfg.eval_every and (self.step % cfg.eval_every == 0 or self.step == self.total)
+                        if due and self.rank == 0:
+                            record.update(self._validate())
                         if self.rank == 0:
                             self._log(record, mfile, batch, o, t_last, n_last)
                             if "samples_per_s" in record:
@@ -359,13 +373,24 @@ class Recipe:
                         if self.on_step:
                             self.on_step(self.step, self.total, record)
                         self._stop_if_signalled()
+                        if due and _agree(cfg.early_stop_patience > 0 and
+                                          self.evals_since_best >= cfg.early_stop_patience, self.world, self.device,
+                                          any_rank=True):
+                            logger.info("early stop at step %d: %d validations without a better %s than %.4f",
+                                        self.step, self.evals_since_best, VALIDATORS[self.task.name].metric,
+                                        self.best_val)
+                            self.stopped_early = True
+                            break
+                    if self.stopped_early:
+                        break
                         t_data = time.time()
                 self.save("last.pt")
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
         checksum = float(sum(p.detach().double().sum() for p in self.model.parameters()))
-        return {"steps": self.step, "final": record, "best_ema": self.best, "out": str(folder.root),
+        return {"steps": self.step, "final": record, "best_ema": self.best, "best_val": self.best_val,
+                "stopped_early": self.stopped_early, "out": str(folder.root),
                 "param_checksum": checksum, "elapsed_s": self.elapsed(), "resumed_from": self.resumed_from}
 
     def _log(self, record, mfile, batch, o, t_last, n_last) -> None:
@@ -385,6 +410,35 @@ class Recipe:
             self.tb.image("preview", png, self.step)
         if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
             self.save("last.pt")
-        if self.ema is not None and self.ema < self.best and self.step >= min(self.total, cfg.warmup_steps):
+        if not cfg.eval_every and self.ema is not None and self.ema < self.best and \
+                self.step >= min(self.total, cfg.warmup_steps):
             self.best = self.ema
             self.save("best.pt")
+
+    def _validate(self) -> dict:
+        """Rank 0: the task's validation metrics of the current model (``val_*``); best.pt when it is the best."""
+        cfg, task = self.cfg, self.task
+        t0 = time.time()
+        vdir = self.folder.root / "validation"
+        model_pt = vdir / "model.pt"  # outside RUN/checkpoints: evaluating it is not an evaluation of the run's files
+        save_checkpoint(model_pt, {"model": self.model.state_dict(), "config": cfg.to_dict(), "step": self.step})
+        val = VALIDATORS[task.name]
+        split = cfg.eval_split or default_splits(task.shards)[1]
+        n = val.default_samples if cfg.eval_max_samples == -1 else cfg.eval_max_samples
+        rng = rng_state()  # the evaluation may draw random numbers; training goes on as without it
+        was_training = self.model.training
+        try:
+            vals = val.score(model_pt, task.shards, split, n, vdir / "eval")
+        finally:
+            set_rng_state(rng)
+            self.model.train(was_training)
+        v = vals[val.metric]
+        better = self.best_val is None or (v > self.best_val if val.higher_is_better else v < self.best_val)
+        if better:
+            self.best_val, self.evals_since_best = v, 0
+            self.save("best.pt")
+        else:
+            self.evals_since_best += 1
+        logger.info("step %d: %s %.4f on %s%s (%.1f s)", self.step, val.metric, v, split or "every scene",
+                    ", best so far: best.pt" if better else f", best {self.best_val:.4f}", time.time() - t0)
+        return {**vals, "val_s": time.time() - t0}

@@ -122,6 +122,12 @@ class Config:
     preview_every: int = 50                # steps between preview PNGs (0 = none)
     ckpt_every: int = 50                   # steps between last.pt checkpoints (0 = only at the end)
     tensorboard: bool = True               # TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])
+    eval_every: int = 0                    # steps between validations during training with the task's own metric
+                                           # (0 = none); when on, best.pt is the best validated step (train.validation)
+    eval_split: str = ""                   # devkit split validated; "" = the val split of the shards' version
+    eval_max_samples: int = -1             # key frames validated, the split's first N in stored order (a fixed set);
+                                           # -1 = the task's default (pre-training 16, fine-tunes the whole split)
+    early_stop_patience: int = 0           # validations without improvement before the run stops (0 = never)
     bev_rot_deg: float = 0.0               # augmentation: random rotation of the ego frame about z, uniform in +-deg
     amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
     amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
@@ -186,7 +192,8 @@ RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
 ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0, "map_canvas": "bevfusion", "map_hidden": 32,
          "w_map": 1.0, "map_focal_gamma": 2.0, "gs_per_anchor": 1, "gs_mean": "offset", "gs_scale": "learnable",
-         "gs_fixed_scale": 0.4, "gs_rotation": "learnable"}
+         "gs_fixed_scale": 0.4, "gs_rotation": "learnable", "eval_every": 0, "eval_split": "",
+         "eval_max_samples": -1, "early_stop_patience": 0}
 _NOTICED: set = set()
 
 
@@ -270,8 +277,8 @@ def override_keys(overrides) -> set[str]:
 POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
                  "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
                  "map_hidden", "nonfinite_patience")
-NON_NEGATIVE = ("epochs", "warmup_steps", "max_steps", "schedule_steps", "num_workers", "threads", "global_batch",
-                "preview_every",
+NON_NEGATIVE = ("eval_every", "early_stop_patience", "epochs", "warmup_steps", "max_steps", "schedule_steps",
+                "num_workers", "threads", "global_batch", "preview_every",
                 "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
                 "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius")
@@ -314,6 +321,10 @@ def validate(cfg: Config) -> None:
     for k, allowed in (("gs_mean", MEANS), ("gs_scale", SCALES), ("gs_rotation", ROTATIONS)):
         if getattr(cfg, k) not in allowed:
             bad(k, " | ".join(allowed))
+    if int(cfg.eval_max_samples) != cfg.eval_max_samples or cfg.eval_max_samples < -1 or cfg.eval_max_samples == 0:
+        bad("eval_max_samples", "-1 (the task's default) or an integer >= 1")
+    if cfg.early_stop_patience and not cfg.eval_every:
+        bad("early_stop_patience", "0 unless eval_every > 0 (it counts validations)")
     if not 0 < cfg.min_lr_ratio <= 1:
         bad("min_lr_ratio", "in (0, 1]")
     if not 0 <= cfg.ssim_weight <= 1:
