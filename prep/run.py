@@ -41,6 +41,8 @@ class PrepOptions:
     check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
     occ_root: str | None = None                 # Occ3D gts folder (<scene>/<sample_token>/labels.npz) to carry in
     staging: str | None = None                  # local folder a remote --out is written in first (default: cache)
+    executor: str = "local"                     # local (this machine's process pool, --workers) | ray (Ray tasks)
+    ray_address: str | None = None              # executor=ray: the cluster to join (None: RAY_ADDRESS, else a local one)
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -147,9 +149,15 @@ def _reusable(out: Path, name: str, spec: str) -> dict | None:
     return rec
 
 
-def run_prep(opt: PrepOptions, progress=None) -> dict:
-    """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish."""
+EXECUTORS = ("local", "ray")
+
+
+def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
+    """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish. ``write``: the function
+    that writes one shard (``shard_writer.write_shard``; the tests inject worker faults through it)."""
     t0 = time.time()
+    if opt.executor not in EXECUTORS:
+        raise PrepError(f"--executor must be one of {', '.join(EXECUTORS)}, got {opt.executor!r}")
     try:
         out_fs, out_root, out_local = store.filesystem(opt.out)
     except ShardError as e:
@@ -211,13 +219,18 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
         if progress:
             progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
 
-    if opt.workers > 1 and len(jobs) > 1:
+    if opt.executor == "ray" and jobs:
+        from .ray_executor import run_on_ray
+
+        for res in run_on_ray(jobs, write, opt.ray_address):
+            finish(res)
+    elif opt.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(min(opt.workers, len(jobs))) as ex:
-            for res in ex.map(write_shard, jobs):
+            for res in ex.map(write, jobs):
                 finish(res)
     else:
         for job in jobs:
-            finish(write_shard(job))
+            finish(write(job))
     results.sort(key=lambda r: r["name"])
     rejected = [r for res in results for r in res["rejected"]]
     if rejected and opt.strict:
@@ -229,7 +242,8 @@ def run_prep(opt: PrepOptions, progress=None) -> dict:
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
     index = ShardIndex(
         source=Source(str(dataroot), opt.version, opt.split),
-        options={k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers")},
+        options={k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers", "executor",
+                                                                   "ray_address")},
         num_scenes=len(scenes), num_images=sum(s.files["cams"].rows for s in shards),
         num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
         occupancy=None if not opt.occ_root else OccupancyInfo(

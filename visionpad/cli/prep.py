@@ -32,6 +32,10 @@ def add_arguments(p):
                    help="local folder a remote --out is written in before upload (default: under $VISIONPAD_CACHE)")
     p.add_argument("--split", default=None, help="devkit split (mini_train, val, ...) or a name in splits.json")
     p.add_argument("--workers", type=int, default=1, help="processes writing shards in parallel")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local: --workers processes on this machine; ray: one Ray task per shard (visionpad[ray])")
+    p.add_argument("--ray-address", default=None,
+                   help="--executor ray: the Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
     p.add_argument("--image-size", default="original", help="'original' (bytes passed through) or WxH (re-encoded)")
     p.add_argument("--shard-size-mb", type=float, default=512.0, help="target shard size (whole scenes per shard)")
     p.add_argument("--occ-root", default=None,
@@ -46,7 +50,8 @@ def run(args) -> int:
         opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
                           workers=args.workers, image_size=parse_image_size(args.image_size),
                           shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode,
-                          occ_root=args.occ_root, staging=args.staging)
+                          occ_root=args.occ_root, staging=args.staging, executor=args.executor,
+                          ray_address=args.ray_address)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)
     except PrepError as e:
