@@ -120,3 +120,10 @@ def test_a_resumed_run_goes_on_with_its_best_value_and_patience(shards, tmp_path
     s = run_training(cfg(10), PretrainTask(str(shards)), run, resume=True)  # 0.46 at step 8: the 2nd miss
     assert s["stopped_early"] and s["steps"] == 8 and s["best_val"] == 0.4
     assert load_checkpoint(run / "checkpoints" / "best.pt")["step"] == 4
+
+
+def test_every_task_has_a_validator():
+    from visionpad.config import TASKS
+    from visionpad.train.validation import VALIDATORS
+
+    assert tuple(VALIDATORS) == TASKS
