@@ -51,8 +51,7 @@ def main():
     t0 = time.perf_counter()
     for r in rows:
         els = transform_elements(map_elements(r["map_elements"]), np.eye(4))
-        channel_masks(els, canvas)
-        uniad_thing_masks(els, canvas)
+        uniad_thing_masks(els, canvas, channel_masks(els, canvas))
     ours = (time.perf_counter() - t0) / len(rows)
     t0 = time.perf_counter()
     for r in rows:

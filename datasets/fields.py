@@ -176,7 +176,8 @@ class MapLayers(SampleField):
 
         T = invert_rigid_np(cur["T_global_ego"][0]) @ np.asarray(kf["map_T_global_ref"], np.float64).reshape(4, 4)
         els = transform_elements(map_elements(kf["map_elements"]), T)
-        out["map"] = {"masks": torch.from_numpy(channel_masks(els, self.canvas)),
-                      "uniad_things": torch.from_numpy(uniad_thing_masks(els, self.canvas)),
+        masks = channel_masks(els, self.canvas)
+        out["map"] = {"masks": torch.from_numpy(masks),
+                      "uniad_things": torch.from_numpy(uniad_thing_masks(els, self.canvas, masks)),
                       "in_grid": torch.from_numpy(self.canvas.inside(self.grid_min, self.grid_max))}
         out["T_ref_mapref"] = torch.from_numpy(T.astype(np.float32))

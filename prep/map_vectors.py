@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 from pathlib import Path
 
@@ -78,7 +77,7 @@ class MapPatches:
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 self.map = NuScenesMap(str(dataroot), location)
-        except (AssertionError, KeyError, TypeError, ValueError, json.JSONDecodeError, Exception) as e:
+        except Exception as e:  # the devkit asserts, raises KeyError/TypeError or a JSON error on a bad file
             raise PrepError(f"{path}: the devkit's NuScenesMap could not load it ({type(e).__name__}: {e})") from None
         self.location = location
         self.layers = {}   # layer -> (tokens, geometries, STRtree)

@@ -101,15 +101,12 @@ def _attach_occupancy(scenes, occ_root: Path) -> list[dict]:
 def _attach_maps(scenes, dataroot: Path) -> tuple[dict, list[dict]]:
     """({location: {"file", "sha256", "patch_half_m"}} of the map files present, the key frames whose location has
     none)."""
-    maps, missing = {}, []
-    for sc in scenes:
-        for kf in sc.keyframes:
-            loc = kf["map_location"]
-            p = map_file(dataroot, loc)
-            if loc not in maps and p.is_file():
-                maps[loc] = {"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
-            if loc not in maps:
-                missing.append({"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(p)})
+    files = {loc: map_file(dataroot, loc) for loc in sorted({kf["map_location"] for sc in scenes
+                                                            for kf in sc.keyframes})}
+    maps = {loc: {"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
+            for loc, p in files.items() if p.is_file()}
+    missing = [{"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(files[kf["map_location"]])}
+               for sc in scenes for kf in sc.keyframes if kf["map_location"] not in maps]
     return maps, missing
 
 

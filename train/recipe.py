@@ -39,9 +39,9 @@ import torch.distributed as dist
 
 from visionpad import threads
 from visionpad.config import Config, save_config
+from visionpad.shards.splits import default_splits
 
 from ..datasets import StreamingLoader
-from visionpad.shards.splits import default_splits
 from .checkpoint import (ResumeError, check_compatible, check_finite, load_checkpoint, rng_state, save_checkpoint,
                          set_rng_state)
 from .optim import make_optimizer, make_scheduler
@@ -335,7 +335,7 @@ class Recipe:
         previous = self._catch_signals()
         try:
             with open(folder.metrics, "a") if self.rank == 0 else nullcontext() as mfile, self.tb:
-                while self.step < self.total:
+                while self.step < self.total and not self.stopped_early:
                     t_data = time.time()
                     it = iter(self.loader)
                     while self.step < self.total:
@@ -381,8 +381,6 @@ class Recipe:
                                         self.best_val)
                             self.stopped_early = True
                             break
-                    if self.stopped_early:
-                        break
                         t_data = time.time()
                 self.save("last.pt")
         finally:
@@ -426,12 +424,10 @@ class Recipe:
         split = cfg.eval_split or default_splits(task.shards)[1]
         n = val.default_samples if cfg.eval_max_samples == -1 else cfg.eval_max_samples
         rng = rng_state()  # the evaluation may draw random numbers; training goes on as without it
-        was_training = self.model.training
-        try:
+        try:  # it loads its own model from model_pt: the one being trained is not touched
             vals = val.score(model_pt, task.shards, split, n, vdir / "eval")
         finally:
             set_rng_state(rng)
-            self.model.train(was_training)
         v = vals[val.metric]
         better = self.best_val is None or (v > self.best_val if val.higher_is_better else v < self.best_val)
         if better:

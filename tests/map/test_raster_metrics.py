@@ -8,7 +8,7 @@ from visionpad.map.canvas import CANVASES, Canvas, parse_canvas
 from visionpad.map.classes import BEVFUSION_CLASSES, UNIAD_THINGS
 from visionpad.map.metrics import BEVFUSION_THRESHOLDS, BevfusionIoU, UniadIoU
 from visionpad.map.raster import MapElement, rasterize, reference_mask, transform_elements
-from visionpad.map.targets import uniad_thing_masks
+from visionpad.map.targets import channel_masks, uniad_thing_masks
 
 
 def _star(rng, centre, r0, r1, n):
@@ -87,6 +87,7 @@ def test_uniad_overlap_filter_matches_a_loop():
                         want[lower][i, j] = 0
     assert np.array_equal(got, np.stack(want))
     assert got[0].sum() < thin[0].sum()   # the filter did remove divider cells
+    assert np.array_equal(uniad_thing_masks(els, canvas, channel_masks(els, canvas)), got)  # the dataset's path
 
 
 def _iou_loops(prob, gt, t):

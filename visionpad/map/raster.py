@@ -18,6 +18,7 @@ import numpy as np
 from visionpad.map.canvas import Canvas
 from visionpad.map.classes import LINE_KINDS
 
+
 @dataclass(frozen=True)
 class MapElement:
     """One map record's geometry in some frame: ``layer``, the devkit record ``token``, ``rings`` (float [P, 2]

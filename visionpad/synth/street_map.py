@@ -277,6 +277,15 @@ def empty_map() -> dict:
             "arcline_path_3": {}, "connectivity": {}}
 
 
+def merge_map(js: dict, part: dict) -> dict:
+    """Add the records of map ``part`` (one scene's) to ``js``; ``canvas_edge`` is set later by :func:`finish_map`."""
+    for k in ALL_LAYERS:
+        js[k].extend(part[k])
+    for k in ("arcline_path_3", "connectivity"):
+        js[k].update(part[k])
+    return js
+
+
 def finish_map(js: dict, margin: float) -> dict:
     """Set ``canvas_edge`` (the devkit's map extent, metres) to cover every node plus ``margin``."""
     xy = np.array([[n["x"], n["y"]] for n in js["node"]]).reshape(-1, 2)

@@ -394,12 +394,7 @@ def generate(opt: SynthOptions, progress=None) -> Path:
         rows, (location, street) = result
         for k, v in rows.items():
             tables[k].extend(v)
-        js = maps.setdefault(location, street_map.empty_map())
-        for k, v in street.items():
-            if isinstance(v, list) and k != "canvas_edge":
-                js[k].extend(v)
-            elif isinstance(v, dict):
-                js[k].update(v)
+        street_map.merge_map(maps.setdefault(location, street_map.empty_map()), street)
         if progress:
             progress()
 
