@@ -10,6 +10,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from visionpad.render.volume import composite, uniform_samples
+
 SAMPLES_PER_RAY = 96
 
 
@@ -24,7 +26,8 @@ class TinyField(nn.Module):
 
 
 def volume_render(volume, field, viewmats, Ks, width, height, lo, hi, near=0.5, far=60.0):
-    """volume [1,C,X,Y,Z]; returns rgb [V,H,W,3], depth [V,H,W]."""
+    """volume [1,C,X,Y,Z]; returns rgb [V,H,W,3], depth [V,H,W]. Compositing is ``visionpad.render.volume``'s
+    (the decoder=volume arm's), with NeRF's density opacity 1 - exp(-sigma delta) per interval."""
     V = viewmats.shape[0]
     jj, ii = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
     pix = torch.stack([ii, jj, torch.ones_like(ii)], -1).reshape(-1, 3)          # [P,3]
@@ -32,18 +35,16 @@ def volume_render(volume, field, viewmats, Ks, width, height, lo, hi, near=0.5, 
     cam2world = torch.linalg.inv(viewmats)
     d = d_cam @ cam2world[:, :3, :3].transpose(-1, -2)                           # [V,P,3] (camera z = 1)
     o = cam2world[:, None, :3, 3]
-    t = torch.linspace(near, far, SAMPLES_PER_RAY)
-    pts = o[:, :, None] + d[:, :, None] * t[None, None, :, None]                 # [V,P,S,3]
+    R = V * d.shape[1]
+    t = uniform_samples(torch.full((R,), near), torch.full((R,), far), SAMPLES_PER_RAY + 1)   # [R, S+1] sections
+    t_mid = 0.5 * (t[:, 1:] + t[:, :-1])                                         # [R, S] sample points
+    pts = o.expand(-1, d.shape[1], -1).reshape(R, 1, 3) + d.reshape(R, 1, 3) * t_mid[..., None]
     lo_t, hi_t = torch.tensor(lo), torch.tensor(hi)
     norm = 2 * (pts - lo_t) / (hi_t - lo_t) - 1
-    grid = norm[..., [2, 1, 0]].reshape(1, V * pts.shape[1], SAMPLES_PER_RAY, 1, 3)
-    feats = F.grid_sample(volume, grid, mode="bilinear", align_corners=False)    # [1,C,VP,S,1]
-    feats = feats[0, :, :, :, 0].permute(1, 2, 0)                                 # [VP,S,C]
+    grid = norm[..., [2, 1, 0]].reshape(1, R, SAMPLES_PER_RAY, 1, 3)
+    feats = F.grid_sample(volume, grid, mode="bilinear", align_corners=False)    # [1,C,R,S,1]
+    feats = feats[0, :, :, :, 0].permute(1, 2, 0)                                 # [R,S,C]
     sigma, rgb = field(feats)
-    delta = (far - near) / (SAMPLES_PER_RAY - 1)
-    alpha = 1 - torch.exp(-sigma * delta)
-    T = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1] + 1e-10], 1), 1)
-    w = alpha * T
-    out_rgb = (w[..., None] * rgb).sum(1).reshape(V, height, width, 3)
-    out_d = (w * t).sum(1).reshape(V, height, width)
-    return out_rgb, out_d
+    alpha = 1 - torch.exp(-sigma * (t[:, 1:] - t[:, :-1]))
+    out_rgb, out_d, _, _ = composite(alpha, rgb, t_mid)
+    return out_rgb.reshape(V, height, width, 3), out_d.reshape(V, height, width)

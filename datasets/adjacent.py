@@ -96,7 +96,8 @@ class AdjacentFrameDataset(IterableDataset):
                  max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", fields=(), verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
-                 cache_dir: str | None = None, history=(), global_batch: int | None = None, **deprecated):
+                 cache_dir: str | None = None, history=(), global_batch: int | None = None, exclude_scenes=(),
+                 **deprecated):
         super().__init__()
         if missing not in MISSING:
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -122,6 +123,7 @@ class AdjacentFrameDataset(IterableDataset):
         if any(not isinstance(f, SampleField) for f in self.fields):
             raise ValueError(f"fields must be visionpad.datasets.fields pieces, got {self.fields!r}")
         self.history = tuple(sorted(int(h) for h in history))
+        self.exclude_scenes = tuple(sorted(exclude_scenes))  # scene names left out (a run's held-out scenes)
         self.src = ShardSource(source, verify=verify, cache_dir=cache_dir)
         self.offsets = tuple(int(o) for o in offsets)
         if 0 in self.offsets:
@@ -156,6 +158,8 @@ class AdjacentFrameDataset(IterableDataset):
         if scenes is not None:
             names = set(scenes) if names is None else names & set(scenes)
         scene_ok = np.ones(len(m.token), bool) if names is None else np.isin(m.scene_name, sorted(names))
+        if self.exclude_scenes:
+            scene_ok &= ~np.isin(m.scene_name, list(self.exclude_scenes))
         candidates = sorted(set(m.scene[scene_ok]))
         if not candidates:
             raise ValueError(f"no scene left in {self.src.source} after split={split!r} scenes={scenes!r}")
@@ -164,7 +168,7 @@ class AdjacentFrameDataset(IterableDataset):
         self.scene_names = [str(tok2scene_name[t]) for t in self.scene_tokens]
         logger.info("subset: %d of %d scenes (fraction %.3g, seed %d): %s", len(self.scene_tokens), len(candidates),
                     self.subset, self.subset_seed, ", ".join(sorted(self.scene_names)))
-        self.prev_row, self.next_row = sampling.chain_links(m.token, m.prev, m.next)
+        self.prev_row, self.next_row = m.prev_row, m.next_row
         cur = sampling.current_frames(m, self.scene_tokens, chans, self.anchor, self.max_gap_us)
         adj = np.full((len(cur), len(self.offsets), len(chans)), -1, np.int64)
         for k, o in enumerate(self.offsets):
@@ -223,7 +227,8 @@ class AdjacentFrameDataset(IterableDataset):
                 "subset_seed": self.subset_seed, "seed": self.seed, "shuffle": self.shuffle,
                 "offsets": list(self.offsets), "global_batch": self.global_batch, "batch_size": self.batch_size,
                 "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor,
-                **({"history": list(self.history)} if self.history else {})}
+                **({"history": list(self.history)} if self.history else {}),
+                **({"exclude_scenes": list(self.exclude_scenes)} if self.exclude_scenes else {})}
 
     def global_consumed(self) -> int:
         """Epoch positions consumed by all ranks together: whole global batches (one process: every sample)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch
 from torch.utils.data import DataLoader
 
 from visionpad import threads
@@ -34,8 +35,11 @@ class StreamingLoader:
                 # pyarrow's S3 client (the AWS SDK) does not survive a fork: workers that read remote objects
                 # start fresh (spawn) and open their own client from the pickled dataset
                 kw["multiprocessing_context"] = "spawn"
+            # its own generator: starting an iterator (here, at every epoch and on resume) draws the workers' base
+            # seed from it, not from torch's global one, which the model's own draws (the volume arm's rays) use
             dl = DataLoader(ds, batch_size=ds.batch_size, num_workers=self.num_workers, collate_fn=collate,
-                            worker_init_fn=threads.worker_init if self.num_workers else None, **kw)
+                            worker_init_fn=threads.worker_init if self.num_workers else None,
+                            generator=torch.Generator().manual_seed(ds.seed), **kw)
             for batch in dl:
                 ds.consumed += len(batch["token"])
                 yield batch

@@ -5,15 +5,14 @@ A remote folder is read either in place (every read retried, re-fetched each epo
 (``cache_dir`` or ``$VISIONPAD_SHARD_CACHE``), through local copies downloaded once and verified while they are
 written, then memory-mapped like a local folder by every later epoch and process (``shards.store``).
 
-Workers open files lazily (open handles are never pickled); metadata is kept in numpy arrays
-(fixed-width strings, no Python objects) so DataLoader workers do not copy it on access.
+Workers open files lazily (open handles are never pickled); the per-image metadata (``datasets.meta``) is built once
+per machine and memory-mapped by every rank and worker, so it is shared rather than copied.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,31 +25,8 @@ from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
 from visionpad.shards.verify import MODES, check_file, check_table, save_verdicts
 
-META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
-                "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
-
-
-@dataclass
-class CameraMeta:
-    """Per camera image, concatenated over shards (global row ids)."""
-
-    shard: np.ndarray       # [R] int32
-    row: np.ndarray         # [R] int64 row within its shard
-    token: np.ndarray       # [R] str
-    scene: np.ndarray       # [R] str (token)
-    scene_name: np.ndarray  # [R] str
-    sample: np.ndarray      # [R] str
-    channel: np.ndarray     # [R] str
-    timestamp_us: np.ndarray
-    is_key_frame: np.ndarray
-    prev: np.ndarray
-    next: np.ndarray
-    K: np.ndarray           # [R, 3, 3] float64
-    T_ego_cam: np.ndarray   # [R, 4, 4] float64
-    T_global_ego: np.ndarray
-    width: np.ndarray       # [R] int32, of the stored JPEG
-    height: np.ndarray
-
+from . import meta
+from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
 
 class ShardSource:
     def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None):
@@ -65,17 +41,23 @@ class ShardSource:
         self.cache_dir = None if self.local else (cache_dir or os.environ.get("VISIONPAD_SHARD_CACHE") or None)
         self.shards = self.index.shards
         self._copies = {}  # file name -> verified local copy (a remote source with a cache)
-        for _, _, f in self.index.files():
-            if self.cache_dir:
-                self._copies[f.file] = self._cached_copy(f, verify)
-            else:
-                self._check_file(f, verify)
-        save_verdicts()
+
+        def check_files():  # under the metadata lock: concurrent ranks of one machine hash each file once
+            for _, _, f in self.index.files():
+                if self.cache_dir:
+                    self._copies[f.file] = self._cached_copy(f, verify)
+                else:
+                    self._check_file(f, verify)
+            save_verdicts()
+
         self.fingerprint = self.index.fingerprint
         self._readers = {}
         self._jpeg_batches = {}
         self._kf_tables = {}
-        self.meta = self._load_meta()
+        rows = sum(sh.files["cams"].rows for sh in self.shards)
+        self.meta, self.built_meta = meta.shared(
+            self.fingerprint, rows, lambda: [self.reader(i)[0] for i in range(len(self.shards))], check_files)
+        self.drop_handles()  # reopened lazily per worker
 
     @property
     def reads_remotely(self) -> bool:
@@ -133,32 +115,6 @@ class ShardSource:
         d["_jpeg_batches"] = {}
         d["_kf_tables"] = {}
         return d
-
-    def _load_meta(self) -> CameraMeta:
-        cols = {c: [] for c in META_COLUMNS}
-        shard_ids, rows = [], []
-        for i in range(len(self.shards)):
-            r, _ = self.reader(i)
-            t = r.read_all().select(META_COLUMNS)
-            for c in META_COLUMNS:
-                cols[c].append(t.column(c).combine_chunks())
-            shard_ids.append(np.full(t.num_rows, i, np.int32))
-            rows.append(np.arange(t.num_rows, dtype=np.int64))
-        self._readers = {}  # reopened lazily per worker
-        self._jpeg_batches = {}
-
-        def s(c):
-            return np.asarray(pa.concat_arrays(cols[c]).to_numpy(zero_copy_only=False).astype(str))
-
-        def m(c, k):
-            return pa.concat_arrays(cols[c]).flatten().to_numpy().reshape(-1, k, k).astype(np.float64)
-
-        return CameraMeta(np.concatenate(shard_ids), np.concatenate(rows), s("token"), s("scene_token"),
-                          s("scene_name"), s("sample_token"), s("channel"),
-                          pa.concat_arrays(cols["timestamp_us"]).to_numpy(),
-                          pa.concat_arrays(cols["is_key_frame"]).to_numpy(zero_copy_only=False),
-                          s("prev_token"), s("next_token"), m("K", 3), m("T_ego_cam", 4), m("T_global_ego", 4),
-                          pa.concat_arrays(cols["width"]).to_numpy(), pa.concat_arrays(cols["height"]).to_numpy())
 
     def _jpeg_batch(self, shard: int, b: int):
         """(offsets int64 [rows+1], data uint8) views of one record batch's JPEG column, cached:

@@ -6,7 +6,7 @@ import hashlib
 import math
 
 
-def scene_rank_key(seed: int, scene_token: str) -> str:
+def scene_rank_key(seed, scene_token: str) -> str:
     return hashlib.sha256(f"{seed}:{scene_token}".encode()).hexdigest()
 
 
@@ -20,3 +20,13 @@ def select_scenes(scene_tokens, fraction: float, seed: int = 0) -> list[str]:
         raise ValueError(f"subset fraction must be in (0, 1], got {fraction}")
     uniq = sorted(set(scene_tokens), key=lambda t: scene_rank_key(seed, t))
     return uniq[: max(1, math.ceil(fraction * len(uniq) - 1e-9))]
+
+
+HOLDOUT_SEED = "holdout"  # the order of held-out scenes: its own, so no subset seed ever selects them first
+
+
+def holdout_scenes(scene_tokens, n: int) -> list[str]:
+    """The ``n`` scenes last in sha256("holdout":token) order: held out of training for checkpoint selection, the same
+    for every subset fraction and seed (training draws its subset from the others)."""
+    uniq = sorted(set(scene_tokens), key=lambda t: scene_rank_key(HOLDOUT_SEED, t))
+    return uniq[len(uniq) - n:] if n > 0 else []

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 from pathlib import Path
 
 import pyarrow.fs as pafs
 
+from visionpad.io_utils import cache_root
 from visionpad.shards import store
 from visionpad.shards.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME, ShardIndex, ShardRecord
 
@@ -25,7 +25,7 @@ logger = logging.getLogger(__name__)
 
 def default_staging(uri: str) -> Path:
     """Where prep stages a remote ``--out`` by default: ``$VISIONPAD_CACHE/prep-staging/<hash of the URI>``."""
-    base = Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad"))
+    base = cache_root()
     return base / "prep-staging" / hashlib.sha256(uri.encode()).hexdigest()[:16]
 
 

@@ -4,7 +4,7 @@ recipes holds a Config): :func:`encoder_spec` and the models of each task, :func
 
 from __future__ import annotations
 
-from visionpad.config import Config
+from visionpad.config import Config, ConfigError
 from visionpad.losses.pretrain import PretrainLossSpec
 from visionpad.model.detector import Detector
 from visionpad.map.canvas import parse_canvas
@@ -12,9 +12,12 @@ from visionpad.model.encoder import EncoderSpec
 from visionpad.model.map_model import MapModel
 from visionpad.model.occupancy import OccupancyModel
 from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSpec
-from visionpad.shards.splits import resolve_train_split
+from visionpad.model.volume_pad import FieldSpec, VolumePAD
+from visionpad.shards.index import read_index
+from visionpad.shards.splits import HOLDOUT, registered_split, resolve_split, resolve_train_split
 
 from ..datasets import AdjacentFrameDataset, AugmentConfig, LidarDepth
+from ..datasets.subsets import holdout_scenes
 
 # Config keys that fix the encoder's parameters or the meaning of its volume: a checkpoint's encoder loads only into
 # a model whose values of these are the same (``train.init``)
@@ -29,12 +32,17 @@ def encoder_spec(cfg: Config) -> EncoderSpec:
                        cfg.voxel_channels, cfg.vt_convs, cfg.history_offsets(), cfg.backbone_drop_path)
 
 
-def pretrain_model(cfg: Config) -> VisionPAD:
+def pretrain_model(cfg: Config) -> VisionPAD | VolumePAD:
+    render = RenderSpec(tuple(cfg.render_size), cfg.near, cfg.far, cfg.tile_size, cfg.raster_backend)
+    warp = WarpSpec(cfg.vel_hidden, cfg.warp_offset, cfg.vel_isolated, cfg.warp_per_camera) if cfg.use_velocity else None
+    if cfg.decoder == "volume":
+        field = FieldSpec(cfg.vr_rays, cfg.vr_samples, cfg.vr_importance, cfg.vr_channels, cfg.vr_sdf_hidden,
+                          cfg.vr_sdf_blocks, cfg.vr_rgb_hidden, cfg.vr_rgb_blocks, cfg.vr_variance_init,
+                          cfg.vr_lidar_ratio if cfg.w_lidar_depth > 0 else 0.0)
+        return VolumePAD(encoder_spec(cfg), field, render, warp)
     decoder = DecoderSpec(cfg.gs_hidden, cfg.sh_degree, cfg.offset_scale, cfg.scale_min, cfg.scale_max,
                           cfg.opacity_filter, cfg.opacity_init_bias, cfg.gs_per_anchor, cfg.gs_mean,
                           cfg.gs_fixed_scale if cfg.gs_scale == "fixed" else None, cfg.gs_rotation == "fixed")
-    render = RenderSpec(tuple(cfg.render_size), cfg.near, cfg.far, cfg.tile_size, cfg.raster_backend)
-    warp = WarpSpec(cfg.vel_hidden, cfg.warp_offset, cfg.vel_isolated, cfg.warp_per_camera) if cfg.use_velocity else None
     return VisionPAD(encoder_spec(cfg), decoder, render, warp)
 
 
@@ -102,4 +110,25 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
     return AdjacentFrameDataset(shards, subset=cfg.subset, subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True,
                                 offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
                                 anchor=anchor, batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
-                                global_batch=global_batch or cfg.global_batch or None, **common)
+                                global_batch=global_batch or cfg.global_batch or None,
+                                exclude_scenes=holdout_names(cfg, shards), **common)
+
+
+def holdout_names(cfg: Config, shards: str) -> list[str]:
+    """Scene names of the run's held-out train scenes (config ``holdout_scenes``; none when 0): left out of its
+    training set, validated as split ``holdout`` (:func:`holdout_split`)."""
+    if not cfg.holdout_scenes:
+        return []
+    idx = read_index(shards)
+    split = resolve_train_split(cfg.train_split, shards)
+    names = resolve_split(split, idx.source.dataroot, idx.source.version)
+    by_token = {t: n for sh in idx.shards for t, n in zip(sh.scenes, sh.scene_names) if names is None or n in names}
+    if cfg.holdout_scenes >= len(by_token):
+        raise ConfigError(f"holdout_scenes={cfg.holdout_scenes} leaves no training scene: the train split of {shards} "
+                          f"has {len(by_token)}")
+    return sorted(by_token[t] for t in holdout_scenes(list(by_token), cfg.holdout_scenes))
+
+
+def holdout_split(cfg: Config, shards: str):
+    """The context in which split ``holdout`` names the run's held-out scenes (a part of its train split)."""
+    return registered_split(HOLDOUT, holdout_names(cfg, shards), resolve_train_split(cfg.train_split, shards))

@@ -46,6 +46,7 @@ from .evaluate_occupancy import evaluate_occupancy
 from .finetune import run_finetune
 from .pretrain import run_pretrain
 from .report import machine_description
+from .validation import VALIDATORS
 
 logger = logging.getLogger(__name__)
 TP_COLUMNS = (("mATE", "trans_err"), ("mASE", "scale_err"), ("mAOE", "orient_err"), ("mAVE", "vel_err"),
@@ -88,11 +89,43 @@ class ExperimentOptions:
     pretrain_steps: int = 800
     fractions: tuple = (0.1, 0.25, 0.5, 1.0)
     seeds: tuple = (0, 1, 2)
-    schedule: str = "epochs"          # epochs | steps
+    schedule: str = "epochs"          # epochs | steps | converge (SCHEDULES)
     epochs: int = 3                   # schedule=epochs: passes over each fraction's labelled scenes
     steps: int = 150                  # schedule=steps: optimizer steps of every fine-tune
+    converge_steps: int = 1500        # schedule=converge: the long fixed budget (cosine over it) ...
+    converge_eval_every: int = 100    # ... validated every N steps on the held-out train scenes ...
+    converge_patience: int = 5        # ... stopped after this many validations without a better one
+    holdout_scenes: int = 2           # schedule=converge: train scenes held out of every fine-tune for selection
     workers: int = 2
     finetune_overrides: tuple = ("bev_rot_deg=10", "bev_flip=true")
+    arms: tuple = ("gs", "scratch")   # encoders fine-tuned (ARMS): gs = VisionPAD pre-training (Gaussian
+                                      # splatting), volume = the UniPAD-style volume-rendering pre-training
+                                      # (decoder=volume, same steps and losses), scratch = no pre-training
+
+
+SCHEDULES = ("epochs", "steps", "converge")
+# converge: a run has converged when the held-out validations of its last CONVERGED_SHARE of steps lie within the
+# task's tolerance of each other (the curve has flattened), in its headline metric
+CONVERGED_SHARE = 0.2
+CONVERGED_TOL = {"detection": 0.02, "occupancy": 0.01, "map": 0.01}
+
+
+def validation_curve(metrics_path: Path, key: str) -> list:
+    """[(step, value)] of the validations logged in a run's metrics.jsonl."""
+    rows = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line]
+    return [(int(r["step"]), float(r[key])) for r in rows if key in r]
+
+
+def flattened(curve: list, steps: int, tol: float) -> bool:
+    """Whether the validations in the last CONVERGED_SHARE of ``steps`` span less than ``tol`` (at least two)."""
+    tail = [v for s, v in curve if s >= (1 - CONVERGED_SHARE) * steps]
+    return len(tail) >= 2 and max(tail) - min(tail) < tol
+
+
+# arm -> the ``init`` name its runs carry (gs keeps "pretrained": the runs of earlier experiments stay valid)
+ARMS = {"gs": "pretrained", "volume": "volume", "scratch": "scratch"}
+ARM_LABEL = {"pretrained": "gs (VisionPAD pre-training)", "volume": "volume (UniPAD-style pre-training)",
+             "scratch": "scratch"}
 
 
 def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
@@ -100,8 +133,10 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     if opt.task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {opt.task!r}")
     occupancy = opt.task == "occupancy"
-    if opt.schedule not in ("epochs", "steps"):
-        raise ValueError(f"schedule must be 'epochs' or 'steps', got {opt.schedule!r}")
+    if opt.schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {opt.schedule!r}")
+    converge = opt.schedule == "converge"
+    suffix = "_converge" if converge else ""  # converged runs live beside the short-budget ones (same world, pretrain)
     out = Path(opt.out)
     root, shards = out / "data" / "synth", out / "data" / "shards"
     t0 = time.time()
@@ -109,8 +144,8 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                         width=opt.width, height=opt.height, seed=opt.world_seed, supersample=1, all_classes=True,
                         occ_voxel=1.0, occ3d=occupancy, workers=opt.workers)
     if not _synth_done(root, sopt):
-        stale = [p for p in (shards, out / "pretrain", out / "pretrain_untrained.pt", out / "finetune",
-                             *out.glob("depth_*.json")) if p.exists()]
+        stale = sorted({p for p in (shards, out / "pretrain", out / "finetune", *out.glob("pretrain_*"),
+                                    *out.glob("depth_*.json")) if p.exists()})
         if stale:  # everything after the world is derived from it: a new world starts them again
             stage(f"the world of {out} is rebuilt (other options or toolkit): removing what was derived from the "
                   f"earlier one ({', '.join(p.name for p in stale)})")
@@ -124,38 +159,51 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
         run_prep(PrepOptions(dataroot=str(root), version="v1.0-trainval", out=str(shards), workers=opt.workers,
                              shard_size_mb=8.0, occ_root=str(root / "gts") if occupancy else None))
     timing = {"data_s": time.time() - t0}
-    # -- pre-training once, on every train scene, no labels
+    # -- pre-training once per pre-trained arm, on every train scene, no labels
     t0 = time.time()
-    pcfg = make_config("cpu-tiny", ["train_split=train", f"max_steps={opt.pretrain_steps}",
-                                    f"schedule_steps={opt.pretrain_steps}", "seed=0", *DEMO_RECIPE],
-                       loss_preset=DEMO_LOSS_PRESET)
-    pt_dir = out / "pretrain"
-    pt_last = pt_dir / "checkpoints" / "last.pt"
-    if pt_last.exists() and load_checkpoint(pt_last)["step"] >= opt.pretrain_steps:
-        stage(f"pretrain: finished, kept ({pt_last})")
-    else:
-        stage(f"pretrain: {opt.pretrain_steps} steps on the train scenes")
-        # resumes; a folder without last.pt holds only an interrupted start
-        run_pretrain(pcfg, str(shards), str(pt_dir), resume=pt_last.exists(), overwrite=True)
-    torch.manual_seed(pcfg.seed)
-    untrained = out / "pretrain_untrained.pt"
-    if not untrained.exists():
-        save_checkpoint(untrained, {"model": build.pretrain_model(pcfg).state_dict(), "config": pcfg.to_dict()})
-    depth = {k: cached_json(out / f"depth_{k}.json", lambda c=c: evaluate(c, str(shards), split="val"))
-             for k, c in (("untrained", untrained), ("pretrained", pt_last))}
+    unknown = [a for a in opt.arms if a not in ARMS]
+    if unknown or not opt.arms:
+        raise ValueError(f"arms must be among {', '.join(ARMS)}, got {', '.join(opt.arms) or 'none'}")
+    checkpoints, depth = {}, {}
+    for arm in [a for a in opt.arms if a != "scratch"]:
+        pcfg = make_config("cpu-tiny", ["train_split=train", f"max_steps={opt.pretrain_steps}",
+                                        f"schedule_steps={opt.pretrain_steps}", "seed=0", *DEMO_RECIPE,
+                                        *(["decoder=volume"] if arm == "volume" else [])],
+                           loss_preset=DEMO_LOSS_PRESET)
+        pt_dir = out / ("pretrain" if arm == "gs" else f"pretrain_{arm}")
+        pt_last = pt_dir / "checkpoints" / "last.pt"
+        if pt_last.exists() and load_checkpoint(pt_last)["step"] >= opt.pretrain_steps:
+            stage(f"pretrain ({arm}): finished, kept ({pt_last})")
+        else:
+            stage(f"pretrain ({arm}): {opt.pretrain_steps} steps on the train scenes")
+            # resumes; a folder without last.pt holds only an interrupted start
+            run_pretrain(pcfg, str(shards), str(pt_dir), resume=pt_last.exists(), overwrite=True)
+        checkpoints[ARMS[arm]] = pt_last
+        torch.manual_seed(pcfg.seed)
+        untrained = out / ("pretrain_untrained.pt" if arm == "gs" else f"pretrain_{arm}_untrained.pt")
+        if not untrained.exists():
+            save_checkpoint(untrained, {"model": build.pretrain_model(pcfg).state_dict(), "config": pcfg.to_dict()})
+        arm_tag = "" if arm == "gs" else f"_{arm}"
+        for k, c in (("untrained", untrained), ("pretrained", pt_last)):
+            depth[k + arm_tag] = cached_json(out / f"depth_{k}{arm_tag}.json",
+                                            lambda c=c: evaluate(c, str(shards), split="val"))
     timing["pretrain_s"] = time.time() - t0
     # -- fine-tune every (fraction, init, seed)
     t0 = time.time()
     runs = []
     for frac in opt.fractions:
-        for init in ("pretrained", "scratch"):
+        for init in [ARMS[a] for a in opt.arms]:
             for seed in opt.seeds:
                 tag = f"{TAG[opt.task]}_{frac:g}_{init}_s{seed}"
-                rd = out / "finetune" / tag
+                rd = out / f"finetune{suffix}" / tag
                 sched = [f"epochs={opt.epochs}"] if opt.schedule == "epochs" else [f"max_steps={opt.steps}",
                                                                                   f"schedule_steps={opt.steps}"]
+                if converge:
+                    sched = [f"max_steps={opt.converge_steps}", f"schedule_steps={opt.converge_steps}",
+                             f"eval_every={opt.converge_eval_every}", "eval_split=holdout",
+                             f"holdout_scenes={opt.holdout_scenes}", f"early_stop_patience={opt.converge_patience}"]
                 cfg = make_config("cpu-tiny", [*DEMO_RECIPE, f"task={opt.task}",
-                                               f"init={pt_last if init == 'pretrained' else 'scratch'}",
+                                               f"init={checkpoints.get(init, 'scratch')}",
                                                f"subset={frac}", f"seed={seed}", "train_split=train", "preview_every=0",
                                                "log_every=20", *sched, *opt.finetune_overrides])
 
@@ -165,18 +213,31 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                     s = run_finetune(cfg, str(shards), str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
                                      overwrite=True)
                     train_s = time.time() - t
-                    ck = rd / "checkpoints" / "last.pt"
+                    # converge: the checkpoint the held-out scenes chose; scored on the val split it never saw
+                    ck = rd / "checkpoints" / ("best.pt" if converge else "last.pt")
                     r = EVALUATE[opt.task](ck, str(shards), "val", pictures=2)
+                    extra = {}
+                    if converge:
+                        curve = validation_curve(rd / "metrics.jsonl", VALIDATORS[opt.task].metric)
+                        extra = {"best_step": int(load_checkpoint(ck)["step"]), "stopped_early": s["stopped_early"],
+                                 "val_curve": curve, "converged": flattened(curve, s["steps"], CONVERGED_TOL[opt.task]),
+                                 "holdout": build.holdout_names(cfg, str(shards))}
                     return {"steps": s["steps"], "train_s": train_s, **{k: r[k] for k, _ in VIEWS[opt.task]},
-                            "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"]}
+                            "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"], **extra}
 
-                runs.append({"fraction": frac, "init": init, "seed": seed, **cached_json(out / "finetune" / f"{tag}.json", one)})
+                runs.append({"fraction": frac, "init": init, "seed": seed,
+                             **cached_json(out / f"finetune{suffix}" / f"{tag}.json", one)})
     timing["finetune_s"] = time.time() - t0
     res = {"options": asdict(opt), "machine": machine_description(), "timing_s": timing, "depth": {
         k: v["depth_lidar"]["metric"]["abs_rel"] for k, v in depth.items()}, "runs": runs}
-    atomic_write_json(out / "results.json", res)
-    plot(res, out / f"{HEADLINE[opt.task][0].lower()}_vs_labels.png")
-    write_report(res, out / "report.md")
+    if "gs" not in opt.arms:  # the report's depth line names the Gaussian arm's figures
+        res["depth"].setdefault("pretrained", float("nan"))
+        res["depth"].setdefault("untrained", float("nan"))
+    atomic_write_json(out / f"results{suffix}.json", res)
+    plot(res, out / f"{HEADLINE[opt.task][0].lower()}_vs_labels{suffix}.png")
+    if converge:
+        plot_curves(res, out / "validation_curves.png")
+    write_report(res, out / f"report{suffix}.md")
     return res
 
 
@@ -202,29 +263,38 @@ def table(res: dict, key: str | None = None) -> list[str]:
     s = summarise(res, key)
     cols = list(next(iter(s.values())))
     lines = ["| labels | init | " + " | ".join(cols) + " | seeds |", "|---|---|" + "---|" * len(cols) + "---|"]
-    for (frac, init), m in sorted(s.items(), key=lambda kv: (kv[0][0], kv[0][1] != "pretrained")):
-        lines.append(f"| {frac:g} | {init} | " + " | ".join(f"{m[c][0]:.4f} ± {m[c][1]:.4f}" for c in cols) +
+    order = list(ARM_LABEL)
+    for (frac, init), m in sorted(s.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
+        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(f"{m[c][0]:.4f} ± {m[c][1]:.4f}" for c in cols) +
                      f" | {m[cols[0]][2]} |")
     return lines
 
 
 def verdicts(res: dict, key: str | None = None, metric: str | None = None) -> list[str]:
-    """Per fraction: does pre-training help, i.e. is the pre-trained mean ``metric`` above scratch's by
-    more than the two standard deviations added (non-overlapping +-1 std intervals)?"""
+    """Per fraction and pre-trained arm: does pre-training help, i.e. is the arm's mean ``metric`` above scratch's
+    by more than the two standard deviations added (non-overlapping +-1 std intervals)? With both pre-trained arms,
+    the same test between them (the paper's comparison of renderers)."""
     s = summarise(res, key)
     metric = metric or HEADLINE[_task(res)][0]
     lines = []
+    pairs = [("pretrained", "scratch"), ("volume", "scratch"), ("pretrained", "volume")]
     for frac in sorted({f for f, _ in s}):
-        p, c = s.get((frac, "pretrained")), s.get((frac, "scratch"))
-        if not p or not c or metric not in p or metric not in c:
-            continue
-        d = p[metric][0] - c[metric][0]
-        sep = abs(d) > p[metric][1] + c[metric][1]
-        word = ("helps" if d > 0 else "hurts") if sep else "no separable difference"
-        if min(p[metric][2], c[metric][2]) < 2:
-            word = "one seed: no verdict"
-        lines.append(f"- {frac:g} of the labels: pre-trained {p[metric][0]:.4f} vs scratch {c[metric][0]:.4f} {metric} "
-                     f"(difference {d:+.4f}; std {p[metric][1]:.4f} / {c[metric][1]:.4f}) -> **{word}**")
+        for a, b in pairs:
+            p, c = s.get((frac, a)), s.get((frac, b))
+            if not p or not c or metric not in p or metric not in c:
+                continue
+            d = p[metric][0] - c[metric][0]
+            sep = abs(d) > p[metric][1] + c[metric][1]
+            if b == "scratch":
+                word = ("helps" if d > 0 else "hurts") if sep else "no separable difference"
+            else:
+                word = (f"{a if d > 0 else b} is better" if sep else "no separable difference").replace(
+                    "pretrained", "gs")
+            if min(p[metric][2], c[metric][2]) < 2:
+                word = "one seed: no verdict"
+            lines.append(f"- {frac:g} of the labels: {ARM_LABEL[a]} {p[metric][0]:.4f} vs {ARM_LABEL[b]} "
+                         f"{c[metric][0]:.4f} {metric} (difference {d:+.4f}; std {p[metric][1]:.4f} / "
+                         f"{c[metric][1]:.4f}) -> **{word}**")
     return lines
 
 
@@ -239,10 +309,12 @@ def plot(res: dict, png: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
     s = summarise(res, key)
     for ax, metric in zip(axes, HEADLINE[task]):
-        for init, style in (("pretrained", "o-"), ("scratch", "s--")):
+        for init, style in (("pretrained", "o-"), ("volume", "^-."), ("scratch", "s--")):
             fr = sorted(f for f, i in s if i == init)
+            if not fr:
+                continue
             ax.errorbar(fr, [s[(f, init)][metric][0] for f in fr], yerr=[s[(f, init)][metric][1] for f in fr],
-                        fmt=style, capsize=3, label=f"{init} encoder")
+                        fmt=style, capsize=3, label=ARM_LABEL[init])
         ax.set_xscale("log")
         ax.set_xticks(sorted({f for f, _ in s}))
         ax.set_xticklabels([f"{f:g}" for f in sorted({f for f, _ in s})])
@@ -256,26 +328,97 @@ def plot(res: dict, png: Path) -> None:
     plt.close(fig)
 
 
+def plot_curves(res: dict, png: Path) -> None:
+    """schedule=converge: the held-out validation curve of every run, one panel per label fraction."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    task = _task(res)
+    metric = VALIDATORS[task].metric
+    fracs = sorted({r["fraction"] for r in res["runs"]})
+    fig, axes = plt.subplots(1, len(fracs), figsize=(3.6 * len(fracs), 3.4), dpi=110, squeeze=False)
+    colours = {"pretrained": "tab:blue", "volume": "tab:green", "scratch": "tab:orange"}
+    for ax, f in zip(axes[0], fracs):
+        for r in (r for r in res["runs"] if r["fraction"] == f):
+            c = r.get("val_curve") or []
+            if c:
+                ax.plot([s for s, _ in c], [v for _, v in c], color=colours[r["init"]], alpha=0.8, linewidth=1,
+                        label=ARM_LABEL[r["init"]] if r["seed"] == min(res["options"]["seeds"]) else None)
+                ax.axvline(r["best_step"], color=colours[r["init"]], alpha=0.25, linewidth=0.8)
+        ax.set_title(f"{f:g} of the labels", fontsize=9)
+        ax.set_xlabel("step (faint: chosen checkpoint)")
+        ax.set_ylabel(f"held-out {metric}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
 def write_report(res: dict, path: Path) -> None:
     o = res["options"]
     task = _task(res)
-    sched = (f"{o['epochs']} epochs over each fraction's scenes (same epochs for every fraction)"
+    sched = (f"{o['epochs']} epochs over each fraction's scenes (same epochs for every fraction; this measures how "
+             "fast an initialisation fits at a short budget, not the accuracy it ends at)"
              if o["schedule"] == "epochs" else f"{o['steps']} steps for every fraction")
-    png = f"{HEADLINE[task][0].lower()}_vs_labels.png"
+    if o["schedule"] == "converge":
+        conv = [r for r in res["runs"] if r.get("converged") is not None]
+        metric = VALIDATORS[task].metric
+        sched = (f"to convergence: up to {o['converge_steps']} steps (cosine over them), validated every "
+                 f"{o['converge_eval_every']} steps on {o['holdout_scenes']} train scenes held out of every fine-tune "
+                 f"({', '.join(conv[0]['holdout']) if conv else '?'}; never trained on, not in the val split), stopped "
+                 f"after {o['converge_patience']} validations without a better {metric}; the checkpoint with the best "
+                 f"held-out {metric} is the one scored on val (this measures the accuracy an initialisation ends at). "
+                 f"Converged (held-out {metric} within {CONVERGED_TOL[task]} over the last {CONVERGED_SHARE:.0%} of a "
+                 f"run's steps): {sum(r['converged'] for r in conv)} of {len(conv)} runs; chosen steps per run: "
+                 + ", ".join(f"{r['fraction']:g}/{r['init']}/s{r['seed']}: {r['best_step']} of {r['steps']}"
+                             for r in conv))
+    png = f"{HEADLINE[task][0].lower()}_vs_labels{'_converge' if o['schedule'] == 'converge' else ''}.png"
     what = {"detection": "detection", "occupancy": "semantic occupancy (Occ3D format)",
             "map": "BEV map segmentation (nuScenes map expansion)"}[task]
-    lines = [f"# Data efficiency: {what} fine-tuning from the pre-trained encoder vs from scratch", "",
+    lines = [f"# Data efficiency: {what} fine-tuning from pre-trained encoders vs from scratch", "",
              f"Machine: {res['machine']}. World: v1.0-trainval synthetic, {o['scenes']} scenes x {o['seconds']} s at "
              f"{o['width']}x{o['height']}, all ten detection classes; val scenes = the devkit's val split.",
              f"Pre-training: cpu-tiny, {o['pretrain_steps']} steps on every train scene (no labels); rendered depth "
-             f"AbsRel on val (LiDAR) {res['depth']['pretrained']:.4f} vs {res['depth']['untrained']:.4f} untrained.",
+             f"AbsRel on val (LiDAR) {res['depth']['pretrained']:.4f} vs {res['depth']['untrained']:.4f} untrained"
+             + (f"; volume arm {res['depth']['pretrained_volume']:.4f} vs {res['depth']['untrained_volume']:.4f} "
+                "untrained." if "pretrained_volume" in res["depth"] else "."),
+             f"Arms: {', '.join(ARM_LABEL[ARMS[a]] for a in o.get('arms', ('gs', 'scratch')))}.",
              f"Fine-tuning: {sched}; seeds {list(o['seeds'])}; overrides {list(o['finetune_overrides'])}.",
              f"Time: data {res['timing_s']['data_s']:.0f} s, pre-training {res['timing_s']['pretrain_s']:.0f} s, "
              f"fine-tuning + evaluation {res['timing_s']['finetune_s']:.0f} s.", "",
              f"## {' and '.join(HEADLINE[task])} vs label fraction", "", f"![{HEADLINE[task][0]} vs labels]({png})", ""]
+    if o["schedule"] == "converge":
+        lines += ["## Held-out validation curves", "", "![validation curves](validation_curves.png)", ""]
     for key, label in VIEWS[task]:
         lines += [f"## Val metrics, {label}", "", *table(res, key), ""]
         for metric in HEADLINE[task]:
             lines += verdicts(res, key, metric)
         lines.append("")
+        if task == "detection":
+            lines += [f"Per-class AP ({label.split(' (')[0]}; mean over seeds; classes with ground truth):", "",
+                      *class_table(res, key), ""]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+def class_table(res: dict, key: str) -> list[str]:
+    """Detection: the devkit's AP per class, mean over seeds per (fraction, arm), and the orientation error
+    (is heading learned?)."""
+    groups: dict = {}
+    for r in res["runs"]:
+        m = r[key]
+        if "ap_per_class" in m:
+            groups.setdefault((r["fraction"], r["init"]), []).append(m)
+    if not groups:
+        return []
+    present = [c for c in next(iter(groups.values()))[0].get("classes_present", [])] or \
+        sorted(next(iter(groups.values()))[0]["ap_per_class"])
+    order = list(ARM_LABEL)
+    lines = ["| labels | init | " + " | ".join(present) + " | mAOE rad |", "|---|---|" + "---|" * (len(present) + 1)]
+    for (frac, init), ms in sorted(groups.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
+        aps = [f"{np.mean([m['ap_per_class'][c] for m in ms]):.3f}" for c in present]
+        aoe = np.mean([m["tp_errors"]["orient_err"] for m in ms])
+        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(aps) + f" | {aoe:.2f} |")
+    return lines

@@ -62,7 +62,9 @@ def _synth_done(root: Path, opt: SynthOptions) -> bool:
     saved_readme = json.loads(readme.read_text())
     if saved_readme.get("world_version", 1) != WORLD_VERSION:  # the same options make another world now
         return False
-    saved = saved_readme["options"]
+    # an option added to SynthOptions after a world was written is absent from its README: its default (which
+    # reproduces what the earlier toolkit wrote) stands in
+    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), **saved_readme["options"]}
     mine = json.loads(json.dumps(asdict(opt)))
     same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
     return same(saved) == same(mine)

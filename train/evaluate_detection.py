@@ -18,7 +18,7 @@ from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json, write_png
 from visionpad.shards.index import read_index
-from visionpad.shards.splits import default_splits, resolve_split
+from visionpad.shards.splits import default_splits, registered_parent, resolve_split
 
 from ..datasets import StreamingLoader
 from . import build
@@ -77,9 +77,24 @@ def split_sample_tokens(nusc, split: str) -> list[str]:
     return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
 
 
+class _SplitPart:
+    """The devkit's NuScenes with only some samples listed: ``DetectionEval`` scores the samples of its ``eval_set``
+    that its ``nusc.sample`` lists, so a registered part of a devkit split (a run's held-out train scenes) is scored
+    by the devkit itself under the parent split's name. Everything else is the wrapped object's."""
+
+    def __init__(self, nusc, sample_tokens):
+        keep = set(sample_tokens)
+        self._nusc = nusc
+        self.sample = [s for s in nusc.sample if s["token"] in keep]
+
+    def __getattr__(self, name):
+        return getattr(self._nusc, name)
+
+
 def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
     """DetectionEval(detection_cvpr_2019) -> its metrics summary, plus the GT box count per class it scored.
-    ``clip_range_m`` caps every class range (the devkit's own filter then drops farther boxes)."""
+    ``clip_range_m`` caps every class range (the devkit's own filter then drops farther boxes). A registered split
+    (``shards.splits.registered_split``) is scored as the part of its devkit split it is (:class:`_SplitPart`)."""
     from nuscenes.eval.detection.config import config_factory
     from nuscenes.eval.detection.data_classes import DetectionConfig
     from nuscenes.eval.detection.evaluate import DetectionEval
@@ -89,6 +104,9 @@ def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_rang
         d = dc.serialize()
         d["class_range"] = {k: min(v, clip_range_m) for k, v in d["class_range"].items()}
         dc = DetectionConfig.deserialize(d)
+    parent = registered_parent(split)
+    if parent is not None:
+        nusc, split = _SplitPart(nusc, split_sample_tokens(nusc, split)), parent
     with contextlib.redirect_stdout(io.StringIO()):
         ev = DetectionEval(nusc, dc, str(result_path), split, str(out_dir), verbose=False)
         summary = ev.main(plot_examples=0, render_curves=False)

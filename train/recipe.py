@@ -39,9 +39,10 @@ import torch.distributed as dist
 
 from visionpad import threads
 from visionpad.config import Config, save_config
-from visionpad.shards.splits import default_splits
+from visionpad.shards.splits import HOLDOUT, default_splits
 
 from ..datasets import StreamingLoader
+from . import build
 from .checkpoint import (ResumeError, check_compatible, check_finite, load_checkpoint, rng_state, save_checkpoint,
                          set_rng_state)
 from .optim import make_optimizer, make_scheduler
@@ -383,6 +384,11 @@ class Recipe:
                             break
                         t_data = time.time()
                 self.save("last.pt")
+            if self.rank == 0 and cfg.eval_every:  # the run's curves: its losses and, beside them, its validation
+                from .report import plot_losses
+
+                plot_losses(folder.metrics, folder.root / "curves.png", f"{self.task.name}: losses (unweighted terms)",
+                            VALIDATORS[self.task.name].metric)
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
@@ -425,7 +431,8 @@ class Recipe:
         n = val.default_samples if cfg.eval_max_samples == -1 else cfg.eval_max_samples
         rng = rng_state()  # the evaluation may draw random numbers; training goes on as without it
         try:  # it loads its own model from model_pt: the one being trained is not touched
-            vals = val.score(model_pt, task.shards, split, n, vdir / "eval")
+            with build.holdout_split(cfg, task.shards) if split == HOLDOUT else nullcontext():
+                vals = val.score(model_pt, task.shards, split, n, vdir / "eval")
         finally:
             set_rng_state(rng)
         v = vals[val.metric]

@@ -36,7 +36,10 @@ def _smooth(y: np.ndarray, w: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
-def plot_losses(metrics_path: Path, png: Path, title: str = "pre-training losses (unweighted terms)") -> None:
+def plot_losses(metrics_path: Path, png: Path, title: str = "pre-training losses (unweighted terms)",
+                val_key: str | None = None) -> None:
+    """The logged loss terms against the step; with ``val_key`` (a validation metric in metrics.jsonl) its curve
+    in a second panel beside them."""
     import matplotlib
 
     matplotlib.use("Agg")  # matplotlib comes with nuscenes-devkit; no display needed
@@ -44,7 +47,16 @@ def plot_losses(metrics_path: Path, png: Path, title: str = "pre-training losses
 
     rows = [json.loads(l) for l in Path(metrics_path).read_text().splitlines() if l]
     steps = np.array([r["step"] for r in rows])
-    fig, ax = plt.subplots(figsize=(9, 3.8), dpi=110)
+    val = [(r["step"], r[val_key]) for r in rows if val_key and val_key in r]
+    if val:
+        fig, (ax, vax) = plt.subplots(1, 2, figsize=(13, 3.8), dpi=110, gridspec_kw={"width_ratios": [2, 1]})
+        vax.plot([s for s, _ in val], [v for _, v in val], "o-")
+        vax.set_xlabel("step")
+        vax.set_ylabel(val_key)
+        vax.set_title(f"validation: {val_key}", fontsize=10)
+        vax.grid(alpha=0.3)
+    else:
+        fig, ax = plt.subplots(figsize=(9, 3.8), dpi=110)
     w = max(1, len(rows) // 30)
     for k in LOSS_NAMES:
         if k in rows[0]:

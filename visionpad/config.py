@@ -48,6 +48,21 @@ class Config:
                                            # encoded in its own ego frame, warped into the current one, fused
     input_frame_stride: int = 1            # camera sweeps between input frames (1 = consecutive, ~1/12 s, as UniPAD's
                                            # and VisionPAD's cam_sweeps; 6 ~ one key-frame interval)
+    # pre-training renderer
+    decoder: str = "gaussian"              # gaussian (VisionPAD: Gaussians splatted) | volume (the UniPAD-style arm: an
+                                           # SDF / colour field volume-rendered along sampled rays, model.volume_pad)
+    vr_rays: int = 512                     # volume: pixels rendered per camera and frame in training (UniPAD: 512),
+                                           # as whole 3x3 patches (vr_rays // 9 of them: the photometric SSIM window)
+    vr_samples: int = 72                   # volume: uniform section points per ray (UniPAD: 72)
+    vr_importance: int = 24                # volume: importance samples per ray from the coarse weights (UniPAD: 24)
+    vr_channels: int = 32                  # volume: channels of the field's 1x1x1 render_conv (UniPAD: 32)
+    vr_sdf_hidden: int = 16                # volume: SDF decoder width (UniPAD: 16)
+    vr_sdf_blocks: int = 5                 # volume: SDF decoder blocks (UniPAD: 5)
+    vr_rgb_hidden: int = 16                # volume: RGB decoder width
+    vr_rgb_blocks: int = 3                 # volume: RGB decoder blocks (UniPAD: 3)
+    vr_variance_init: float = 0.3          # volume: NeuS inverse deviation exp(10 v), v starts here (UniPAD: 0.3)
+    vr_lidar_ratio: float = 0.5            # volume: share of the patches centred on LiDAR pixels when w_lidar_depth > 0
+                                           # (UniPAD's point_ratio)
     # Gaussian decoder
     gs_hidden: int = 64                    # hidden width of the Gaussian decoder's per-voxel MLP
     sh_degree: int = 0                     # spherical-harmonics degree of the colour (0 = view-independent RGB)
@@ -124,7 +139,12 @@ class Config:
     tensorboard: bool = True               # TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])
     eval_every: int = 0                    # steps between validations during training with the task's own metric
                                            # (0 = none); when on, best.pt is the best validated step (train.validation)
-    eval_split: str = ""                   # devkit split validated; "" = the val split of the shards' version
+    eval_split: str = ""                   # devkit split validated; "" = the val split of the shards' version;
+                                           # "holdout" = the run's held-out train scenes (holdout_scenes)
+    holdout_scenes: int = 0                # train scenes held out of training, for checkpoint selection on them
+                                           # (eval_split=holdout) without touching the val split: the last N in a
+                                           # fixed order of their own, the same for every subset and seed
+                                           # (datasets.subsets.holdout_scenes); the subset is drawn from the rest
     eval_max_samples: int = -1             # key frames validated, the split's first N in stored order (a fixed set);
                                            # -1 = the task's default (pre-training 16, fine-tunes the whole split)
     early_stop_patience: int = 0           # validations without improvement before the run stops (0 = never)
@@ -187,13 +207,17 @@ class ConfigError(ValueError):
     pass
 
 
+DECODERS = ("gaussian", "volume")  # the pre-training renderers (model.visionpad, model.volume_pad)
+
 # renamed keys: old name -> new name (the old one is read with a one-line notice)
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
 # keys added after the first release, with the value that reproduces what a run saved before them did
 ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0, "map_canvas": "bevfusion", "map_hidden": 32,
          "w_map": 1.0, "map_focal_gamma": 2.0, "gs_per_anchor": 1, "gs_mean": "offset", "gs_scale": "learnable",
          "gs_fixed_scale": 0.4, "gs_rotation": "learnable", "eval_every": 0, "eval_split": "",
-         "eval_max_samples": -1, "early_stop_patience": 0}
+         "eval_max_samples": -1, "early_stop_patience": 0, "holdout_scenes": 0, "decoder": "gaussian",
+         "vr_rays": 512, "vr_samples": 72, "vr_importance": 24, "vr_channels": 32, "vr_sdf_hidden": 16,
+         "vr_sdf_blocks": 5, "vr_rgb_hidden": 16, "vr_rgb_blocks": 3, "vr_variance_init": 0.3, "vr_lidar_ratio": 0.5}
 _NOTICED: set = set()
 
 
@@ -276,12 +300,13 @@ def override_keys(overrides) -> set[str]:
 
 POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
                  "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
-                 "map_hidden", "nonfinite_patience")
-NON_NEGATIVE = ("eval_every", "early_stop_patience", "epochs", "warmup_steps", "max_steps", "schedule_steps",
+                 "map_hidden", "nonfinite_patience", "vr_samples", "vr_channels", "vr_sdf_hidden", "vr_sdf_blocks",
+                 "vr_rgb_hidden", "vr_rgb_blocks")
+NON_NEGATIVE = ("eval_every", "early_stop_patience", "holdout_scenes", "epochs", "warmup_steps", "max_steps", "schedule_steps",
                 "num_workers", "threads", "global_batch", "preview_every",
                 "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
                 "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
-                "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius")
+                "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius", "vr_importance")
 POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max", "gs_fixed_scale")
 
 
@@ -321,8 +346,24 @@ def validate(cfg: Config) -> None:
     for k, allowed in (("gs_mean", MEANS), ("gs_scale", SCALES), ("gs_rotation", ROTATIONS)):
         if getattr(cfg, k) not in allowed:
             bad(k, " | ".join(allowed))
+    if cfg.decoder not in DECODERS:
+        bad("decoder", " | ".join(DECODERS))
+    if int(cfg.vr_rays) != cfg.vr_rays or cfg.vr_rays < 9:
+        bad("vr_rays", "an integer >= 9 (one 3x3 patch)")
+    if cfg.vr_samples < 2:
+        bad("vr_samples", "an integer >= 2 (one interval)")
+    if not 0 <= cfg.vr_lidar_ratio <= 1:
+        bad("vr_lidar_ratio", "in [0, 1]")
+    if cfg.decoder == "volume":
+        if cfg.w_spatial > 0:
+            raise ConfigError("config key 'w_spatial' needs whole rendered images: decoder=volume renders sampled "
+                              "patches only (set it to 0 or use decoder=gaussian)")
+        if cfg.render_size[0] < 3 or cfg.render_size[1] < 3:
+            bad("render_size", "at least 3 x 3 with decoder=volume (its 3x3 patches)")
     if int(cfg.eval_max_samples) != cfg.eval_max_samples or cfg.eval_max_samples < -1 or cfg.eval_max_samples == 0:
         bad("eval_max_samples", "-1 (the task's default) or an integer >= 1")
+    if cfg.eval_split == "holdout" and not cfg.holdout_scenes:
+        bad("eval_split", "a split name, or 'holdout' with holdout_scenes > 0")
     if cfg.early_stop_patience and not cfg.eval_every:
         bad("early_stop_patience", "0 unless eval_every > 0 (it counts validations)")
     if not 0 < cfg.min_lr_ratio <= 1:

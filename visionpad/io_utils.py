@@ -10,6 +10,12 @@ from pathlib import Path
 HASH_CHUNK_BYTES = 8 << 20
 
 
+def cache_root() -> Path:
+    """The per-machine cache folder: ``$VISIONPAD_CACHE``, default ``~/.cache/visionpad`` (verdicts, metadata,
+    staging)."""
+    return Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad"))
+
+
 def fsync_dir(path: Path) -> None:
     fd = os.open(str(path), os.O_RDONLY)
     try:

@@ -48,6 +48,19 @@ INPUT_VARIANTS = {
     "full + CS (3 input frames)": ["input_frames=3"],
     f"full + C+L (w_lidar_depth={LIDAR_WEIGHT})": [f"w_lidar_depth={LIDAR_WEIGHT}"],
 }
+RENDERER_VARIANTS = {  # --renderers: the paper's Table 7 (renderers) and Table 5 (Gaussian primitives), each row one
+    # pre-training config (the data-efficiency experiment's recipe: DEMO_RECIPE, its loss preset)
+    "UniPAD-style volume rendering, image only (T7 22.3/18.3)": [
+        "decoder=volume", "use_velocity=false", "use_photometric=false", "w_smooth=0"],
+    "volume + voxel velocity + photometric (T7 25.6/23.3)": ["decoder=volume"],
+    "VisionPAD Gaussians (T7 27.3/26.5; T5 offsets s=0.25, scale [0.1,0.5])": [],
+    "absolute means (T5 26.8/25.9)": ["gs_mean=absolute"],
+    "offsets s=0.5 (T5 27.2/26.5)": ["offset_scale=0.5"],
+    "fixed scale 0.4 (T5 26.9/25.3)": ["gs_scale=fixed", "gs_fixed_scale=0.4"],
+    "scale [0.2,0.8] (T5 26.8/26.1)": ["scale_min=0.2", "scale_max=0.8"],
+    "fixed identity rotation (T5 27.2/26.7)": ["gs_rotation=fixed"],
+    "2 Gaussians per anchor (T5 NDS -0.1)": ["gs_per_anchor=2"],
+}
 SHARED_GRADIENT_VARIANTS = {  # --downstream only: L_vel reaches the volume and the decoder
     "C' (C, vel_isolated=false)": ["use_photometric=false", "vel_isolated=false"],
     "full' (full, vel_isolated=false)": ["vel_isolated=false"],
@@ -64,23 +77,37 @@ def main():
     ap.add_argument("--downstream", type=float, default=None, help="label fraction of the detection fine-tune")
     ap.add_argument("--finetune-epochs", type=int, default=3)
     ap.add_argument("--inputs", action="store_true", help="the full model vs 3 input frames (CS) and LiDAR depth (C+L)")
+    ap.add_argument("--renderers", action="store_true",
+                    help="the paper's renderer comparison (Table 7: UniPAD-style volume rendering vs Gaussians) and "
+                         "Gaussian-primitive variants (Table 5), with the data-efficiency experiment's recipe")
+    ap.add_argument("--pretrain-seed", type=int, default=None,
+                    help="pre-train each variant once with this seed and fine-tune it with every --seeds seed "
+                         "(default: one pre-training per seed)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in a.seeds.split(",")]
     train_split, val_split = default_splits(a.shards)
+    recipe = []
     if a.inputs:
         variants = INPUT_VARIANTS
+    elif a.renderers:
+        from visionpad.train.demo import DEMO_RECIPE
+
+        variants, recipe = RENDERER_VARIANTS, list(DEMO_RECIPE)
     else:
         variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
     rows, det_rows = {}, {}
     for name, ov in variants.items():
         for seed in seeds:
-            tag = (f"inputs{list(variants).index(name)}_s{seed}" if a.inputs
-                   else f"{name.split()[0].replace(chr(39), 'p')}_s{seed}")
+            pseed = seed if a.pretrain_seed is None else a.pretrain_seed
+            tag = (f"inputs{list(variants).index(name)}_s{pseed}" if a.inputs
+                   else f"renderers{list(variants).index(name)}_s{pseed}" if a.renderers
+                   else f"{name.split()[0].replace(chr(39), 'p')}_s{pseed}")
+            dtag = tag if a.pretrain_seed is None else f"{tag}_ft{seed}"
 
-            def pretrain_and_depth(ov=ov, seed=seed, tag=tag):
-                cfg = make_config("cpu-tiny", ov + [f"train_split={train_split}", f"max_steps={a.steps}",
+            def pretrain_and_depth(ov=ov, seed=pseed, tag=tag):
+                cfg = make_config("cpu-tiny", recipe + ov + [f"train_split={train_split}", f"max_steps={a.steps}",
                                                     f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"],
                                   loss_preset=a.loss_preset)
                 t = time.time()
@@ -90,13 +117,14 @@ def main():
                 res["train_seconds"] = time.time() - t
                 return res
 
-            rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
+            if a.pretrain_seed is None or seed == seeds[0]:
+                rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
             if a.downstream:
-                def detection(seed=seed, tag=tag):
+                def detection(seed=seed, tag=tag, dtag=dtag):
                     from visionpad.train.evaluate_detection import evaluate_detection
                     from visionpad.train.finetune import run_finetune
 
-                    rd = out / f"{tag}_det{a.downstream:g}"
+                    rd = out / f"{dtag}_det{a.downstream:g}"
                     frames = [x for x in ov if x.startswith("input_frames=")]  # the encoder's inputs carry over
                     cfg = make_config("cpu-tiny", frames + ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
                                                    f"subset={a.downstream}", f"seed={seed}", f"train_split={train_split}",
@@ -107,7 +135,7 @@ def main():
                     r = evaluate_detection(rd / "checkpoints" / "last.pt", a.shards, val_split, pictures=0)
                     return {"official": r["official"], "clipped": r["clipped"]}
 
-                det_rows.setdefault(name, []).append(cached_json(out / f"{tag}_det{a.downstream:g}.json", detection))
+                det_rows.setdefault(name, []).append(cached_json(out / f"{dtag}_det{a.downstream:g}.json", detection))
 
     def ms(vals):
         vals = [v for v in vals if v is not None]
@@ -116,15 +144,15 @@ def main():
     print(f"machine: {machine()}; {a.steps} steps per run, seeds {seeds}, cpu-tiny, loss preset {a.loss_preset}, "
           f"eval on {val_split}\n")
     print("| model | AbsRel LiDAR | AbsRel exact GT | RMSE LiDAR m | d<1.25 LiDAR | PSNR dB | vel EPE moving m/s "
-          "| vel EPE static m/s |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| vel EPE static m/s | s per pre-training step (incl. its val evaluation) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():
         g = lambda f: ms([f(r) for r in rs])
         print(f"| {name} | {g(lambda r: r['depth_lidar']['metric']['abs_rel'])} | "
               f"{g(lambda r: r.get('depth_exact', {}).get('metric', {}).get('abs_rel'))} | "
               f"{g(lambda r: r['depth_lidar']['metric']['rmse'])} | {g(lambda r: r['depth_lidar']['metric']['a1'])} | "
               f"{g(lambda r: r['image']['psnr'])} | {g(lambda r: r.get('velocity', {}).get('epe_dynamic'))} | "
-              f"{g(lambda r: r.get('velocity', {}).get('epe_static'))} |")
+              f"{g(lambda r: r.get('velocity', {}).get('epe_static'))} | {g(lambda r: r['train_seconds'] / a.steps)} |")
     zero = [r["velocity"]["epe_dynamic_zero_baseline"] for rs in rows.values() for r in rs if r.get("velocity")]
     if zero:
         print(f"\nzero-velocity baseline EPE on moving voxels: {np.mean(zero):.3f} m/s")

@@ -251,3 +251,51 @@ def test_trainval_world_follows_the_devkit_split_and_has_the_detection_classes(d
         if a["category_name"] in ("vehicle.bicycle", "vehicle.motorcycle"):
             fam = "cycle."
         assert (not attrs) if fam is None else attrs[0].startswith(fam), (a["category_name"], attrs)
+
+
+def test_placeholder_world_has_the_rendered_worlds_tables(tmp_path):
+    """--placeholder-images: the same 13 tables as the rendered world of the same options (annotations' point
+    counts aside), every blob a hard link to one shared file, no ground truth; the devkit and prep read it."""
+    import json
+    import os
+
+    from nuscenes.nuscenes import NuScenes
+
+    from visionpad.prep import PrepOptions, run_prep
+    from visionpad.synth import SynthOptions, generate
+    from visionpad.synth.writer import PLACEHOLDER_DIR, PLACEHOLDER_LIDAR_PTS
+
+    opts = dict(version="v1.0-trainval", scenes=3, seconds=1.0, width=32, height=18, seed=5, supersample=1,
+                occ3d=False, val_fraction=0.34)
+    rendered, ph = tmp_path / "rendered", tmp_path / "placeholder"
+    generate(SynthOptions(out=str(rendered), **opts))
+    generate(SynthOptions(out=str(ph), placeholder=True, **opts))
+    tables = sorted(p.name for p in (rendered / "v1.0-trainval").glob("*.json"))
+    assert len(tables) == 13 and tables == sorted(p.name for p in (ph / "v1.0-trainval").glob("*.json"))
+    for name in tables:
+        a, b = (json.loads((r / "v1.0-trainval" / name).read_text()) for r in (rendered, ph))
+        if name == "sample_annotation.json":
+            assert {x["num_lidar_pts"] for x in b} == {PLACEHOLDER_LIDAR_PTS}
+            assert any(x["num_lidar_pts"] != PLACEHOLDER_LIDAR_PTS for x in a)
+            a, b = ([{k: v for k, v in x.items() if k != "num_lidar_pts"} for x in t] for t in (a, b))
+        assert a == b, name
+    sd = json.loads((ph / "v1.0-trainval" / "sample_data.json").read_text())
+    shared = {ext: os.stat(p).st_ino for ext, p in (
+        (".jpg", ph / PLACEHOLDER_DIR / "camera_32x18.jpg"), (".pcd.bin", ph / PLACEHOLDER_DIR / "lidar.pcd.bin"))}
+    for rec in sd:
+        ext = ".jpg" if rec["filename"].endswith(".jpg") else ".pcd.bin"
+        assert os.stat(ph / rec["filename"]).st_ino == shared[ext]
+    assert not list((ph / "visionpad_gt" / "images").glob("*.npz"))
+    assert len(NuScenes("v1.0-trainval", str(ph), verbose=False).sample_data) == len(sd)
+    summary = run_prep(PrepOptions(dataroot=str(ph), version="v1.0-trainval", out=str(tmp_path / "shards")))
+    assert summary["images"] == sum(r["fileformat"] == "jpg" for r in sd) and summary["rejected"] == 0
+
+
+def test_a_trainval_sized_world_takes_the_devkit_splits_whole():
+    from nuscenes.utils.splits import train, val
+
+    from visionpad.synth.writer import scene_names
+
+    names = scene_names(850, "v1.0-trainval", 0.25)
+    assert len(set(names)) == 850
+    assert set(names) == set(train) | set(val)

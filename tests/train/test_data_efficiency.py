@@ -29,16 +29,41 @@ def test_summary_and_verdicts():
     assert "no verdict" in verdicts(_res({(0.5, "pretrained"): [0.4], (0.5, "scratch"): [0.1]}))[0]
     assert "0.1600 vs scratch 0.0600 mAP" in verdicts(res, "clipped", "mAP")[0]
     t = table(res, "clipped")
-    assert len(t) == 2 + 4 and t[2].startswith("| 0.1 | pretrained | 0.3200 ± 0.0163 | 0.1600 ± 0.0082 | 0.5000")
+    assert len(t) == 2 + 4 and t[2].startswith("| 0.1 | gs (VisionPAD pre-training) | 0.3200 ± 0.0163 | 0.1600 ± "
+                                               "0.0082 | 0.5000")
     assert "mAVE" in t[0] and t[2].count("±") == 7
+
+
+def test_a_run_has_converged_when_its_tail_is_flat():
+    from visionpad.train.data_efficiency import flattened
+
+    curve = [(100, 0.1), (200, 0.2), (300, 0.25), (400, 0.251), (500, 0.255)]
+    assert flattened(curve, 500, 0.02)           # steps >= 400: 0.251, 0.255
+    assert not flattened(curve, 500, 0.003)
+    assert not flattened(curve[:4], 500, 0.02)    # one validation in the last 20 %: not enough to tell
+    assert not flattened([(100, 0.1), (400, 0.1), (500, 0.3)], 500, 0.02)
+
+
+def test_three_arms_name_each_comparison():
+    res = _res({(0.5, "pretrained"): [0.40, 0.42], (0.5, "volume"): [0.20, 0.22], (0.5, "scratch"): [0.30, 0.31]})
+    v = verdicts(res)
+    assert len(v) == 3
+    assert v[0].startswith("- 0.5 of the labels: gs (VisionPAD pre-training)") and "**helps**" in v[0]
+    assert "volume (UniPAD-style pre-training)" in v[1] and "**hurts**" in v[1]
+    assert "**gs is better**" in v[2]
+    t = table(res)
+    assert [line.split(" | ")[1] for line in t[2:]] == ["gs (VisionPAD pre-training)",
+                                                         "volume (UniPAD-style pre-training)", "scratch"]
 
 
 @pytest.mark.slow
 def test_tiny_experiment_end_to_end(tmp_path):
     opt = ExperimentOptions(out=str(tmp_path / "de"), scenes=5, seconds=1.5, width=64, height=36, pretrain_steps=2,
-                            fractions=(0.5, 1.0), seeds=(0,), epochs=1)
+                            fractions=(0.5, 1.0), seeds=(0,), epochs=1, arms=("gs", "volume", "scratch"))
     res = run_experiment(opt)
-    assert len(res["runs"]) == 4 and {r["init"] for r in res["runs"]} == {"pretrained", "scratch"}
+    assert len(res["runs"]) == 6 and {r["init"] for r in res["runs"]} == {"pretrained", "volume", "scratch"}
+    assert (tmp_path / "de" / "pretrain_volume" / "checkpoints" / "last.pt").exists()
+    assert set(res["depth"]) == {"pretrained", "untrained", "pretrained_volume", "untrained_volume"}
     for r in res["runs"]:
         assert 0 <= r["clipped"]["nds"] <= 1 and r["steps"] == len(r["scenes"]) * 3  # 1 epoch of 3 key frames a scene
     small = {r["fraction"]: set(r["scenes"]) for r in res["runs"] if r["init"] == "scratch"}
@@ -48,6 +73,18 @@ def test_tiny_experiment_end_to_end(tmp_path):
     assert "## NDS and mAP vs label fraction" in (out / "report.md").read_text()
     again = run_experiment(opt)  # everything is kept: a re-run reads it back
     assert json.dumps(again["runs"]) == json.dumps(res["runs"])
+    # converged runs beside them: the same world and pre-training, a held-out train scene chooses each checkpoint
+    conv = run_experiment(ExperimentOptions(**{**opt.__dict__, "schedule": "converge", "converge_steps": 6,
+                                               "converge_eval_every": 2, "converge_patience": 1, "holdout_scenes": 1,
+                                               "arms": ("gs", "scratch")}))
+    assert len(conv["runs"]) == 4
+    for r in conv["runs"]:
+        assert len(r["holdout"]) == 1 and r["holdout"][0] not in r["scenes"]
+        assert r["best_step"] in [s for s, _ in r["val_curve"]] and r["best_step"] <= r["steps"] <= 6
+        assert isinstance(r["converged"], bool)
+    assert (out / "results_converge.json").exists() and (out / "validation_curves.png").stat().st_size > 1000
+    assert "held out of every fine-tune" in (out / "report_converge.md").read_text()
+    assert json.loads((out / "results.json").read_text())["runs"] == res["runs"]  # the short-budget answer stays
     # a world written by an earlier toolkit (no world_version): rebuilt, and nothing derived from it is reused;
     # the map task on the same world
     readme = out / "data" / "synth" / "visionpad_gt" / "README.json"
@@ -55,7 +92,7 @@ def test_tiny_experiment_end_to_end(tmp_path):
     r.pop("world_version")
     readme.write_text(json.dumps(r))
     (out / "finetune" / "marker").write_text("derived from the earlier world")
-    res = run_experiment(ExperimentOptions(**{**opt.__dict__, "task": "map"}))
+    res = run_experiment(ExperimentOptions(**{**opt.__dict__, "task": "map", "arms": ("gs", "scratch")}))
     assert not (out / "finetune" / "marker").exists() and json.loads(readme.read_text())["world_version"] >= 2
     assert len(res["runs"]) == 4 and all(0 <= r["model_grid"]["bevfusion"]["miou"] <= 1 for r in res["runs"])
     assert (out / "miou_vs_labels.png").exists() and "lanes_IoU" in (out / "report.md").read_text()
@@ -94,3 +131,17 @@ def test_occupancy_summary_uses_the_occupancy_views():
     v = verdicts(res)
     assert "mIoU" in v[0] and "**helps**" in v[0]
     assert table(res)[0] == "| labels | init | mIoU | IoU_geo | IoU_free | seeds |"
+
+
+def test_per_class_table_averages_the_devkit_ap_over_seeds():
+    from visionpad.train.data_efficiency import class_table
+
+    runs = []
+    for init, aps in (("pretrained", (0.2, 0.4)), ("scratch", (0.1, 0.1))):
+        for s, ap in enumerate(aps):
+            m = {"ap_per_class": {"car": ap, "bus": 0.0}, "classes_present": ["car"],
+                 "tp_errors": {"orient_err": 1.0 + s}}
+            runs.append({"fraction": 0.5, "init": init, "seed": s, "clipped": m})
+    t = class_table({"runs": runs}, "clipped")
+    assert t[0] == "| labels | init | car | mAOE rad |"
+    assert t[2] == "| 0.5 | gs (VisionPAD pre-training) | 0.300 | 1.50 |" and t[3].startswith("| 0.5 | scratch | 0.100")

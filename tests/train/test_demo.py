@@ -30,3 +30,24 @@ def test_demo_end_to_end(tmp_path):
     # a second run reuses the world and shards and resumes (nothing left to train)
     res2 = run_demo(opt)
     assert res2["trained"]["depth_lidar"] == res["trained"]["depth_lidar"]
+
+
+def test_a_world_written_before_an_option_existed_is_still_the_same_world(tmp_path):
+    """A SynthOptions field added later (its default reproduces the earlier world) is absent from an older world's
+    README: that world still counts as done; another value of it, or of any other option, does not."""
+    import json
+    from dataclasses import replace
+
+    from visionpad.synth import SynthOptions
+    from visionpad.synth import gt as synth_gt
+    from visionpad.synth.writer import WORLD_VERSION
+    from visionpad.train.demo import _synth_done
+
+    opt = SynthOptions(out=str(tmp_path))
+    readme = synth_gt.readme_path(tmp_path)
+    readme.parent.mkdir(parents=True)
+    older = {k: v for k, v in json.loads(json.dumps(opt.__dict__)).items() if k != "placeholder"}
+    readme.write_text(json.dumps({"world_version": WORLD_VERSION, "options": older}))
+    assert _synth_done(tmp_path, opt)
+    assert not _synth_done(tmp_path, replace(opt, placeholder=True))
+    assert not _synth_done(tmp_path, replace(opt, scenes=opt.scenes + 1))

@@ -130,12 +130,12 @@ def check_loss_falls(cfg, shards, run, ratio: float, terms=()) -> None:
     assert list((run / "previews").glob("*.png"))
 
 
-def check_exact_resume(make_cfg, shards, tmp_path):
-    """5 steps in one go == 2 steps, then resumed to 5: same losses, same weights."""
+def check_exact_resume(make_cfg, shards, tmp_path, run=run_finetune):
+    """5 steps in one go == 2 steps, then resumed to 5: same losses, same weights (``run``: the training entry)."""
     a, b = tmp_path / "a", tmp_path / "b"
-    run_finetune(make_cfg(steps=5), str(shards), str(a))
-    run_finetune(make_cfg(steps=2), str(shards), str(b))
-    run_finetune(make_cfg(steps=5), str(shards), str(b), resume=True)
+    run(make_cfg(steps=5), str(shards), str(a))
+    run(make_cfg(steps=2), str(shards), str(b))
+    run(make_cfg(steps=5), str(shards), str(b), resume=True)
     assert losses(a) == losses(b)
     pa, pb = load_checkpoint(a / "checkpoints" / "last.pt"), load_checkpoint(b / "checkpoints" / "last.pt")
     for k in pa["model"]:

@@ -38,6 +38,7 @@ def pretrained_with_validation(shards, tmp_path_factory):
 
 def test_logged_values_are_the_evaluation_of_the_checkpoint_at_that_step(pretrained_with_validation, shards):
     run, summary = pretrained_with_validation
+    assert (run / "curves.png").stat().st_size > 1000  # the run's losses with its validation curve beside them
     vals = validated(run, "val_abs_rel")
     assert sorted(vals) == [2, 4, 6]
     for name in ("last.pt", "best.pt"):

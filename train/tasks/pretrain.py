@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from visionpad.config import Config
 from visionpad.losses.pretrain import pretrain_losses
 
@@ -45,4 +47,10 @@ class PretrainTask(Task):
         return L, {**o, **diag}
 
     def preview(self, path, batch, outputs):
+        if "rays" in outputs:  # the volume arm trains on patches: its preview renders every pixel of the batch
+            was = self.model.training
+            self.model.eval()
+            with torch.no_grad():
+                outputs = self.model(batch, with_adjacent=False)
+            self.model.train(was)
         write_preview(path, batch, outputs, self.cfg)

@@ -24,11 +24,21 @@ def add_arguments(p):
     p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
     p.add_argument("--fractions", default=",".join(f"{f:g}" for f in d.fractions))
     p.add_argument("--seeds", default=",".join(map(str, d.seeds)))
-    p.add_argument("--schedule", default=d.schedule, choices=["epochs", "steps"],
-                   help="same epochs for every fraction (the paper) or the same steps")
+    p.add_argument("--schedule", default=d.schedule, choices=["epochs", "steps", "converge"],
+                   help="same epochs for every fraction (the paper's protocol: convergence speed at a short budget), "
+                        "the same steps, or converge (a long budget, the checkpoint chosen on held-out train scenes, "
+                        "early stopping: the accuracy at convergence; OUT/report_converge.md)")
+    p.add_argument("--converge-steps", type=int, default=d.converge_steps)
+    p.add_argument("--converge-eval-every", type=int, default=d.converge_eval_every)
+    p.add_argument("--converge-patience", type=int, default=d.converge_patience)
+    p.add_argument("--holdout-scenes", type=int, default=d.holdout_scenes,
+                   help="--schedule converge: train scenes held out of every fine-tune to choose its checkpoint")
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--steps", type=int, default=d.steps)
     p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--arms", default=",".join(d.arms),
+                   help="encoders fine-tuned, comma-separated: gs (VisionPAD pre-training), volume (the UniPAD-style "
+                        "volume-rendering pre-training, decoder=volume), scratch")
     p.add_argument("overrides", nargs="*", help="config key=value overrides of every fine-tune")
 
 
@@ -43,6 +53,7 @@ def run(args) -> int:
     try:
         fr = tuple(float(x) for x in args.fractions.split(","))
         seeds = tuple(int(x) for x in args.seeds.split(","))
+        arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
     except ValueError:
         print(f"error: --fractions and --seeds are comma-separated numbers, got {args.fractions!r} / {args.seeds!r}",
               file=sys.stderr)
@@ -53,7 +64,9 @@ def run(args) -> int:
     out = args.out or ("runs/data_efficiency" if args.task == "detection" else f"runs/data_efficiency_{args.task}")
     opt = ExperimentOptions(out=out, task=args.task, scenes=args.scenes, seconds=args.seconds, width=args.width,
                             height=args.height, pretrain_steps=args.pretrain_steps, fractions=fr, seeds=seeds,
-                            schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers,
+                            schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers, arms=arms,
+                            converge_steps=args.converge_steps, converge_eval_every=args.converge_eval_every,
+                            converge_patience=args.converge_patience, holdout_scenes=args.holdout_scenes,
                             finetune_overrides=ExperimentOptions().finetune_overrides + tuple(args.overrides))
     try:
         res = run_experiment(opt, stage=tqdm.write)
@@ -63,5 +76,5 @@ def run(args) -> int:
     from visionpad.train.data_efficiency import HEADLINE
 
     print("\n".join(table(res) + [""] + [v for m in HEADLINE[opt.task] for v in verdicts(res, metric=m)]))
-    print(f"report: {opt.out}/report.md")
+    print(f"report: {opt.out}/report{'_converge' if opt.schedule == 'converge' else ''}.md")
     return 0

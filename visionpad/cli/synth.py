@@ -37,6 +37,10 @@ def add_arguments(p):
                    help="do not write maps/expansion/*.json (a dataroot without the map expansion)")
     p.add_argument("--no-occ3d", action="store_true",
                    help="skip the Occ3D labels (gts/): they cost ~1.3 s per key frame")
+    p.add_argument("--placeholder-images", action="store_true",
+                   help="metadata scale only: the full tables, but every image and LIDAR_TOP file a hard link to one "
+                        "placeholder (no rendering, no visionpad_gt, no Occ3D labels): a trainval-sized world "
+                        "(--version v1.0-trainval --scenes 850 --seconds 20) in minutes")
     p.add_argument("--workers", type=int, default=1)
 
 
@@ -45,7 +49,8 @@ def run(args) -> int:
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
                        all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
-                       side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers)
+                       side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers,
+                       placeholder=args.placeholder_images)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import torch
 from kornia.losses import inverse_depth_smoothness_loss
 
-from visionpad.losses.photometric import photometric_loss
+from visionpad.losses.photometric import photometric_loss, photometric_patch_loss
+from visionpad.render import expected_depth
 from visionpad.losses.research import spatial_photometric_loss
 
 
@@ -47,9 +48,67 @@ def lidar_depth_loss(batch: dict, out: dict, far: float) -> torch.Tensor:
     return ((depth - target).abs() * hit).sum() / hit.sum().clamp_min(1)
 
 
+def patch_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """kornia's ``inverse_depth_smoothness_loss`` over 3x3 patches: disparity [..., 9] and image [..., 9, 3]
+    (row-major patches); the mean over every neighbouring pair inside a patch of |d disp| exp(-mean_c |d image|),
+    across and down added."""
+    d = disp.reshape(*disp.shape[:-1], 3, 3)
+    img = image.reshape(*image.shape[:-2], 3, 3, image.shape[-1])
+    dx, ix = (d[..., :, 1:] - d[..., :, :-1]).abs(), (img[..., :, 1:, :] - img[..., :, :-1, :]).abs().mean(-1)
+    dy, iy = (d[..., 1:, :] - d[..., :-1, :]).abs(), (img[..., 1:, :, :] - img[..., :-1, :, :]).abs().mean(-1)
+    return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
+
+
+def ray_losses(spec: PretrainLossSpec, batch: dict, out: dict) -> dict:
+    """The terms of the volume arm (``VolumePAD``, training output ``rays``): the Gaussian arm's terms on the pixels
+    it renders (3x3 patches): image L1 over them, the warped render's L1 against the adjacent image at its patches,
+    the photometric term at the patch centres (``photometric_patch_loss``), the LiDAR depth term at the patch
+    pixels that hold a point, the edge-aware smoothness inside the patches (:func:`patch_smoothness`). ``w_spatial``
+needs whole images (refused by the config)."""
+    rays = out["rays"]
+    terms = {"img": (rays["color"] - rays["target"]).abs().mean()}
+    if "rays_warped" in out:
+        w = out["rays_warped"]
+        valid = batch["adjacent"][spec.warp_offset]["valid"].to(w["color"].dtype)          # [B,V]
+        err = (w["color"] - w["target"]).abs().mean((2, 3, 4))
+        terms["vel"] = (err * valid).sum() / valid.sum().clamp_min(1.0)
+    if spec.w_vel_sparsity > 0 and "velocity" in out:
+        terms["vel_sparsity"] = out["velocity"].abs().mean()
+    uv = rays["uv"]
+    B, V, P = uv.shape[:3]
+    if spec.use_photometric and "adjacent" in out:
+        offs = [o for o in spec.offsets if o in out["adjacent"]]
+        src = torch.stack([out["adjacent"][o]["images"] for o in offs], 2).flatten(0, 1)      # [BV,S,3,H,W]
+        K_src = torch.stack([out["adjacent"][o]["K"] for o in offs], 2).flatten(0, 1)
+        T = torch.stack([batch["adjacent"][o]["T_camadj_cam"] for o in offs], 2).flatten(0, 1)
+        valid = torch.stack([batch["adjacent"][o]["valid"] for o in offs], 2).flatten(0, 1)
+        depth = expected_depth(rays["depth"], rays["alpha"]).clamp(spec.near, spec.far).flatten(0, 1)
+        terms["pc"], _ = photometric_patch_loss(rays["target"].flatten(0, 1), uv.flatten(0, 1), src, depth,
+                                                rays["alpha"][..., 4].flatten(0, 1), out["K_render"].flatten(0, 1),
+                                                K_src, T, valid, spec.ssim_weight, spec.pc_alpha_threshold)
+    if spec.w_smooth > 0:
+        disp = 1.0 / expected_depth(rays["depth"], rays["alpha"]).clamp(spec.near, spec.far)       # [B,V,P,9]
+        disp = disp / disp.mean((2, 3), keepdim=True)  # Monodepth2 normalises by the mean disparity (per image)
+        terms["smooth"] = patch_smoothness(disp, rays["target"])
+    if spec.w_lidar_depth > 0:
+        lid = batch["lidar_depth"].to(rays["depth"].dtype)                                     # [B,V,H,W]
+        b = torch.arange(B)[:, None, None, None]
+        v = torch.arange(V)[None, :, None, None]
+        target = lid[b, v, uv[..., 1], uv[..., 0]]                                              # [B,V,P,9]
+        hit = target > 0
+        depth = rays["depth"] + (1 - rays["alpha"]).clamp_min(0) * spec.far
+        terms["lidar_depth"] = ((depth - target).abs() * hit).sum() / hit.sum().clamp_min(1)
+    return terms
+
+
 def pretrain_losses(spec: PretrainLossSpec, batch: dict, out: dict, diagnostics: dict | None = None) -> dict:
-    """Scalar terms and the total. ``out`` is VisionPAD.forward's output (never modified); ``diagnostics``, when
-    given, receives per-pixel maps for pictures: ``pc_error [B,V,1,H,W]``, the photometric residual."""
+    """Scalar terms and the total. ``out`` is VisionPAD.forward's output, or VolumePAD's (``rays``: the
+    volume arm's terms, :func:`ray_losses`), never modified; ``diagnostics``, when given, receives per-pixel maps for
+    pictures: ``pc_error [B,V,1,H,W]``, the photometric residual."""
+    if "rays" in out:
+        terms = ray_losses(spec, batch, out)
+        weights = spec.weights()
+        return {"total": sum(weights[k] * v for k, v in terms.items() if weights[k] != 0), **terms}
     terms = {}
     terms["img"] = (out["color"] - out["target"]).abs().mean()
     if "warped_color" in out:

@@ -125,31 +125,58 @@ class VisionPAD(VolumeEncoder):
         """Velocity -> per-camera backward warp -> decoder (frozen for this path) -> render camera v of the
         adjacent frame. Only the velocity head receives gradients from what this returns, unless
         ``warp_spec.isolated`` is False (the public code's behaviour)."""
-        warp, grid = self.warp_spec, self.spec
-        adj = batch["adjacent"][warp.offset]
-        iso = warp.isolated
-        vol = volume.detach() if iso else volume
-        velocity = self.velocity_head(vol)                                   # [B,2,X,Y,Z]
-        B, V = adj["T_global_ego"].shape[:2]
-        frozen = {**{n: p.detach() if iso else p for n, p in self.decoder.named_parameters()},
+        w = warp_to_adjacent(self, volume, batch, T_global_ref)
+        frozen = {**{n: p.detach() if w.isolated else p for n, p in self.decoder.named_parameters()},
                   **dict(self.decoder.named_buffers())}
-        # Target frames: each camera's own adjacent image (its ego pose and time: V warps), or one warp to the
-        # first camera's adjacent image with every camera placed in that frame through its own ego pose.
-        groups = [[v] for v in range(V)] if warp.per_camera else [list(range(V))]
-        G, first = len(groups), [g[0] for g in groups]
-        Tg_tgt = adj["T_global_ego"][:, first]                                          # [B,G,4,4]
-        T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ Tg_tgt.double()).float()
-        dt = (adj["timestamp_us"][:, first] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,G]
-        warped = warp_volume(vol.repeat_interleave(G, 0), velocity.repeat_interleave(G, 0), T_ref_tgt.flatten(0, 1),
-                             dt.flatten(), grid.grid_min, grid.grid_max)                # [B*G,C,X,Y,Z]
-        gs = functional_call(self.decoder, frozen, (warped,))
+        gs = functional_call(self.decoder, frozen, (w.volumes,))
+        B, V = w.adj["T_global_ego"].shape[:2]
         colors = [[None] * V for _ in range(B)]
-        for b in range(B):
-            for gi, g in enumerate(groups):
-                T_tgt_cam = reference_poses(adj["T_global_ego"][b:b + 1, g], adj["T_ego_cam"][b:b + 1, g],
-                                            Tg_tgt[b:b + 1, gi])[0]                     # [len(g),4,4]
-                rendered = self.render(gs, b * G + gi, invert_rigid(T_tgt_cam), K_adj_r[b, g]).color
-                for k, v in enumerate(g):
-                    colors[b][v] = rendered[k]
+        for b, gi, g, T_tgt_cam in w.cameras():
+            rendered = self.render(gs, b * len(w.groups) + gi, invert_rigid(T_tgt_cam), K_adj_r[b, g]).color
+            for k, v in enumerate(g):
+                colors[b][v] = rendered[k]
         warped_color = torch.stack([torch.stack(c) for c in colors]).permute(0, 1, 4, 2, 3)  # [B,V,3,H,W]
-        return {"velocity": velocity, "warped_color": warped_color}
+        return {"velocity": w.velocity, "warped_color": warped_color}
+
+
+@dataclass
+class Warped:
+    """The volume warped to the adjacent frame ``warp_spec.offset`` (:func:`warp_to_adjacent`)."""
+
+    velocity: torch.Tensor     # [B, 2, X, Y, Z]
+    volumes: torch.Tensor      # [B*G, C, X, Y, Z]: batch element b's warp to camera group g at b*G + g
+    groups: list               # G lists of cameras sharing one target frame
+    T_global_tgt: torch.Tensor  # [B, G, 4, 4] each group's target ego pose
+    adj: dict                  # the batch's adjacent frame
+    isolated: bool
+
+    def cameras(self):
+        """(b, g, cameras of group g, T_tgt_cam [len(g), 4, 4]) for every batch element and group."""
+        B = self.T_global_tgt.shape[0]
+        for b in range(B):
+            for gi, g in enumerate(self.groups):
+                T = reference_poses(self.adj["T_global_ego"][b:b + 1, g], self.adj["T_ego_cam"][b:b + 1, g],
+                                    self.T_global_tgt[b:b + 1, gi])[0]
+                yield b, gi, g, T
+
+
+def warp_to_adjacent(model, volume, batch, T_global_ref) -> Warped:
+    """The velocity head's per-voxel velocity and the backward warp of the volume to each camera group's adjacent
+    ego frame and time (both pre-training arms render from it). With ``warp_spec.isolated`` the volume is detached:
+    the warp loss reaches the velocity head only."""
+    warp, grid = model.warp_spec, model.spec
+    adj = batch["adjacent"][warp.offset]
+    iso = warp.isolated
+    vol = volume.detach() if iso else volume
+    velocity = model.velocity_head(vol)                                  # [B,2,X,Y,Z]
+    V = adj["T_global_ego"].shape[1]
+    # Target frames: each camera's own adjacent image (its ego pose and time: V warps), or one warp to the
+    # first camera's adjacent image with every camera placed in that frame through its own ego pose.
+    groups = [[v] for v in range(V)] if warp.per_camera else [list(range(V))]
+    G, first = len(groups), [g[0] for g in groups]
+    Tg_tgt = adj["T_global_ego"][:, first]                                          # [B,G,4,4]
+    T_ref_tgt = (invert_rigid(T_global_ref.double())[:, None] @ Tg_tgt.double()).float()
+    dt = (adj["timestamp_us"][:, first] - batch["timestamp_us"][:, :1]).double().div(1e6).float()  # [B,G]
+    warped = warp_volume(vol.repeat_interleave(G, 0), velocity.repeat_interleave(G, 0), T_ref_tgt.flatten(0, 1),
+                         dt.flatten(), grid.grid_min, grid.grid_max)                # [B*G,C,X,Y,Z]
+    return Warped(velocity, warped, groups, Tg_tgt, adj, iso)

@@ -139,3 +139,54 @@ def rasterize_with(means, quats, scales, opacities, colors, viewmats, Ks, width,
     stages = _torch_impl.torch_stages(CHUNKS[chunk_backward], _torch_impl.CHUNK_BUCKETS if tile_buckets else ())
     return _torch_impl.run_stages(stages, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near,
                                   far, backgrounds, tile_size, chunk)
+
+
+def volume_render_loop(sdf: torch.Tensor,    # [R, n] SDF at the section points
+                       color: torch.Tensor,  # [R, n - 1, 3] interval colours
+                       t: torch.Tensor,      # [R, n] section points (depth along the ray)
+                       inv_s: float):
+    """``render.volume``'s compositing, one ray and one interval at a time with scalar tensor arithmetic (no
+    cumprod, no broadcasting): NeuS's interval opacity from the sigmoid of the SDF at its two ends, front-to-back
+    transmittance, colour over black, depth at the interval's midpoint. Returns color [R, 3], depth [R], alpha [R]."""
+    from visionpad.render.volume import NEUS_EPS
+
+    cols, deps, accs = [], [], []
+    for r in range(sdf.shape[0]):
+        trans = torch.ones((), dtype=sdf.dtype)
+        c = torch.zeros(3, dtype=sdf.dtype)
+        z = torch.zeros((), dtype=sdf.dtype)
+        a = torch.zeros((), dtype=sdf.dtype)
+        for i in range(sdf.shape[1] - 1):
+            p0 = 1 / (1 + torch.exp(-sdf[r, i] * inv_s))
+            p1 = 1 / (1 + torch.exp(-sdf[r, i + 1] * inv_s))
+            alpha = torch.clamp((p0 - p1 + NEUS_EPS) / (p0 + NEUS_EPS), 0.0, 1.0)
+            w = alpha * trans
+            c = c + w * color[r, i]
+            z = z + w * (t[r, i] + t[r, i + 1]) / 2
+            a = a + w
+            trans = trans * (1 - alpha)
+        cols.append(c)
+        deps.append(z)
+        accs.append(a)
+    return torch.stack(cols), torch.stack(deps), torch.stack(accs)
+
+
+def trilinear_loop(volume: torch.Tensor, pts: torch.Tensor, lo, hi) -> torch.Tensor:
+    """Features [P, C] of ``volume`` [C, X, Y, Z] at ``pts`` [P, 3] (metres; voxel i's centre at
+    lo + (i + 0.5) size, zero outside the grid): the 8 neighbouring centres weighted one point at a time."""
+    C, X, Y, Z = volume.shape
+    dims = (X, Y, Z)
+    out = []
+    for p in pts:
+        f = torch.zeros(C, dtype=volume.dtype)
+        g = [(float(p[a]) - lo[a]) / ((hi[a] - lo[a]) / dims[a]) - 0.5 for a in range(3)]  # continuous voxel index
+        base = [int(torch.floor(torch.tensor(x))) for x in g]
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    i, j, k = base[0] + dx, base[1] + dy, base[2] + dz
+                    w = ((1 - abs(g[0] - i)) * (1 - abs(g[1] - j)) * (1 - abs(g[2] - k)))
+                    if 0 <= i < X and 0 <= j < Y and 0 <= k < Z:
+                        f = f + w * volume[:, i, j, k]
+        out.append(f)
+    return torch.stack(out)

@@ -5,6 +5,7 @@ devkit's splits (``nuscenes.utils.splits``), a dataroot's own ``<version>/splits
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 from visionpad.shards.errors import SplitError
@@ -13,6 +14,28 @@ from visionpad.shards.index import read_index
 # the devkit's (train split, val split) for each version it defines them for
 SPLITS_OF_VERSION = {"v1.0-mini": ("mini_train", "mini_val"), "v1.0-trainval": ("train", "val")}
 ALL_SCENES = "all"
+HOLDOUT = "holdout"  # the train scenes a run holds out of training for checkpoint selection (config holdout_scenes)
+_REGISTERED: dict = {}  # split name -> (scene names, the devkit split they are a part of)
+
+
+@contextmanager
+def registered_split(name: str, names, parent: str | None):
+    """Within the block, ``name`` is a split of ``names`` (a part of the devkit split ``parent``): the datasets and
+    evaluations resolve it like a devkit split (validation on a run's held-out train scenes)."""
+    before = _REGISTERED.get(name)
+    _REGISTERED[name] = (frozenset(names), parent)
+    try:
+        yield
+    finally:
+        if before is None:
+            _REGISTERED.pop(name, None)
+        else:
+            _REGISTERED[name] = before
+
+
+def registered_parent(name: str) -> str | None:
+    """The devkit split a registered split is a part of (None: ``name`` is not registered)."""
+    return _REGISTERED[name][1] if name in _REGISTERED else None
 
 
 def resolve_split(split: str | None, dataroot: str | None = None, version: str | None = None) -> set[str] | None:
@@ -20,6 +43,8 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
     ``<version>/splits.json``; None for no split (every scene). SplitError naming both sources otherwise."""
     if split is None:
         return None
+    if split in _REGISTERED:
+        return set(_REGISTERED[split][0])
     from nuscenes.utils.splits import create_splits_scenes
 
     splits = create_splits_scenes(verbose=False)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import atomic_write_json, sha256_file
+from visionpad.io_utils import atomic_write_json, cache_root, sha256_file
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
@@ -20,7 +20,7 @@ MODES = ("sha256", "size", "none")
 
 
 def _cache_path() -> Path:
-    return Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad")) / "verified.json"
+    return cache_root() / "verified.json"
 
 
 _VERIFIED: dict = {}      # this process's verdicts: real path -> [size, mtime_ns, sha256]

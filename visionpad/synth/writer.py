@@ -22,7 +22,10 @@ import numpy as np
 
 from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from visionpad.geometry.camera import scale_K
-from visionpad.geometry.poses import pose_matrix_np, rotmat_to_quat_np, quat_to_rotmat_np, yaw_quat
+from kornia.geometry.conversions import rotation_matrix_to_quaternion
+import torch
+
+from visionpad.geometry.poses import pose_matrices_np, rotmat_to_quat_np, quat_to_rotmat_np, yaw_quat
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json
 from visionpad.occupancy.classes import FREE
 from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
@@ -98,6 +101,38 @@ class SynthOptions:
     side_streets: float = 0.5    # share of the scenes with a side street (every scene with cross_traffic has one)
     map_expansion: bool = True   # write maps/expansion/<location>.json (nuScenes map expansion v1.3)
     workers: int = 1
+    placeholder: bool = False    # metadata scale only: every table as usual, but no pixels rendered (one shared
+                                 # placeholder JPEG and LIDAR_TOP file, hard-linked under every filename; no
+                                 # visionpad_gt, no Occ3D labels; see PLACEHOLDER_LIDAR_PTS)
+
+
+PLACEHOLDER_LIDAR_PTS = 1      # num_lidar_pts of an annotation in a placeholder world (not a count: the devkit's
+                               # detection eval drops boxes with 0 points, and no points are cast)
+PLACEHOLDER_DIR = "visionpad_gt/placeholder"
+
+
+def placeholder_files(root: Path, width: int, height: int) -> dict[str, Path]:
+    """The shared placeholder files of a placeholder world: {".jpg": a mid-grey width x height JPEG, ".pcd.bin": a
+    LIDAR_TOP scan of 64 points on a 10 m ring}; written once, every blob file is a hard link to one of them."""
+    d = root / PLACEHOLDER_DIR
+    d.mkdir(parents=True, exist_ok=True)
+    jpg = cv2.imencode(".jpg", np.full((height, width, 3), 128, np.uint8))[1].tobytes()
+    a = np.linspace(-np.pi, np.pi, 64, endpoint=False)
+    pts = np.stack([10 * np.cos(a), 10 * np.sin(a), np.zeros_like(a), np.full_like(a, 15.0), np.zeros_like(a)], 1)
+    out = {".jpg": d / f"camera_{width}x{height}.jpg", ".pcd.bin": d / "lidar.pcd.bin"}
+    for ext, data in ((".jpg", jpg), (".pcd.bin", pts.astype(np.float32).tobytes())):
+        if not out[ext].exists() or out[ext].read_bytes() != data:
+            atomic_write_bytes(out[ext], data)
+    return out
+
+
+def _link(src: Path, dst: Path) -> None:
+    """``dst`` as a hard link to ``src`` (a copy where the file system has no hard links)."""
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        dst.write_bytes(src.read_bytes())
 
 
 def token(seed: int, *parts) -> str:
@@ -116,8 +151,9 @@ def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) 
     if version.endswith("trainval"):
         if n < 2:
             raise ValueError(f"a v1.0-trainval world needs at least 2 scenes (one train, one val), got {n}")
-        n_val = min(n - 1, max(1, int(round(val_fraction * n))))
         vals = list(mini_val) + [s for s in val if s not in mini_val]
+        # the devkit's val split has 150 names: a world as large as trainval (850) takes all of them
+        n_val = min(n - 1, max(1, int(round(val_fraction * n))), len(vals))
         return vals[:n_val] + list(train)[: n - n_val]
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
@@ -149,9 +185,20 @@ def _pose_record(tok: str, T: np.ndarray, ts: int | None = None) -> dict:
     return rec
 
 
-def _ego_T(scene: world.Scene, t: float) -> np.ndarray:
-    xy, yaw = scene.ego_pose(t)
-    return pose_matrix_np([xy[0], xy[1], 0.0], yaw_quat(yaw))
+def _ego_poses(scene: world.Scene, tsecs) -> tuple[np.ndarray, np.ndarray]:
+    """(T_global_ego [N, 4, 4], its (w, x, y, z) [N, 4]) at scene times ``tsecs``: one batched kornia call each way
+    (the same values as one call per pose; the per-call overhead was most of a placeholder world's cost)."""
+    poses = [scene.ego_pose(t) for t in tsecs]
+    T = pose_matrices_np([[xy[0], xy[1], 0.0] for xy, _ in poses], [yaw_quat(yaw) for _, yaw in poses])
+    if not len(T):
+        return T, np.zeros((0, 4))
+    q = rotation_matrix_to_quaternion(torch.as_tensor(T[:, :3, :3]))
+    return T, torch.where(q[:, :1] >= 0, q, -q).numpy()
+
+
+def _ego_record(tok: str, T: np.ndarray, q: np.ndarray, ts: int) -> dict:
+    return {"token": tok, "translation": [float(x) for x in T[:3, 3]], "rotation": [float(x) for x in q],
+            "timestamp": int(ts)}
 
 
 def _pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -297,17 +344,31 @@ def _build_scene(args):
         return toks
 
     gt_dir = synth_gt.gt_root(root)
+    blank = placeholder_files(root, opt.width, opt.height) if opt.placeholder else None
+    made_dirs: set = set()
+
+    def blob_path(rec) -> Path:
+        p = root / rec["filename"]
+        if p.parent not in made_dirs:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            made_dirs.add(p.parent)
+        return p
     # LIDAR_TOP at 20 Hz, key frame every 10th tick.
     lidar_frames = [(t0 + k * rig.LIDAR_PERIOD_US, k, k % ticks_per_sample == 0, ".pcd.bin") for k in range(n_ticks)]
     lidar_toks = write_sd(LIDAR_CHANNEL, lidar_frames, "pcd", 0, 0)
     key_hits = {}
-    for tok_, (ts, k, key, _), rec in zip(lidar_toks, lidar_frames, rows["sample_data"][-n_ticks:]):
+    lidar_T, lidar_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in lidar_frames])
+    for tok_, (ts, k, key, _), rec, T_ge, q in zip(lidar_toks, lidar_frames, rows["sample_data"][-n_ticks:], lidar_T,
+                                                   lidar_q):
         tsec = (ts - t0) / 1e6
-        T_ge = _ego_T(scene, tsec)
-        rows["ego_pose"].append(_pose_record(tok_, T_ge, ts))
+        rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
+        if blank:
+            _link(blank[".pcd.bin"], blob_path(rec))
+            if key:
+                key_hits[k // ticks_per_sample] = np.full(len(scene.kind), PLACEHOLDER_LIDAR_PTS)
+            continue
         pts, hit = _render_lidar(scene, tsec, T_ge @ calib[LIDAR_CHANNEL][1])
-        (root / rec["filename"]).parent.mkdir(parents=True, exist_ok=True)
-        (root / rec["filename"]).write_bytes(pts.tobytes())
+        blob_path(rec).write_bytes(pts.tobytes())
         if key:
             key_hits[k // ticks_per_sample] = np.bincount(hit[hit >= 0], minlength=len(scene.kind))
             labels, vel = world.occupancy(scene, tsec, T_ge, opt.occ_min, opt.occ_max, opt.occ_voxel)
@@ -330,13 +391,15 @@ def _build_scene(args):
         toks = write_sd(ch, frames, "jpg", opt.width, opt.height)
         recs = rows["sample_data"][-len(frames):]
         cs_tok, T_ec, K = calib[ch]
-        for tok_, (ts, _, _, _), rec in zip(toks, frames, recs):
+        cam_T, cam_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in frames])
+        for tok_, (ts, _, _, _), rec, T_ge, q in zip(toks, frames, recs, cam_T, cam_q):
             tsec = (ts - t0) / 1e6
-            T_ge = _ego_T(scene, tsec)
-            rows["ego_pose"].append(_pose_record(tok_, T_ge, ts))
+            rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
+            if blank:
+                _link(blank[".jpg"], blob_path(rec))
+                continue
             jpg, depth, vel, obj = _render_camera(scene, tsec, T_ge @ T_ec, K, opt)
-            (root / rec["filename"]).parent.mkdir(parents=True, exist_ok=True)
-            (root / rec["filename"]).write_bytes(jpg)
+            blob_path(rec).write_bytes(jpg)
             with open(gt_dir / "images" / f"{tok_}.npz", "wb") as f:
                 np.savez_compressed(f, depth=depth, velocity=vel, object=obj)
     # Annotations at key frames, tracked per object.

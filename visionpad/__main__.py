@@ -1,0 +1,7 @@
+"""``python -m visionpad``: the same CLI as the ``visionpad`` command."""
+
+import sys
+
+from visionpad.cli.main import main
+
+sys.exit(main())
