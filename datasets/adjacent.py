@@ -31,6 +31,9 @@ W x H (the model's input and render sizes) and its ``K`` scaled to match; None d
 ``source``: a shard folder or a URI (``s3://bucket/prefix``); a remote source with ``cache_dir`` (default
 ``$VISIONPAD_SHARD_CACHE``) is downloaded once into it and read locally from then on (``ShardSource``).
 
+``exclude_scenes``: scene names left out before the subset is drawn (a run's held-out train scenes,
+``train.build.holdout_names``); part of the saved loader state's identity.
+
 Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
 current frame in place of the neighbour (``dt_s`` 0, identity transforms). Pairs never cross scenes.

@@ -34,6 +34,7 @@ from visionpad.train.evaluate import evaluate
 from visionpad.shards.splits import default_splits
 from visionpad.io_utils import cached_json
 from visionpad.train.pretrain import run_pretrain
+from visionpad.train.recipe import NonFiniteError
 
 VARIANTS = {
     "A (3DGS decoder only)": ["opacity_filter=false", "use_velocity=false", "use_photometric=false"],
@@ -48,11 +49,9 @@ INPUT_VARIANTS = {
     "full + CS (3 input frames)": ["input_frames=3"],
     f"full + C+L (w_lidar_depth={LIDAR_WEIGHT})": [f"w_lidar_depth={LIDAR_WEIGHT}"],
 }
-RENDERER_VARIANTS = {  # --renderers: the paper's Table 7 (renderers) and Table 5 (Gaussian primitives), each row one
-    # pre-training config (the data-efficiency experiment's recipe: DEMO_RECIPE, its loss preset)
-    "UniPAD-style volume rendering, image only (T7 22.3/18.3)": [
-        "decoder=volume", "use_velocity=false", "use_photometric=false", "w_smooth=0"],
-    "volume + voxel velocity + photometric (T7 25.6/23.3)": ["decoder=volume"],
+RENDERER_VARIANTS = {  # --renderers: the paper's Table 5 (Gaussian primitives) and Table 7 (renderers), each row one
+    # pre-training config (the data-efficiency experiment's recipe: DEMO_RECIPE, its loss preset); the volume rows
+    # last (12x the cost per step)
     "VisionPAD Gaussians (T7 27.3/26.5; T5 offsets s=0.25, scale [0.1,0.5])": [],
     "absolute means (T5 26.8/25.9)": ["gs_mean=absolute"],
     "offsets s=0.5 (T5 27.2/26.5)": ["offset_scale=0.5"],
@@ -60,6 +59,9 @@ RENDERER_VARIANTS = {  # --renderers: the paper's Table 7 (renderers) and Table 
     "scale [0.2,0.8] (T5 26.8/26.1)": ["scale_min=0.2", "scale_max=0.8"],
     "fixed identity rotation (T5 27.2/26.7)": ["gs_rotation=fixed"],
     "2 Gaussians per anchor (T5 NDS -0.1)": ["gs_per_anchor=2"],
+    "UniPAD-style volume rendering, image only (T7 22.3/18.3)": [
+        "decoder=volume", "use_velocity=false", "use_photometric=false", "w_smooth=0"],
+    "volume + voxel velocity + photometric (T7 25.6/23.3)": ["decoder=volume"],
 }
 SHARED_GRADIENT_VARIANTS = {  # --downstream only: L_vel reaches the volume and the decoder
     "C' (C, vel_isolated=false)": ["use_photometric=false", "vel_isolated=false"],
@@ -111,15 +113,18 @@ def main():
                                                     f"schedule_steps={a.steps}", f"seed={seed}", "preview_every=0"],
                                   loss_preset=a.loss_preset)
                 t = time.time()
-                run_pretrain(cfg, a.shards, str(out / tag), resume=(out / tag / "checkpoints" / "last.pt").exists(),
-                             overwrite=True)
+                try:
+                    run_pretrain(cfg, a.shards, str(out / tag),
+                                 resume=(out / tag / "checkpoints" / "last.pt").exists(), overwrite=True)
+                except NonFiniteError as e:  # a variant that diverges is a result: recorded, the sweep goes on
+                    return {"diverged": str(e)}
                 res = evaluate(out / tag / "checkpoints" / "last.pt", a.shards, split=val_split)
                 res["train_seconds"] = time.time() - t
                 return res
 
             if a.pretrain_seed is None or seed == seeds[0]:
                 rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
-            if a.downstream:
+            if a.downstream and "diverged" not in rows.get(name, [{}])[0]:
                 def detection(seed=seed, tag=tag, dtag=dtag):
                     from visionpad.train.evaluate_detection import evaluate_detection
                     from visionpad.train.finetune import run_finetune
@@ -147,6 +152,9 @@ def main():
           "| vel EPE static m/s | s per pre-training step (incl. its val evaluation) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():
+        if "diverged" in rs[0]:
+            print(f"| {name} | diverged: {rs[0]['diverged']} |")
+            continue
         g = lambda f: ms([f(r) for r in rs])
         print(f"| {name} | {g(lambda r: r['depth_lidar']['metric']['abs_rel'])} | "
               f"{g(lambda r: r.get('depth_exact', {}).get('metric', {}).get('abs_rel'))} | "
