@@ -122,6 +122,23 @@ def flattened(curve: list, steps: int, tol: float) -> bool:
     return len(tail) >= 2 and max(tail) - min(tail) < tol
 
 
+def converge_overrides(steps: int, eval_every: int, patience: int, holdout: int) -> list[str]:
+    """The fine-tune keys of schedule=converge: a long fixed budget (cosine over it), validated every ``eval_every``
+    steps on ``holdout`` train scenes held out of the fine-tune (best.pt chosen on them), early stopping."""
+    return [f"max_steps={steps}", f"schedule_steps={steps}", f"eval_every={eval_every}", "eval_split=holdout",
+            f"holdout_scenes={holdout}", f"early_stop_patience={patience}"]
+
+
+def converge_record(task: str, cfg, shards: str, run_dir: Path, summary: dict) -> dict:
+    """What a converged run reports beside its val metrics: the held-out curve, the chosen step (best.pt), whether
+    it stopped early and whether its curve flattened (CONVERGED_TOL), and the held-out scenes."""
+    curve = validation_curve(Path(run_dir) / "metrics.jsonl", VALIDATORS[task].metric)
+    best = load_checkpoint(Path(run_dir) / "checkpoints" / "best.pt")
+    return {"best_step": int(best["step"]), "stopped_early": summary["stopped_early"], "val_curve": curve,
+            "converged": flattened(curve, summary["steps"], CONVERGED_TOL[task]),
+            "holdout": build.holdout_names(cfg, shards)}
+
+
 # arm -> the ``init`` name its runs carry (gs keeps "pretrained": the runs of earlier experiments stay valid)
 ARMS = {"gs": "pretrained", "volume": "volume", "scratch": "scratch"}
 ARM_LABEL = {"pretrained": "gs (VisionPAD pre-training)", "volume": "volume (UniPAD-style pre-training)",
@@ -199,9 +216,8 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                 sched = [f"epochs={opt.epochs}"] if opt.schedule == "epochs" else [f"max_steps={opt.steps}",
                                                                                   f"schedule_steps={opt.steps}"]
                 if converge:
-                    sched = [f"max_steps={opt.converge_steps}", f"schedule_steps={opt.converge_steps}",
-                             f"eval_every={opt.converge_eval_every}", "eval_split=holdout",
-                             f"holdout_scenes={opt.holdout_scenes}", f"early_stop_patience={opt.converge_patience}"]
+                    sched = converge_overrides(opt.converge_steps, opt.converge_eval_every, opt.converge_patience,
+                                               opt.holdout_scenes)
                 cfg = make_config("cpu-tiny", [*DEMO_RECIPE, f"task={opt.task}",
                                                f"init={checkpoints.get(init, 'scratch')}",
                                                f"subset={frac}", f"seed={seed}", "train_split=train", "preview_every=0",
@@ -216,12 +232,7 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
                     # converge: the checkpoint the held-out scenes chose; scored on the val split it never saw
                     ck = rd / "checkpoints" / ("best.pt" if converge else "last.pt")
                     r = EVALUATE[opt.task](ck, str(shards), "val", pictures=2)
-                    extra = {}
-                    if converge:
-                        curve = validation_curve(rd / "metrics.jsonl", VALIDATORS[opt.task].metric)
-                        extra = {"best_step": int(load_checkpoint(ck)["step"]), "stopped_early": s["stopped_early"],
-                                 "val_curve": curve, "converged": flattened(curve, s["steps"], CONVERGED_TOL[opt.task]),
-                                 "holdout": build.holdout_names(cfg, str(shards))}
+                    extra = converge_record(opt.task, cfg, str(shards), rd, s) if converge else {}
                     return {"steps": s["steps"], "train_s": train_s, **{k: r[k] for k, _ in VIEWS[opt.task]},
                             "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"], **extra}
 
@@ -388,7 +399,9 @@ def write_report(res: dict, path: Path) -> None:
              f"Arms: {', '.join(ARM_LABEL[ARMS[a]] for a in o.get('arms', ('gs', 'scratch')))}.",
              f"Fine-tuning: {sched}; seeds {list(o['seeds'])}; overrides {list(o['finetune_overrides'])}.",
              f"Time: data {res['timing_s']['data_s']:.0f} s, pre-training {res['timing_s']['pretrain_s']:.0f} s, "
-             f"fine-tuning + evaluation {res['timing_s']['finetune_s']:.0f} s.", "",
+             f"fine-tuning + evaluation {res['timing_s']['finetune_s']:.0f} s (this invocation; finished pieces are "
+             f"kept, not re-run). Fine-tune training summed over the runs as they ran: "
+             f"{sum(r.get('train_s', 0.0) for r in res['runs']):.0f} s.", "",
              f"## {' and '.join(HEADLINE[task])} vs label fraction", "", f"![{HEADLINE[task][0]} vs labels]({png})", ""]
     if o["schedule"] == "converge":
         lines += ["## Held-out validation curves", "", "![validation curves](validation_curves.png)", ""]

@@ -4,6 +4,7 @@ rendered depth and, with --downstream F, by detection NDS/mAP after fine-tuning 
   python -m benchmarks.studies.ablation --shards S [--steps 150 --seeds 0,1,2 --out runs/ablation]
   python -m benchmarks.studies.ablation --shards S --downstream 0.25 [--finetune-epochs 3]   # + detection
   python -m benchmarks.studies.ablation --shards S --inputs [--downstream 0.25]   # the paper's CS and C+L rows
+  python -m benchmarks.studies.ablation --shards S --downstream 0.25 --converge   # fine-tunes run to convergence
 
 Each variant is pre-trained on the train scenes of the shards' version (mini_train / train) with the
 same data and seeds, then evaluated on the held-out val scenes (mini_val / val). --downstream F then
@@ -34,6 +35,7 @@ from visionpad.train.evaluate import evaluate
 from visionpad.shards.splits import default_splits
 from visionpad.io_utils import cached_json
 from visionpad.train.pretrain import run_pretrain
+from visionpad.train.data_efficiency import ExperimentOptions, converge_overrides, converge_record
 from visionpad.train.recipe import NonFiniteError
 
 VARIANTS = {
@@ -82,6 +84,14 @@ def main():
     ap.add_argument("--renderers", action="store_true",
                     help="the paper's renderer comparison (Table 7: UniPAD-style volume rendering vs Gaussians) and "
                          "Gaussian-primitive variants (Table 5), with the data-efficiency experiment's recipe")
+    ap.add_argument("--converge", action="store_true",
+                    help="--downstream fine-tunes to convergence (the data-efficiency experiment's --schedule converge: "
+                         "up to --converge-steps, validated on held-out train scenes, best.pt scored on val) instead of "
+                         "--finetune-epochs")
+    ap.add_argument("--converge-steps", type=int, default=ExperimentOptions.converge_steps)
+    ap.add_argument("--variants", default=None,
+                    help="comma-separated row numbers (0 = the first row of the chosen table) to run, e.g. to split a "
+                         "sweep between processes (default: every row)")
     ap.add_argument("--pretrain-seed", type=int, default=None,
                     help="pre-train each variant once with this seed and fine-tune it with every --seeds seed "
                          "(default: one pre-training per seed)")
@@ -100,13 +110,16 @@ def main():
     else:
         variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
     rows, det_rows = {}, {}
+    chosen = None if a.variants is None else {int(i) for i in a.variants.split(",")}
     for name, ov in variants.items():
+        if chosen is not None and list(variants).index(name) not in chosen:
+            continue
         for seed in seeds:
             pseed = seed if a.pretrain_seed is None else a.pretrain_seed
             tag = (f"inputs{list(variants).index(name)}_s{pseed}" if a.inputs
                    else f"renderers{list(variants).index(name)}_s{pseed}" if a.renderers
                    else f"{name.split()[0].replace(chr(39), 'p')}_s{pseed}")
-            dtag = tag if a.pretrain_seed is None else f"{tag}_ft{seed}"
+            dtag = (tag if a.pretrain_seed is None else f"{tag}_ft{seed}") + ("_conv" if a.converge else "")
 
             def pretrain_and_depth(ov=ov, seed=pseed, tag=tag):
                 cfg = make_config("cpu-tiny", recipe + ov + [f"train_split={train_split}", f"max_steps={a.steps}",
@@ -131,14 +144,18 @@ def main():
 
                     rd = out / f"{dtag}_det{a.downstream:g}"
                     frames = [x for x in ov if x.startswith("input_frames=")]  # the encoder's inputs carry over
+                    e = ExperimentOptions
+                    sched = (converge_overrides(a.converge_steps, e.converge_eval_every, e.converge_patience,
+                                                e.holdout_scenes) if a.converge else [f"epochs={a.finetune_epochs}"])
                     cfg = make_config("cpu-tiny", frames + ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
                                                    f"subset={a.downstream}", f"seed={seed}", f"train_split={train_split}",
-                                                   f"epochs={a.finetune_epochs}", "preview_every=0", "bev_rot_deg=10",
-                                                   "bev_flip=true"])
-                    run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
-                                 overwrite=True)
-                    r = evaluate_detection(rd / "checkpoints" / "last.pt", a.shards, val_split, pictures=0)
-                    return {"official": r["official"], "clipped": r["clipped"]}
+                                                   *sched, "preview_every=0", "bev_rot_deg=10", "bev_flip=true"])
+                    s = run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
+                                     overwrite=True)
+                    ck = rd / "checkpoints" / ("best.pt" if a.converge else "last.pt")
+                    r = evaluate_detection(ck, a.shards, val_split, pictures=0)
+                    extra = {"steps": s["steps"], **converge_record("detection", cfg, a.shards, rd, s)} if a.converge else {}
+                    return {"official": r["official"], "clipped": r["clipped"], **extra}
 
                 det_rows.setdefault(name, []).append(cached_json(out / f"{dtag}_det{a.downstream:g}.json", detection))
 
@@ -165,14 +182,19 @@ def main():
     if zero:
         print(f"\nzero-velocity baseline EPE on moving voxels: {np.mean(zero):.3f} m/s")
     if det_rows:
-        print(f"\nDetection after fine-tuning with {a.downstream:g} of the labelled {train_split} scenes, "
-              f"{a.finetune_epochs} epochs, scored on {val_split} (devkit; ranges clipped to the grid / as defined):\n")
-        print("| model | NDS clipped | mAP clipped | NDS official | mAP official |")
-        print("|---|---|---|---|---|")
+        how = (f"to convergence (up to {a.converge_steps} steps, best.pt chosen on {ExperimentOptions.holdout_scenes} "
+               f"held-out {train_split} scenes)" if a.converge else f"{a.finetune_epochs} epochs")
+        print(f"\nDetection after fine-tuning with {a.downstream:g} of the labelled {train_split} scenes, {how}, "
+              f"scored on {val_split} (devkit; ranges clipped to the grid / as defined):\n")
+        print("| model | NDS clipped | mAP clipped | NDS official | mAP official | mAOE clipped rad |"
+              + (" chosen step / steps run, converged |" if a.converge else ""))
+        print("|---|---|---|---|---|---|" + ("---|" if a.converge else ""))
         for name, rs in det_rows.items():
             g = lambda k, m: ms([r[k][m] for r in rs])
+            conv = (" " + ", ".join(f"{r['best_step']}/{r['steps']}{'' if r['converged'] else ' (not flat)'}"
+                                    for r in rs) + " |") if a.converge else ""
             print(f"| {name} | {g('clipped', 'nds')} | {g('clipped', 'map')} | {g('official', 'nds')} | "
-                  f"{g('official', 'map')} |")
+                  f"{g('official', 'map')} | {ms([r['clipped']['tp_errors']['orient_err'] for r in rs])} |" + conv)
 
 
 if __name__ == "__main__":

@@ -109,6 +109,34 @@ def test_every_gaussian_filtered_out_is_a_skipped_step_not_a_crash(shards, tmp_p
     assert (tmp_path / "r" / "checkpoints" / "last.pt").exists()
 
 
+def test_collapse_watch_warns_once_after_patience_steps_without_a_covered_pixel(caplog):
+    from visionpad.train.tasks.pretrain import CollapseWatch
+
+    w = CollapseWatch(patience=3)
+    with caplog.at_level("WARNING"):
+        fired = [w.update(c) for c in (0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0)]
+    assert fired == [False] * 5 + [True] + [False] * 6  # the covered step resets the count; one warning per run
+    assert sum("collapsed to empty space" in r.message for r in caplog.records) == 1
+
+
+def test_coverage_is_logged_and_an_empty_render_is_reported(shards, tmp_path, monkeypatch, caplog):
+    """Every step logs the render's coverage; nothing rendered (every Gaussian filtered out) is coverage 0, and
+    EMPTY_PATIENCE such steps in a row give the collapse warning."""
+    from visionpad.train.tasks import pretrain as task
+
+    with caplog.at_level("WARNING"):
+        run_pretrain(cfg_for(3), str(shards), str(tmp_path / "ok"))
+    assert not any("collapsed" in r.message for r in caplog.records)
+    cov = [json.loads(line)["coverage"] for line in (tmp_path / "ok" / "metrics.jsonl").read_text().splitlines()]
+    assert len(cov) == 3 and all(0 <= c <= 1 for c in cov) and max(cov) > 0
+    monkeypatch.setattr(task, "EMPTY_PATIENCE", 2)
+    with caplog.at_level("WARNING"), pytest.raises(NonFiniteError):
+        run_pretrain(cfg_for(6, ["opacity_init_bias=-20", "nonfinite_patience=3"]), str(shards), str(tmp_path / "r"))
+    rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["coverage"] for r in rows] == [0.0, 0.0]
+    assert sum("collapsed to empty space" in r.message for r in caplog.records) == 1
+
+
 def test_pretrain_with_lidar_depth_trains_the_term(shards, tmp_path):
     from visionpad.train.pretrain import run_pretrain
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
@@ -14,6 +15,33 @@ from .. import build
 from ..checkpoint import load_checkpoint
 from ..previews import write_preview
 from .base import Task
+
+logger = logging.getLogger(__name__)
+# The render's coverage: the share of rendered pixels whose opacity passes pc_alpha_threshold (the photometric term's
+# own mask). No pixel covered for EMPTY_PATIENCE steps in a row means the scene representation has collapsed to empty
+# space, and no term has a gradient out of it (NeuS's opacity saturates for an SDF positive along every ray; a
+# Gaussian's tanh opacity is cut at 0). Measured on world 2 as steps whose photometric term was 0 (its mask empty):
+# healthy runs of both arms had at most 2 in a row; the volume arm with velocity and photometric terms on a 200-step
+# schedule had 167 from step 34 on (black renders), the absolute-means Gaussians 50 from step 42 before diverging.
+EMPTY_PATIENCE = 20
+
+
+class CollapseWatch:
+    """Counts steps in a row in which no rendered pixel is covered; warns once when they reach ``patience``."""
+
+    def __init__(self, patience: int | None = None):
+        self.patience, self.in_row, self.warned = patience or EMPTY_PATIENCE, 0, False
+
+    def update(self, coverage: float) -> bool:
+        """True on the step the warning is given."""
+        self.in_row = self.in_row + 1 if coverage <= 0 else 0
+        if self.in_row >= self.patience and not self.warned:
+            self.warned = True
+            logger.warning("no rendered pixel has been covered (opacity above pc_alpha_threshold) for %d steps in a "
+                           "row: the scene representation has collapsed to empty space and no loss term can bring it "
+                           "back; start again (another seed, a longer warm-up or a lower lr)", self.in_row)
+            return True
+        return False
 
 
 class PretrainTask(Task):
@@ -39,11 +67,15 @@ class PretrainTask(Task):
     def setup(self, cfg, model, dataset, device):
         super().setup(cfg, model, dataset, device)
         self.loss_spec = build.loss_spec(cfg)
+        self.watch = CollapseWatch()
 
     def losses(self, net, batch):
         o = net(batch)
         diag = {}
         L = pretrain_losses(self.loss_spec, batch, o, diag)
+        alpha = (o["rays"]["alpha"] if "rays" in o else o["alpha"]).detach()   # [B,V,P,9] rays or [B,V,1,H,W]
+        L["coverage"] = (alpha > self.loss_spec.pc_alpha_threshold).float().mean()   # logged, not a loss term
+        self.watch.update(float(L["coverage"]))
         return L, {**o, **diag}
 
     def preview(self, path, batch, outputs):
