@@ -110,7 +110,14 @@ def main():
     else:
         variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
     rows, det_rows = {}, {}
-    chosen = None if a.variants is None else {int(i) for i in a.variants.split(",")}
+    chosen = None
+    if a.variants is not None:
+        try:
+            chosen = {int(i) for i in a.variants.split(",")}
+        except ValueError:
+            chosen = {-1}
+        if not chosen <= set(range(len(variants))):
+            ap.error(f"--variants: comma-separated row numbers 0-{len(variants) - 1} expected, got {a.variants!r}")
     for name, ov in variants.items():
         if chosen is not None and list(variants).index(name) not in chosen:
             continue
