@@ -110,21 +110,17 @@ def main():
     else:
         variants = {**VARIANTS, **(SHARED_GRADIENT_VARIANTS if a.downstream else {})}
     rows, det_rows = {}, {}
-    chosen = None
-    if a.variants is not None:
-        try:
-            chosen = {int(i) for i in a.variants.split(",")}
-        except ValueError:
-            chosen = {-1}
-        if not chosen <= set(range(len(variants))):
-            ap.error(f"--variants: comma-separated row numbers 0-{len(variants) - 1} expected, got {a.variants!r}")
-    for name, ov in variants.items():
-        if chosen is not None and list(variants).index(name) not in chosen:
+    numbers = [str(i) for i in range(len(variants))]
+    chosen = numbers if a.variants is None else a.variants.split(",")
+    if not set(chosen) <= set(numbers):
+        ap.error(f"--variants: comma-separated row numbers 0-{len(variants) - 1} expected, got {a.variants!r}")
+    for row, (name, ov) in enumerate(variants.items()):
+        if str(row) not in chosen:
             continue
         for seed in seeds:
             pseed = seed if a.pretrain_seed is None else a.pretrain_seed
-            tag = (f"inputs{list(variants).index(name)}_s{pseed}" if a.inputs
-                   else f"renderers{list(variants).index(name)}_s{pseed}" if a.renderers
+            tag = (f"inputs{row}_s{pseed}" if a.inputs
+                   else f"renderers{row}_s{pseed}" if a.renderers
                    else f"{name.split()[0].replace(chr(39), 'p')}_s{pseed}")
             dtag = (tag if a.pretrain_seed is None else f"{tag}_ft{seed}") + ("_conv" if a.converge else "")
 

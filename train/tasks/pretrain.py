@@ -18,7 +18,7 @@ from .base import Task
 
 logger = logging.getLogger(__name__)
 # The render's coverage: the share of rendered pixels whose opacity passes pc_alpha_threshold (the photometric term's
-# own mask). No pixel covered for EMPTY_PATIENCE steps in a row means the scene representation has collapsed to empty
+# own mask). No pixel covered for EMPTY_PATIENCE batches in a row means the scene representation has collapsed to empty
 # space, and no term has a gradient out of it (NeuS's opacity saturates for an SDF positive along every ray; a
 # Gaussian's tanh opacity is cut at 0). Measured on world 2 as steps whose photometric term was 0 (its mask empty):
 # healthy runs of both arms had at most 2 in a row; the volume arm with velocity and photometric terms on a 200-step
@@ -27,17 +27,18 @@ EMPTY_PATIENCE = 20
 
 
 class CollapseWatch:
-    """Counts steps in a row in which no rendered pixel is covered; warns once when they reach ``patience``."""
+    """Counts batches in a row in which no rendered pixel is covered (one per step without gradient accumulation);
+    warns once when they reach ``patience``."""
 
     def __init__(self, patience: int | None = None):
         self.patience, self.in_row, self.warned = patience or EMPTY_PATIENCE, 0, False
 
     def update(self, coverage: float) -> bool:
-        """True on the step the warning is given."""
+        """True on the batch the warning is given."""
         self.in_row = self.in_row + 1 if coverage <= 0 else 0
         if self.in_row >= self.patience and not self.warned:
             self.warned = True
-            logger.warning("no rendered pixel has been covered (opacity above pc_alpha_threshold) for %d steps in a "
+            logger.warning("no rendered pixel has been covered (opacity above pc_alpha_threshold) for %d batches in a "
                            "row: the scene representation has collapsed to empty space and no loss term can bring it "
                            "back; start again (another seed, a longer warm-up or a lower lr)", self.in_row)
             return True
