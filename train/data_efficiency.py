@@ -410,28 +410,38 @@ def write_report(res: dict, path: Path) -> None:
         for metric in HEADLINE[task]:
             lines += verdicts(res, key, metric)
         lines.append("")
-        if task == "detection":
-            lines += [f"Per-class AP ({label.split(' (')[0]}; mean over seeds; classes with ground truth):", "",
+        if task in ("detection", "occupancy"):
+            what = "AP" if task == "detection" else "IoU"
+            lines += [f"Per-class {what} ({label.split(' (')[0]}; mean over seeds; classes with ground truth):", "",
                       *class_table(res, key), ""]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
 
 
 def class_table(res: dict, key: str) -> list[str]:
-    """Detection: the devkit's AP per class, mean over seeds per (fraction, arm), and the orientation error
-    (is heading learned?)."""
+    """Per class, mean over seeds per (fraction, arm): detection the devkit's AP and the orientation error (is
+    heading learned?); occupancy the Occ3D IoU of every class with ground truth (are objects learned, or only the
+    ground?) and the geometry IoU."""
     groups: dict = {}
     for r in res["runs"]:
         m = r[key]
-        if "ap_per_class" in m:
+        if "ap_per_class" in m or "iou_per_class" in m:
             groups.setdefault((r["fraction"], r["init"]), []).append(m)
     if not groups:
         return []
-    present = [c for c in next(iter(groups.values()))[0].get("classes_present", [])] or \
-        sorted(next(iter(groups.values()))[0]["ap_per_class"])
+    first = next(iter(groups.values()))[0]
+    occupancy = "iou_per_class" in first
+    if occupancy:  # a class absent from the val ground truth has IoU None: named by the report, not tabled
+        per, last_col = "iou_per_class", "IoU_geo"
+        present = [c for c, v in first[per].items() if v is not None]
+    else:
+        per, last_col = "ap_per_class", "mAOE rad"
+        present = first.get("classes_present", []) or sorted(first[per])
     order = list(ARM_LABEL)
-    lines = ["| labels | init | " + " | ".join(present) + " | mAOE rad |", "|---|---|" + "---|" * (len(present) + 1)]
+    lines = ["| labels | init | " + " | ".join(present) + f" | {last_col} |",
+             "|---|---|" + "---|" * (len(present) + 1)]
     for (frac, init), ms in sorted(groups.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
-        aps = [f"{np.mean([m['ap_per_class'][c] for m in ms]):.3f}" for c in present]
-        aoe = np.mean([m["tp_errors"]["orient_err"] for m in ms])
-        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(aps) + f" | {aoe:.2f} |")
+        vals = [f"{np.mean([m[per][c] for m in ms]):.3f}" for c in present]
+        last = (f"{np.mean([m['geometry_iou'] for m in ms]):.3f}" if occupancy
+                else f"{np.mean([m['tp_errors']['orient_err'] for m in ms]):.2f}")
+        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(vals) + f" | {last} |")
     return lines

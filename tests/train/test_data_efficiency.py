@@ -145,3 +145,18 @@ def test_per_class_table_averages_the_devkit_ap_over_seeds():
     t = class_table({"runs": runs}, "clipped")
     assert t[0] == "| labels | init | car | mAOE rad |"
     assert t[2] == "| 0.5 | gs (VisionPAD pre-training) | 0.300 | 1.50 |" and t[3].startswith("| 0.5 | scratch | 0.100")
+
+
+def test_per_class_table_for_occupancy_averages_the_iou_of_classes_with_ground_truth():
+    from visionpad.train.data_efficiency import class_table
+
+    runs = []
+    for init, cars in (("pretrained", (0.1, 0.3)), ("scratch", (0.0, 0.0))):
+        for s, car in enumerate(cars):
+            m = {"iou_per_class": {"car": car, "terrain": 0.5 + s / 10, "vegetation": None},
+                 "geometry_iou": 0.4 + s / 10}
+            runs.append({"fraction": 0.25, "init": init, "seed": s, "model_grid": m})
+    t = class_table({"runs": runs}, "model_grid")
+    assert t[0] == "| labels | init | car | terrain | IoU_geo |"  # vegetation (no ground truth) is left out
+    assert t[2] == "| 0.25 | gs (VisionPAD pre-training) | 0.200 | 0.550 | 0.450 |"
+    assert t[3] == "| 0.25 | scratch | 0.000 | 0.550 | 0.450 |"
