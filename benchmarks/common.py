@@ -22,7 +22,7 @@ from visionpad.synth import rig
 
 
 def machine() -> str:
-    from visionpad.train.report import machine_description
+    from visionpad.machine import machine_description
 
     return f"{machine_description()}, threads {torch.get_num_threads()}"
 

@@ -121,7 +121,7 @@ def durable_write(nbytes: int) -> float:
 
 
 def prep_no_fsync(root: Path, shard_mb: float) -> float:
-    import visionpad.prep.streaming as streaming
+    import visionpad.prep.hashing_sink as streaming
 
     real = os.fsync, streaming._datasync
     os.fsync = streaming._datasync = lambda fd: None

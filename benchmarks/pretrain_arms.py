@@ -28,7 +28,7 @@ from visionpad.config import make_config
 from visionpad.datasets import StreamingLoader
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.train import build
-from visionpad.train.demo import DEMO_LOSS_PRESET, DEMO_RECIPE
+from visionpad.train.demo_recipe import DEMO_LOSS_PRESET, DEMO_RECIPE
 
 arm, shards, steps, extra = sys.argv[1], sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])
 cfg = make_config("cpu-tiny", [*DEMO_RECIPE, f"decoder={arm}", *extra], loss_preset=DEMO_LOSS_PRESET)

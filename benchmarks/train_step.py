@@ -29,6 +29,7 @@ from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, StreamingLoa
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.train import build
 from visionpad.train.recipe import to_device
+from visionpad.train.tasks import fresh_model
 
 
 def batches(ds, dev):
@@ -102,7 +103,7 @@ def one(preset, shards, steps):
 def _head_and_losses(task, cfg, model, dev):
     """(head(volume) -> outputs, losses(outputs, batch) -> dict) of a fine-tune task."""
     if task == "map":
-        from visionpad.losses.map import map_losses
+        from visionpad.map.loss import map_losses
 
         return model.map_head, lambda out, b: map_losses(out, b["map"]["masks"], b["map"]["in_grid"],
                                                          cfg.map_focal_gamma, cfg.w_map)
@@ -113,15 +114,15 @@ def _head_and_losses(task, cfg, model, dev):
 
 
 def one_finetune(preset, shards, steps, task="detection"):
-    from visionpad.train.tasks import TASKS
+    from visionpad.train.tasks import get_task
 
     cfg = make_config(preset, [f"task={task}", "init=scratch", "bev_flip=true", "bev_rot_deg=10"])
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
-    model = build.model(cfg).to(dev).train()
+    model = fresh_model(cfg).to(dev).train()
     head, task_losses = _head_and_losses(task, cfg, model, dev)
-    ds = build.dataset(cfg, shards, "train", fields=TASKS[task](shards).dataset_fields(cfg), verify="none")
+    ds = build.dataset(cfg, shards, "train", fields=get_task(task).dataset_fields(cfg), verify="none")
     times = {k: [] for k in ("data", "encoder", "head", "losses", "backward", "total")}
     base = rss_mb()
     it = batches(ds, dev)

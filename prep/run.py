@@ -149,31 +149,24 @@ def _reusable(out: Path, name: str, spec: str) -> dict | None:
 EXECUTORS = ("local", "ray")
 
 
-def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
-    """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish. ``write``: the function
-    that writes one shard (``shard_writer.write_shard``; the tests inject worker faults through it)."""
-    t0 = time.time()
-    if opt.executor not in EXECUTORS:
-        raise PrepError(f"--executor must be one of {', '.join(EXECUTORS)}, got {opt.executor!r}")
-    try:
-        out_fs, out_root, out_local = store.filesystem(opt.out)
-    except ShardError as e:
-        raise PrepError(f"--out: {e}") from None
-    dataroot = Path(opt.dataroot).resolve()
-    nusc = load_nuscenes(str(dataroot), opt.version)
-    scenes = scan(nusc, opt.split)
-    sizes = _preflight(dataroot, scenes)
-    occ_missing = []
-    if opt.occ_root:
-        occ_root = resolve_occ_root(opt.occ_root)
-        occ_missing = _attach_occupancy(scenes, occ_root)
-        n_kf = sum(len(sc.keyframes) for sc in scenes)
-        if occ_missing and opt.strict:
-            raise PrepError(f"--strict: {len(occ_missing)} of {n_kf} key frame(s) have no labels.npz under {occ_root}, "
-                            f"first: {occ_missing[0]['expected']}")
-        if occ_missing:
-            logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
-                           n_kf, occ_root, OCC_MISSING_NAME)
+def _occupancy_labels(opt: PrepOptions, scenes) -> list[dict]:
+    """Attach the Occ3D labels of ``--occ-root`` to the key frames; the key frames without one (fatal with --strict)."""
+    if not opt.occ_root:
+        return []
+    occ_root = resolve_occ_root(opt.occ_root)
+    occ_missing = _attach_occupancy(scenes, occ_root)
+    n_kf = sum(len(sc.keyframes) for sc in scenes)
+    if occ_missing and opt.strict:
+        raise PrepError(f"--strict: {len(occ_missing)} of {n_kf} key frame(s) have no labels.npz under {occ_root}, "
+                        f"first: {occ_missing[0]['expected']}")
+    if occ_missing:
+        logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
+                       n_kf, occ_root, OCC_MISSING_NAME)
+    return occ_missing
+
+
+def _map_expansion(opt: PrepOptions, scenes, dataroot: Path) -> tuple[dict, list[dict]]:
+    """Attach the map expansion to the key frames: (maps by location, key frames without one; fatal with --strict)."""
     maps, map_missing = _attach_maps(scenes, dataroot)
     if map_missing:
         files = sorted({m["expected"] for m in map_missing})
@@ -182,6 +175,11 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
                             f"{', '.join(files)})")
         logger.warning("%d key frame(s) have no map expansion (missing %s; listed in %s): the map task cannot use "
                        "them", len(map_missing), ", ".join(files), MAP_MISSING_NAME)
+    return maps, map_missing
+
+
+def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
+    """The local folder the shards are written to (``--out`` itself, or the staging folder of an object store)."""
     out = Path(out_root) if out_local else Path(opt.staging or default_staging(str(opt.out)))
     if not out_local:
         logger.info("staging %s in %s before upload", opt.out, out)
@@ -191,6 +189,11 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     stale = remove_stale_tmp(out)
     if stale:
         logger.info("removed %d temp file(s) left by an interrupted run", stale)
+    return out
+
+
+def _jobs(opt: PrepOptions, scenes, sizes, maps: dict, out: Path, dataroot: Path) -> tuple[list[dict], list[dict]]:
+    """(shards to write, records of the shards already written with the same content, verified and kept)."""
     fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode}
     jobs, reused = [], []
     for i, group in enumerate(_plan(scenes, sizes, opt.shard_size_mb * 2**20)):
@@ -208,14 +211,11 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
                      "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps})
     if reused:
         logger.info("resuming: %d shard(s) verified and kept, %d to write", len(reused), len(jobs))
-    results = list(reused)
+    return jobs, reused
 
-    def finish(res):
-        atomic_write_json(out / f"{res['name']}.done.json", res)
-        results.append(res)
-        if progress:
-            progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
 
+def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish) -> None:
+    """Every job through ``write``: on Ray, in a process pool, or here; ``finish(result)`` as each one ends."""
     if opt.executor == "ray" and jobs:
         from .ray_executor import run_on_ray
 
@@ -228,16 +228,12 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     else:
         for job in jobs:
             finish(write(job))
-    results.sort(key=lambda r: r["name"])
-    rejected = [r for res in results for r in res["rejected"]]
-    if rejected and opt.strict:
-        raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
-    atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
-    atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
-    atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in map_missing).encode())
+
+
+def _index(opt: PrepOptions, dataroot: Path, scenes, results, rejected, occ_missing, maps, map_missing) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
-    index = ShardIndex(
+    return ShardIndex(
         source=Source(str(dataroot), opt.version, opt.split),
         options={k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers", "executor",
                                                                    "ray_address")},
@@ -251,18 +247,60 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
                     tuple(sorted({m["expected"] for m in map_missing})),
                     sum(res.get("map_keyframes", 0) for res in results), len(map_missing)),
         shards=shards)
+
+
+def _publish(opt: PrepOptions, out: Path, out_fs, out_root: str, index: ShardIndex):
+    """Upload the staged shards of an object-store ``--out`` (index last) and remove the staging folder."""
+    try:
+        published = publish(out, out_fs, out_root, index)
+    except (ShardError, OSError) as e:
+        raise PrepError(f"--out {opt.out}: upload failed ({e}); the staged shards in {out} are kept, and a "
+                        "re-run resumes the upload") from None
+    shutil.rmtree(out)
+    return published
+
+
+def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
+    """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish. ``write``: the function
+    that writes one shard (``shard_writer.write_shard``; the tests inject worker faults through it)."""
+    t0 = time.time()
+    if opt.executor not in EXECUTORS:
+        raise PrepError(f"--executor must be one of {', '.join(EXECUTORS)}, got {opt.executor!r}")
+    try:
+        out_fs, out_root, out_local = store.filesystem(opt.out)
+    except ShardError as e:
+        raise PrepError(f"--out: {e}") from None
+    dataroot = Path(opt.dataroot).resolve()
+    nusc = load_nuscenes(str(dataroot), opt.version)
+    scenes = scan(nusc, opt.split)
+    sizes = _preflight(dataroot, scenes)
+    occ_missing = _occupancy_labels(opt, scenes)
+    maps, map_missing = _map_expansion(opt, scenes, dataroot)
+    out = _output_folder(opt, out_root, out_local)
+    jobs, reused = _jobs(opt, scenes, sizes, maps, out, dataroot)
+    results = list(reused)
+
+    def finish(res):
+        atomic_write_json(out / f"{res['name']}.done.json", res)
+        results.append(res)
+        if progress:
+            progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
+
+    _write_shards(opt, jobs, write, finish)
+    results.sort(key=lambda r: r["name"])
+    rejected = [r for res in results for r in res["rejected"]]
+    if rejected and opt.strict:
+        raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
+    atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
+    atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
+    atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in map_missing).encode())
+    index = _index(opt, dataroot, scenes, results, rejected, occ_missing, maps, map_missing)
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:
         logger.info("removed %d shard file(s) of an earlier prep that the new index does not list", stale)
-    published = None
-    if not out_local:
-        try:
-            published = publish(out, out_fs, out_root, index)
-        except (ShardError, OSError) as e:
-            raise PrepError(f"--out {opt.out}: upload failed ({e}); the staged shards in {out} are kept, and a "
-                            "re-run resumes the upload") from None
-        shutil.rmtree(out)
+    published = None if out_local else _publish(opt, out, out_fs, out_root, index)
+    shards = index.shards
     summary = {"scenes": len(scenes), "shards": len(shards), "images": index.num_images,
                "keyframes": index.num_keyframes, "rejected": len(rejected), "bytes": sum(s.nbytes() for s in shards),
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),

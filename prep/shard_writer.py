@@ -25,7 +25,7 @@ from visionpad.shards import schema
 
 from . import jpeg
 from .errors import PrepError
-from .streaming import Arena, HashingSink, will_need
+from .hashing_sink import Arena, HashingSink, will_need
 
 ARENAS = 2                    # batches in flight: one written and hashed while the next is read (3 measured no faster)
 WILLNEED_BATCHES = 3          # batches announced to the kernel ahead of the one being read

@@ -1,5 +1,7 @@
 """The flat config: presets, overrides, one range check per key, renamed keys."""
 
+import dataclasses
+
 import pytest
 
 from visionpad.config import ConfigError, make_config
@@ -67,3 +69,43 @@ def test_a_saved_config_of_the_earlier_keys_reads_into_the_current_ones():
         config_from_dict({k: v for k, v in now.items() if k != "w_pc"})
     with pytest.raises(ConfigError, match=r"unknown keys \['nope'\]"):
         config_from_dict({**now, "nope": 1})
+
+
+def test_every_key_declares_its_section_and_meaning_and_the_docs_page_is_generated_from_them():
+    from pathlib import Path
+
+    from visionpad.config import Config
+    from visionpad.config_doc import markdown
+
+    for f in dataclasses.fields(Config):
+        assert f.metadata["section"] and f.metadata["doc"], f.name
+    page = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+    assert page.read_text() == markdown() + "\n", "regenerate: python -m visionpad.config_doc > docs/configuration.md"
+
+
+def test_the_choices_declared_by_the_config_are_the_ones_the_packages_accept():
+    from visionpad import config
+    from visionpad.map.canvas import CANVASES, parse_canvas
+    from visionpad.model import gaussian_decoder as gd
+    from visionpad.render.constants import BACKENDS
+
+    assert config.RASTER_BACKENDS == BACKENDS and config.MAP_CANVASES == tuple(CANVASES)
+    assert config.MAX_PER_ANCHOR == gd.MAX_PER_ANCHOR
+    declared = {f.name: f.metadata["choices"] for f in dataclasses.fields(config.Config)}
+    assert declared["gs_mean"] == gd.MEANS and declared["gs_scale"] == gd.SCALES and declared["gs_rotation"] == gd.ROTATIONS
+    for text in ("bevfusion", "uniad", "25:0.25", "10:0.5"):  # what the config accepts, the map package parses
+        config.make_config("cpu-tiny", [f"map_canvas={text}"])
+        parse_canvas(text)
+
+
+def test_typed_values_are_checked_like_overrides_and_overrides_win():
+    from visionpad.config import ConfigError, make_config
+
+    cfg = make_config("cpu-tiny", ["seed=3"], values={"seed": 1, "bev_rot_deg": 10, "offsets": [-1, 2]})
+    assert cfg.seed == 3 and cfg.bev_rot_deg == 10.0 and isinstance(cfg.bev_rot_deg, float) and cfg.offsets == (-1, 2)
+    with pytest.raises(ConfigError, match="'seed' expects int"):
+        make_config("cpu-tiny", values={"seed": "1"})
+    with pytest.raises(ConfigError, match="must be"):
+        make_config("cpu-tiny", values={"subset": 2.0})
+    with pytest.raises(ConfigError, match="unknown config key 'sed'"):
+        make_config("cpu-tiny", values={"sed": 1})

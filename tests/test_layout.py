@@ -5,7 +5,7 @@
   (``visionpad.prep``), and neither does a loader worker that imports the dataset;
 * inside the folders that pyproject's ``package-dir`` maps under ``visionpad`` (``prep/``, ``datasets/``, ``train/``),
   imports of those packages are relative, so that tools reading imports from file paths can follow them;
-* the task names of the config, of the training recipes and of the CLI are one list.
+* the task names come from one registry (the folders of ``train/tasks``), which the CLI reads.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def _imports(name: str, path: Path) -> list[tuple[str, int]]:
 
 def test_the_module_list_is_the_package():
     assert "visionpad.shards.index" in MODULES and "visionpad.datasets.adjacent" in MODULES
-    assert "visionpad.train.tasks.detection" in MODULES and "visionpad.prep.run" in MODULES
+    assert "visionpad.train.tasks.detection.task" in MODULES and "visionpad.prep.run" in MODULES
 
 
 def test_no_import_cycle_including_function_level_imports():
@@ -124,10 +124,46 @@ def test_mapped_packages_import_each_other_relatively():
 
 
 def test_the_task_names_are_one_list():
-    from visionpad.cli.finetune import TASK_CHOICES
-    from visionpad.config import TASKS
-    from visionpad.train.build import MODELS
-    from visionpad.train.tasks import FINETUNE_TASKS
-    from visionpad.train.tasks import TASKS as RECIPES
+    """The registry (the folders of train/tasks) is the only list: the CLI's choices and help derive from it."""
+    from visionpad.cli.main import COMMANDS, build_parser
+    from visionpad.train.tasks import finetune_task_names, get_task, task_names
 
-    assert tuple(RECIPES) == TASKS == tuple(MODELS) and TASK_CHOICES == FINETUNE_TASKS
+    assert task_names() == ("pretrain", "detection", "map", "occupancy")
+    assert all(get_task(n).name == n for n in task_names())
+    assert finetune_task_names() == task_names()[1:]
+    finetune = build_parser("finetune")._subparsers._group_actions[0].choices["finetune"]
+    choices = next(a.choices for a in finetune._actions if a.dest == "task")
+    assert tuple(choices) == finetune_task_names()
+    assert all(n in COMMANDS["finetune"][1] for n in finetune_task_names())
+
+
+def test_no_function_of_the_package_is_80_lines_or_longer():
+    long = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 >= 80:
+                long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1})")
+    assert not long, long
+
+
+def test_the_cli_and_config_show_list_exactly_the_registered_tasks(capsys):
+    import pytest
+
+    from visionpad.cli.main import main
+    from visionpad.train.tasks import finetune_task_names, task_names
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    top = " ".join(capsys.readouterr().out.split())
+    assert f"fine-tune on a downstream task ({', '.join(finetune_task_names())})" in top
+    with pytest.raises(SystemExit):
+        main(["finetune", "--help"])
+    assert "{" + ",".join(finetune_task_names()) + "}" in capsys.readouterr().out
+    assert main(["config", "show"]) == 0
+    line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("task = "))
+    assert line.endswith(": " + " | ".join(task_names()))
+
+
+def test_the_config_imports_nothing_of_the_other_packages():
+    own = sorted(m for m, _ in _imports("visionpad.config", MODULES["visionpad.config"]))
+    assert own == ["visionpad.io_utils"], own

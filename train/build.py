@@ -1,16 +1,13 @@
-"""The one place a Config is read into the plain settings of the modules, losses and datasets (nothing below the
-recipes holds a Config): :func:`encoder_spec` and the models of each task, :func:`loss_spec`, and
-:func:`dataset` (the dataset of a training run, an evaluation, a render or a preview)."""
+"""Where a Config is read into the plain settings of the shared modules, losses and datasets (nothing below the
+recipes holds a Config): :func:`encoder_spec` (every task's encoder), :func:`pretrain_model`, :func:`loss_spec`, and
+:func:`dataset` (the dataset of a training run, an evaluation, a render or a preview). A task's own head is built
+in its folder (``tasks/<task>/``) from :func:`encoder_spec`."""
 
 from __future__ import annotations
 
 from visionpad.config import Config, ConfigError
 from visionpad.losses.pretrain import PretrainLossSpec
-from visionpad.model.detector import Detector
-from visionpad.map.canvas import parse_canvas
 from visionpad.model.encoder import EncoderSpec
-from visionpad.model.map_model import MapModel
-from visionpad.model.occupancy import OccupancyModel
 from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSpec
 from visionpad.model.volume_pad import FieldSpec, VolumePAD
 from visionpad.shards.index import read_index
@@ -19,10 +16,6 @@ from visionpad.shards.splits import HOLDOUT, registered_split, resolve_split, re
 from ..datasets import AdjacentFrameDataset, AugmentConfig, LidarDepth
 from ..datasets.subsets import holdout_scenes
 
-# Config keys that fix the encoder's parameters or the meaning of its volume: a checkpoint's encoder loads only into
-# a model whose values of these are the same (``train.init``)
-ENCODER_FIELDS = ("backbone_depths", "backbone_dims", "feat_channels", "feat_stride", "input_size", "grid_min",
-                  "grid_max", "grid_dims", "voxel_channels", "vt_convs", "input_frames", "input_frame_stride")
 PURPOSES = ("train", "view", "evaluate")
 
 
@@ -44,26 +37,6 @@ def pretrain_model(cfg: Config) -> VisionPAD | VolumePAD:
                           cfg.opacity_filter, cfg.opacity_init_bias, cfg.gs_per_anchor, cfg.gs_mean,
                           cfg.gs_fixed_scale if cfg.gs_scale == "fixed" else None, cfg.gs_rotation == "fixed")
     return VisionPAD(encoder_spec(cfg), decoder, render, warp)
-
-
-def detector(cfg: Config) -> Detector:
-    return Detector(encoder_spec(cfg), cfg.det_hidden, cfg.det_top_k, cfg.w_det_heatmap, cfg.w_det_reg)
-
-
-def occupancy_model(cfg: Config) -> OccupancyModel:
-    return OccupancyModel(encoder_spec(cfg), cfg.occ_hidden)
-
-
-def map_model(cfg: Config) -> MapModel:
-    return MapModel(encoder_spec(cfg), parse_canvas(cfg.map_canvas), cfg.map_hidden)
-
-
-MODELS = {"pretrain": pretrain_model, "detection": detector, "occupancy": occupancy_model, "map": map_model}
-
-
-def model(cfg: Config):
-    """The model of ``cfg.task`` (weights from ``torch``'s current seed)."""
-    return MODELS[cfg.task](cfg)
 
 
 def loss_spec(cfg: Config) -> PretrainLossSpec:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass
@@ -12,20 +11,20 @@ import torch
 
 from visionpad.config import make_config
 from visionpad.io_utils import atomic_write_json
+from visionpad.machine import machine_description
 from visionpad.losses.pretrain import pretrain_losses
-from visionpad.synth import SynthOptions, generate
-from visionpad.synth import gt as synth_gt
-from visionpad.synth.writer import WORLD_VERSION
+from visionpad.synth import SynthOptions, generate, world_matches
 
 from ..datasets import StreamingLoader
 from ..prep import PrepOptions, run_prep
 from ..prep.run import format_summary
 from . import build
 from .checkpoint import save_checkpoint
-from .evaluate import evaluate, load_model
+from .tasks.pretrain.evaluation import evaluate, load_model
 from .pretrain import run_pretrain
-from .previews import compare_grids, preview_grid, write_png
-from .report import machine_description, plot_losses, write_report
+from .tasks.pretrain.pictures import compare_grids, preview_grid, write_png
+from .demo_recipe import DEMO_LOSS_PRESET, DEMO_RECIPE
+from .demo_report import plot_losses, write_report
 
 logger = logging.getLogger(__name__)
 
@@ -36,8 +35,6 @@ logger = logging.getLogger(__name__)
 # * no backbone-input masking: the paper's 32 px patches at 160x90 hide 30 % of each image in 4-5 blocks of 1/15 of
 #   the frame (at the paper's 1600x900 they are 1/1450), and from scratch in 1200 steps that costs depth: held-out
 #   AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (RESULTS.md).
-DEMO_LOSS_PRESET = "released-code"
-DEMO_RECIPE = ("mask_ratio=0",)
 
 
 @dataclass
@@ -53,21 +50,6 @@ class DemoOptions:
     workers: int = 2
     loss_preset: str = DEMO_LOSS_PRESET
     overrides: tuple = ()
-
-
-def _synth_done(root: Path, opt: SynthOptions) -> bool:
-    readme = synth_gt.readme_path(root)
-    if not readme.exists():
-        return False
-    saved_readme = json.loads(readme.read_text())
-    if saved_readme.get("world_version", 1) != WORLD_VERSION:  # the same options make another world now
-        return False
-    # an option added to SynthOptions after a world was written is absent from its README: its default (which
-    # reproduces what the earlier toolkit wrote) stands in
-    saved = {**json.loads(json.dumps(asdict(SynthOptions(out="")))), **saved_readme["options"]}
-    mine = json.loads(json.dumps(asdict(opt)))
-    same = lambda d: {k: v for k, v in d.items() if k not in ("workers", "out")}  # neither changes the world
-    return same(saved) == same(mine)
 
 
 class _NoBar:
@@ -118,7 +100,7 @@ def run_demo(opt: DemoOptions, on_stage=None, on_step=None, bar=None) -> dict:
     sopt = SynthOptions(out=str(root), scenes=opt.scenes, seconds=opt.seconds, width=opt.width, height=opt.height,
                         seed=opt.seed, cross_traffic=opt.cross_traffic, occ3d=False, workers=opt.workers)
     t0 = time.time()
-    if _synth_done(root, sopt):
+    if world_matches(root, sopt):
         stage(f"synth: reusing {root}")
         times["synth"] = None
     else:

@@ -17,11 +17,10 @@ from pathlib import Path
 
 import torch
 
-from visionpad.config import config_from_dict
+from visionpad.config import ENCODER_KEYS, config_from_dict
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, sha256_file, tmp_path_for
 from visionpad.model.encoder import ENCODER_PREFIXES
 
-from .build import ENCODER_FIELDS
 from .checkpoint import ResumeError, check_finite, load_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -79,7 +78,7 @@ def export_encoder(checkpoint, out) -> dict:
     data = ck.get("data") or {}
     card = {
         "format": CARD_FORMAT,
-        "encoder": {f: getattr(cfg, f) for f in ENCODER_FIELDS},
+        "encoder": {f: getattr(cfg, f) for f in ENCODER_KEYS},
         "preset": cfg.preset, "task": cfg.task,
         "training": {"steps": ck.get("step"), "seconds": ck.get("elapsed_s"), "seed": cfg.seed,
                      "loss_weights": {k: getattr(cfg, k) for k in LOSS_KEYS}, "loss_enabled": {

@@ -1,4 +1,4 @@
-"""``visionpad finetune``: the pre-trained encoder + a task head (``tasks``: detection, occupancy), trained on a
+"""``visionpad finetune``: the pre-trained encoder + the head of a downstream task of the registry (``tasks``), trained on a
 fixed, nested fraction of the labelled training scenes, on the shared recipe.
 
 The label fraction (config ``subset``, ``--labels``) is a scene subset chosen exactly as pre-training subsets are
@@ -12,11 +12,12 @@ from __future__ import annotations
 from visionpad.config import Config, ConfigError
 
 from .recipe import run_training
-from .tasks import FINETUNE_TASKS, TASKS
+from .tasks import check_config, finetune_task_names, get_task
 
 
 def run_finetune(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None,
                  overwrite: bool = False) -> dict:
-    if cfg.task not in FINETUNE_TASKS:
-        raise ConfigError(f"fine-tuning task {cfg.task!r} is not available (tasks: {', '.join(FINETUNE_TASKS)})")
-    return run_training(cfg, TASKS[cfg.task](shards), out, resume=resume, on_step=on_step, overwrite=overwrite)
+    if cfg.task not in finetune_task_names():
+        raise ConfigError(f"fine-tuning task {cfg.task!r} is not available (tasks: {', '.join(finetune_task_names())})")
+    check_config(cfg)
+    return run_training(cfg, get_task(cfg.task)(shards), out, resume=resume, on_step=on_step, overwrite=overwrite)

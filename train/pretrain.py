@@ -5,7 +5,7 @@ from __future__ import annotations
 from visionpad.config import Config
 
 from .recipe import run_training
-from .tasks import PretrainTask
+from .tasks.pretrain import TASK as PretrainTask
 
 
 def run_pretrain(cfg: Config, shards: str, out: str, resume: bool = False, on_step=None, init_checkpoint=None,

@@ -15,7 +15,7 @@ signal during the save changes nothing (the write is atomic either way). ``resum
 continues a folder's last.pt when it has one, else starts; a torchrun restart (``--max-restarts``) resumes that way.
 
 Validation (``eval_every``): every N steps and at the last one, rank 0 writes the model to RUN/validation/model.pt
-and scores it with the task's own evaluation (``train.validation``, the code ``visionpad evaluate`` runs) on a fixed set
+and scores it with the task's own evaluation (its ``validation_scores``: the code ``visionpad evaluate`` runs) on a fixed set
 of key frames (``eval_split``, ``eval_max_samples``); the ``val_*`` values join that step's metrics.jsonl line and
 TensorBoard, best.pt is then the best validated step (``Validator.metric`` and its direction) instead of the lowest
 smoothed training loss, and ``early_stop_patience`` validations without improvement end the run (last.pt written).
@@ -48,7 +48,6 @@ from .checkpoint import (ResumeError, check_compatible, check_finite, load_check
 from .optim import make_optimizer, make_scheduler
 from .run_folder import RunFolder, RunLocked
 from .tensorboard_log import TensorBoardLog
-from .validation import VALIDATORS
 
 logger = logging.getLogger(__name__)
 BEST_EMA = 0.9  # smoothing of the training loss that decides best.pt
@@ -332,63 +331,18 @@ class Recipe:
         use_amp = cfg.amp and (self.device.type == "cuda" or cfg.amp_on_cpu)
         autocast = torch.autocast(self.device.type, dtype=torch.bfloat16) if use_amp else nullcontext()
         self.model.train()
-        t_last, n_last, bad_in_row, record = time.time(), 0, 0, {}
+        self.t_last, self.n_last, self.bad_in_row, record = time.time(), 0, 0, {}
         previous = self._catch_signals()
         try:
             with open(folder.metrics, "a") if self.rank == 0 else nullcontext() as mfile, self.tb:
                 while self.step < self.total and not self.stopped_early:
-                    t_data = time.time()
-                    it = iter(self.loader)
-                    while self.step < self.total:
-                        micro = self._microbatches(it)
-                        if not micro:
-                            break  # the epoch ended
-                        t_fwd = time.time()
-                        finite, gnorm, terms, (batch, o) = self._step(micro, autocast)
-                        bad_in_row = 0 if finite else bad_in_row + 1
-                        if not finite:
-                            logger.warning("step %d: non-finite loss or gradient, or a loss without gradient (loss %s, "
-                                           "grad norm %s): step skipped", self.step, terms.get("total"), float(gnorm))
-                            if bad_in_row >= cfg.nonfinite_patience:
-                                self.save("last.pt")
-                                raise NonFiniteError(f"{bad_in_row} non-finite steps in a row at step {self.step}; "
-                                                     f"stopped. {folder.checkpoints / 'last.pt'} holds the last finite "
-                                                     "parameters")
-                        self.sched.step()
-                        self.step += 1
-                        n_last += sum(b["images"].shape[0] for b in micro) * self.world
-                        if finite:
-                            total = terms["total"]
-                            self.ema = total if self.ema is None else BEST_EMA * self.ema + (1 - BEST_EMA) * total
-                        record = {"step": self.step, "epoch": self.dataset.epoch, "lr": self.opt.param_groups[-1]["lr"],
-                                  **terms, "grad_norm": float(gnorm), "skipped": not finite,
-                                  "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd, "elapsed_s": self.elapsed(),
-                                  "world_size": self.world, "accumulation": self.accumulation}
-                        due = cfg.eval_every and (self.step % cfg.eval_every == 0 or self.step == self.total)
-                        if due and self.rank == 0:
-                            record.update(self._validate())
-                        if self.rank == 0:
-                            self._log(record, mfile, batch, o, t_last, n_last)
-                            if "samples_per_s" in record:
-                                t_last, n_last = time.time(), 0
-                        if self.on_step:
-                            self.on_step(self.step, self.total, record)
-                        self._stop_if_signalled()
-                        if due and _agree(cfg.early_stop_patience > 0 and
-                                          self.evals_since_best >= cfg.early_stop_patience, self.world, self.device,
-                                          any_rank=True):
-                            logger.info("early stop at step %d: %d validations without a better %s than %.4f",
-                                        self.step, self.evals_since_best, VALIDATORS[self.task.name].metric,
-                                        self.best_val)
-                            self.stopped_early = True
-                            break
-                        t_data = time.time()
+                    record = self._epoch(autocast, mfile) or record
                 self.save("last.pt")
             if self.rank == 0 and cfg.eval_every:  # the run's curves: its losses and, beside them, its validation
-                from .report import plot_losses
+                from .demo_report import plot_losses
 
                 plot_losses(folder.metrics, folder.root / "curves.png", f"{self.task.name}: losses (unweighted terms)",
-                            VALIDATORS[self.task.name].metric)
+                            self.task.validator.metric)
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
@@ -396,6 +350,67 @@ class Recipe:
         return {"steps": self.step, "final": record, "best_ema": self.best, "best_val": self.best_val,
                 "stopped_early": self.stopped_early, "out": str(folder.root),
                 "param_checksum": checksum, "elapsed_s": self.elapsed(), "resumed_from": self.resumed_from}
+
+    def _epoch(self, autocast, mfile) -> dict | None:
+        """Steps over one pass of the loader, up to the run's last step or an early stop; the last step's record
+        (None when the pass had no batch)."""
+        record, t_data = None, time.time()
+        it = iter(self.loader)
+        while self.step < self.total:
+            micro = self._microbatches(it)
+            if not micro:
+                break  # the epoch ended
+            record = self._train_step(micro, autocast, mfile, t_data)
+            if self.stopped_early:
+                break
+            t_data = time.time()
+        return record
+
+    def _train_step(self, micro, autocast, mfile, t_data: float) -> dict:
+        """One optimizer step over the micro-batches and its bookkeeping: the record, validation when due, rank 0's
+        logs, the step callback, preemption and early stopping."""
+        cfg = self.cfg
+        t_fwd = time.time()
+        finite, gnorm, terms, (batch, o) = self._step(micro, autocast)
+        self._count_nonfinite(finite, terms, gnorm)
+        self.sched.step()
+        self.step += 1
+        self.n_last += sum(b["images"].shape[0] for b in micro) * self.world
+        if finite:
+            total = terms["total"]
+            self.ema = total if self.ema is None else BEST_EMA * self.ema + (1 - BEST_EMA) * total
+        record = {"step": self.step, "epoch": self.dataset.epoch, "lr": self.opt.param_groups[-1]["lr"],
+                  **terms, "grad_norm": float(gnorm), "skipped": not finite,
+                  "data_s": t_fwd - t_data, "step_s": time.time() - t_fwd, "elapsed_s": self.elapsed(),
+                  "world_size": self.world, "accumulation": self.accumulation}
+        due = cfg.eval_every and (self.step % cfg.eval_every == 0 or self.step == self.total)
+        if due and self.rank == 0:
+            record.update(self._validate())
+        if self.rank == 0:
+            self._log(record, mfile, batch, o, self.t_last, self.n_last)
+            if "samples_per_s" in record:
+                self.t_last, self.n_last = time.time(), 0
+        if self.on_step:
+            self.on_step(self.step, self.total, record)
+        self._stop_if_signalled()
+        if due and _agree(cfg.early_stop_patience > 0 and self.evals_since_best >= cfg.early_stop_patience,
+                          self.world, self.device, any_rank=True):
+            logger.info("early stop at step %d: %d validations without a better %s than %.4f", self.step,
+                        self.evals_since_best, self.task.validator.metric, self.best_val)
+            self.stopped_early = True
+        return record
+
+    def _count_nonfinite(self, finite: bool, terms: dict, gnorm) -> None:
+        """A skipped step is counted; ``nonfinite_patience`` of them in a row stop the run (last.pt written first)."""
+        self.bad_in_row = 0 if finite else self.bad_in_row + 1
+        if finite:
+            return
+        logger.warning("step %d: non-finite loss or gradient, or a loss without gradient (loss %s, grad norm %s): "
+                       "step skipped", self.step, terms.get("total"), float(gnorm))
+        if self.bad_in_row >= self.cfg.nonfinite_patience:
+            self.save("last.pt")
+            raise NonFiniteError(f"{self.bad_in_row} non-finite steps in a row at step {self.step}; stopped. "
+                                 f"{self.folder.checkpoints / 'last.pt'} holds the last finite parameters")
 
     def _log(self, record, mfile, batch, o, t_last, n_last) -> None:
         """Rank 0's records of a step: metrics.jsonl, TensorBoard, a preview, last.pt and best.pt when due."""
@@ -426,13 +441,13 @@ class Recipe:
         vdir = self.folder.root / "validation"
         model_pt = vdir / "model.pt"  # outside RUN/checkpoints: evaluating it is not an evaluation of the run's files
         save_checkpoint(model_pt, {"model": self.model.state_dict(), "config": cfg.to_dict(), "step": self.step})
-        val = VALIDATORS[task.name]
+        val = task.validator
         split = cfg.eval_split or default_splits(task.shards)[1]
         n = val.default_samples if cfg.eval_max_samples == -1 else cfg.eval_max_samples
         rng = rng_state()  # the evaluation may draw random numbers; training goes on as without it
         try:  # it loads its own model from model_pt: the one being trained is not touched
             with build.holdout_split(cfg, task.shards) if split == HOLDOUT else nullcontext():
-                vals = val.score(model_pt, task.shards, split, n, vdir / "eval")
+                vals = task.validation_scores(model_pt, task.shards, split, n, vdir / "eval")
         finally:
             set_rng_state(rng)
         v = vals[val.metric]

@@ -15,7 +15,7 @@ from visionpad.render import covered_depth
 
 from ..datasets import StreamingLoader
 from . import build
-from .evaluate import MIN_COVERAGE_ALPHA, load_model
+from .tasks.pretrain.evaluation import MIN_COVERAGE_ALPHA, load_model
 
 
 @torch.no_grad()

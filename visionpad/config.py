@@ -4,10 +4,13 @@ Presets: ``paper`` (the paper's scale; GPU), ``light`` (a single-GPU scale), ``c
 (trains in minutes on 2 CPU cores, on the synthetic world). Loss-weight presets: ``paper``
 (0.5, 1, 1) and ``released-code`` (0.15, 0.1, 10), the weights of the public rebuttal code.
 
-The config is read in one place, ``visionpad.train.build``, which gives every module and loss the plain
-settings it uses; nothing below the training recipes holds a Config. Renamed keys keep working with a one-line
-notice (``RENAMED``); a config saved before a key existed reads it as the default that reproduces the earlier
-behaviour (``ADDED``), and nothing else is filled in.
+Every key is declared once, with :func:`key`: its default, its section, its meaning, its bounds and its check;
+``visionpad config show`` and docs/configuration.md are generated from those declarations (``config_doc``), and
+:func:`validate` applies them. The config is read in one place, ``visionpad.train.build`` (and each task's folder
+for its head), which gives every module and loss the plain settings it uses; nothing below the training recipes
+holds a Config. Renamed keys keep working with a one-line notice (``RENAMED``); a config saved before a key existed
+reads it as the value that reproduces the earlier behaviour (the key's ``absent``), and nothing else is filled in.
+This module imports nothing of the toolkit's other packages.
 """
 
 from __future__ import annotations
@@ -16,160 +19,338 @@ import ast
 import dataclasses
 import difflib
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
+from typing import Callable
 
 from visionpad.io_utils import atomic_write_json
-from visionpad.render.constants import BACKENDS as RASTER_BACKENDS
 
 logger = logging.getLogger(__name__)
 
+
+class ConfigError(ValueError):
+    pass
+
+
+# the sections of the configuration (config show and docs/configuration.md list the keys by section)
+RUN = "run"
+ENCODER = "encoder: image backbone (ConvNeXt, timm parameter names), neck, voxel grid and view transform (the first " \
+          "camera's ego frame)"
+DECODER = "pre-training decoder: the Gaussians (decoder=gaussian) or the volume-rendered field (decoder=volume)"
+RENDER = "rendering"
+VELOCITY = "velocity head and warp"
+LOSSES = "pre-training losses (research terms w_spatial, w_vel_sparsity are not the paper's: 0 is its objective)"
+SCHEDULE = "training schedule, data and logging"
+VALIDATION = "validation during training"
+FINETUNE = "fine-tuning (visionpad finetune; pre-training ignores these)"
+DETECTION = "detection head"
+OCCUPANCY = "occupancy head"
+MAP = "map segmentation head"
+SAME = object()   # ``absent``: a config saved before the key existed reads its default
+
+DECODERS = ("gaussian", "volume")  # the pre-training renderers (model.visionpad, model.volume_pad)
+# raster backends (visionpad.render.constants.BACKENDS, which dispatches them; a test keeps the two equal)
+RASTER_BACKENDS = ("auto", "torch", "cpp", "gsplat")
+# map canvases by name (visionpad.map.canvas.CANVASES; a test keeps the two equal) or HALF:CELL in metres
+MAP_CANVASES = ("bevfusion", "uniad")
+MAX_PER_ANCHOR = 4   # gs_per_anchor: the paper's Table 5 tries 1-4 (model.gaussian_decoder.MAX_PER_ANCHOR)
+
+
+def key(default, section: str, doc: str, *, at_least=None, above=None, choices=None, within=None,
+        check: Callable | None = None, absent=None, encoder: bool = False):
+    """A config key: ``default`` and its ``section``; ``doc`` its meaning; bounds: ``at_least`` (value >= it),
+    ``above`` (value > it), ``choices``, ``within`` an interval written "[lo, hi)" (brackets as in maths); ``check``
+    a function of the whole config returning what the value must be (None when it is fine); ``absent`` the value a
+    config saved before the key existed reads (``SAME``: its default; None: the key is as old as the config);
+    ``encoder``: the key fixes the encoder's parameters or the meaning of its volume, so that a checkpoint's encoder
+    loads only into a model with the same value (``ENCODER_KEYS``, ``train.encoder_init``)."""
+    return field(default=default, metadata={"section": section, "doc": doc, "at_least": at_least, "above": above,
+                                            "choices": choices, "within": within, "check": check, "absent": absent,
+                                            "encoder": encoder})
+
+
+def _size_wh(c):
+    """(W, H) positive integers"""
+    return _sizes(c, "input_size")
+
+
+def _render_size(c):
+    """(W, H) positive integers; at least 3 x 3 with decoder=volume"""
+    if _sizes(c, "render_size"):
+        return "(W, H) positive integers"
+    if c.decoder == "volume" and (c.render_size[0] < 3 or c.render_size[1] < 3):
+        return "at least 3 x 3 with decoder=volume (its 3x3 patches)"
+
+
+def _sizes(c, k):
+    v = getattr(c, k)
+    if len(v) != 2 or any(int(x) != x or x < 1 for x in v):
+        return "(W, H) positive integers"
+
+
+def _grid_dims(c):
+    """(X, Y, Z) positive integers"""
+    if len(c.grid_dims) != 3 or any(int(x) != x or x < 1 for x in c.grid_dims):
+        return "(X, Y, Z) positive integers"
+
+
+def _grid_bounds(c):
+    """3 numbers, above grid_min on every axis"""
+    if len(c.grid_min) != 3 or len(c.grid_max) != 3 or any(hi <= lo for lo, hi in zip(c.grid_min, c.grid_max)):
+        raise ConfigError(f"config keys 'grid_min' / 'grid_max' must be 3 numbers each with max > min on every axis, "
+                          f"got {c.grid_min!r} / {c.grid_max!r}")
+
+
+def _far(c):
+    """> near"""
+    return None if c.far > c.near else f"> near ({c.near})"
+
+
+def _scale_min(c):
+    """in [0, scale_max)"""
+    return None if 0 <= c.scale_min < c.scale_max else f"in [0, scale_max = {c.scale_max})"
+
+
+def _gs_per_anchor(c):
+    """an integer in 1..4"""
+    if int(c.gs_per_anchor) != c.gs_per_anchor or not 1 <= c.gs_per_anchor <= MAX_PER_ANCHOR:
+        return f"an integer in 1..{MAX_PER_ANCHOR}"
+
+
+def _vr_rays(c):
+    """an integer >= 9 (one 3x3 patch)"""
+    return None if int(c.vr_rays) == c.vr_rays and c.vr_rays >= 9 else "an integer >= 9 (one 3x3 patch)"
+
+
+def _vr_samples(c):
+    """an integer >= 2"""
+    return None if c.vr_samples >= 2 else "an integer >= 2 (one interval)"
+
+
+def _w_spatial(c):
+    """0 with decoder=volume"""
+    if c.decoder == "volume" and c.w_spatial > 0:
+        raise ConfigError("config key 'w_spatial' needs whole rendered images: decoder=volume renders sampled "
+                          "patches only (set it to 0 or use decoder=gaussian)")
+
+
+def _eval_max_samples(c):
+    """-1 or an integer >= 1"""
+    v = c.eval_max_samples
+    if int(v) != v or v < -1 or v == 0:
+        return "-1 (the task's default) or an integer >= 1"
+
+
+def _eval_split(c):
+    """'holdout' needs holdout_scenes > 0"""
+    if c.eval_split == "holdout" and not c.holdout_scenes:
+        return "a split name, or 'holdout' with holdout_scenes > 0"
+
+
+def _early_stop_patience(c):
+    """0 unless eval_every > 0"""
+    if c.early_stop_patience and not c.eval_every:
+        return "0 unless eval_every > 0 (it counts validations)"
+
+
+def _offsets(c):
+    """non-zero integers, at least one"""
+    if not c.offsets or any(int(o) != o or o == 0 for o in c.offsets):
+        return "non-zero integers, at least one"
+
+
+def _warp_offset(c):
+    """a non-zero integer"""
+    return None if int(c.warp_offset) == c.warp_offset and c.warp_offset != 0 else "a non-zero integer"
+
+
+def _task_name(c):  # which names are tasks is the registry's (visionpad.train.tasks.get_task)
+    """a registered task"""
+    return None if c.task.isidentifier() else "the name of a registered task"
+
+
+def _map_canvas(c):
+    """bevfusion / uniad / HALF:CELL with 2*HALF a multiple of CELL"""
+    if c.map_canvas in MAP_CANVASES:
+        return None
+    try:
+        half, cell = (float(x) for x in c.map_canvas.split(":"))
+        if half > 0 and cell > 0 and abs(round(2 * half / cell) - 2 * half / cell) < 1e-6:
+            return None
+    except ValueError:
+        pass
+    return f"one of {list(MAP_CANVASES)} or HALF:CELL with 2*HALF a multiple of CELL (e.g. 25:0.25)"
+
+
 @dataclass
 class Config:
-    preset: str = "cpu-tiny"               # the preset these values started from (cpu-tiny | light | paper)
-    # image backbone (ConvNeXt, timm parameter names) and neck
-    backbone_depths: tuple = (1, 1, 2, 1)  # ConvNeXt blocks per stage
-    backbone_dims: tuple = (16, 32, 64, 128) # ConvNeXt channels per stage
-    backbone_drop_path: float = 0.0        # stochastic depth rate of the backbone (paper: 0.2)
-    feat_channels: int = 32                # channels of the neck's image features
-    feat_stride: int = 8                   # image pixels per feature-map cell
-    input_size: tuple = (160, 90)          # (W, H) the backbone sees; images are resized to it
-    reduced_decode: bool = True            # decode JPEGs at 1/2, 1/4 or 1/8 (libjpeg DCT scaling) where the input
-                                           # and render sizes need no more pixels; false = decode every pixel
-    mask_ratio: float = 0.3                # backbone-input masking during pre-training (0 = off)
-    mask_patch: int = 32                   # size of a masked square, input pixels
-    # voxel grid and view transform (ego frame of the current CAM_FRONT image)
-    grid_min: tuple = (-24.0, -24.0, -1.0)   # layer centres at z = 0, 2, 4, 6: the ground lies on a layer
-    grid_max: tuple = (24.0, 24.0, 7.0)    # metres, ego frame (exclusive upper faces)
-    grid_dims: tuple = (48, 48, 4)         # (X, Y, Z)
-    voxel_channels: int = 32               # channels of the volume V
-    vt_convs: int = 2                      # 3D convolutions after lifting image features into the volume
-    input_frames: int = 1                  # frames the encoder sees: the current one plus input_frames - 1 historical
-                                           # camera sweeps (the paper's CS rows: 3 = two historical frames), each
-                                           # encoded in its own ego frame, warped into the current one, fused
-    input_frame_stride: int = 1            # camera sweeps between input frames (1 = consecutive, ~1/12 s, as UniPAD's
-                                           # and VisionPAD's cam_sweeps; 6 ~ one key-frame interval)
-    # pre-training renderer
-    decoder: str = "gaussian"              # gaussian (VisionPAD: Gaussians splatted) | volume (the UniPAD-style arm: an
-                                           # SDF / colour field volume-rendered along sampled rays, model.volume_pad)
-    vr_rays: int = 512                     # volume: pixels rendered per camera and frame in training (UniPAD: 512),
-                                           # as whole 3x3 patches (vr_rays // 9 of them: the photometric SSIM window)
-    vr_samples: int = 72                   # volume: uniform section points per ray (UniPAD: 72)
-    vr_importance: int = 24                # volume: importance samples per ray from the coarse weights (UniPAD: 24)
-    vr_channels: int = 32                  # volume: channels of the field's 1x1x1 render_conv (UniPAD: 32)
-    vr_sdf_hidden: int = 16                # volume: SDF decoder width (UniPAD: 16)
-    vr_sdf_blocks: int = 5                 # volume: SDF decoder blocks (UniPAD: 5)
-    vr_rgb_hidden: int = 16                # volume: RGB decoder width
-    vr_rgb_blocks: int = 3                 # volume: RGB decoder blocks (UniPAD: 3)
-    vr_variance_init: float = 0.3          # volume: NeuS inverse deviation exp(10 v), v starts here (UniPAD: 0.3)
-    vr_lidar_ratio: float = 0.5            # volume: share of the patches centred on LiDAR pixels when w_lidar_depth > 0
-                                           # (UniPAD's point_ratio)
-    # Gaussian decoder
-    gs_hidden: int = 64                    # hidden width of the Gaussian decoder's per-voxel MLP
-    sh_degree: int = 0                     # spherical-harmonics degree of the colour (0 = view-independent RGB)
-    offset_scale: float = 0.25             # metres: centre offset = (sigmoid - 0.5) x this from the voxel centre
-    scale_min: float = 0.1                 # metres: Gaussian scale = scale_min + (scale_max - scale_min) x sigmoid
-    scale_max: float = 0.5                 # metres
-    opacity_filter: bool = True            # tanh opacity, Gaussians <= 0 removed (paper); false = sigmoid, all kept
-    opacity_init_bias: float = 0.2         # initial bias of the opacity output (tanh(0.2) = 0.2 at the start)
-    gs_per_anchor: int = 1                 # Gaussians per voxel anchor, 1-4 (paper: 1; its Table 5: more do not help)
-    gs_mean: str = "offset"                # offset (paper: from the anchor, within +-offset_scale / 2) | absolute
-                                           # (regressed anywhere in the grid, the paper's Table 5 ablation)
-    gs_scale: str = "learnable"            # learnable (in [scale_min, scale_max]) | fixed (gs_fixed_scale)
-    gs_fixed_scale: float = 0.4            # metres, every axis of every Gaussian when gs_scale=fixed (Table 5: 0.4)
-    gs_rotation: str = "learnable"         # learnable (unit quaternion) | fixed (identity, axis-aligned Gaussians)
-    render_size: tuple = (96, 54)          # (W, H)
-    near: float = 0.1                      # metres: nearest rendered / reprojected depth
-    far: float = 100.0                     # metres: farthest
-    tile_size: int = 4                     # small tiles waste fewer pixel evaluations on CPU (RESULTS.md)
-    raster_backend: str = "auto"           # auto (compiled CPU path where it builds, gsplat on CUDA where installed,
-                                           # else PyTorch) | torch (the pure-PyTorch definition) | cpp | gsplat
-    # velocity head and warp
-    use_velocity: bool = True              # the velocity head and the warped-volume loss L_vel
-    vel_hidden: int = 32                   # hidden width of the velocity head
-    vel_isolated: bool = True              # the paper: L_vel trains only the velocity head; False = the public
-                                           # code, where L_vel also reaches the volume and the decoder
-    warp_offset: int = 1                   # adjacent frame rendered from the warped volume
-    warp_per_camera: bool = False           # exact per-camera target times (V warps + V renders) vs one warp
-                                            # at the reference camera's time (moving objects off by v * <=40 ms)
-    # losses
-    use_photometric: bool = True           # the photometric-consistency loss L_pc
-    w_img: float = 0.5                     # weight of L_img, the L1 of the current frame's render
-    w_vel: float = 1.0                     # weight of L_vel, L1 of the warped volume's render vs the adjacent frame
-    w_pc: float = 1.0                      # weight of L_pc, the Monodepth2 photometric consistency
-    w_smooth: float = 0.0                  # edge-aware smoothness of the mean-normalised disparity (Monodepth2)
-    w_lidar_depth: float = 0.0             # the paper's C+L rows (0 = camera-only, its main setting): L1 between
-                                           # the rendered depth (over the far plane) and the key frame's LiDAR points
-                                           # projected into each camera, over pixels with a point (key frames only)
-    ssim_weight: float = 0.85              # SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)
-    pc_alpha_threshold: float = 0.5        # pixels with rendered alpha below this are left out of L_pc
-    offsets: tuple = (-1, 1)               # adjacent camera sweeps that L_pc reprojects (-1 = previous, +1 = next)
-    # research terms, NOT in the paper (0 is its objective); measured without a gain here (RESULTS.md, Studies)
-    w_spatial: float = 0.0                 # photometric consistency between neighbouring cameras of the same frame
-                                           # (GaussianOcc / SurroundDepth); also constrains objects moving with the ego
-    w_vel_sparsity: float = 0.0            # L1 of the predicted velocity, a static-unless-shown prior (self-supervised
-                                           # scene flow); trains only the velocity head when vel_isolated
-    # training
-    seed: int = 0                          # initialisation, data order and augmentation
-    subset: float = 1.0                    # fraction of the training scenes (nested, by scene): pre-training's data,
-                                           # a fine-tune's labelled scenes (finetune --labels)
-    subset_seed: int = 0                   # the scene order of those fractions (sha256 of seed:scene_token)
-    epochs: int = 12                       # passes over the training samples
-    batch_size: int = 1                    # samples per forward pass and process
-    global_batch: int = 0                  # samples per optimizer step over all ranks, kept by gradient accumulation
-                                           # (global_batch / (ranks x batch_size) passes per step); 0 = ranks x batch_size
-                                           # at the run's start. A resume on other ranks keeps the checkpoint's
-    num_workers: int = 0                   # DataLoader worker processes per training process
-    threads: int = 0                       # CPU threads of torch per training process (--threads); 0 = the machine's
-                                           # cores shared out over ranks and loader workers (visionpad.threads)
-    lr: float = 2e-3                        # cpu-tiny trains from scratch; light/paper use the paper's 2e-4
-    backbone_lr_mult: float = 1.0           # paper: 0.1 (its backbone starts from ImageNet weights)
-    weight_decay: float = 0.01             # AdamW weight decay
-    warmup_steps: int = 20                 # linear learning-rate warm-up, then cosine decay
-    min_lr_ratio: float = 1e-3             # final learning rate / lr
-    grad_clip: float = 35.0                # gradient-norm clip
-    max_steps: int = 0                      # 0 = epochs decide; bounds a run without changing the schedule
-    schedule_steps: int = 0                 # length of the lr schedule; 0 = epochs x steps per epoch
-    train_split: str = ""                   # devkit split of the training scenes; "" = the train split of the shards'
-                                            # version (mini_train, train), so val scenes never train; "all" = every scene
-    anchor: str = "keyframes"               # training samples: key frames (~2 Hz, the paper's) or every sweep (~12 Hz)
-    nonfinite_patience: int = 5            # non-finite steps in a row before a run stops (each one is skipped)
-    log_every: int = 10                    # steps between samples/s figures in metrics.jsonl (every step is logged)
-    preview_every: int = 50                # steps between preview PNGs (0 = none)
-    ckpt_every: int = 50                   # steps between last.pt checkpoints (0 = only at the end)
-    tensorboard: bool = True               # TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])
-    eval_every: int = 0                    # steps between validations during training with the task's own metric
-                                           # (0 = none); when on, best.pt is the best validated step (train.validation)
-    eval_split: str = ""                   # devkit split validated; "" = the val split of the shards' version;
-                                           # "holdout" = the run's held-out train scenes (holdout_scenes)
-    holdout_scenes: int = 0                # train scenes held out of training, for checkpoint selection on them
-                                           # (eval_split=holdout) without touching the val split: the last N in a
-                                           # fixed order of their own, the same for every subset and seed
-                                           # (datasets.subsets.holdout_scenes); the subset is drawn from the rest
-    eval_max_samples: int = -1             # key frames validated, the split's first N in stored order (a fixed set);
-                                           # -1 = the task's default (pre-training 16, fine-tunes the whole split)
-    early_stop_patience: int = 0           # validations without improvement before the run stops (0 = never)
-    bev_rot_deg: float = 0.0               # augmentation: random rotation of the ego frame about z, uniform in +-deg
-    amp: bool = True                        # bf16 autocast of the networks on CUDA (geometry stays float32)
-    amp_on_cpu: bool = False                # the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)
-    # downstream fine-tuning (``visionpad finetune``); pre-training ignores these
-    task: str = "pretrain"                  # pretrain | detection | occupancy | map
-    init: str = ""                          # fine-tune: "scratch" or the pre-training checkpoint the encoder loads
-    bev_flip: bool = False                  # fine-tune augmentation: random BEV mirror of x and/or y
-    det_hidden: int = 64                    # channels of the BEV detection head
-    det_top_k: int = 100                    # peaks decoded per sample (the devkit allows 500)
-    det_min_overlap: float = 0.1            # heatmap Gaussian radius: IoU a shifted box keeps (CenterPoint: 0.1)
-    det_min_radius: int = 1                 # cells; CenterPoint uses 2 at its 0.6 m cells, here cells are 1 m
-    w_det_heatmap: float = 1.0             # weight of the heatmap focal loss
-    w_det_reg: float = 0.25                 # CenterPoint's weight of the regression L1
-    occ_hidden: int = 32                    # channels of the occupancy head (3D conv + per-voxel MLP)
-    occ_class_weights: str = "enet"         # enet (1 / ln(1.02 + class frequency) over the labelled scenes) | none
-    w_occ_ce: float = 1.0                  # weight of the occupancy cross-entropy
-    w_occ_lovasz: float = 0.0               # optional Lovasz-softmax term (a surrogate of 1 - IoU per class)
-    map_canvas: str = "bevfusion"           # map task's BEV canvas: bevfusion ([-50, 50] m at 0.5 m) | uniad (200 x 200
-                                            # over 102.4 m) | HALF:CELL metres (visionpad.map.canvas)
-    map_hidden: int = 32                    # channels of the map segmentation head
-    w_map: float = 1.0                      # weight of the map head's sigmoid focal loss
-    map_focal_gamma: float = 2.0            # focal exponent (BEVFusion's segmentation head: 2; 0 = plain BCE)
+    preset: str = key("cpu-tiny", RUN, "the preset these values started from (cpu-tiny | light | paper)")
+    backbone_depths: tuple = key((1, 1, 2, 1), ENCODER, "ConvNeXt blocks per stage", encoder=True)
+    backbone_dims: tuple = key((16, 32, 64, 128), ENCODER, "ConvNeXt channels per stage", encoder=True)
+    backbone_drop_path: float = key(0.0, ENCODER, "stochastic depth rate of the backbone (paper: 0.2)", at_least=0)
+    feat_channels: int = key(32, ENCODER, "channels of the neck's image features", at_least=1, encoder=True)
+    feat_stride: int = key(8, ENCODER, "image pixels per feature-map cell", at_least=1, encoder=True)
+    input_size: tuple = key((160, 90), ENCODER, "(W, H) the backbone sees; images are resized to it", check=_size_wh,
+        encoder=True)
+    reduced_decode: bool = key(True, ENCODER, "decode JPEGs at 1/2, 1/4 or 1/8 (libjpeg DCT scaling) where the input "
+        "and render sizes need no more pixels; false = decode every pixel")
+    mask_ratio: float = key(0.3, ENCODER, "backbone-input masking during pre-training (0 = off)", within="[0, 1)")
+    mask_patch: int = key(32, ENCODER, "size of a masked square, input pixels")
+    grid_min: tuple = key((-24.0, -24.0, -1.0), ENCODER, "layer centres at z = 0, 2, 4, 6: the ground lies on a layer",
+        encoder=True)
+    grid_max: tuple = key((24.0, 24.0, 7.0), ENCODER, "metres, ego frame (exclusive upper faces)", check=_grid_bounds,
+        encoder=True)
+    grid_dims: tuple = key((48, 48, 4), ENCODER, "(X, Y, Z)", check=_grid_dims, encoder=True)
+    voxel_channels: int = key(32, ENCODER, "channels of the volume V", at_least=1, encoder=True)
+    vt_convs: int = key(2, ENCODER, "3D convolutions after lifting image features into the volume", at_least=0,
+        encoder=True)
+    input_frames: int = key(1, ENCODER, "frames the encoder sees: the current one plus input_frames - 1 historical "
+        "camera sweeps (the paper's CS rows: 3 = two historical frames), each encoded in its own ego frame, warped "
+        "into the current one, fused", at_least=1, encoder=True)
+    input_frame_stride: int = key(1, ENCODER, "camera sweeps between input frames (1 = consecutive, ~1/12 s, as "
+        "UniPAD's and VisionPAD's cam_sweeps; 6 ~ one key-frame interval)", at_least=1, encoder=True)
+    decoder: str = key("gaussian", DECODER, "gaussian (VisionPAD: Gaussians splatted) | volume (the UniPAD-style "
+        "arm: an SDF / colour field volume-rendered along sampled rays, model.volume_pad)", choices=DECODERS,
+        absent=SAME)
+    vr_rays: int = key(512, DECODER, "volume: pixels rendered per camera and frame in training (UniPAD: 512), as "
+        "whole 3x3 patches (vr_rays // 9 of them: the photometric SSIM window)", check=_vr_rays, absent=SAME)
+    vr_samples: int = key(72, DECODER, "volume: uniform section points per ray (UniPAD: 72)",
+        at_least=1, check=_vr_samples, absent=SAME)
+    vr_importance: int = key(24, DECODER, "volume: importance samples per ray from the coarse weights (UniPAD: 24)",
+        at_least=0, absent=SAME)
+    vr_channels: int = key(32, DECODER, "volume: channels of the field's 1x1x1 render_conv (UniPAD: 32)", at_least=1,
+        absent=SAME)
+    vr_sdf_hidden: int = key(16, DECODER, "volume: SDF decoder width (UniPAD: 16)", at_least=1, absent=SAME)
+    vr_sdf_blocks: int = key(5, DECODER, "volume: SDF decoder blocks (UniPAD: 5)", at_least=1, absent=SAME)
+    vr_rgb_hidden: int = key(16, DECODER, "volume: RGB decoder width", at_least=1, absent=SAME)
+    vr_rgb_blocks: int = key(3, DECODER, "volume: RGB decoder blocks (UniPAD: 3)", at_least=1, absent=SAME)
+    vr_variance_init: float = key(0.3, DECODER, "volume: NeuS inverse deviation exp(10 v), v starts here (UniPAD: 0.3)",
+        absent=SAME)
+    vr_lidar_ratio: float = key(0.5, DECODER, "volume: share of the patches centred on LiDAR pixels when "
+        "w_lidar_depth > 0 (UniPAD's point_ratio)", within="[0, 1]", absent=SAME)
+    gs_hidden: int = key(64, DECODER, "hidden width of the Gaussian decoder's per-voxel MLP", at_least=1)
+    sh_degree: int = key(0, DECODER, "spherical-harmonics degree of the colour (0 = view-independent RGB)")
+    offset_scale: float = key(0.25, DECODER, "metres: centre offset = (sigmoid - 0.5) x this from the voxel centre",
+        above=0)
+    scale_min: float = key(0.1, DECODER, "metres: Gaussian scale = scale_min + (scale_max - scale_min) x sigmoid",
+        check=_scale_min)
+    scale_max: float = key(0.5, DECODER, "metres", above=0)
+    opacity_filter: bool = key(True, DECODER, "tanh opacity, Gaussians <= 0 removed (paper); false = sigmoid, all kept")
+    opacity_init_bias: float = key(0.2, DECODER, "initial bias of the opacity output (tanh(0.2) = 0.2 at the start)")
+    gs_per_anchor: int = key(1, DECODER, "Gaussians per voxel anchor, 1-4 (paper: 1; its Table 5: more do not help)",
+        check=_gs_per_anchor, absent=SAME)
+    gs_mean: str = key("offset", DECODER, "offset (paper: from the anchor, within +-offset_scale / 2) | absolute "
+        "(regressed anywhere in the grid, the paper's Table 5 ablation)", choices=("offset", "absolute"), absent=SAME)
+    gs_scale: str = key("learnable", DECODER, "learnable (in [scale_min, scale_max]) | fixed (gs_fixed_scale)",
+        choices=("learnable", "fixed"), absent=SAME)
+    gs_fixed_scale: float = key(0.4, DECODER, "metres, every axis of every Gaussian when gs_scale=fixed (Table 5: "
+        "0.4)", above=0, absent=SAME)
+    gs_rotation: str = key("learnable", DECODER, "learnable (unit quaternion) | fixed (identity, axis-aligned "
+        "Gaussians)", choices=("learnable", "fixed"), absent=SAME)
+    render_size: tuple = key((96, 54), RENDER, "(W, H)", check=_render_size)
+    near: float = key(0.1, RENDER, "metres: nearest rendered / reprojected depth", above=0)
+    far: float = key(100.0, RENDER, "metres: farthest", above=0, check=_far)
+    tile_size: int = key(4, RENDER, "small tiles waste fewer pixel evaluations on CPU (RESULTS.md)", at_least=1)
+    raster_backend: str = key("auto", RENDER, "auto (compiled CPU path where it builds, gsplat on CUDA where "
+        "installed, else PyTorch) | torch (the pure-PyTorch definition) | cpp | gsplat", choices=RASTER_BACKENDS)
+    use_velocity: bool = key(True, VELOCITY, "the velocity head and the warped-volume loss L_vel")
+    vel_hidden: int = key(32, VELOCITY, "hidden width of the velocity head", at_least=1)
+    vel_isolated: bool = key(True, VELOCITY, "the paper: L_vel trains only the velocity head; False = the public "
+        "code, where L_vel also reaches the volume and the decoder")
+    warp_offset: int = key(1, VELOCITY, "adjacent frame rendered from the warped volume", check=_warp_offset)
+    warp_per_camera: bool = key(False, VELOCITY, "exact per-camera target times (V warps + V renders) vs one warp at "
+        "the reference camera's time (moving objects off by v * <=40 ms)")
+    use_photometric: bool = key(True, LOSSES, "the photometric-consistency loss L_pc")
+    w_img: float = key(0.5, LOSSES, "weight of L_img, the L1 of the current frame's render", at_least=0)
+    w_vel: float = key(1.0, LOSSES, "weight of L_vel, L1 of the warped volume's render vs the adjacent frame",
+        at_least=0)
+    w_pc: float = key(1.0, LOSSES, "weight of L_pc, the Monodepth2 photometric consistency", at_least=0)
+    w_smooth: float = key(0.0, LOSSES, "edge-aware smoothness of the mean-normalised disparity (Monodepth2)",
+        at_least=0)
+    w_lidar_depth: float = key(0.0, LOSSES, "the paper's C+L rows (0 = camera-only, its main setting): L1 between "
+        "the rendered depth (over the far plane) and the key frame's LiDAR points projected into each camera, over "
+        "pixels with a point (key frames only)", at_least=0)
+    ssim_weight: float = key(0.85, LOSSES, "SSIM share of the photometric error (Monodepth2: 0.85, the rest L1)",
+        within="[0, 1]")
+    pc_alpha_threshold: float = key(0.5, LOSSES, "pixels with rendered alpha below this are left out of L_pc",
+        within="[0, 1)")
+    offsets: tuple = key((-1, 1), LOSSES, "adjacent camera sweeps that L_pc reprojects (-1 = previous, +1 = next)",
+        check=_offsets)
+    w_spatial: float = key(0.0, LOSSES, "photometric consistency between neighbouring cameras of the same frame "
+        "(GaussianOcc / SurroundDepth); also constrains objects moving with the ego", at_least=0, check=_w_spatial)
+    w_vel_sparsity: float = key(0.0, LOSSES, "L1 of the predicted velocity, a static-unless-shown prior "
+        "(self-supervised scene flow); trains only the velocity head when vel_isolated", at_least=0)
+    seed: int = key(0, SCHEDULE, "initialisation, data order and augmentation", at_least=0)
+    subset: float = key(1.0, SCHEDULE, "fraction of the training scenes (nested, by scene): pre-training's data, a "
+        "fine-tune's labelled scenes (finetune --labels)", within="(0, 1]")
+    subset_seed: int = key(0, SCHEDULE, "the scene order of those fractions (sha256 of seed:scene_token)", at_least=0)
+    epochs: int = key(12, SCHEDULE, "passes over the training samples", at_least=0)
+    batch_size: int = key(1, SCHEDULE, "samples per forward pass and process", at_least=1)
+    global_batch: int = key(0, SCHEDULE, "samples per optimizer step over all ranks, kept by gradient accumulation "
+        "(global_batch / (ranks x batch_size) passes per step); 0 = ranks x batch_size at the run's start. A resume "
+        "on other ranks keeps the checkpoint's", at_least=0, absent=SAME)
+    num_workers: int = key(0, SCHEDULE, "DataLoader worker processes per training process", at_least=0)
+    threads: int = key(0, SCHEDULE, "CPU threads of torch per training process (--threads); 0 = the machine's cores "
+        "shared out over ranks and loader workers (visionpad.threads)", at_least=0, absent=SAME)
+    lr: float = key(2e-3, SCHEDULE, "cpu-tiny trains from scratch; light/paper use the paper's 2e-4", above=0)
+    backbone_lr_mult: float = key(1.0, SCHEDULE, "paper: 0.1 (its backbone starts from ImageNet weights)", above=0)
+    weight_decay: float = key(0.01, SCHEDULE, "AdamW weight decay", at_least=0)
+    warmup_steps: int = key(20, SCHEDULE, "linear learning-rate warm-up, then cosine decay", at_least=0)
+    min_lr_ratio: float = key(1e-3, SCHEDULE, "final learning rate / lr", within="(0, 1]")
+    grad_clip: float = key(35.0, SCHEDULE, "gradient-norm clip", at_least=0)
+    max_steps: int = key(0, SCHEDULE, "0 = epochs decide; bounds a run without changing the schedule", at_least=0)
+    schedule_steps: int = key(0, SCHEDULE, "length of the lr schedule; 0 = epochs x steps per epoch", at_least=0)
+    train_split: str = key("", SCHEDULE, "devkit split of the training scenes; \"\" = the train split of the shards' "
+        "version (mini_train, train), so val scenes never train; \"all\" = every scene")
+    anchor: str = key("keyframes", SCHEDULE, "training samples: key frames (~2 Hz, the paper's) or every sweep (~12 "
+        "Hz)", choices=("keyframes", "sweeps"))
+    nonfinite_patience: int = key(5, SCHEDULE, "non-finite steps in a row before a run stops (each one is skipped)",
+        at_least=1)
+    log_every: int = key(10, SCHEDULE, "steps between samples/s figures in metrics.jsonl (every step is logged)",
+        at_least=1)
+    preview_every: int = key(50, SCHEDULE, "steps between preview PNGs (0 = none)", at_least=0)
+    ckpt_every: int = key(50, SCHEDULE, "steps between last.pt checkpoints (0 = only at the end)", at_least=0)
+    tensorboard: bool = key(True, SCHEDULE, "TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])",
+        absent=False)
+    eval_every: int = key(0, VALIDATION, "steps between validations during training with the task's own metric (0 = "
+        "none); when on, best.pt is the best validated step (train.validation)", at_least=0, absent=SAME)
+    eval_split: str = key("", VALIDATION, "devkit split validated; \"\" = the val split of the shards' version; "
+        "\"holdout\" = the run's held-out train scenes (holdout_scenes)", check=_eval_split, absent=SAME)
+    holdout_scenes: int = key(0, VALIDATION, "train scenes held out of training, for checkpoint selection on them "
+        "(eval_split=holdout) without touching the val split: the last N in a fixed order of their own, the same for "
+        "every subset and seed (datasets.subsets.holdout_scenes); the subset is drawn from the rest", at_least=0,
+        absent=SAME)
+    eval_max_samples: int = key(-1, VALIDATION, "key frames validated, the split's first N in stored order (a fixed "
+        "set); -1 = the task's default (pre-training 16, fine-tunes the whole split)", check=_eval_max_samples,
+        absent=SAME)
+    early_stop_patience: int = key(0, VALIDATION, "validations without improvement before the run stops (0 = never)",
+        at_least=0, check=_early_stop_patience, absent=SAME)
+    bev_rot_deg: float = key(0.0, SCHEDULE, "augmentation: random rotation of the ego frame about z, uniform in "
+        "+-deg", at_least=0)
+    amp: bool = key(True, SCHEDULE, "bf16 autocast of the networks on CUDA (geometry stays float32)")
+    amp_on_cpu: bool = key(False, SCHEDULE, "the same on CPU: tests the bf16 path without a GPU (slow on most CPUs)")
+    task: str = key("pretrain", FINETUNE, "a registered task (a folder of train/tasks/)", check=_task_name)
+    init: str = key("", FINETUNE, "fine-tune: \"scratch\" or the pre-training checkpoint the encoder loads")
+    bev_flip: bool = key(False, FINETUNE, "fine-tune augmentation: random BEV mirror of x and/or y")
+    det_hidden: int = key(64, DETECTION, "channels of the BEV detection head", at_least=1)
+    det_top_k: int = key(100, DETECTION, "peaks decoded per sample (the devkit allows 500)", at_least=1)
+    det_min_overlap: float = key(0.1, DETECTION, "heatmap Gaussian radius: IoU a shifted box keeps (CenterPoint: "
+        "0.1)", within="(0, 1)")
+    det_min_radius: int = key(1, DETECTION, "cells; CenterPoint uses 2 at its 0.6 m cells, here cells are 1 m",
+        at_least=0)
+    w_det_heatmap: float = key(1.0, DETECTION, "weight of the heatmap focal loss", at_least=0)
+    w_det_reg: float = key(0.25, DETECTION, "CenterPoint's weight of the regression L1", at_least=0)
+    occ_hidden: int = key(32, OCCUPANCY, "channels of the occupancy head (3D conv + per-voxel MLP)", at_least=1)
+    occ_class_weights: str = key("enet", OCCUPANCY, "enet (1 / ln(1.02 + class frequency) over the labelled scenes) "
+        "| none", choices=("enet", "none"))
+    w_occ_ce: float = key(1.0, OCCUPANCY, "weight of the occupancy cross-entropy", at_least=0)
+    w_occ_lovasz: float = key(0.0, OCCUPANCY, "optional Lovasz-softmax term (a surrogate of 1 - IoU per class)",
+        at_least=0)
+    map_canvas: str = key("bevfusion", MAP, "map task's BEV canvas: bevfusion ([-50, 50] m at 0.5 m) | uniad (200 x "
+        "200 over 102.4 m) | HALF:CELL metres (visionpad.map.canvas)", check=_map_canvas, absent=SAME)
+    map_hidden: int = key(32, MAP, "channels of the map segmentation head", at_least=1, absent=SAME)
+    w_map: float = key(1.0, MAP, "weight of the map head's sigmoid focal loss", at_least=0, absent=SAME)
+    map_focal_gamma: float = key(2.0, MAP, "focal exponent (BEVFusion's segmentation head: 2; 0 = plain BCE)",
+        at_least=0, absent=SAME)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -203,21 +384,13 @@ LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0, w_smooth=0.0),
                 "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0, w_smooth=0.001)}
 
 
-class ConfigError(ValueError):
-    pass
-
-
-DECODERS = ("gaussian", "volume")  # the pre-training renderers (model.visionpad, model.volume_pad)
-
 # renamed keys: old name -> new name (the old one is read with a one-line notice)
 RENAMED = {"labels": "subset", "labels_seed": "subset_seed"}
-# keys added after the first release, with the value that reproduces what a run saved before them did
-ADDED = {"threads": 0, "tensorboard": False, "global_batch": 0, "map_canvas": "bevfusion", "map_hidden": 32,
-         "w_map": 1.0, "map_focal_gamma": 2.0, "gs_per_anchor": 1, "gs_mean": "offset", "gs_scale": "learnable",
-         "gs_fixed_scale": 0.4, "gs_rotation": "learnable", "eval_every": 0, "eval_split": "",
-         "eval_max_samples": -1, "early_stop_patience": 0, "holdout_scenes": 0, "decoder": "gaussian",
-         "vr_rays": 512, "vr_samples": 72, "vr_importance": 24, "vr_channels": 32, "vr_sdf_hidden": 16,
-         "vr_sdf_blocks": 5, "vr_rgb_hidden": 16, "vr_rgb_blocks": 3, "vr_variance_init": 0.3, "vr_lidar_ratio": 0.5}
+# the keys that fix the encoder (``key(encoder=True)``): an --init checkpoint's must equal the run's
+ENCODER_KEYS = tuple(f.name for f in fields(Config) if f.metadata["encoder"])
+# keys added after the first release: the value a config saved before them reads (their ``absent``)
+ADDED = {f.name: f.default if f.metadata["absent"] is SAME else f.metadata["absent"]
+         for f in fields(Config) if f.metadata["absent"] is not None}
 _NOTICED: set = set()
 
 
@@ -252,11 +425,22 @@ def _coerce(f: dataclasses.Field, text: str):
         raise ConfigError(f"config key {f.name!r} expects {typ}, got {text!r}") from None
 
 
-TASKS = ("pretrain", "detection", "occupancy", "map")
+def _typed(f: dataclasses.Field, v):
+    """A typed value of key ``f`` as the field's type (an int where a float is expected becomes a float)."""
+    typ = f.type if isinstance(f.type, str) else f.type.__name__
+    ok = {"bool": lambda: isinstance(v, bool), "int": lambda: isinstance(v, int) and not isinstance(v, bool),
+          "float": lambda: isinstance(v, (int, float)) and not isinstance(v, bool),
+          "tuple": lambda: isinstance(v, (tuple, list)), "str": lambda: isinstance(v, str)}[typ]
+    if not ok():
+        raise ConfigError(f"config key {f.name!r} expects {typ}, got {v!r}")
+    return float(v) if typ == "float" else tuple(v) if typ == "tuple" else v
 
 
-def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None) -> Config:
-    """Preset, then loss preset, then ``key=value`` overrides, in that order."""
+
+
+def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None = None, values=None) -> Config:
+    """Preset, then loss preset, then ``values`` (typed values by key, for code that sets keys itself), then the
+    ``key=value`` overrides (a user's, which win), in that order; every value checked the same way."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
     cfg = Config(preset=preset, **PRESETS[preset])
@@ -266,6 +450,10 @@ def make_config(preset: str = "cpu-tiny", overrides=(), loss_preset: str | None 
         cfg = dataclasses.replace(cfg, **LOSS_PRESETS[loss_preset])
     by_name = {f.name: f for f in fields(Config)}
     changes, spelled = {}, {}
+    for k, v in (values or {}).items():
+        if k not in by_name:
+            raise ConfigError(f"unknown config key {k!r}")
+        changes[k] = _typed(by_name[k], v)
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not key=value")
@@ -298,102 +486,35 @@ def override_keys(overrides) -> set[str]:
     return {_renamed(o.split("=", 1)[0].strip().replace("-", "_")) for o in overrides if "=" in o}
 
 
-POSITIVE_INTS = ("input_frames", "input_frame_stride", "feat_channels", "feat_stride", "voxel_channels", "gs_hidden",
-                 "vel_hidden", "tile_size", "batch_size", "log_every", "det_hidden", "det_top_k", "occ_hidden",
-                 "map_hidden", "nonfinite_patience", "vr_samples", "vr_channels", "vr_sdf_hidden", "vr_sdf_blocks",
-                 "vr_rgb_hidden", "vr_rgb_blocks")
-NON_NEGATIVE = ("eval_every", "early_stop_patience", "holdout_scenes", "epochs", "warmup_steps", "max_steps", "schedule_steps",
-                "num_workers", "threads", "global_batch", "preview_every",
-                "ckpt_every", "seed", "subset_seed", "weight_decay", "grad_clip", "bev_rot_deg", "w_img", "w_vel",
-                "w_pc", "w_smooth", "w_spatial", "w_vel_sparsity", "w_lidar_depth", "w_det_heatmap", "w_det_reg", "w_occ_ce",
-                "w_occ_lovasz", "w_map", "map_focal_gamma", "backbone_drop_path", "vt_convs", "det_min_radius", "vr_importance")
-POSITIVE_FLOATS = ("lr", "backbone_lr_mult", "near", "far", "offset_scale", "scale_max", "gs_fixed_scale")
+def _interval(text: str):
+    """"[0, 1)" -> (lo, hi, lo included, hi included)."""
+    lo, hi = (float(x) for x in text[1:-1].split(","))
+    return lo, hi, text[0] == "[", text[-1] == "]"
+
+
+def _problem(cfg: Config, f: dataclasses.Field) -> str | None:
+    """What the value of key ``f`` must be, or None when it is fine (its bounds, then its check)."""
+    m, v = f.metadata, getattr(cfg, f.name)
+    if m["at_least"] is not None and v < m["at_least"]:
+        return f"an integer >= {m['at_least']}" if f.type == "int" and m["at_least"] == 1 else f">= {m['at_least']}"
+    if m["above"] is not None and not v > m["above"]:
+        return f"> {m['above']}"
+    if m["choices"] is not None and v not in m["choices"]:
+        return " | ".join(m["choices"])
+    if m["within"] is not None:
+        lo, hi, lo_in, hi_in = _interval(m["within"])
+        if not ((lo <= v if lo_in else lo < v) and (v <= hi if hi_in else v < hi)):
+            return ("a fraction in " if f.name == "subset" else "in ") + m["within"]
+    return m["check"](cfg) if m["check"] is not None else None
 
 
 def validate(cfg: Config) -> None:
-    """Every value's range, checked once with the key named (a bad value is a ConfigError, never a crash later)."""
-    def bad(key, want):
-        raise ConfigError(f"config key {key!r} must be {want}, got {getattr(cfg, key)!r}")
-
-    for k in POSITIVE_INTS:
-        if getattr(cfg, k) < 1:
-            bad(k, "an integer >= 1")
-    for k in NON_NEGATIVE:
-        if getattr(cfg, k) < 0:
-            bad(k, ">= 0")
-    for k in POSITIVE_FLOATS:
-        if not getattr(cfg, k) > 0:
-            bad(k, "> 0")
-    for k in ("input_size", "render_size"):
-        v = getattr(cfg, k)
-        if len(v) != 2 or any(int(x) != x or x < 1 for x in v):
-            bad(k, "(W, H) positive integers")
-    if len(cfg.grid_dims) != 3 or any(int(x) != x or x < 1 for x in cfg.grid_dims):
-        bad("grid_dims", "(X, Y, Z) positive integers")
-    if len(cfg.grid_min) != 3 or len(cfg.grid_max) != 3 or any(hi <= lo for lo, hi in zip(cfg.grid_min, cfg.grid_max)):
-        raise ConfigError(f"config keys 'grid_min' / 'grid_max' must be 3 numbers each with max > min on every axis, "
-                          f"got {cfg.grid_min!r} / {cfg.grid_max!r}")
-    if not cfg.far > cfg.near:
-        bad("far", f"> near ({cfg.near})")
-    if not 0 <= cfg.mask_ratio < 1:
-        bad("mask_ratio", "in [0, 1)")
-    if not 0 <= cfg.scale_min < cfg.scale_max:
-        bad("scale_min", f"in [0, scale_max = {cfg.scale_max})")
-    from visionpad.model.gaussian_decoder import MAX_PER_ANCHOR, MEANS, ROTATIONS, SCALES
-
-    if int(cfg.gs_per_anchor) != cfg.gs_per_anchor or not 1 <= cfg.gs_per_anchor <= MAX_PER_ANCHOR:
-        bad("gs_per_anchor", f"an integer in 1..{MAX_PER_ANCHOR}")
-    for k, allowed in (("gs_mean", MEANS), ("gs_scale", SCALES), ("gs_rotation", ROTATIONS)):
-        if getattr(cfg, k) not in allowed:
-            bad(k, " | ".join(allowed))
-    if cfg.decoder not in DECODERS:
-        bad("decoder", " | ".join(DECODERS))
-    if int(cfg.vr_rays) != cfg.vr_rays or cfg.vr_rays < 9:
-        bad("vr_rays", "an integer >= 9 (one 3x3 patch)")
-    if cfg.vr_samples < 2:
-        bad("vr_samples", "an integer >= 2 (one interval)")
-    if not 0 <= cfg.vr_lidar_ratio <= 1:
-        bad("vr_lidar_ratio", "in [0, 1]")
-    if cfg.decoder == "volume":
-        if cfg.w_spatial > 0:
-            raise ConfigError("config key 'w_spatial' needs whole rendered images: decoder=volume renders sampled "
-                              "patches only (set it to 0 or use decoder=gaussian)")
-        if cfg.render_size[0] < 3 or cfg.render_size[1] < 3:
-            bad("render_size", "at least 3 x 3 with decoder=volume (its 3x3 patches)")
-    if int(cfg.eval_max_samples) != cfg.eval_max_samples or cfg.eval_max_samples < -1 or cfg.eval_max_samples == 0:
-        bad("eval_max_samples", "-1 (the task's default) or an integer >= 1")
-    if cfg.eval_split == "holdout" and not cfg.holdout_scenes:
-        bad("eval_split", "a split name, or 'holdout' with holdout_scenes > 0")
-    if cfg.early_stop_patience and not cfg.eval_every:
-        bad("early_stop_patience", "0 unless eval_every > 0 (it counts validations)")
-    if not 0 < cfg.min_lr_ratio <= 1:
-        bad("min_lr_ratio", "in (0, 1]")
-    if not 0 <= cfg.ssim_weight <= 1:
-        bad("ssim_weight", "in [0, 1]")
-    if not 0 <= cfg.pc_alpha_threshold < 1:
-        bad("pc_alpha_threshold", "in [0, 1)")
-    if not cfg.offsets or any(int(o) != o or o == 0 for o in cfg.offsets):
-        bad("offsets", "non-zero integers, at least one")
-    if int(cfg.warp_offset) != cfg.warp_offset or cfg.warp_offset == 0:
-        bad("warp_offset", "a non-zero integer")
-    if cfg.raster_backend not in RASTER_BACKENDS:
-        bad("raster_backend", " | ".join(RASTER_BACKENDS))
-    if cfg.anchor not in ("keyframes", "sweeps"):
-        bad("anchor", "'keyframes' or 'sweeps'")
-    if cfg.task not in TASKS:
-        bad("task", f"one of {TASKS}")
-    if cfg.occ_class_weights not in ("enet", "none"):
-        bad("occ_class_weights", "'enet' or 'none'")
-    if not 0 < cfg.subset <= 1:
-        bad("subset", "a fraction in (0, 1]")
-    if not 0 < cfg.det_min_overlap < 1:
-        bad("det_min_overlap", "in (0, 1)")
-    from visionpad.map.canvas import parse_canvas
-
-    try:
-        parse_canvas(cfg.map_canvas)
-    except ValueError as e:
-        raise ConfigError(f"config key 'map_canvas': {e}") from None
+    """Every value's bounds and check, as declared beside its key (a bad value is a ConfigError naming the key,
+    never a crash later)."""
+    for f in fields(Config):
+        want = _problem(cfg, f)
+        if want is not None:
+            raise ConfigError(f"config key {f.name!r} must be {want}, got {getattr(cfg, f.name)!r}")
 
 
 def upgrade_dict(d: dict) -> dict:

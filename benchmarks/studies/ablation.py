@@ -31,11 +31,11 @@ import numpy as np
 from benchmarks.common import machine
 
 from visionpad.config import make_config
-from visionpad.train.evaluate import evaluate
+from visionpad.train.tasks.pretrain.evaluation import evaluate
 from visionpad.shards.splits import default_splits
 from visionpad.io_utils import cached_json
 from visionpad.train.pretrain import run_pretrain
-from visionpad.train.data_efficiency import ExperimentOptions, converge_overrides, converge_record
+from visionpad.train.data_efficiency import ExperimentOptions, converge_record, converge_values
 from visionpad.train.recipe import NonFiniteError
 
 VARIANTS = {
@@ -104,7 +104,7 @@ def main():
     if a.inputs:
         variants = INPUT_VARIANTS
     elif a.renderers:
-        from visionpad.train.demo import DEMO_RECIPE
+        from visionpad.train.demo_recipe import DEMO_RECIPE
 
         variants, recipe = RENDERER_VARIANTS, list(DEMO_RECIPE)
     else:
@@ -142,17 +142,17 @@ def main():
                 rows.setdefault(name, []).append(cached_json(out / f"{tag}.json", pretrain_and_depth))
             if a.downstream and "diverged" not in rows.get(name, [{}])[0]:
                 def detection(seed=seed, tag=tag, dtag=dtag):
-                    from visionpad.train.evaluate_detection import evaluate_detection
+                    from visionpad.train.tasks.detection.task import evaluate_detection
                     from visionpad.train.finetune import run_finetune
 
                     rd = out / f"{dtag}_det{a.downstream:g}"
                     frames = [x for x in ov if x.startswith("input_frames=")]  # the encoder's inputs carry over
                     e = ExperimentOptions
-                    sched = (converge_overrides(a.converge_steps, e.converge_eval_every, e.converge_patience,
-                                                e.holdout_scenes) if a.converge else [f"epochs={a.finetune_epochs}"])
-                    cfg = make_config("cpu-tiny", frames + ["task=detection", f"init={out / tag / 'checkpoints' / 'last.pt'}",
-                                                   f"subset={a.downstream}", f"seed={seed}", f"train_split={train_split}",
-                                                   *sched, "preview_every=0", "bev_rot_deg=10", "bev_flip=true"])
+                    sched = (converge_values(a.converge_steps, e.converge_eval_every, e.converge_patience,
+                                             e.holdout_scenes) if a.converge else {"epochs": a.finetune_epochs})
+                    cfg = make_config("cpu-tiny", frames, values=dict(
+                        task="detection", init=str(out / tag / "checkpoints" / "last.pt"), subset=a.downstream,
+                        seed=seed, train_split=train_split, **sched, preview_every=0, bev_rot_deg=10.0, bev_flip=True))
                     s = run_finetune(cfg, a.shards, str(rd), resume=(rd / "checkpoints" / "last.pt").exists(),
                                      overwrite=True)
                     ck = rd / "checkpoints" / ("best.pt" if a.converge else "last.pt")

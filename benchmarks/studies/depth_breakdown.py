@@ -20,7 +20,7 @@ from benchmarks.common import machine
 from visionpad.conventions import CAMERA_CHANNELS
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.synth.gt import exact_depth_and_speed, images_dir
-from visionpad.train.evaluate import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,
+from visionpad.train.tasks.pretrain.evaluation import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,
                                       load_model, rendered_depth)
 
 EDGES_M = (0.5, 4, 8, 12, 16, 20, 24, 30, 36, 48, 80)

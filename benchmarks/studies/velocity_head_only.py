@@ -19,7 +19,7 @@ from pathlib import Path
 from benchmarks.common import machine
 
 from visionpad.config import config_from_dict, make_config
-from visionpad.train.evaluate import evaluate
+from visionpad.train.tasks.pretrain.evaluation import evaluate
 from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.pretrain import run_pretrain
 

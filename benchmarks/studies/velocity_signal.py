@@ -25,7 +25,7 @@ from visionpad.datasets import AdjacentFrameDataset, Boxes, LidarPoints, Streami
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.losses.pretrain import pretrain_losses
 from visionpad.train import build
-from visionpad.train.evaluate import MOVING_MPS, box_voxel_velocities, load_model, moves_across_heading
+from visionpad.train.tasks.pretrain.evaluation import MOVING_MPS, box_voxel_velocities, load_model, moves_across_heading
 
 BOX_GROW = 1.3
 

@@ -12,7 +12,7 @@ from visionpad.detection.decode import decode
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.detection.targets import box_targets
 from visionpad.io_utils import atomic_write_json
-from visionpad.train.evaluate_detection import score_submission, split_sample_tokens
+from visionpad.train.tasks.detection.evaluation import score_submission, split_sample_tokens
 from visionpad.datasets import Boxes
 
 # a fine grid (0.25 m cells) so that no two boxes share a cell: the round trip is then exact

@@ -9,7 +9,7 @@ import torch
 from visionpad.detection.classes import CLASS_INDEX, attribute_for
 from visionpad.detection.decode import decode
 from visionpad.detection.targets import REG_FIELDS, box_targets, draw_gaussian, gaussian_radius
-from visionpad.losses.detection import gaussian_focal_loss, regression_l1
+from visionpad.detection.loss import gaussian_focal_loss, regression_l1
 
 GRID = ((-8.0, -8.0, -1.0), (8.0, 8.0, 3.0), (32, 32, 2))  # 0.5 m cells
 

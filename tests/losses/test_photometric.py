@@ -9,7 +9,7 @@ import cv2
 from visionpad.geometry.camera import scale_K
 from visionpad.geometry.poses import invert_rigid_np, pose_matrix_np
 from visionpad.losses.photometric import photometric_loss, ssim_box3
-from visionpad.synth import world
+from visionpad.synth import raycast, world
 from visionpad.synth.writer import _pixel_rays
 
 W, H = 96, 54
@@ -23,11 +23,11 @@ SS = 4  # supersampling: without anti-aliasing, texture aliasing (not geometry) 
 def _render(scene, T_global_ego, T_ec=T_EC):
     T_gc = T_global_ego @ T_ec
     dirs = _pixel_rays(K, W, H) @ T_gc[:3, :3].T
-    s, _, _, _ = world.cast(scene, 0.0, T_gc[:3, 3], dirs)
+    s, _, _, _ = raycast.cast(scene, 0.0, T_gc[:3, 3], dirs)
     depth = np.where(np.isfinite(s), s, 0).reshape(H, W)
     d_ss = _pixel_rays(scale_K(K, SS, SS), W * SS, H * SS) @ T_gc[:3, :3].T
-    _, hit, loc, ax = world.cast(scene, 0.0, T_gc[:3, 3], d_ss)
-    rgb = world.shade(scene, hit, loc, ax, d_ss).reshape(H * SS, W * SS, 3).astype(np.float32)
+    _, hit, loc, ax = raycast.cast(scene, 0.0, T_gc[:3, 3], d_ss)
+    rgb = raycast.shade(scene, hit, loc, ax, d_ss).reshape(H * SS, W * SS, 3).astype(np.float32)
     rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
     return torch.tensor(rgb).permute(2, 0, 1), torch.tensor(depth, dtype=torch.float32)
 

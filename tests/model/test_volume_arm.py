@@ -14,8 +14,9 @@ from visionpad.model.encoder import ENCODER_PREFIXES
 from visionpad.model.volume_pad import CENTRE, VolumePAD, patch_pixels, sample_centres
 from visionpad.train import build
 from visionpad.train.checkpoint import load_checkpoint
-from visionpad.train.init import load_encoder
+from visionpad.train.encoder_init import load_encoder
 from visionpad.train.pretrain import run_pretrain
+from visionpad.train.tasks import fresh_model
 
 from ..train.test_finetune import check_exact_resume
 
@@ -53,7 +54,7 @@ def test_volume_checkpoint_encoder_loads_into_a_finetune(shards, tmp_path):
     ft = make_config("cpu-tiny", [t for t in TINY if not t.startswith(("decoder", "vr_"))] +
                      ["task=detection", "init=scratch", "det_hidden=16"])
     torch.manual_seed(5)
-    model = build.model(ft)
+    model = fresh_model(ft)
     load_encoder(model, run / "checkpoints" / "last.pt", ft)
     n = 0
     for k, v in ck["model"].items():

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from visionpad.model.occupancy import occ_points_in_ref
+from visionpad.occupancy.model import occ_points_in_ref
 from visionpad.occupancy import classes as oc
 from visionpad.train.finetune import run_finetune
-from visionpad.train import build
+from visionpad.train.tasks.occupancy.task import occupancy_model
 
 from tests.train.test_finetune import (_pretrain_checkpoint, cfg_maker, check_exact_resume,
                                       check_init_loads_the_encoder, check_loss_falls)
@@ -19,7 +19,7 @@ occ_cfg = cfg_maker("occupancy", "occ_hidden=8")
 
 def test_head_samples_the_volume_at_the_occ3d_voxel_centres():
     cfg = occ_cfg()
-    m = build.occupancy_model(cfg).eval()
+    m = occupancy_model(cfg).eval()
     head = m.occ_head
     T = torch.eye(4)[None]
     T[0, :3, 3] = torch.tensor([0.5, -0.3, 0.0])
@@ -41,7 +41,7 @@ def test_head_samples_the_volume_at_the_occ3d_voxel_centres():
 
 
 def test_init_loads_the_encoder_into_the_occupancy_model(tmp_path):
-    check_init_loads_the_encoder(build.occupancy_model, occ_cfg, tmp_path)
+    check_init_loads_the_encoder(occupancy_model, occ_cfg, tmp_path)
 
 
 @pytest.mark.slow
@@ -54,7 +54,7 @@ def test_occupancy_finetune_lowers_the_loss_and_resumes_exactly(occ_shards, tmp_
 
 def test_evaluate_occupancy_end_to_end_and_cli(occ_shards, det_shards, tmp_path, capsys):
     from visionpad.cli.main import main
-    from visionpad.train.evaluate_occupancy import evaluate_occupancy, format_occupancy
+    from visionpad.train.tasks.occupancy.task import evaluate_occupancy, format_occupancy
 
     run = tmp_path / "ft"
     run_finetune(occ_cfg(steps=2), str(occ_shards), str(run))

@@ -5,7 +5,7 @@ import io
 import numpy as np
 import pytest
 
-from visionpad.losses.occupancy import lovasz_softmax
+from visionpad.occupancy.loss import lovasz_softmax
 from visionpad.occupancy.classes import CAR, DRIVEABLE_SURFACE, FREE, MANMADE, NUM_CLASSES, OCC3D_DIMS, PEDESTRIAN
 from visionpad.occupancy.labels import OccLabelError, OccLabels, decode_labels, encode_labels, read_labels, write_labels
 from visionpad.occupancy.metrics import confusion, scores
@@ -120,7 +120,7 @@ def test_lovasz_softmax_of_hard_predictions_is_one_minus_iou():
 
 
 def test_bev_picture_shows_the_top_most_label_of_each_column():
-    from visionpad.train.occupancy_pictures import side_by_side, top_labels
+    from visionpad.train.tasks.occupancy.pictures import side_by_side, top_labels
 
     lab = _labels()
     sem = lab.semantics.copy()

@@ -6,7 +6,7 @@ import hashlib
 import pytest
 
 import visionpad.prep.shard_writer as sw
-import visionpad.prep.streaming as st
+import visionpad.prep.hashing_sink as st
 from visionpad.prep import PrepError, PrepOptions, run_prep
 from visionpad.shards.index import read_index
 

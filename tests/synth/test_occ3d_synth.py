@@ -6,7 +6,7 @@ import pytest
 from visionpad.geometry.poses import pose_matrix_np
 from visionpad.occupancy import classes as oc
 from visionpad.synth import occupancy as so
-from visionpad.synth import rig, world
+from visionpad.synth import raycast, rig, world
 
 
 def _rig(w=64, h=36):
@@ -54,7 +54,7 @@ def test_a_voxel_behind_a_building_is_masked_and_one_in_front_is_seen():
 
 
 def _brute_visible(scene, t, origin, c, occupied):
-    s, _, _, _ = world.cast(scene, t, origin, (c - origin)[None])
+    s, _, _, _ = raycast.cast(scene, t, origin, (c - origin)[None])
     if s[0] >= 1.0:
         return True
     hit = origin + s[0] * (c - origin)
@@ -91,7 +91,7 @@ def test_masks_match_one_ray_per_voxel_cast_without_culling():
                 break
         assert cam[p] == want, p
         # semantics: the label of the box holding the centre (checked in the global frame), else ground/free
-        R = world.box_rotations(sc.yaw)
+        R = raycast.box_rotations(sc.yaw)
         half = sc.size_wlh[:, [1, 0, 2]] / 2
         inside = [m for m in range(len(sc.kind)) if np.all(np.abs(R[m].T @ (g - sc.centers(1.0)[m])) <= half[m])]
         if inside:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from visionpad.synth import street_map as sm
-from visionpad.synth import world
+from visionpad.synth import raycast, world
 
 LOCATION = "boston-seaport"
 
@@ -161,7 +161,7 @@ def test_the_ground_shows_the_map():
             sm.SIDEWALK: oc.SIDEWALK, sm.TERRAIN: oc.TERRAIN}
     assert lab.tolist() == [want[v] for _, v in pts.values()]
     # and the images: paint is brighter than asphalt, sidewalk lighter than asphalt, terrain greener than both
-    rgb = world.ground_colour(sc, xy)
+    rgb = raycast.ground_colour(sc, xy)
     b = dict(zip(pts, rgb))
     assert b["dash"].mean() > 2 * b["gap"].mean() and b["sidewalk"].mean() > 1.5 * b["asphalt"].mean()
     assert b["terrain"][1] > b["terrain"][2] and b["yellow"][0] > 2 * b["yellow"][2]

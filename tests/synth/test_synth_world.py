@@ -144,7 +144,7 @@ def test_deterministic_for_a_seed(tmp_path):
 
 
 def test_cross_traffic_crosses_ahead_without_meeting_the_ego():
-    from visionpad.synth import world
+    from visionpad.synth import raycast, world
 
     T = 4.0
     for seed in range(5):
@@ -165,7 +165,7 @@ def test_cross_traffic_crosses_ahead_without_meeting_the_ego():
                              > 0.9 * np.linalg.norm(plain.velocity[:, :2], axis=1)))
         for m in crossing:
             # the box is oriented along its motion (length axis = motion direction)
-            R = world.box_rotations(sc.yaw[m:m + 1])[0]
+            R = raycast.box_rotations(sc.yaw[m:m + 1])[0]
             assert abs(abs(R[:2, 0] @ v[m] / speed[m]) - 1.0) < 1e-6
             pos = np.array([sc.centers(t)[m, :2] for t in ts])       # [41, 2]
             ego_xy = np.array([e[0] for e in ego])

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from visionpad.train.demo import DemoOptions, run_demo
-from visionpad.train.report import velocity_verdict
+from visionpad.train.demo_report import velocity_verdict
 
 
 def test_velocity_verdict_compares_with_the_zero_velocity_baseline():
@@ -41,7 +41,7 @@ def test_a_world_written_before_an_option_existed_is_still_the_same_world(tmp_pa
     from visionpad.synth import SynthOptions
     from visionpad.synth import gt as synth_gt
     from visionpad.synth.writer import WORLD_VERSION
-    from visionpad.train.demo import _synth_done
+    from visionpad.synth import world_matches as _synth_done
 
     opt = SynthOptions(out=str(tmp_path))
     readme = synth_gt.readme_path(tmp_path)

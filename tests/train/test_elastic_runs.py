@@ -20,7 +20,7 @@ from tests.train.test_pretrain import TINY
 from visionpad.config import make_config
 from visionpad.datasets import partition
 from visionpad.train.recipe import EXIT_PREEMPTED, Preempted, run_training
-from visionpad.train.tasks import PretrainTask
+from visionpad.train.tasks.pretrain.task import PretrainTask
 
 GB = 6
 ELASTIC = TINY + ["train_split=all", "anchor=sweeps", "subset=0.34", f"global_batch={GB}", "batch_size=1",

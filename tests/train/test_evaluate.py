@@ -7,7 +7,7 @@ import torch
 from visionpad.config import make_config
 from visionpad.train.checkpoint import save_checkpoint
 from visionpad.geometry.lidar import lidar_depth_map
-from visionpad.train.metrics import DepthAccumulator, depth_errors, points_in_box
+from visionpad.depth_metrics import DepthAccumulator, depth_errors, points_in_box
 from visionpad.synth.gt import occupancy_velocity_path
 from visionpad.datasets import Boxes, LidarPoints
 from visionpad.train import build
@@ -60,7 +60,7 @@ def ckpt(tmp_path_factory):
 
 
 def test_evaluate_and_render_on_shards(ckpt, shards, tmp_path):
-    from visionpad.train.evaluate import evaluate, format_table
+    from visionpad.train.tasks.pretrain.evaluation import evaluate, format_table
     from visionpad.train.render_export import render_export
 
     res = evaluate(ckpt, str(shards), split="mini_val", max_samples=2)
@@ -87,7 +87,7 @@ def test_box_voxel_velocities_match_the_generators_occupancy(synth_root, shards)
     independent path (analytic boxes at the key-frame time, in the lidar ego frame)."""
     from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
     from visionpad.geometry.poses import invert_rigid_np
-    from visionpad.train.evaluate import box_voxel_velocities
+    from visionpad.train.tasks.pretrain.evaluation import box_voxel_velocities
 
     ds = AdjacentFrameDataset(str(shards), shuffle=False, offsets=(1,), missing="mask",
                               fields=(Boxes(), LidarPoints()), verify="size")

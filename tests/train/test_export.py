@@ -12,11 +12,11 @@ from visionpad.cli.main import main
 from visionpad.config import make_config
 from visionpad.io_utils import sha256_file
 from visionpad.model.encoder import ENCODER_PREFIXES
-from visionpad.train import build
 from visionpad.train.checkpoint import load_checkpoint
 from visionpad.train.finetune import run_finetune
-from visionpad.train.init import InitError, load_encoder
+from visionpad.train.encoder_init import InitError, load_encoder
 from visionpad.train.pretrain import run_pretrain
+from visionpad.train.tasks.detection.task import detector
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_export_writes_the_encoder_and_a_card_and_init_loads_it_bit_for_bit(pret
     models = {}
     for name, init in (("dir", out), ("file", out / "encoder.safetensors"), ("ckpt", pretrained)):
         torch.manual_seed(0)
-        m = build.detector(det_cfg(init=str(init)))
+        m = detector(det_cfg(init=str(init)))
         load_encoder(m, init, det_cfg(init=str(init)))
         models[name] = m.state_dict()
     for k in enc:
@@ -69,19 +69,19 @@ def test_an_export_that_does_not_fit_is_refused(pretrained, tmp_path):
     gone = sorted(tensors)[0]
     save_file({k: v for k, v in tensors.items() if k != gone}, str(weights))
     with pytest.raises(InitError, match="sha256 does not match model_card.json"):
-        load_encoder(build.detector(cfg), out, cfg)
+        load_encoder(detector(cfg), out, cfg)
     # ... and with the card updated to those bytes: the missing tensor is named
     card_path.write_text(json.dumps({**card, "weights": {**card["weights"], "sha256": sha256_file(weights)}}))
     with pytest.raises(InitError, match=rf"encoder keys differ: missing \['{gone}'\]"):
-        load_encoder(build.detector(cfg), out, cfg)
+        load_encoder(detector(cfg), out, cfg)
     # a card that states another grid
     main(["export", "--checkpoint", str(pretrained), "--out", str(out)])
     card = json.loads(card_path.read_text())
     card_path.write_text(json.dumps({**card, "encoder": {**card["encoder"], "grid_dims": [48, 48, 4]}}))
     with pytest.raises(InitError, match=r"grid_dims \(checkpoint \[48, 48, 4\], now \(24, 24, 4\)\)"):
-        load_encoder(build.detector(cfg), out, cfg)
+        load_encoder(detector(cfg), out, cfg)
     card_path.write_text("{}")
     with pytest.raises(InitError, match="not a visionpad-encoder/1 model card"):
-        load_encoder(build.detector(cfg), out, cfg)
+        load_encoder(detector(cfg), out, cfg)
     with pytest.raises(InitError, match="no model_card.json"):
-        load_encoder(build.detector(cfg), tmp_path / "empty_dir" / "encoder.safetensors", cfg)
+        load_encoder(detector(cfg), tmp_path / "empty_dir" / "encoder.safetensors", cfg)

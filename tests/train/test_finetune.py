@@ -9,9 +9,10 @@ from visionpad.config import ConfigError, make_config
 from visionpad.model.encoder import ENCODER_PREFIXES
 from visionpad.train.checkpoint import load_checkpoint, save_checkpoint
 from visionpad.train.finetune import run_finetune
-from visionpad.train.init import InitError, load_encoder
+from visionpad.train.encoder_init import InitError, load_encoder
 from visionpad.datasets import Boxes
 from visionpad.train import build
+from visionpad.train.tasks.detection.task import detector
 
 TINY = ["input_size=(64,36)", "grid_dims=(24,24,4)", "voxel_channels=8", "feat_channels=8", "vel_hidden=8",
         "gs_hidden=16", "det_hidden=16", "warmup_steps=2", "log_every=1", "preview_every=3", "ckpt_every=100",
@@ -64,13 +65,13 @@ def test_scratch_starts_from_the_pretraining_seed_and_init_loads_every_encoder_k
     pre = _pretrain_checkpoint(tmp_path / "pt.pt")
     cfg = det_cfg()
     torch.manual_seed(cfg.seed)
-    scratch = build.detector(cfg)
+    scratch = detector(cfg)
     enc = {k: v for k, v in pre.state_dict().items() if k.startswith(ENCODER_PREFIXES)}
     assert len(enc) > 20
     for k, v in enc.items():
         assert torch.equal(scratch.state_dict()[k], v), k
     torch.manual_seed(123)
-    other = build.detector(cfg)
+    other = detector(cfg)
     assert not torch.equal(other.state_dict()["backbone.stem.0.weight"], enc["backbone.stem.0.weight"])
     dropped = load_encoder(other, tmp_path / "pt.pt", cfg)
     for k, v in enc.items():
@@ -81,15 +82,15 @@ def test_scratch_starts_from_the_pretraining_seed_and_init_loads_every_encoder_k
 def test_init_refuses_a_mismatched_or_foreign_checkpoint(tmp_path):
     _pretrain_checkpoint(tmp_path / "pt.pt", ["voxel_channels=16"])
     with pytest.raises(InitError, match=r"voxel_channels \(checkpoint 16, now 8\)"):
-        load_encoder(build.detector(det_cfg()), tmp_path / "pt.pt", det_cfg())
+        load_encoder(detector(det_cfg()), tmp_path / "pt.pt", det_cfg())
     ck = load_checkpoint(tmp_path / "pt.pt")
     ck["config"]["voxel_channels"] = 8  # config says 8 but the tensors are 16 wide
     save_checkpoint(tmp_path / "lie.pt", ck)
     with pytest.raises(InitError, match="encoder shapes differ: view_transform"):
-        load_encoder(build.detector(det_cfg()), tmp_path / "lie.pt", det_cfg())
+        load_encoder(detector(det_cfg()), tmp_path / "lie.pt", det_cfg())
     torch.save({"weights": 1}, tmp_path / "foreign.pt")
     with pytest.raises(InitError, match="not a VisionPAD checkpoint"):
-        load_encoder(build.detector(det_cfg()), tmp_path / "foreign.pt", det_cfg())
+        load_encoder(detector(det_cfg()), tmp_path / "foreign.pt", det_cfg())
 
 
 @pytest.mark.slow
@@ -143,7 +144,7 @@ def check_exact_resume(make_cfg, shards, tmp_path, run=run_finetune):
 
 
 def test_evaluate_detection_end_to_end(det_shards, tmp_path):
-    from visionpad.train.evaluate_detection import evaluate_detection, format_detection
+    from visionpad.train.tasks.detection.task import evaluate_detection, format_detection
 
     run = tmp_path / "ft"
     run_finetune(det_cfg(steps=2), str(det_shards), str(run))
@@ -174,7 +175,7 @@ def test_cli_finetune_errors_are_one_line(det_shards, tmp_path, capsys):
 def test_checkpoints_are_checksummed_and_non_finite_ones_refused(tmp_path, shards, capsys):
     from visionpad.cli.main import main
     from visionpad.train.checkpoint import MAGIC, ResumeError, check_finite
-    from visionpad.train.evaluate import load_model
+    from visionpad.train.tasks.pretrain.evaluation import load_model
 
     m = _pretrain_checkpoint(tmp_path / "pt.pt")
     data = (tmp_path / "pt.pt").read_bytes()
@@ -199,7 +200,7 @@ def test_checkpoints_are_checksummed_and_non_finite_ones_refused(tmp_path, shard
     with pytest.raises(ResumeError, match="NaN or inf"):
         load_model(tmp_path / "nan.pt")
     with pytest.raises(ResumeError, match="NaN or inf"):
-        load_encoder(build.detector(det_cfg()), tmp_path / "nan.pt", det_cfg())
+        load_encoder(detector(det_cfg()), tmp_path / "nan.pt", det_cfg())
     rc = main(["evaluate", "--checkpoint", str(tmp_path / "flip.pt"), "--shards", str(shards)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("error: ") and "sha256" in err[-1]

@@ -11,7 +11,7 @@ from visionpad.config import ConfigError, make_config
 from visionpad.datasets.subsets import holdout_scenes, select_scenes
 from visionpad.shards.splits import registered_split, resolve_split
 from visionpad.train import build
-from visionpad.train.evaluate_detection import evaluate_detection
+from visionpad.train.tasks.detection.task import evaluate_detection
 from visionpad.train.finetune import run_finetune
 
 from .test_finetune import det_cfg

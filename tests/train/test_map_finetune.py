@@ -10,9 +10,9 @@ import torch.nn.functional as F
 from visionpad.config import ConfigError, make_config
 from visionpad.map.canvas import parse_canvas
 from visionpad.map.classes import BEVFUSION_CLASSES, MAP_CLASSES
-from visionpad.model.map_head import OUTSIDE_LOGIT
-from visionpad.train import build
+from visionpad.map.head import OUTSIDE_LOGIT
 from visionpad.train.finetune import run_finetune
+from visionpad.train.tasks.map.task import map_model
 
 from tests.train.test_finetune import (TINY, _pretrain_checkpoint, cfg_maker, check_exact_resume,
                                       check_init_loads_the_encoder, check_loss_falls)
@@ -22,7 +22,7 @@ map_cfg = cfg_maker("map", "map_hidden=8")
 
 def test_head_reads_the_grid_at_the_canvas_cells_and_nothing_outside():
     cfg = map_cfg()
-    m = build.map_model(cfg).eval()
+    m = map_model(cfg).eval()
     head = m.map_head
     canvas = parse_canvas(cfg.map_canvas)
     X, Y, Z = cfg.grid_dims
@@ -45,7 +45,7 @@ def test_head_reads_the_grid_at_the_canvas_cells_and_nothing_outside():
 
 
 def test_init_loads_the_encoder_into_the_map_model(tmp_path):
-    check_init_loads_the_encoder(build.map_model, map_cfg, tmp_path)
+    check_init_loads_the_encoder(map_model, map_cfg, tmp_path)
 
 
 @pytest.mark.slow
@@ -57,7 +57,7 @@ def test_map_finetune_lowers_the_loss_and_resumes_exactly(det_shards, tmp_path):
 
 def test_evaluate_map_end_to_end_and_cli(det_shards, tmp_path, capsys):
     from visionpad.cli.main import main
-    from visionpad.train.evaluate_map import evaluate_map, format_map
+    from visionpad.train.tasks.map.task import evaluate_map, format_map
 
     run = tmp_path / "ft"
     run_finetune(map_cfg(steps=2), str(det_shards), str(run))

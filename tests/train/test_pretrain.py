@@ -61,7 +61,7 @@ def test_checkpoint_without_a_key_added_since_resumes_and_other_gaps_are_refused
 
 
 def test_nonfinite_steps_skipped_then_stop(shards, tmp_path, monkeypatch):
-    import visionpad.train.tasks.pretrain as tp
+    import visionpad.train.tasks.pretrain.task as tp
 
     real = tp.pretrain_losses
     calls = {"n": 0}
@@ -110,7 +110,7 @@ def test_every_gaussian_filtered_out_is_a_skipped_step_not_a_crash(shards, tmp_p
 
 
 def test_collapse_watch_warns_once_after_patience_steps_without_a_covered_pixel(caplog):
-    from visionpad.train.tasks.pretrain import CollapseWatch
+    from visionpad.train.tasks.pretrain.task import CollapseWatch
 
     w = CollapseWatch(patience=3)
     with caplog.at_level("WARNING"):
@@ -122,7 +122,7 @@ def test_collapse_watch_warns_once_after_patience_steps_without_a_covered_pixel(
 def test_coverage_is_logged_and_an_empty_render_is_reported(shards, tmp_path, monkeypatch, caplog):
     """Every step logs the render's coverage; nothing rendered (every Gaussian filtered out) is coverage 0, and
     EMPTY_PATIENCE such steps in a row give the collapse warning."""
-    from visionpad.train.tasks import pretrain as task
+    from visionpad.train.tasks.pretrain import task
 
     with caplog.at_level("WARNING"):
         run_pretrain(cfg_for(3), str(shards), str(tmp_path / "ok"))

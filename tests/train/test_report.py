@@ -11,7 +11,7 @@ def test_preview_has_labelled_rows_and_scales(monkeypatch):
     import torch
 
     from visionpad.config import make_config
-    from visionpad.train import previews
+    from visionpad.train.tasks.pretrain import pictures as previews
 
     V, H, W = 2, 9, 16
     out = {"target": torch.rand(1, V, 3, H, W), "color": torch.rand(1, V, 3, H, W),
@@ -33,7 +33,7 @@ def test_preview_has_labelled_rows_and_scales(monkeypatch):
 
 
 def test_loss_curve_smoothing_starts_at_the_first_step():
-    from visionpad.train.report import _smooth
+    from visionpad.train.demo_report import _smooth
 
     y = np.array([4.0, 2.0, 6.0, 8.0, 10.0])
     assert np.allclose(_smooth(y, 2), [4.0, 3.0, 4.0, 7.0, 9.0])

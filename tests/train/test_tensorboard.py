@@ -48,7 +48,7 @@ def test_every_metric_preview_and_the_config_are_in_the_events(shards, tmp_path)
 
 @pytest.mark.slow
 def test_a_resumed_run_logs_each_step_once_and_evaluation_joins_the_events(shards, tmp_path):
-    from visionpad.train.evaluate import evaluate
+    from visionpad.train.tasks.pretrain.evaluation import evaluate
 
     class Killed(Exception):
         pass

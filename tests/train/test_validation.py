@@ -7,11 +7,11 @@ import pytest
 
 from visionpad.config import ConfigError, make_config
 from visionpad.train.checkpoint import load_checkpoint
-from visionpad.train.evaluate import evaluate
+from visionpad.train.tasks.pretrain.evaluation import evaluate
 from visionpad.train.finetune import run_finetune
 from visionpad.train.pretrain import run_pretrain
 from visionpad.train.recipe import run_training
-from visionpad.train.tasks import PretrainTask
+from visionpad.train.tasks.pretrain.task import PretrainTask
 
 from .test_finetune import cfg_maker
 
@@ -70,12 +70,10 @@ CURVE = [0.5, 0.4, 0.45, 0.46, 0.3]  # a scripted validation curve (lower is bet
 
 @pytest.fixture
 def scripted(monkeypatch):
-    from visionpad.train import validation
-
-    def score(checkpoint, shards, split, max_samples, out_dir):
+    def score(cls, checkpoint, shards, split, max_samples, out_dir):
         return {"val_abs_rel": CURVE[load_checkpoint(checkpoint)["step"] // 2 - 1]}
 
-    monkeypatch.setitem(validation.VALIDATORS, "pretrain", validation.Validator("val_abs_rel", False, 16, score))
+    monkeypatch.setattr(PretrainTask, "validation_scores", classmethod(score))
 
 
 def test_early_stopping_counts_validations_without_improvement(shards, tmp_path, scripted):
@@ -92,8 +90,8 @@ def test_early_stopping_counts_validations_without_improvement(shards, tmp_path,
     ("detection", (), "val_nds_clipped", lambda r: r["clipped"]["nds"]),
     ("map", ("map_hidden=8",), "val_miou_grid", lambda r: r["model_grid"]["bevfusion"]["miou"])])
 def test_finetune_validation_is_the_tasks_evaluation(task, head, key, read, det_shards, tmp_path):
-    from visionpad.train.evaluate_detection import evaluate_detection
-    from visionpad.train.evaluate_map import evaluate_map
+    from visionpad.train.tasks.detection.task import evaluate_detection
+    from visionpad.train.tasks.map.task import evaluate_map
 
     run = tmp_path / task
     run_finetune(cfg_maker(task, *head)(steps=2, extra=["eval_every=2"]), str(det_shards), str(run))
@@ -124,7 +122,6 @@ def test_a_resumed_run_goes_on_with_its_best_value_and_patience(shards, tmp_path
 
 
 def test_every_task_has_a_validator():
-    from visionpad.config import TASKS
-    from visionpad.train.validation import VALIDATORS
+    from visionpad.train.tasks import get_task, task_names
 
-    assert tuple(VALIDATORS) == TASKS
+    assert all(get_task(n).validator is not None for n in task_names())

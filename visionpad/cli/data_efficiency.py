@@ -15,7 +15,9 @@ def add_arguments(p):
     from visionpad.train.data_efficiency import ExperimentOptions
 
     d = ExperimentOptions()
-    p.add_argument("--task", default=d.task, choices=["detection", "occupancy", "map"])
+    from visionpad.train.tasks import finetune_task_names
+
+    p.add_argument("--task", default=d.task, choices=finetune_task_names())
     p.add_argument("--out", default=None, help="default runs/data_efficiency (detection), runs/data_efficiency_<task>")
     p.add_argument("--scenes", type=int, default=d.scenes, help="train + val scenes (a quarter are val)")
     p.add_argument("--seconds", type=float, default=d.seconds)
@@ -73,8 +75,8 @@ def run(args) -> int:
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from visionpad.train.data_efficiency import HEADLINE
+    from visionpad.train.tasks import get_task
 
-    print("\n".join(table(res) + [""] + [v for m in HEADLINE[opt.task] for v in verdicts(res, metric=m)]))
+    print("\n".join(table(res) + [""] + [v for m in get_task(opt.task).headline for v in verdicts(res, metric=m)]))
     print(f"report: {opt.out}/report{'_converge' if opt.schedule == 'converge' else ''}.md")
     return 0

@@ -39,7 +39,7 @@ def run(args) -> int:
                       overrides=tuple(args.overrides))
     res = run_demo(opt, on_stage=lambda s: tqdm.write(s),
                    bar=lambda desc, total, unit: tqdm(desc=desc, total=total, unit=unit))
-    from visionpad.train.evaluate import format_table
+    from visionpad.train.tasks.pretrain.evaluation import format_table
 
     print("untrained:\n" + format_table(res["untrained"]))
     print("pre-trained:\n" + format_table(res["trained"]))

@@ -33,48 +33,39 @@ from visionpad.io_utils import atomic_write_json
 
 
 def add_arguments(p):
-    p.add_argument("--task", default="depth", choices=["depth", "detection", "occupancy", "map"])
+    from visionpad.train.tasks import finetune_task_names
+
+    p.add_argument("--task", default="depth", choices=["depth", *finetune_task_names()],
+                   help="depth: a pre-training checkpoint; a downstream task: its fine-tune")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--shards", required=True)
     p.add_argument("--split", default=None, help="devkit split of the evaluation scenes (e.g. mini_val)")
     p.add_argument("--max-samples", type=int, default=None)
-    p.add_argument("--max-depth", type=float, default=None, help="depth cap (default from the grid)")
+    p.add_argument("--max-depth", type=float, default=None, help="depth: depth cap (default from the grid)")
     p.add_argument("--json", default=None, help="write the metrics here")
-    p.add_argument("--out", default=None, help="detection/occupancy/map: folder for the results and pictures")
-    p.add_argument("--pictures", type=int, default=4, help="detection/occupancy/map: samples to draw")
+    p.add_argument("--out", default=None, help="a downstream task: folder for the results and pictures")
+    p.add_argument("--pictures", type=int, default=4, help="a downstream task: samples to draw")
     from visionpad.cli.training import add_threads_argument
 
     add_threads_argument(p)
 
 
 def _task(args):
-    """(evaluate() -> result, format, the errors shown as one line) of ``--task``."""
+    """(evaluate(progress) -> result, format, the errors shown as one line) of ``--task``."""
     from visionpad.shards.errors import ShardError
 
-    if args.task == "detection":
-        from visionpad.detection.submission import SubmissionError
-        from visionpad.train.evaluate_detection import evaluate_detection, format_detection
+    if args.task == "depth":
+        from visionpad.train.tasks.pretrain.evaluation import evaluate, format_table
 
-        return (lambda progress: evaluate_detection(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
-                                                    args.pictures, progress=progress),
-                format_detection, (SubmissionError, ShardError, ValueError))
-    if args.task == "occupancy":
-        from visionpad.occupancy.labels import OccLabelError
-        from visionpad.train.evaluate_occupancy import evaluate_occupancy, format_occupancy
+        # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError
+        return (lambda progress: evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth,
+                                          progress=progress), format_table, (ShardError, ValueError))
+    from visionpad.train.tasks import get_task
 
-        return (lambda progress: evaluate_occupancy(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
-                                                    args.pictures, progress=progress),
-                format_occupancy, (OccLabelError, ShardError, ValueError))
-    if args.task == "map":
-        from visionpad.train.evaluate_map import evaluate_map, format_map
-
-        return (lambda progress: evaluate_map(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
-                                              args.pictures, progress=progress), format_map, (ShardError, ValueError))
-    from visionpad.train.evaluate import evaluate, format_table
-
-    # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError
-    return (lambda progress: evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth,
-                                      progress=progress), format_table, (ShardError, ValueError))
+    task = get_task(args.task)
+    return (lambda progress: task.evaluate(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
+                                           args.pictures, progress=progress),
+            task.format_result, (*task.evaluation_errors(), ShardError, ValueError))
 
 
 def run(args) -> int:

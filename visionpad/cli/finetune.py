@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import sys
 
-TASK_CHOICES = ("detection", "occupancy", "map")  # train.tasks.FINETUNE_TASKS (listed here: --help imports no torch)
-
-
 def add_arguments(p):
     from visionpad.cli.training import add_run_arguments
 
     add_run_arguments(p, preset_help="cpu-tiny | light | paper (must match the --init encoder)")
-    p.add_argument("--task", default=None, choices=TASK_CHOICES, help="(default: detection)")
+    from visionpad.train.tasks import finetune_task_names
+
+    p.add_argument("--task", default=None, choices=finetune_task_names(), help="(default: detection)")
     p.add_argument("--init", required=True, help="pre-training checkpoint, or 'scratch'")
     p.add_argument("--labels", type=float, default=None,
                    help="fraction of the labelled training scenes (0, 1] (config key subset; default 1)")
@@ -37,7 +36,7 @@ def run(args) -> int:
     from visionpad.cli.training import resume_mode, run_config, train_with_bar
     from visionpad.config import ConfigError, override_keys
     from visionpad.train.finetune import run_finetune
-    from visionpad.train.tasks import TASKS
+    from visionpad.train.tasks import get_task
 
     task = args.task or (None if "task" in override_keys(args.overrides) else "detection")
     try:
@@ -46,6 +45,6 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    return train_with_bar(f"finetune {cfg.task}", TASKS[cfg.task].progress_keys,
+    return train_with_bar(f"finetune {cfg.task}", get_task(cfg.task).progress_keys,
                           lambda on_step: run_finetune(cfg, args.shards, args.out, resume=resume,
                                                      overwrite=args.overwrite, on_step=on_step))

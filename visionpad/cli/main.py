@@ -7,6 +7,9 @@ import importlib
 import logging
 import sys
 
+from visionpad.train.tasks import finetune_task_names
+
+_DOWNSTREAM = ", ".join(finetune_task_names())  # the registry's names: listing them imports no task
 # subcommand -> (module in visionpad.cli, one-line help). A module defines add_arguments(parser) and
 # run(args) -> int, and is imported only when its subcommand runs: `visionpad --help` imports no torch.
 COMMANDS = {
@@ -14,12 +17,13 @@ COMMANDS = {
     "prep": ("prep", "nuScenes -> Arrow shards"),
     "shards": ("shards", "verify / info / dump a shard folder"),
     "pretrain": ("pretrain", "self-supervised pre-training"),
-    "finetune": ("finetune", "fine-tune on a downstream task (detection, occupancy) with a label fraction"),
-    "evaluate": ("evaluate", "depth / image / velocity metrics, nuScenes detection NDS/mAP or Occ3D mIoU of a checkpoint"),
+    "finetune": ("finetune", f"fine-tune on a downstream task ({_DOWNSTREAM}) with a label fraction"),
+    "evaluate": ("evaluate", f"a checkpoint's metrics: depth / image / velocity of pre-training, or a downstream task's "
+                             f"({_DOWNSTREAM})"),
     "render": ("render", "export rendered RGB and depth"),
     "export": ("export", "a pre-trained encoder as safetensors + a model card, for finetune --init"),
     "demo": ("demo", "synth -> prep -> pretrain -> evaluate -> report.md"),
-    "data-efficiency": ("data_efficiency", "pre-trained vs scratch detection, occupancy or map at 10/25/50/100 %% of the labels"),
+    "data-efficiency": ("data_efficiency", f"pre-trained vs scratch ({_DOWNSTREAM}) at 10/25/50/100 %% of the labels"),
     "config": ("config", "show every config key of a preset with its value and meaning"),
 }
 
@@ -29,7 +33,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="visionpad",
         description="VisionPAD toolkit: synthetic nuScenes world, nuScenes -> Arrow shards, "
-                    "self-supervised 3D Gaussian pre-training, detection and occupancy fine-tuning.")
+                    f"self-supervised 3D Gaussian pre-training, fine-tuning on {_DOWNSTREAM}.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, help_) in COMMANDS.items():

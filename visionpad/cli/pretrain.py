@@ -25,7 +25,7 @@ def run(args) -> int:
     from visionpad.cli.training import resume_mode, run_config, train_with_bar
     from visionpad.config import ConfigError
     from visionpad.train.pretrain import run_pretrain
-    from visionpad.train.tasks import PretrainTask
+    from visionpad.train.tasks.pretrain.task import PretrainTask
 
     try:
         resume = resume_mode(args)

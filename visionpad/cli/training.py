@@ -93,7 +93,7 @@ def train_with_bar(desc: str, keys, train) -> int:
 
     from visionpad.config import ConfigError
     from visionpad.train.checkpoint import ResumeError
-    from visionpad.train.init import InitError
+    from visionpad.train.encoder_init import InitError
     from visionpad.train.recipe import EXIT_PREEMPTED, NonFiniteError, Preempted
     from visionpad.train.run_folder import RunLocked
 

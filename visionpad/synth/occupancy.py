@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from visionpad.occupancy import classes as oc
-from visionpad.synth import rig, street_map, world
+from visionpad.synth import raycast, rig, street_map, world
 
 CAST_CHUNK_RAYS = 8192        # rays per ray-caster call (its memory is rays x boxes)
 # a hit point lies "inside" its voxel within this slack (metres), for float round-off on the faces
@@ -65,7 +65,7 @@ def semantics(scene: world.Scene, t: float, T_global_ego: np.ndarray) -> np.ndar
     ego_yaw = np.arctan2(T_global_ego[1, 0], T_global_ego[0, 0])
     half = scene.size_wlh[:, [1, 0, 2]] / 2.0
     rad = np.linalg.norm(half[:, :2], axis=1)
-    R = world.box_rotations(scene.yaw - ego_yaw)
+    R = raycast.box_rotations(scene.yaw - ego_yaw)
     dims = np.array(oc.OCC3D_DIMS)
     for m in range(len(centres)):
         c = centres[m]
@@ -95,7 +95,7 @@ def visible_from(scene: world.Scene, t: float, origin: np.ndarray, centres_g: np
         fwd = n.mean(0)
         fwd /= max(np.linalg.norm(fwd), 1e-12)
         cos_half = float(np.min(n @ fwd)) - 1e-9
-        s, _, _, _ = world.cast(scene, t, origin, d, max_dist=float(np.linalg.norm(d, axis=1).max()) + 1.0,
+        s, _, _, _ = raycast.cast(scene, t, origin, d, max_dist=float(np.linalg.norm(d, axis=1).max()) + 1.0,
                                 forward=fwd, cos_half_fov=cos_half)
         seen = s >= 1.0
         occ = occupied[ids] & ~seen & np.isfinite(s)

@@ -31,7 +31,7 @@ from visionpad.occupancy.classes import FREE
 from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
 from visionpad.synth import gt as synth_gt
 from visionpad.synth import occupancy as synth_occ
-from visionpad.synth import rig, street_map, world
+from visionpad.synth import raycast, rig, street_map, world
 
 logger = logging.getLogger(__name__)
 
@@ -216,17 +216,17 @@ def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions):
     # a view cone (2 % wider) that contains every pixel ray, for culling boxes
     cos_half = float(np.min(rays[:, 2] / np.linalg.norm(rays, axis=1))) * 0.98
     fwd = R[:, 2]
-    depth, hit, local, axis = world.cast(scene, t, o, dirs, forward=fwd, cos_half_fov=cos_half)
+    depth, hit, local, axis = raycast.cast(scene, t, o, dirs, forward=fwd, cos_half_fov=cos_half)
     if ss > 1:
         Kss = scale_K(K, ss, ss)
         dss = _pixel_rays(Kss, w * ss, h * ss) @ R.T
-        _, hss, lss, ass = world.cast(scene, t, o, dss, forward=fwd, cos_half_fov=cos_half)
-        rgb = world.shade(scene, hss, lss, ass, dss).reshape(h * ss, w * ss, 3)
+        _, hss, lss, ass = raycast.cast(scene, t, o, dss, forward=fwd, cos_half_fov=cos_half)
+        rgb = raycast.shade(scene, hss, lss, ass, dss).reshape(h * ss, w * ss, 3)
         rgb = cv2.resize(rgb.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
     else:
-        rgb = world.shade(scene, hit, local, axis, dirs).reshape(h, w, 3)
+        rgb = raycast.shade(scene, hit, local, axis, dirs).reshape(h, w, 3)
     depth = np.where(np.isfinite(depth), depth, 0.0).reshape(h, w).astype(np.float32)
-    vel = world.velocity_of(scene, hit).reshape(h, w, 3).astype(np.float16)
+    vel = raycast.velocity_of(scene, hit).reshape(h, w, 3).astype(np.float16)
     bgr = (np.clip(rgb[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
     ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
     assert ok
@@ -240,7 +240,7 @@ def _render_lidar(scene, t, T_global_lidar):
     d_l = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
     ring = np.repeat(np.arange(len(el)), len(az)).astype(np.float32)
     R, o = T_global_lidar[:3, :3], T_global_lidar[:3, 3]
-    s, hit, _, _ = world.cast(scene, t, o, d_l @ R.T, max_dist=rig.LIDAR_MAX_RANGE_M)
+    s, hit, _, _ = raycast.cast(scene, t, o, d_l @ R.T, max_dist=rig.LIDAR_MAX_RANGE_M)
     keep = np.isfinite(s) & (s < rig.LIDAR_MAX_RANGE_M)
     p = d_l[keep] * s[keep, None]
     inten = np.where(hit[keep] >= 0, 60.0, 15.0).astype(np.float32)
@@ -285,157 +285,196 @@ def world_scene(opt: SynthOptions, idx: int) -> tuple[world.Scene, np.random.Gen
     return scene, rng
 
 
-def _build_scene(args):
-    """Generate one scene: write its blobs and ground truth, return its table rows."""
-    opt, idx, name = args
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    S = opt.seed
-    scene, rng = world_scene(opt, idx)
-    root = Path(opt.out)
-    rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
-                            "instance", "sample_annotation")}
-    location = LOCATIONS[idx % len(LOCATIONS)]
-    t0 = BASE_TIMESTAMP_US + idx * SCENE_SPACING_US
-    date = "2018-07-%02d" % (1 + idx % 28)
-    logfile = f"n015-{date}-11-22-45+0800" if location.startswith("singapore") else f"n008-{date}-15-16-36-0400"
-    log_tok = token(S, "log", idx)
-    rows["log"].append({"token": log_tok, "logfile": logfile, "vehicle": logfile[:4],
-                        "date_captured": date, "location": location})
-    scene_tok = token(S, "scene", idx)
-    n_samples = max(2, int(round(opt.seconds * rig.KEYFRAME_HZ)))
-    ticks_per_sample = rig.LIDAR_HZ // rig.KEYFRAME_HZ
-    n_ticks = ticks_per_sample * (n_samples - 1) + 1
-    sample_toks = [token(S, "sample", idx, m) for m in range(n_samples)]
-    sample_ts = [t0 + m * ticks_per_sample * rig.LIDAR_PERIOD_US for m in range(n_samples)]
-    for m in range(n_samples):
-        rows["sample"].append({"token": sample_toks[m], "timestamp": sample_ts[m], "scene_token": scene_tok,
-                               "prev": sample_toks[m - 1] if m > 0 else "",
-                               "next": sample_toks[m + 1] if m + 1 < n_samples else ""})
-    rows["scene"].append({"token": scene_tok, "name": name, "description": "visionpad synthetic street",
-                          "log_token": log_tok, "nbr_samples": n_samples,
-                          "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1]})
-    sensor_tok = {ch: token(S, "sensor", ch) for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)}
-    calib = {}
-    for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,):
-        T, K = _calibration(rng, ch)
-        if ch != LIDAR_CHANNEL:
-            K = rig.intrinsics(ch, opt.width, opt.height)
-        cs_tok = token(S, "calibrated_sensor", idx, ch)
-        rec = _pose_record(cs_tok, T)
-        rec["sensor_token"] = sensor_tok[ch]
-        rec["camera_intrinsic"] = [] if ch == LIDAR_CHANNEL else [[float(x) for x in r] for r in K]
-        rows["calibrated_sensor"].append(rec)
-        calib[ch] = (cs_tok, T, K)
+def _attribute(kind: int, moving: bool) -> str | None:
+    """The nuScenes attribute of an object of ``kind`` (None for kinds without attributes)."""
+    if kind in world.VEHICLE_KINDS:
+        return "vehicle.moving" if moving else "vehicle.parked"
+    if kind in world.CYCLE_KINDS:
+        return "cycle.with_rider" if moving else "cycle.without_rider"
+    if kind == world.KIND_PEDESTRIAN:
+        return "pedestrian.moving" if moving else "pedestrian.standing"
+    return None
 
-    def sample_for_tick(tick):
-        return sample_toks[min(n_samples - 1, -(-tick // ticks_per_sample))]
 
-    def write_sd(ch, frames, fileformat, w, h):
-        # frames: list of (timestamp, tick, is_key, blob_writer)
-        toks = [token(S, "sample_data", idx, ch, ts) for ts, *_ in frames]
+class _SceneWriter:
+    """One scene's tables and files: the log, scene, samples and calibration when made, then :meth:`lidar`,
+    :meth:`cameras` and :meth:`annotations` in that order (the scene's random stream is drawn in it)."""
+
+    def __init__(self, opt: SynthOptions, idx: int, name: str):
+        self.opt, self.idx, self.name, self.S = opt, idx, name, opt.seed
+        self.scene, self.rng = world_scene(opt, idx)
+        self.root = Path(opt.out)
+        self.rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
+                                     "instance", "sample_annotation")}
+        self.location = LOCATIONS[idx % len(LOCATIONS)]
+        self.t0 = BASE_TIMESTAMP_US + idx * SCENE_SPACING_US
+        self.gt_dir = synth_gt.gt_root(self.root)
+        self.blank = placeholder_files(self.root, opt.width, opt.height) if opt.placeholder else None
+        self.made_dirs: set = set()
+        self._log_and_samples()
+        self._calibration()
+
+    def _log_and_samples(self) -> None:
+        opt, idx, S, rows = self.opt, self.idx, self.S, self.rows
+        date = "2018-07-%02d" % (1 + idx % 28)
+        loc = self.location
+        self.logfile = f"n015-{date}-11-22-45+0800" if loc.startswith("singapore") else f"n008-{date}-15-16-36-0400"
+        log_tok = token(S, "log", idx)
+        rows["log"].append({"token": log_tok, "logfile": self.logfile, "vehicle": self.logfile[:4],
+                            "date_captured": date, "location": loc})
+        scene_tok = token(S, "scene", idx)
+        self.n_samples = n = max(2, int(round(opt.seconds * rig.KEYFRAME_HZ)))
+        self.ticks_per_sample = rig.LIDAR_HZ // rig.KEYFRAME_HZ
+        self.n_ticks = self.ticks_per_sample * (n - 1) + 1
+        self.sample_toks = toks = [token(S, "sample", idx, m) for m in range(n)]
+        self.sample_ts = [self.t0 + m * self.ticks_per_sample * rig.LIDAR_PERIOD_US for m in range(n)]
+        for m in range(n):
+            rows["sample"].append({"token": toks[m], "timestamp": self.sample_ts[m], "scene_token": scene_tok,
+                                   "prev": toks[m - 1] if m > 0 else "", "next": toks[m + 1] if m + 1 < n else ""})
+        rows["scene"].append({"token": scene_tok, "name": self.name, "description": "visionpad synthetic street",
+                              "log_token": log_tok, "nbr_samples": n,
+                              "first_sample_token": toks[0], "last_sample_token": toks[-1]})
+
+    def _calibration(self) -> None:
+        S, idx = self.S, self.idx
+        sensor_tok = {ch: token(S, "sensor", ch) for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)}
+        self.calib = {}
+        for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,):
+            T, K = _calibration(self.rng, ch)
+            if ch != LIDAR_CHANNEL:
+                K = rig.intrinsics(ch, self.opt.width, self.opt.height)
+            cs_tok = token(S, "calibrated_sensor", idx, ch)
+            rec = _pose_record(cs_tok, T)
+            rec["sensor_token"] = sensor_tok[ch]
+            rec["camera_intrinsic"] = [] if ch == LIDAR_CHANNEL else [[float(x) for x in r] for r in K]
+            self.rows["calibrated_sensor"].append(rec)
+            self.calib[ch] = (cs_tok, T, K)
+
+    def sample_for_tick(self, tick: int) -> str:
+        return self.sample_toks[min(self.n_samples - 1, -(-tick // self.ticks_per_sample))]
+
+    def write_sd(self, ch, frames, fileformat, w, h) -> tuple[list[str], list[dict]]:
+        """(tokens, records) of one channel's sample_data; frames: list of (timestamp, tick, is_key, extension)."""
+        toks = [token(self.S, "sample_data", self.idx, ch, ts) for ts, *_ in frames]
+        recs = []
         for i, (ts, tick, key, ext) in enumerate(frames):
             folder = "samples" if key else "sweeps"
-            fn = f"{folder}/{ch}/{logfile}__{ch}__{ts}{ext}"
-            rows["sample_data"].append({
-                "token": toks[i], "sample_token": sample_for_tick(tick), "ego_pose_token": toks[i],
-                "calibrated_sensor_token": calib[ch][0], "filename": fn, "fileformat": fileformat,
+            recs.append({
+                "token": toks[i], "sample_token": self.sample_for_tick(tick), "ego_pose_token": toks[i],
+                "calibrated_sensor_token": self.calib[ch][0],
+                "filename": f"{folder}/{ch}/{self.logfile}__{ch}__{ts}{ext}", "fileformat": fileformat,
                 "width": w, "height": h, "timestamp": ts, "is_key_frame": bool(key),
                 "prev": toks[i - 1] if i > 0 else "", "next": toks[i + 1] if i + 1 < len(frames) else ""})
-        return toks
+        self.rows["sample_data"] += recs
+        return toks, recs
 
-    gt_dir = synth_gt.gt_root(root)
-    blank = placeholder_files(root, opt.width, opt.height) if opt.placeholder else None
-    made_dirs: set = set()
-
-    def blob_path(rec) -> Path:
-        p = root / rec["filename"]
-        if p.parent not in made_dirs:
+    def blob_path(self, rec) -> Path:
+        p = self.root / rec["filename"]
+        if p.parent not in self.made_dirs:
             p.parent.mkdir(parents=True, exist_ok=True)
-            made_dirs.add(p.parent)
+            self.made_dirs.add(p.parent)
         return p
-    # LIDAR_TOP at 20 Hz, key frame every 10th tick.
-    lidar_frames = [(t0 + k * rig.LIDAR_PERIOD_US, k, k % ticks_per_sample == 0, ".pcd.bin") for k in range(n_ticks)]
-    lidar_toks = write_sd(LIDAR_CHANNEL, lidar_frames, "pcd", 0, 0)
-    key_hits = {}
-    lidar_T, lidar_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in lidar_frames])
-    for tok_, (ts, k, key, _), rec, T_ge, q in zip(lidar_toks, lidar_frames, rows["sample_data"][-n_ticks:], lidar_T,
-                                                   lidar_q):
-        tsec = (ts - t0) / 1e6
-        rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
-        if blank:
-            _link(blank[".pcd.bin"], blob_path(rec))
-            if key:
-                key_hits[k // ticks_per_sample] = np.full(len(scene.kind), PLACEHOLDER_LIDAR_PTS)
-            continue
-        pts, hit = _render_lidar(scene, tsec, T_ge @ calib[LIDAR_CHANNEL][1])
-        blob_path(rec).write_bytes(pts.tobytes())
-        if key:
-            key_hits[k // ticks_per_sample] = np.bincount(hit[hit >= 0], minlength=len(scene.kind))
-            labels, vel = world.occupancy(scene, tsec, T_ge, opt.occ_min, opt.occ_max, opt.occ_voxel)
-            with open(gt_dir / "occupancy" / f"{sample_for_tick(k)}.npz", "wb") as f:
-                np.savez_compressed(f, labels=labels, velocity=vel.astype(np.float16), grid_min=np.array(opt.occ_min),
-                                    grid_max=np.array(opt.occ_max), voxel_size=np.array(opt.occ_voxel), T_global_ego=T_ge)
-            if opt.occ3d:
-                write_labels(labels_path(root / "gts", name, sample_for_tick(k)), occ3d_labels(scene, tsec, T_ge, calib, opt))
-    # Cameras at 12 Hz on the 50 ms lidar grid, per-camera trigger offsets, dropped sweeps.
-    for ch in CAMERA_CHANNELS:
-        offset_us = int(round(rig.CAMERAS[ch][5] * 1000))
-        frames = []
-        for i in range(rig.CAMERA_HZ // rig.KEYFRAME_HZ * (n_samples - 1) + 1):
-            key = i % (rig.CAMERA_HZ // rig.KEYFRAME_HZ) == 0
-            if not key and rng.random() < opt.drop_prob:
-                continue
-            tick = rig.camera_tick(i)
-            ts = t0 + tick * rig.LIDAR_PERIOD_US + offset_us + int(rng.integers(-TRIGGER_JITTER_US, TRIGGER_JITTER_US + 1))
-            frames.append((ts, tick, key, ".jpg"))
-        toks = write_sd(ch, frames, "jpg", opt.width, opt.height)
-        recs = rows["sample_data"][-len(frames):]
-        cs_tok, T_ec, K = calib[ch]
-        cam_T, cam_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in frames])
-        for tok_, (ts, _, _, _), rec, T_ge, q in zip(toks, frames, recs, cam_T, cam_q):
+
+    def lidar(self) -> None:
+        """LIDAR_TOP at 20 Hz, a key frame every 10th tick; the key frames' occupancy ground truth."""
+        scene, t0, tps = self.scene, self.t0, self.ticks_per_sample
+        frames = [(t0 + k * rig.LIDAR_PERIOD_US, k, k % tps == 0, ".pcd.bin") for k in range(self.n_ticks)]
+        toks, recs = self.write_sd(LIDAR_CHANNEL, frames, "pcd", 0, 0)
+        self.key_hits = {}
+        lidar_T, lidar_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in frames])
+        for tok_, (ts, k, key, _), rec, T_ge, q in zip(toks, frames, recs, lidar_T, lidar_q):
             tsec = (ts - t0) / 1e6
-            rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
-            if blank:
-                _link(blank[".jpg"], blob_path(rec))
+            self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
+            if self.blank:
+                _link(self.blank[".pcd.bin"], self.blob_path(rec))
+                if key:
+                    self.key_hits[k // tps] = np.full(len(scene.kind), PLACEHOLDER_LIDAR_PTS)
                 continue
-            jpg, depth, vel, obj = _render_camera(scene, tsec, T_ge @ T_ec, K, opt)
-            blob_path(rec).write_bytes(jpg)
-            with open(gt_dir / "images" / f"{tok_}.npz", "wb") as f:
-                np.savez_compressed(f, depth=depth, velocity=vel, object=obj)
-    # Annotations at key frames, tracked per object.
-    ann_by_obj: dict[int, list] = {}
-    for m in range(n_samples):
-        tsec = (sample_ts[m] - t0) / 1e6
-        ego_xy, _ = scene.ego_pose(tsec)
-        ctr = scene.centers(tsec)
-        for j in range(len(scene.kind)):
-            cat = world.KIND_CATEGORY[int(scene.kind[j])]
-            if cat is None or np.linalg.norm(ctr[j, :2] - ego_xy) > ANNOTATION_RANGE_M:
-                continue
-            ann_by_obj.setdefault(j, []).append((m, ctr[j]))
-    attr_tok = {a: token(S, "attribute", a) for a in ATTRIBUTES}
-    for j, anns in ann_by_obj.items():
-        inst_tok = token(S, "instance", idx, j)
-        toks = [token(S, "sample_annotation", idx, j, m) for m, _ in anns]
-        kind = int(scene.kind[j])
-        moving = np.linalg.norm(scene.velocity[j]) > MOVING_SPEED_MPS
-        attr = ("vehicle.moving" if moving else "vehicle.parked") if kind in world.VEHICLE_KINDS else \
-            ("cycle.with_rider" if moving else "cycle.without_rider") if kind in world.CYCLE_KINDS else \
-            ("pedestrian.moving" if moving else "pedestrian.standing") if kind == world.KIND_PEDESTRIAN else None
-        for i, (m, c) in enumerate(anns):
-            rows["sample_annotation"].append({
-                "token": toks[i], "sample_token": sample_toks[m], "instance_token": inst_tok,
-                "visibility_token": "4", "attribute_tokens": [attr_tok[attr]] if attr else [],
-                "translation": [float(x) for x in c], "size": [float(x) for x in scene.size_wlh[j]],
-                "rotation": yaw_quat(float(scene.yaw[j])), "prev": toks[i - 1] if i > 0 else "",
-                "next": toks[i + 1] if i + 1 < len(anns) else "",
-                "num_lidar_pts": int(key_hits[m][j]), "num_radar_pts": 0})
-        rows["instance"].append({"token": inst_tok, "category_token": token(S, "category", world.KIND_CATEGORY[kind]),
-                                 "nbr_annotations": len(anns), "first_annotation_token": toks[0],
-                                 "last_annotation_token": toks[-1]})
+            pts, hit = _render_lidar(scene, tsec, T_ge @ self.calib[LIDAR_CHANNEL][1])
+            self.blob_path(rec).write_bytes(pts.tobytes())
+            if key:
+                self.key_hits[k // tps] = np.bincount(hit[hit >= 0], minlength=len(scene.kind))
+                self._occupancy(scene, tsec, T_ge, self.sample_for_tick(k))
+
+    def _occupancy(self, scene, tsec: float, T_ge: np.ndarray, sample_tok: str) -> None:
+        opt = self.opt
+        labels, vel = raycast.occupancy(scene, tsec, T_ge, opt.occ_min, opt.occ_max, opt.occ_voxel)
+        with open(self.gt_dir / "occupancy" / f"{sample_tok}.npz", "wb") as f:
+            np.savez_compressed(f, labels=labels, velocity=vel.astype(np.float16), grid_min=np.array(opt.occ_min),
+                                grid_max=np.array(opt.occ_max), voxel_size=np.array(opt.occ_voxel), T_global_ego=T_ge)
+        if opt.occ3d:
+            write_labels(labels_path(self.root / "gts", self.name, sample_tok),
+                         occ3d_labels(scene, tsec, T_ge, self.calib, opt))
+
+    def cameras(self) -> None:
+        """Cameras at 12 Hz on the 50 ms lidar grid, per-camera trigger offsets, dropped sweeps."""
+        opt, t0, rng = self.opt, self.t0, self.rng
+        for ch in CAMERA_CHANNELS:
+            offset_us = int(round(rig.CAMERAS[ch][5] * 1000))
+            frames = []
+            for i in range(rig.CAMERA_HZ // rig.KEYFRAME_HZ * (self.n_samples - 1) + 1):
+                key = i % (rig.CAMERA_HZ // rig.KEYFRAME_HZ) == 0
+                if not key and rng.random() < opt.drop_prob:
+                    continue
+                tick = rig.camera_tick(i)
+                jitter = int(rng.integers(-TRIGGER_JITTER_US, TRIGGER_JITTER_US + 1))
+                frames.append((t0 + tick * rig.LIDAR_PERIOD_US + offset_us + jitter, tick, key, ".jpg"))
+            toks, recs = self.write_sd(ch, frames, "jpg", opt.width, opt.height)
+            _, T_ec, K = self.calib[ch]
+            cam_T, cam_q = _ego_poses(self.scene, [(ts - t0) / 1e6 for ts, *_ in frames])
+            for tok_, (ts, _, _, _), rec, T_ge, q in zip(toks, frames, recs, cam_T, cam_q):
+                self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
+                if self.blank:
+                    _link(self.blank[".jpg"], self.blob_path(rec))
+                    continue
+                jpg, depth, vel, obj = _render_camera(self.scene, (ts - t0) / 1e6, T_ge @ T_ec, K, opt)
+                self.blob_path(rec).write_bytes(jpg)
+                with open(self.gt_dir / "images" / f"{tok_}.npz", "wb") as f:
+                    np.savez_compressed(f, depth=depth, velocity=vel, object=obj)
+
+    def annotations(self) -> None:
+        """Annotations at key frames, tracked per object (instances)."""
+        scene, S, idx = self.scene, self.S, self.idx
+        ann_by_obj: dict[int, list] = {}
+        for m in range(self.n_samples):
+            tsec = (self.sample_ts[m] - self.t0) / 1e6
+            ego_xy, _ = scene.ego_pose(tsec)
+            ctr = scene.centers(tsec)
+            for j in range(len(scene.kind)):
+                cat = world.KIND_CATEGORY[int(scene.kind[j])]
+                if cat is None or np.linalg.norm(ctr[j, :2] - ego_xy) > ANNOTATION_RANGE_M:
+                    continue
+                ann_by_obj.setdefault(j, []).append((m, ctr[j]))
+        attr_tok = {a: token(S, "attribute", a) for a in ATTRIBUTES}
+        for j, anns in ann_by_obj.items():
+            inst_tok = token(S, "instance", idx, j)
+            toks = [token(S, "sample_annotation", idx, j, m) for m, _ in anns]
+            kind = int(scene.kind[j])
+            attr = _attribute(kind, np.linalg.norm(scene.velocity[j]) > MOVING_SPEED_MPS)
+            for i, (m, c) in enumerate(anns):
+                self.rows["sample_annotation"].append({
+                    "token": toks[i], "sample_token": self.sample_toks[m], "instance_token": inst_tok,
+                    "visibility_token": "4", "attribute_tokens": [attr_tok[attr]] if attr else [],
+                    "translation": [float(x) for x in c], "size": [float(x) for x in scene.size_wlh[j]],
+                    "rotation": yaw_quat(float(scene.yaw[j])), "prev": toks[i - 1] if i > 0 else "",
+                    "next": toks[i + 1] if i + 1 < len(anns) else "",
+                    "num_lidar_pts": int(self.key_hits[m][j]), "num_radar_pts": 0})
+            self.rows["instance"].append({
+                "token": inst_tok, "category_token": token(S, "category", world.KIND_CATEGORY[kind]),
+                "nbr_annotations": len(anns), "first_annotation_token": toks[0], "last_annotation_token": toks[-1]})
+
+
+def _build_scene(args):
+    """Generate one scene: write its blobs and ground truth, return its table rows and its street map."""
+    opt, idx, name = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    w = _SceneWriter(opt, idx, name)
+    w.lidar()
+    w.cameras()
+    w.annotations()
     street = street_map.empty_map()
-    street_map.add_scene(street, scene.layout, lambda *parts: token(S, "map", idx, *parts))
-    return rows, (location, street)
+    street_map.add_scene(street, w.scene.layout, lambda *parts: token(opt.seed, "map", idx, *parts))
+    return w.rows, (w.location, street)
 
 
 def generate(opt: SynthOptions, progress=None) -> Path:

@@ -1,0 +1,94 @@
+"""The front page and the docs: every relative link resolves (file and anchor), every `visionpad ...` command in a
+shell block parses with the real CLI, the generated pages are what their generators write, and the README stays a
+front page."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")), *sorted((ROOT / "benchmarks").rglob("*.md"))]
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
+
+
+def anchors(page: Path) -> set[str]:
+    """GitHub's heading anchors of a page: lower case, punctuation dropped, spaces as hyphens, repeats numbered."""
+    seen, out = {}, set()
+    text = FENCE.sub("", page.read_text())
+    for h in re.findall(r"^#{1,6} (.+)$", text, re.M):
+        slug = re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
+def links(page: Path):
+    text = FENCE.sub("", page.read_text())
+    for target in LINK.findall(text):
+        if not re.match(r"^[a-z]+://|^mailto:", target):
+            yield target
+
+
+def test_there_are_pages_and_links():
+    assert len(PAGES) > 15 and sum(len(list(links(p))) for p in PAGES) > 50
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_relative_link_resolves(page):
+    broken = []
+    for target in links(page):
+        path, _, anchor = target.partition("#")
+        dest = (page.parent / path).resolve() if path else page
+        if not dest.exists():
+            broken.append(target)
+        elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+            broken.append(target)
+    assert not broken, broken
+
+
+def commands(page: Path):
+    """Every `visionpad ...` command line of the page's shell blocks (continuations joined, comments dropped)."""
+    for lang, body in FENCE.findall(page.read_text()):
+        if lang not in ("bash", "sh", "shell", ""):
+            continue
+        for line in body.replace("\\\n", " ").splitlines():
+            line = line.split(" #", 1)[0].strip()
+            # the example task of adding-a-task.md exists only where tests/train/test_adding_a_task.py writes it
+            if line.startswith("visionpad ") and "--task crowd" not in line:
+                yield line
+
+
+def test_every_documented_command_parses():
+    from visionpad.cli.main import _command_of, build_parser
+
+    found, bad = 0, []
+    for page in PAGES:
+        for line in commands(page):
+            argv = shlex.split(line)[1:]
+            found += 1
+            try:
+                build_parser(_command_of(argv)).parse_args(argv)
+            except SystemExit:
+                bad.append(f"{page.relative_to(ROOT)}: {line}")
+    assert found > 20 and not bad, bad
+
+
+def test_the_generated_pages_are_up_to_date():
+    from visionpad.cli.reference import markdown
+
+    assert (ROOT / "docs" / "cli.md").read_text() == markdown(), "regenerate: python -m visionpad.cli.reference > docs/cli.md"
+
+
+def test_the_readme_is_a_front_page():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 200
+    for page in ("docs/cli.md", "docs/configuration.md", "docs/adding-a-task.md", "benchmarks/results/README.md"):
+        assert f"]({page}" in text, page
+    from visionpad.train.tasks import task_names
+
+    for name in task_names():  # the task table names every registered task
+        assert f"| `{name}` |" in text, name

@@ -1,0 +1,58 @@
+"""The experiment's options and its arms."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class ExperimentOptions:
+    out: str = "runs/data_efficiency"
+    task: str = "detection"           # a downstream task of the registry (train.tasks)
+    scenes: int = 24                  # 6 val + 18 train: 10 % of the train scenes is 2 scenes
+    seconds: float = 4.0
+    width: int = 160
+    height: int = 90
+    world_seed: int = 0
+    pretrain_steps: int = 800
+    fractions: tuple = (0.1, 0.25, 0.5, 1.0)
+    seeds: tuple = (0, 1, 2)
+    schedule: str = "epochs"          # epochs | steps | converge (SCHEDULES)
+    epochs: int = 3                   # schedule=epochs: passes over each fraction's labelled scenes
+    steps: int = 150                  # schedule=steps: optimizer steps of every fine-tune
+    converge_steps: int = 1500        # schedule=converge: the long fixed budget (cosine over it) ...
+    converge_eval_every: int = 100    # ... validated every N steps on the held-out train scenes ...
+    converge_patience: int = 5        # ... stopped after this many validations without a better one
+    holdout_scenes: int = 2           # schedule=converge: train scenes held out of every fine-tune for selection
+    workers: int = 2
+    finetune_overrides: tuple = ("bev_rot_deg=10", "bev_flip=true")   # config key=value of every fine-tune
+    arms: tuple = ("gs", "scratch")   # encoders fine-tuned (ARMS): gs = VisionPAD pre-training (Gaussian
+                                      # splatting), volume = the UniPAD-style volume-rendering pre-training
+                                      # (decoder=volume, same steps and losses), scratch = no pre-training
+
+    @property
+    def converge(self) -> bool:
+        return self.schedule == "converge"
+
+    @property
+    def suffix(self) -> str:
+        """converged runs live beside the short-budget ones (same world, same pre-training)"""
+        return "_converge" if self.converge else ""
+
+
+SCHEDULES = ("epochs", "steps", "converge")
+# arm -> the ``init`` name its runs carry (gs keeps "pretrained": the runs of earlier experiments stay valid)
+ARMS = {"gs": "pretrained", "volume": "volume", "scratch": "scratch"}
+ARM_LABEL = {"pretrained": "gs (VisionPAD pre-training)", "volume": "volume (UniPAD-style pre-training)",
+             "scratch": "scratch"}
+
+
+def schedule_values(opt: ExperimentOptions) -> dict:
+    """The config values of every fine-tune's schedule under ``opt.schedule``."""
+    from .convergence import converge_values
+
+    if opt.schedule == "epochs":
+        return {"epochs": opt.epochs}
+    if opt.schedule == "steps":
+        return {"max_steps": opt.steps, "schedule_steps": opt.steps}
+    return converge_values(opt.converge_steps, opt.converge_eval_every, opt.converge_patience, opt.holdout_scenes)

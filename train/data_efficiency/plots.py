@@ -1,0 +1,70 @@
+"""The report's figures: the headline metrics against the label fraction, and (schedule=converge) the held-out
+validation curve of every run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..tasks import get_task
+from .options import ARM_LABEL
+from .statistics import summarise, task_of
+
+STYLE = {"pretrained": ("o-", "tab:blue"), "volume": ("^-.", "tab:green"), "scratch": ("s--", "tab:orange")}
+
+
+def _figure(panels: int, size: tuple[float, float]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, panels, figsize=(size[0] * panels, size[1]), dpi=110, squeeze=False)
+    return plt, fig, axes[0]
+
+
+def _finish(plt, fig, axes, png: Path) -> None:
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def plot(res: dict, png: Path) -> None:
+    task = get_task(task_of(res))
+    key, what = task.result_keys[0]
+    s = summarise(res, key)
+    fractions = sorted({f for f, _ in s})
+    plt, fig, axes = _figure(len(task.headline), (5.0, 3.8))
+    for ax, metric in zip(axes, task.headline):
+        for init, (fmt, _) in STYLE.items():
+            fr = sorted(f for f, i in s if i == init)
+            if fr:
+                ax.errorbar(fr, [s[(f, init)][metric][0] for f in fr], yerr=[s[(f, init)][metric][1] for f in fr],
+                            fmt=fmt, capsize=3, label=ARM_LABEL[init])
+        ax.set_xscale("log")
+        ax.set_xticks(fractions)
+        ax.set_xticklabels([f"{f:g}" for f in fractions])
+        ax.set_xlabel("fraction of labelled train scenes")
+        ax.set_ylabel(f"{metric} (mean ± std over seeds)")
+        ax.set_title(f"val {metric}, {what.split(' (')[0]}", fontsize=8)
+    _finish(plt, fig, axes, png)
+
+
+def plot_curves(res: dict, png: Path) -> None:
+    """schedule=converge: the held-out validation curve of every run, one panel per label fraction."""
+    metric = get_task(task_of(res)).validator.metric
+    fracs = sorted({r["fraction"] for r in res["runs"]})
+    plt, fig, axes = _figure(len(fracs), (3.6, 3.4))
+    for ax, f in zip(axes, fracs):
+        for r in (r for r in res["runs"] if r["fraction"] == f):
+            c, colour = r.get("val_curve") or [], STYLE[r["init"]][1]
+            if c:
+                ax.plot([s for s, _ in c], [v for _, v in c], color=colour, alpha=0.8, linewidth=1,
+                        label=ARM_LABEL[r["init"]] if r["seed"] == min(res["options"]["seeds"]) else None)
+                ax.axvline(r["best_step"], color=colour, alpha=0.25, linewidth=0.8)
+        ax.set_title(f"{f:g} of the labels", fontsize=9)
+        ax.set_xlabel("step (faint: chosen checkpoint)")
+        ax.set_ylabel(f"held-out {metric}")
+    _finish(plt, fig, axes, png)

@@ -1,0 +1,65 @@
+"""OUT/report.md: the protocol, the time, the figures, the tables and verdicts of every result view."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from visionpad.io_utils import atomic_write_bytes
+
+from ..tasks import get_task
+from .convergence import CONVERGED_SHARE
+from .options import ARM_LABEL, ARMS
+from .statistics import class_table, table, task_of, verdicts
+
+
+def schedule_sentence(res: dict) -> str:
+    o, task = res["options"], get_task(task_of(res))
+    if o["schedule"] == "epochs":
+        return (f"{o['epochs']} epochs over each fraction's scenes (same epochs for every fraction; this measures how "
+                "fast an initialisation fits at a short budget, not the accuracy it ends at)")
+    if o["schedule"] == "steps":
+        return f"{o['steps']} steps for every fraction"
+    conv = [r for r in res["runs"] if r.get("converged") is not None]
+    metric = task.validator.metric
+    return (f"to convergence: up to {o['converge_steps']} steps (cosine over them), validated every "
+            f"{o['converge_eval_every']} steps on {o['holdout_scenes']} train scenes held out of every fine-tune "
+            f"({', '.join(conv[0]['holdout']) if conv else '?'}; never trained on, not in the val split), stopped "
+            f"after {o['converge_patience']} validations without a better {metric}; the checkpoint with the best "
+            f"held-out {metric} is the one scored on val (this measures the accuracy an initialisation ends at). "
+            f"Converged (held-out {metric} within {task.converged_tol} over the last {CONVERGED_SHARE:.0%} of a "
+            f"run's steps): {sum(r['converged'] for r in conv)} of {len(conv)} runs; chosen steps per run: "
+            + ", ".join(f"{r['fraction']:g}/{r['init']}/s{r['seed']}: {r['best_step']} of {r['steps']}" for r in conv))
+
+
+def _header(res: dict, png: str) -> list[str]:
+    o, task, depth, t = res["options"], get_task(task_of(res)), res["depth"], res["timing_s"]
+    volume = (f"; volume arm {depth['pretrained_volume']:.4f} vs {depth['untrained_volume']:.4f} untrained."
+              if "pretrained_volume" in depth else ".")
+    return [f"# Data efficiency: {task.title} fine-tuning from pre-trained encoders vs from scratch", "",
+            f"Machine: {res['machine']}. World: v1.0-trainval synthetic, {o['scenes']} scenes x {o['seconds']} s at "
+            f"{o['width']}x{o['height']}, all ten detection classes; val scenes = the devkit's val split.",
+            f"Pre-training: cpu-tiny, {o['pretrain_steps']} steps on every train scene (no labels); rendered depth "
+            f"AbsRel on val (LiDAR) {depth['pretrained']:.4f} vs {depth['untrained']:.4f} untrained" + volume,
+            f"Arms: {', '.join(ARM_LABEL[ARMS[a]] for a in o.get('arms', ('gs', 'scratch')))}.",
+            f"Fine-tuning: {schedule_sentence(res)}; seeds {list(o['seeds'])}; overrides {list(o['finetune_overrides'])}.",
+            f"Time: data {t['data_s']:.0f} s, pre-training {t['pretrain_s']:.0f} s, fine-tuning + evaluation "
+            f"{t['finetune_s']:.0f} s (this invocation; finished pieces are kept, not re-run). Fine-tune training summed "
+            f"over the runs as they ran: {sum(r.get('train_s', 0.0) for r in res['runs']):.0f} s.", "",
+            f"## {' and '.join(task.headline)} vs label fraction", "", f"![{task.headline[0]} vs labels]({png})", ""]
+
+
+def write_report(res: dict, path: Path, png: str) -> None:
+    task = get_task(task_of(res))
+    lines = _header(res, png)
+    if res["options"]["schedule"] == "converge":
+        lines += ["## Held-out validation curves", "", "![validation curves](validation_curves.png)", ""]
+    for key, label in task.result_keys:
+        lines += [f"## Val metrics, {label}", "", *table(res, key), ""]
+        for metric in task.headline:
+            lines += verdicts(res, key, metric)
+        lines.append("")
+        if task.class_table:
+            what = "AP" if task.class_table == "ap_per_class" else "IoU"
+            lines += [f"Per-class {what} ({label.split(' (')[0]}; mean over seeds; classes with ground truth):", "",
+                      *class_table(res, key), ""]
+    atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,169 @@
+"""``visionpad evaluate --task detection``: predictions on every key frame of a split -> the official
+submission JSON (global frame) -> the devkit's ``DetectionEval`` with ``detection_cvpr_2019`` against the
+dataroot the shards were made from (NDS, mAP, TP errors, per-class AP), once as the devkit defines it
+and once with every class range clipped to what the model's grid can see. Plus pictures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from visionpad.detection.classes import DETECTION_CLASSES
+from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
+from visionpad.io_utils import atomic_write_json, write_png
+from visionpad.shards.splits import registered_parent, resolve_split
+
+from .pictures import bev_picture, camera_picture, gt_as_detections
+from ..evaluation import Scorer
+
+logger = logging.getLogger(__name__)
+TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+
+
+def grid_reach_m(cfg) -> float:
+    """Largest distance from the ego at which every direction is inside the grid (its inscribed circle)."""
+    return float(min(min(-a, b) for a, b in zip(cfg.grid_min[:2], cfg.grid_max[:2])))
+
+
+class DetectionScorer(Scorer):
+    """Predictions of every key frame as submission records (global frame); the devkit scores them at the end."""
+
+    def __init__(self, model, cfg, ds, split, dataroot: str | None = None):
+        super().__init__(model, cfg, ds, split)
+        self.dataroot, self.results = dataroot, {}
+
+    def add(self, batch):
+        self.det = self.model.det_head.decode(self.model(batch))[0]
+        tok = batch["sample_token"][0]
+        T_global_ref = batch["T_global_ego"][0, 0].numpy().astype(np.float64)
+        self.results[tok] = boxes_to_global(self.det, T_global_ref, tok)
+
+    def picture(self, batch, folder):
+        det, cfg, channel, tok = self.det, self.cfg, self.ds.channels[0], batch["sample_token"][0]
+        gt = gt_as_detections(batch["boxes"][0])
+        bev = bev_picture(gt, det, cfg.grid_min, cfg.grid_max, title=f"{batch['scene_name'][0]} {tok[:8]}: "
+                          "GT thin, predictions thick")
+        img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        # the first camera's own ego pose is the reference frame, so its T_ref_cam is its T_ego_cam
+        cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, channel, gt)
+        write_png(folder / f"{tok}_bev.png", bev)
+        write_png(folder / f"{tok}_{channel}.png", cam)
+
+    def finish(self, out_dir, max_samples):
+        """OUT/results_nusc.json, then the devkit's scores as defined and clipped to the grid's reach (not for a
+        partial submission, which the devkit refuses)."""
+        from nuscenes.nuscenes import NuScenes
+
+        result_path = out_dir / "results_nusc.json"
+        atomic_write_json(result_path, make_submission(self.results), indent=None)
+        res = {"samples": len(self.results), "results_json": str(result_path), "grid_reach_m": grid_reach_m(self.cfg)}
+        if max_samples:
+            logger.warning("--max-samples: the submission covers %d samples, not the whole split; devkit not run",
+                           len(self.results))
+            return res
+        source, split = self.ds.src.index.source, self.split
+        nusc = NuScenes(source.version, self.dataroot or source.dataroot, verbose=False)
+        res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
+        res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(self.cfg))
+        return res
+
+    def logged(self, res):
+        if "official" not in res:
+            return None
+        return {k: {m: res[k][m] for m in ("nds", "map", "tp_errors")} for k in ("official", "clipped")}
+
+
+def split_sample_tokens(nusc, split: str) -> list[str]:
+    names = resolve_split(split, nusc.dataroot, nusc.version)
+    scene_name = {s["token"]: s["name"] for s in nusc.scene}
+    return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
+
+
+class _SplitPart:
+    """The devkit's NuScenes with only some samples listed: ``DetectionEval`` scores the samples of its ``eval_set``
+    that its ``nusc.sample`` lists, so a registered part of a devkit split (a run's held-out train scenes) is scored
+    by the devkit itself under the parent split's name. Everything else is the wrapped object's."""
+
+    def __init__(self, nusc, sample_tokens):
+        keep = set(sample_tokens)
+        self._nusc = nusc
+        self.sample = [s for s in nusc.sample if s["token"] in keep]
+
+    def __getattr__(self, name):
+        return getattr(self._nusc, name)
+
+
+def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+    """DetectionEval(detection_cvpr_2019) -> its metrics summary, plus the GT box count per class it scored.
+    ``clip_range_m`` caps every class range (the devkit's own filter then drops farther boxes). A registered split
+    (``shards.splits.registered_split``) is scored as the part of its devkit split it is (:class:`_SplitPart`)."""
+    from nuscenes.eval.detection.config import config_factory
+    from nuscenes.eval.detection.data_classes import DetectionConfig
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    dc = config_factory("detection_cvpr_2019")
+    if clip_range_m is not None:
+        d = dc.serialize()
+        d["class_range"] = {k: min(v, clip_range_m) for k, v in d["class_range"].items()}
+        dc = DetectionConfig.deserialize(d)
+    parent = registered_parent(split)
+    if parent is not None:
+        nusc, split = _SplitPart(nusc, split_sample_tokens(nusc, split)), parent
+    with contextlib.redirect_stdout(io.StringIO()):
+        ev = DetectionEval(nusc, dc, str(result_path), split, str(out_dir), verbose=False)
+        summary = ev.main(plot_examples=0, render_curves=False)
+    counts = {c: 0 for c in DETECTION_CLASSES}
+    for b in ev.gt_boxes.all:
+        counts[b.detection_name] += 1
+    n_pred = len(ev.pred_boxes.all)
+    return {"nds": summary["nd_score"], "map": summary["mean_ap"],
+            "tp_errors": {k: summary["tp_errors"][k] for k in TP_METRICS},
+            "ap_per_class": summary["mean_dist_aps"], "tp_errors_per_class": summary["label_tp_errors"],
+            "gt_boxes_per_class": counts,
+            "classes_present": [c for c in DETECTION_CLASSES if counts[c]], "predictions_scored": n_pred,
+            "class_range_m": dc.class_range}
+
+
+def empty_metrics() -> dict:
+    return {"nds": 0.0, "map": 0.0, "tp_errors": {k: 1.0 for k in TP_METRICS},
+            "ap_per_class": {c: 0.0 for c in DETECTION_CLASSES}, "predictions_scored": 0,
+            "note": "no predictions at all: NDS and mAP are 0 (the devkit raises on an empty submission)"}
+
+
+def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+    """Check a submission file against the split (every sample present, valid names and values) and score
+    it with the devkit; an empty submission scores 0 with a warning."""
+    import json
+
+    try:
+        sub = json.loads(Path(result_path).read_text())
+    except (OSError, ValueError) as e:
+        raise SubmissionError(f"{result_path}: not a readable submission JSON ({e})") from None
+    check_submission(sub, split_sample_tokens(nusc, split), where=str(result_path))
+    if not any(sub["results"].values()):
+        logger.warning("%s: no predictions at all for %s: NDS and mAP are 0", result_path, split)
+        return empty_metrics()
+    return devkit_metrics(nusc, result_path, split, out_dir, clip_range_m)
+
+
+def format_detection(res: dict) -> str:
+    lines = [f"samples {res['samples']}  split {res['split']}  submission {res['results_json']}"]
+    for key, label in (("official", "detection_cvpr_2019"),
+                       ("clipped", f"class ranges clipped to the grid's {res['grid_reach_m']:.0f} m")):
+        if key not in res:
+            continue
+        m = res[key]
+        lines.append(f"{label}: NDS {m['nds']:.4f}  mAP {m['map']:.4f}  " +
+                     "  ".join(f"m{k.split('_')[0][:5].upper()} {m['tp_errors'][k]:.3f}" for k in TP_METRICS))
+        if "gt_boxes_per_class" in m:
+            lines.append("  AP per class (GT boxes): " + ", ".join(
+                f"{c} {m['ap_per_class'][c]:.3f} ({m['gt_boxes_per_class'][c]})" for c in DETECTION_CLASSES))
+            absent = [c for c in DETECTION_CLASSES if c not in m["classes_present"]]
+            if absent:
+                lines.append(f"  absent from the ground truth (AP 0 by the devkit's rule): {', '.join(absent)}")
+    return "\n".join(lines)
