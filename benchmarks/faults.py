@@ -1,5 +1,5 @@
 """Fault probes: what the toolkit does when a run is killed or its files are damaged, repeated N times with random
-kill times, byte positions and lengths (results: RESULTS.md, "Fault probes").
+kill times, byte positions and lengths (results: benchmarks/results/robustness.md, "Fault probes").
 
 * kill -9 during ``prep``, then prep again: the shard folder must equal an uninterrupted run's (every sha256);
 * kill -9 during ``pretrain``, then ``--resume`` (or ``--overwrite`` when no checkpoint was written yet) until it

@@ -1,4 +1,4 @@
-"""Loader throughput on the same shards (results: RESULTS.md).
+"""Loader throughput on the same shards (results: benchmarks/results/data.md).
 
   ours       AdjacentFrameDataset (memory-mapped shards, zero-copy JPEG views, cv2 decode)
   per-file   what mmdet3d-style pipelines do: devkit look-ups + cv2.imread per image

@@ -1,4 +1,4 @@
-"""Map ground truth per sample (results: RESULTS.md), side by side on the same key frames:
+"""Map ground truth per sample (results: benchmarks/results/map.md), side by side on the same key frames:
 
   ours     the key frame's stored vectors (shard table) -> moved into the reference frame -> the 8 model channels and
            UniAD's filtered thing masks on the 200 x 200 BEVFusion canvas (``datasets.fields.MapLayers``)

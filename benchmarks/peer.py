@@ -1,5 +1,5 @@
 """This rasterizer against hbb1/torch-splatting, the public pure-PyTorch 3DGS renderer, on the same scene (results:
-RESULTS.md, "Against a public PyTorch renderer").
+benchmarks/results/rendering.md, "Against a public PyTorch renderer").
 
   python -m benchmarks.peer --peer PATH   # PATH: a checkout of https://github.com/hbb1/torch-splatting
 

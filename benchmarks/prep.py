@@ -1,4 +1,4 @@
-"""prep throughput against the I/O limit measured in the same run (results: RESULTS.md).
+"""prep throughput against the I/O limit measured in the same run (results: benchmarks/results/data.md).
 
 I/O limit = reading and sha256-hashing the same JPEG files (what any converter must at least do),
 one file after another as the issue defines it, and also with 2 threads (a stricter bound on two

@@ -1,4 +1,4 @@
-"""Rasterizer benchmarks, every comparison in one run on this machine (results: RESULTS.md).
+"""Rasterizer benchmarks, every comparison in one run on this machine (results: benchmarks/results/rendering.md).
 
   python -m benchmarks.render            # all tables (each case in a fresh process for peak RSS)
   python -m benchmarks.render --table 4  # one table (4: scaling, 5: compositing loop before / now,

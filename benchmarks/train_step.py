@@ -1,4 +1,4 @@
-"""Per-step time broken down by stage, and peak memory, for a preset (results: RESULTS.md).
+"""Per-step time broken down by stage, and peak memory, for a preset (results: benchmarks/results/rendering.md).
 
   python -m benchmarks.train_step --shards S --preset cpu-tiny [--steps 5]
   python -m benchmarks.train_step --shards S --preset light --steps 1

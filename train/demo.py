@@ -31,10 +31,10 @@ logger = logging.getLogger(__name__)
 
 # The pre-training recipe from scratch on 2 CPU cores, of the demo and the data-efficiency experiment:
 # * the public code's loss weights (0.15, 0.1, 10, smoothness 1e-3): the photometric term must dominate for geometry
-#   to appear within minutes (README, RESULTS.md);
+#   to appear within minutes (README, benchmarks/results/pretraining.md);
 # * no backbone-input masking: the paper's 32 px patches at 160x90 hide 30 % of each image in 4-5 blocks of 1/15 of
 #   the frame (at the paper's 1600x900 they are 1/1450), and from scratch in 1200 steps that costs depth: held-out
-#   AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (RESULTS.md).
+#   AbsRel 0.2186 / 0.2264 without vs 0.2215 / 0.2355 with, seeds 0 / 1 (benchmarks/results/pretraining.md).
 
 
 @dataclass
@@ -46,7 +46,7 @@ class DemoOptions:
     height: int = 90
     cross_traffic: int = 0               # vehicles per scene on a crossing side street (synth option)
     seed: int = 0
-    steps: int = 1200                    # AbsRel ratio 0.473 / 0.520 / 0.478 (seeds 0-2, RESULTS.md)
+    steps: int = 1200                    # AbsRel ratio 0.473 / 0.520 / 0.478 (seeds 0-2, benchmarks/results/pretraining.md)
     workers: int = 2
     loss_preset: str = DEMO_LOSS_PRESET
     overrides: tuple = ()

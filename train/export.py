@@ -5,7 +5,7 @@ the safetensors format (a JSON header and raw tensor bytes: reading it runs no c
 says what they are (the encoder config that fixes their shapes and meaning, the preset, how long and on what they
 were trained, the loss weights, the last depth evaluation, versions, and the weights file's sha256);
 ``DIR/model_card.md`` is the same for a person. ``finetune --init DIR`` (or ``--init DIR/encoder.safetensors``)
-reads both through :func:`read_export` with the checks a checkpoint gets (``train.init.load_encoder``).
+reads both through :func:`read_export` with the checks a checkpoint gets (``train.encoder_init.load_encoder``).
 """
 
 from __future__ import annotations

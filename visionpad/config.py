@@ -249,7 +249,8 @@ class Config:
     render_size: tuple = key((96, 54), RENDER, "(W, H)", check=_render_size)
     near: float = key(0.1, RENDER, "metres: nearest rendered / reprojected depth", above=0)
     far: float = key(100.0, RENDER, "metres: farthest", above=0, check=_far)
-    tile_size: int = key(4, RENDER, "small tiles waste fewer pixel evaluations on CPU (RESULTS.md)", at_least=1)
+    tile_size: int = key(4, RENDER, "tile edge in pixels: small tiles waste fewer pixel evaluations on CPU "
+        "(benchmarks/results/rendering.md)", at_least=1)
     raster_backend: str = key("auto", RENDER, "auto (compiled CPU path where it builds, gsplat on CUDA where "
         "installed, else PyTorch) | torch (the pure-PyTorch definition) | cpp | gsplat", choices=RASTER_BACKENDS)
     use_velocity: bool = key(True, VELOCITY, "the velocity head and the warped-volume loss L_vel")
@@ -312,7 +313,7 @@ class Config:
     tensorboard: bool = key(True, SCHEDULE, "TensorBoard event files in RUN/tensorboard (needs visionpad[tensorboard])",
         absent=False)
     eval_every: int = key(0, VALIDATION, "steps between validations during training with the task's own metric (0 = "
-        "none); when on, best.pt is the best validated step (train.validation)", at_least=0, absent=SAME)
+        "none); when on, best.pt is the best validated step (the task's validator)", at_least=0, absent=SAME)
     eval_split: str = key("", VALIDATION, "devkit split validated; \"\" = the val split of the shards' version; "
         "\"holdout\" = the run's held-out train scenes (holdout_scenes)", check=_eval_split, absent=SAME)
     holdout_scenes: int = key(0, VALIDATION, "train scenes held out of training, for checkpoint selection on them "

@@ -1,3 +1,3 @@
-"""3D object detection on the volume: classes, CenterPoint-style targets and decoding, the official
-nuScenes submission format. Pure functions (numpy / torch); the head module lives in
-``visionpad.model.detection_head``, the losses in ``visionpad.losses.detection``."""
+"""The detection task's pure pieces: classes, CenterPoint-style targets and decoding, the official nuScenes
+submission format, the BEV head (``head``), the encoder + head model (``model``) and its losses (``loss``). Its
+training pieces are in ``visionpad.train.tasks.detection``."""

@@ -1,5 +1,5 @@
 """Research terms that are NOT in the paper (off by default; config keys ``w_spatial``, ``w_vel_sparsity``). Both
-were measured on the synthetic world without a gain (benchmarks/RESULTS.md, "Studies"); they stay for users who
+were measured on the synthetic world without a gain (benchmarks/results/archive-world-1.md, "Studies"); they stay for users who
 study them at other scales."""
 
 from __future__ import annotations

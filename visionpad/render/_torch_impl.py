@@ -187,7 +187,7 @@ def composite_tiles(pr: Projected, tl: Tiles, tile_size: int, chunk: int, chunk_
     """Stage 3: (acc [tiles, P, D+1], T [tiles, P], evaluated pairs) of every active tile. Tiles are
     independent, so they are composited in buckets of similar list length, each with a chunk as long as
     its longest list (up to ``chunk``): one fixed chunk padded most tiles' short lists (57 % of the
-    evaluated pairs were padding at the cpu-tiny scale, benchmarks/RESULTS.md)."""
+    evaluated pairs were padding at the cpu-tiny scale, benchmarks/results/rendering.md)."""
     ts, dev, dt = tile_size, pr.m2d.device, pr.m2d.dtype
     P, nt, F = ts * ts, tl.active.numel(), pr.feat.shape[-1]
     loc = torch.arange(P, device=dev)

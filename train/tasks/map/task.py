@@ -1,4 +1,4 @@
-"""Map segmentation fine-tuning: the encoder + the BEV map head (``model.map_head``), trained on the map layers of
+"""Map segmentation fine-tuning: the encoder + the BEV map head (``visionpad.map.head``), trained on the map layers of
 the labelled key frames rasterised on the canvas (``datasets.fields.MapLayers``); loss ``visionpad.map.loss``."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Occupancy fine-tuning: the encoder + the per-voxel Occ3D head (``model.occupancy_head``), trained on the Occ3D
+"""Occupancy fine-tuning: the encoder + the per-voxel Occ3D head (``visionpad.occupancy.head``), trained on the Occ3D
 labels of the labelled key frames.
 
 Trained voxels: the camera-visible ones (``mask_camera``, the voxels the Occ3D metric counts) whose
