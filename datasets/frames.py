@@ -12,6 +12,7 @@ import torch
 
 from visionpad.geometry.camera import scale_K
 from visionpad.geometry.poses import invert_rigid_np
+from visionpad.jpeg_header import MAX_IMAGE_PIXELS, jpeg_size
 
 # Decoding a JPEG at 1/2, 1/4 or 1/8 of its size in the DCT domain (libjpeg's scaled IDCT, through OpenCV)
 # skips most of the decode work when the model reads far fewer pixels than the file holds (a 1600x900 nuScenes
@@ -35,8 +36,19 @@ def reduction(width: int, height: int, min_size) -> int:
 
 
 def _decode(src, r: int, f: int) -> np.ndarray:  # BGR
+    """One image, decoded at 1/f. Its bytes must be a JPEG whose frame header says the table's size (at most
+    MAX_IMAGE_PIXELS) before libjpeg sees them: OpenCV would decode any format and allocate what a header claims."""
     m = src.meta
-    img = cv2.imdecode(src.jpeg(int(m.shard[r]), int(m.row[r])), REDUCED_DECODE_FLAG[f])
+    data = src.jpeg(int(m.shard[r]), int(m.row[r]))
+    w, h = int(m.width[r]), int(m.height[r])
+    try:
+        size = jpeg_size(memoryview(data))
+    except ValueError as e:
+        raise ImageDecodeError(f"image {m.token[r]} in shard {src.shard_name(int(m.shard[r]))}: {e}") from None
+    if size != (w, h) or w * h > MAX_IMAGE_PIXELS:
+        raise ImageDecodeError(f"image {m.token[r]} in shard {src.shard_name(int(m.shard[r]))}: its JPEG header says "
+                               f"{size[0]}x{size[1]}, the table {w}x{h} (at most {MAX_IMAGE_PIXELS} pixels are decoded)")
+    img = cv2.imdecode(data, REDUCED_DECODE_FLAG[f])
     if img is None:
         raise ImageDecodeError(f"undecodable image {m.token[r]} in shard {src.shard_name(int(m.shard[r]))}")
     return img

@@ -24,13 +24,17 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from visionpad.io_utils import cache_root, fsync_dir
+from visionpad.io_utils import cache_root, check_private, fsync_dir, open_lock, private_dir
+from visionpad.safe_paths import NAME_PATTERN
+from visionpad.shards.errors import ShardError
 
 from . import sampling
 
 logger = logging.getLogger(__name__)
 META_VERSION = 1   # of the cached layout below; a new version is a new folder (old ones are simply unused)
+NAME_COLUMNS = ("token", "scene_token", "scene_name", "sample_token", "channel")
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
 
@@ -70,12 +74,25 @@ class CameraMeta:
 ARRAYS = [f.name for f in fields(CameraMeta) if f.name != "folder"]
 
 
+def check_names(t: pa.Table, where: str) -> None:
+    """ShardError unless every value of the name columns is a safe name (``safe_paths.NAME_PATTERN``): tokens,
+    channels and scene names become file names of renders, pictures and caches."""
+    for c in NAME_COLUMNS:
+        col = t.column(c)
+        ok = pc.match_substring_regex(col, f"^{NAME_PATTERN}$")
+        if not pc.all(ok).as_py():
+            bad = col.filter(pc.invert(ok))[0].as_py()
+            raise ShardError(f"{where}: column {c}: {bad!r:.80} is not a name of letters, digits, '.', '_' and '-' "
+                             "(it could name a path outside its folder): refused")
+
+
 def build(readers) -> CameraMeta:
     """From the shards' ``cams`` tables (``readers``: one RecordBatchFileReader per shard, in index order)."""
     cols = {c: [] for c in META_COLUMNS}
     shard_ids, rows = [], []
     for i, r in enumerate(readers):
         t = r.read_all().select(META_COLUMNS)
+        check_names(t, f"shard {i} cams table")
         for c in META_COLUMNS:
             cols[c].append(t.column(c).combine_chunks())
         shard_ids.append(np.full(t.num_rows, i, np.int32))
@@ -121,6 +138,8 @@ def _save(meta: CameraMeta, folder: Path) -> None:
 
 
 def _usable(folder: Path, rows: int) -> CameraMeta | None:
+    if folder.exists() or folder.is_symlink():
+        check_private(folder, "metadata cache entry")
     try:
         meta = load(folder)
     except (OSError, ValueError):  # absent, truncated or not an .npy: built again
@@ -139,8 +158,8 @@ def shared(fingerprint: str, rows: int, readers, prepare=lambda: None) -> tuple[
     root = cache_root() / "meta"
     folder = root / f"{fingerprint}-v{META_VERSION}"
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        lock = open(root / f"{folder.name}.lock", "a+")
+        private_dir(root, "metadata cache")  # metadata planted there by someone else would be believed
+        lock = os.fdopen(open_lock(root / f"{folder.name}.lock"), "a+")
     except OSError as e:
         logger.warning("metadata cache %s is not writable (%s): each process builds its own copy", root, e)
         prepare()

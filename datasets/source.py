@@ -20,10 +20,11 @@ import pyarrow as pa
 
 import pyarrow.fs as pafs
 
+from visionpad.safe_paths import redact
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
-from visionpad.shards.verify import MODES, check_file, check_table, save_verdicts
+from visionpad.shards.verify import MODES, check_file, check_table, remember_verified, save_verdicts, validate_file
 
 from . import meta
 from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
@@ -32,22 +33,22 @@ class ShardSource:
     def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None):
         if verify not in MODES:
             raise ValueError(f"verify must be one of {', '.join(MODES)}, got {verify!r}")
-        self.source = str(source)
+        self.source = redact(str(source))  # how messages name it: an s3:// URI without its query (credentials)
         self.fs, self.root, self.local = store.filesystem(source)
         self.index = read_index(source)
         if verify == "none":
             logging.getLogger(__name__).warning("%s: shard files are read without checking their size or sha256 "
-                                                "(verify='none')", source)
+                                                "(verify='none')", self.source)
         self.cache_dir = None if self.local else (cache_dir or os.environ.get("VISIONPAD_SHARD_CACHE") or None)
         self.shards = self.index.shards
         self._copies = {}  # file name -> verified local copy (a remote source with a cache)
 
         def check_files():  # under the metadata lock: concurrent ranks of one machine hash each file once
-            for _, _, f in self.index.files():
+            for _, kind, f in self.index.files():
                 if self.cache_dir:
-                    self._copies[f.file] = self._cached_copy(f, verify)
+                    self._copies[f.file] = self._cached_copy(f, verify, kind)
                 else:
-                    self._check_file(f, verify)
+                    self._check_file(f, verify, kind)
             save_verdicts()
 
         self.fingerprint = self.index.fingerprint
@@ -67,17 +68,24 @@ class ShardSource:
     def _path(self, name):
         return f"{self.root}/{name}"
 
-    def _check_file(self, f: FileRecord, verify):
-        problem = check_file(self.fs, self._path(f.file), f, verify)
+    def _check_file(self, f: FileRecord, verify, kind: str):
+        problem = check_file(self.fs, self._path(f.file), f, verify, kind=kind)
         if problem:
             raise ShardError(f"shard file {problem}")
 
-    def _cached_copy(self, f: FileRecord, verify) -> str:
+    def _cached_copy(self, f: FileRecord, verify, kind: str) -> str:
         """The local copy of a remote file (downloaded if absent, hashed while downloading); a copy found in the
         cache is checked like a local file, and one that no longer verifies is downloaded again."""
         for _ in range(2):
             p, fresh = store.download_to_cache(self.fs, self._path(f.file), f, self.cache_dir)
-            if fresh or check_file(pafs.LocalFileSystem(), str(p), f, verify) is None:
+            if fresh:  # hashed while it was written: validated once, and its verdict kept
+                problem = validate_file(pafs.LocalFileSystem(), str(p), kind, f.bytes)
+                if problem:
+                    Path(p).unlink(missing_ok=True)
+                    raise ShardError(f"shard file {problem}")
+                remember_verified(str(p), f)
+                return str(p)
+            if check_file(pafs.LocalFileSystem(), str(p), f, verify, kind=kind) is None:
                 return str(p)
             logging.getLogger(__name__).warning("%s: cached copy of %s does not verify; downloading it again", p,
                                                 self._path(f.file))
@@ -100,7 +108,7 @@ class ShardSource:
                 raise ShardError(f"shard file {p}: not a readable Arrow IPC file ({e})") from None
             except OSError as e:
                 raise store.remote_error(p, e) from None
-            check_table(r, p)
+            check_table(r, p, kind, src, f.bytes)
             starts = np.cumsum([0] + [r.get_batch(i).num_rows for i in range(r.num_record_batches)])
             self._readers[key] = r = (r, starts)
         return r

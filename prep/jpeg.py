@@ -6,41 +6,9 @@ import cv2
 import numpy as np
 
 from visionpad.geometry.camera import scale_K
+from visionpad.jpeg_header import MAX_IMAGE_PIXELS, jpeg_size
 
 RESIZE_JPEG_QUALITY = 95
-_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def jpeg_size(data: bytes) -> tuple[int, int]:
-    """(width, height) from the SOF header; raises ValueError with the reason if malformed.
-
-    Checks the SOI marker, walks the header segments to the frame header, and requires the EOI
-    marker at the end (a truncated file has none). Entropy-coded corruption needs a full decode
-    (``check_decode``)."""
-    n = len(data)
-    if n < 4 or data[0] != 0xFF or data[1] != 0xD8:
-        raise ValueError("not a JPEG (no SOI marker)")
-    if data[-2] != 0xFF or data[-1] != 0xD9:
-        raise ValueError("truncated (no EOI marker at the end)")
-    i = 2
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            raise ValueError(f"corrupt header (expected a marker at byte {i})")
-        marker = data[i + 1]
-        if marker == 0xFF:
-            i += 1
-            continue
-        seg = (data[i + 2] << 8) | data[i + 3]
-        if seg < 2 or i + 2 + seg > n:
-            raise ValueError(f"corrupt header (segment length {seg} at byte {i})")
-        if marker in _SOF_MARKERS:
-            h = (data[i + 5] << 8) | data[i + 6]
-            w = (data[i + 7] << 8) | data[i + 8]
-            return w, h
-        if marker == 0xDA:
-            break
-        i += 2 + seg
-    raise ValueError("corrupt header (no frame header before the scan)")
 
 
 def check_jpeg(data: bytes, width: int, height: int, decode: bool) -> str | None:
@@ -51,6 +19,8 @@ def check_jpeg(data: bytes, width: int, height: int, decode: bool) -> str | None
         return str(e)
     if width > 0 and height > 0 and (w, h) != (width, height):
         return f"size {w}x{h} differs from sample_data {width}x{height}"
+    if w * h > MAX_IMAGE_PIXELS:
+        return f"size {w}x{h} is more than the {MAX_IMAGE_PIXELS} pixels a reader decodes"
     if decode:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None or img.shape[:2] != (h, w):

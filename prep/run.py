@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
+from visionpad.safe_paths import redact
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
@@ -182,7 +183,7 @@ def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
     """The local folder the shards are written to (``--out`` itself, or the staging folder of an object store)."""
     out = Path(out_root) if out_local else Path(opt.staging or default_staging(str(opt.out)))
     if not out_local:
-        logger.info("staging %s in %s before upload", opt.out, out)
+        logger.info("staging %s in %s before upload", redact(opt.out), out)
     if out.exists() and not out.is_dir():
         raise PrepError(f"--out {str(out)!r} is a file, not a folder for shards")
     out.mkdir(parents=True, exist_ok=True)
@@ -254,7 +255,7 @@ def _publish(opt: PrepOptions, out: Path, out_fs, out_root: str, index: ShardInd
     try:
         published = publish(out, out_fs, out_root, index)
     except (ShardError, OSError) as e:
-        raise PrepError(f"--out {opt.out}: upload failed ({e}); the staged shards in {out} are kept, and a "
+        raise PrepError(f"--out {redact(opt.out)}: upload failed ({e}); the staged shards in {out} are kept, and a "
                         "re-run resumes the upload") from None
     shutil.rmtree(out)
     return published

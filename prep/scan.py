@@ -18,6 +18,7 @@ import numpy as np
 
 from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
+from visionpad.safe_paths import UnsafeName, check_name, relative_file
 from visionpad.shards.splits import resolve_split
 
 from .errors import PrepError
@@ -137,7 +138,26 @@ def scan_scene(nusc, scene) -> SceneRecords:
                           "num_lidar_pts": int(a["num_lidar_pts"])})
         rec["boxes"] = boxes
         out.keyframes.append(rec)
+    check_names(out, location)
     return out
+
+
+def check_names(out: SceneRecords, location: str) -> None:
+    """PrepError unless every name that becomes a path is safe: the tokens, channel, scene and location names
+    (one path component each) and every file name (relative, inside the dataroot). Files from someone else's
+    dataroot are never read outside it, and their names never write outside an output folder."""
+    try:
+        check_name(out.name, f"scene {out.token!r:.40} name")
+        check_name(location, f"scene {out.name} log location")
+        for c in out.cams:
+            for k in ("token", "scene_token", "sample_token", "channel"):
+                check_name(c[k], f"sample_data {c['token']!r:.40} {k}")
+        for fn, tok, kind in out.files:
+            relative_file(fn, f"{kind} sample_data {tok}")
+        for kf in out.keyframes:
+            check_name(kf["sample_token"], f"scene {out.name} sample token")
+    except UnsafeName as e:
+        raise PrepError(str(e)) from None
 
 
 def scan(nusc, split: str | None) -> list[SceneRecords]:

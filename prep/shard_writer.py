@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from visionpad.io_utils import fsync_dir, tmp_path_for
+from visionpad.io_utils import create_tmp, fsync_dir
 from visionpad.shards import schema
 
 from . import jpeg
@@ -55,8 +55,7 @@ class _TableWriter:
         self.arenas = _process_arenas()
         self.marks = [0] * len(self.arenas)
         self.total_rows = 0
-        self.tmp = tmp_path_for(path)
-        self.fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.fd, self.tmp = create_tmp(path)
         self.sink = HashingSink(self.fd)
         self.w = pa.ipc.new_file(pa.PythonFile(self.sink, mode="w"), sch,
                                  options=pa.ipc.IpcWriteOptions(compression=None))

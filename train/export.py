@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import torch
 
 from visionpad.config import ENCODER_KEYS, config_from_dict
-from visionpad.io_utils import atomic_write_bytes, atomic_write_json, sha256_file, tmp_path_for
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json, create_tmp, sha256_file
 from visionpad.model.encoder import ENCODER_PREFIXES
 
 from .checkpoint import ResumeError, check_finite, load_checkpoint
@@ -70,9 +71,13 @@ def export_encoder(checkpoint, out) -> dict:
         raise ExportError(f"--out {out} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
     weights = out / WEIGHTS_NAME
-    tmp = tmp_path_for(weights)
-    save_file(tensors, str(tmp), metadata={"format": CARD_FORMAT})
-    tmp.replace(weights)
+    fd, tmp = create_tmp(weights)
+    os.close(fd)
+    try:
+        save_file(tensors, str(tmp), metadata={"format": CARD_FORMAT})
+        tmp.replace(weights)
+    finally:
+        tmp.unlink(missing_ok=True)
     run = checkpoint.resolve().parent.parent
     scenes = json.loads((run / "scenes.json").read_text()) if (run / "scenes.json").exists() else {}
     data = ck.get("data") or {}

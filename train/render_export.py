@@ -4,14 +4,16 @@ scene, sample, files)."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from visionpad.io_utils import atomic_write_bytes
+from visionpad.io_utils import atomic_write_bytes, write_no_follow
 from visionpad.render import covered_depth
+from visionpad.safe_paths import safe_child
 
 from ..datasets import StreamingLoader
 from . import build
@@ -30,11 +32,15 @@ def render_export(checkpoint, shards: str, out: str, split: str | None = None, m
         o = model(batch, with_adjacent=False)
         for v, tok in enumerate(batch["token"][0]):
             ch = ds.channels[v]
-            (out / ch).mkdir(exist_ok=True)
+            # names from the shards become paths only as checked names that stay under OUT
+            png, npy = safe_child(out, ch, tok, suffix=".png"), safe_child(out, ch, tok, suffix=".npy")
+            png.parent.mkdir(exist_ok=True)
             rgb = (o["color"][0, v].permute(1, 2, 0).clamp(0, 1).numpy()[..., ::-1] * 255 + 0.5).astype(np.uint8)
-            cv2.imwrite(str(out / ch / f"{tok}.png"), rgb)
+            write_no_follow(png, cv2.imencode(".png", rgb)[1].tobytes())
             d = covered_depth(o["expected_depth"][0, v, 0], o["alpha"][0, v, 0], MIN_COVERAGE_ALPHA)
-            np.save(out / ch / f"{tok}.npy", d.numpy().astype(np.float32))
+            arr = io.BytesIO()
+            np.save(arr, d.numpy().astype(np.float32), allow_pickle=False)
+            write_no_follow(npy, arr.getvalue())
             index.append(f"{tok},{ch},{int(batch['timestamp_us'][0, v])},{batch['scene_name'][0]},"
                          f"{batch['sample_token'][0]},{ch}/{tok}.png,{ch}/{tok}.npy")
         if progress:

@@ -12,7 +12,7 @@ import shutil
 import socket
 from pathlib import Path
 
-from visionpad.io_utils import atomic_write_bytes, remove_stale_tmp
+from visionpad.io_utils import UnsafeCache, atomic_write_bytes, open_lock, remove_stale_tmp
 
 from .checkpoint import ResumeError
 
@@ -36,7 +36,10 @@ class FolderLock:
 
     def __init__(self, path: Path):
         self.path = path
-        self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.fd = open_lock(path)  # never through a link: a planted RUN/.lock -> elsewhere is refused
+        except UnsafeCache as e:
+            raise RunLocked(str(e)) from None
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -86,6 +89,11 @@ class RunFolder:
         """A new run starts in an empty run folder: one that holds an earlier run's records (metrics.jsonl or a
         checkpoint) is refused unless ``resume`` (continue it) or ``overwrite`` (remove those records first).
         Temp files of a checkpoint write that was killed are removed either way."""
+        links = [p for p in (self.checkpoints, self.previews, self.root / TENSORBOARD_NAME, self.metrics, self.config,
+                             self.scenes) if p.is_symlink()]
+        if links:  # writing or deleting through them would change files outside the run folder
+            raise ResumeError(f"{self.root}: {', '.join(p.name for p in links)} is a symbolic link: a run folder holds "
+                              "its own files; remove the link or choose another --out")
         records = [p for p in (self.metrics, self.checkpoints / "last.pt", self.checkpoints / "best.pt") if p.exists()]
         if records and not resume:
             if not overwrite:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import stat
+import tempfile
 from pathlib import Path
 
 HASH_CHUNK_BYTES = 8 << 20
@@ -16,6 +19,39 @@ def cache_root() -> Path:
     return Path(os.environ.get("VISIONPAD_CACHE", Path.home() / ".cache" / "visionpad"))
 
 
+class UnsafeCache(ValueError):
+    """A cache folder or file that another user could have written (its contents are not trusted)."""
+
+
+def check_private(path: Path | str, what: str) -> Path:
+    """``path`` when it is this user's own folder or file that nobody else can write (not a symlink, owned by this
+    user, not group- or world-writable), else UnsafeCache naming it and why: a cache whose contents someone else
+    could plant (a compiled extension that would be loaded, metadata or verdicts that would be believed)."""
+    path = Path(path)
+    st = os.lstat(path)
+    why = None
+    if stat.S_ISLNK(st.st_mode):
+        why = "it is a symbolic link"
+    elif hasattr(os, "getuid") and st.st_uid != os.getuid():
+        why = f"it belongs to uid {st.st_uid}, not to this user ({os.getuid()})"
+    elif st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        why = f"others can write it (mode {stat.S_IMODE(st.st_mode):o}; chmod go-w it)"
+    if why:
+        raise UnsafeCache(f"{what} {path}: not used, {why}")
+    return path
+
+
+def private_dir(path: Path | str, what: str) -> Path:
+    """``path`` as a folder of this user's that nobody else can write: created (mode 0700) when absent, checked
+    (:func:`check_private`) when present."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, mode=0o700)
+    except FileExistsError:
+        pass
+    return check_private(path, what)
+
+
 def fsync_dir(path: Path) -> None:
     fd = os.open(str(path), os.O_RDONLY)
     try:
@@ -24,18 +60,39 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def tmp_path_for(path: Path) -> Path:
-    """Temp name beside ``path``; a leftover from a killed run is recognisable and removable."""
-    return path.with_name(f".{path.name}.tmp.{os.getpid()}")
+def create_tmp(path: Path) -> tuple[int, Path]:
+    """(open fd, name) of a new temp file beside ``path``, created exclusively (``mkstemp``: never an existing file or
+    a link someone planted at a predictable name), mode 0644; a leftover of a killed run is recognisable
+    (``.<name>.tmp.<pid>.<random>``) and removable (:func:`remove_stale_tmp`)."""
+    path = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.tmp.{os.getpid()}.", dir=path.parent)
+    os.fchmod(fd, 0o644)
+    return fd, Path(name)
+
+
+def open_lock(path: Path | str) -> int:
+    """An fd of the lock file ``path`` opened for reading and writing, created when absent, never through a
+    symbolic link and only when it is a regular file (UnsafeCache otherwise: locking and writing it would change
+    another file)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise UnsafeCache(f"lock file {path}: not used, it is a symbolic link") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise UnsafeCache(f"lock file {path}: not used, it is not a regular file")
+    return fd
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
     """Write ``data`` to ``path`` whole or not at all: a failed write (a full disk) removes its temp file and
-    leaves any earlier ``path`` as it was."""
+    leaves any earlier ``path`` as it was. A symbolic link at ``path`` is replaced, never written through."""
     path = Path(path)
-    tmp = tmp_path_for(path)
+    fd, tmp = create_tmp(path)
     try:
-        with open(tmp, "wb") as f:
+        with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -44,6 +101,19 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+def write_no_follow(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` (created or truncated), never through a symbolic link (OSError naming ``path``
+    then): for outputs that are re-created rather than kept crash-safe (rendered images), without an fsync each."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise UnsafeCache(f"{path}: a symbolic link, not written through") from None
+        raise
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
 
 
 def atomic_write_json(path: Path | str, obj, indent: int | None = 1) -> None:
@@ -73,9 +143,12 @@ def sha256_file(path: Path | str) -> str:
 
 
 def remove_stale_tmp(folder: Path) -> int:
-    """Delete temp files left by killed writers (``.<name>.tmp.<pid>``); returns how many."""
+    """Delete temp files left by killed writers (``.<name>.tmp.<pid>.<random>``); returns how many (a symbolic link
+    there is removed, never what it points to)."""
     n = 0
     for p in folder.glob(".*.tmp.*"):
+        if p.is_dir() and not p.is_symlink():
+            continue
         p.unlink(missing_ok=True)
         n += 1
     return n

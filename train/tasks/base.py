@@ -69,7 +69,7 @@ class Task:
     # -- what ``visionpad evaluate`` and validation run
     @classmethod
     def evaluate(cls, checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
-                 pictures: int = 4, progress=None) -> dict:
+                 pictures: int = 4, progress=None, dataroot: str | None = None) -> dict:
         """Score a checkpoint of this task on ``split``; returns the metrics (also written to OUT/metrics.json)."""
         raise NotImplementedError
 
@@ -97,13 +97,13 @@ class FinetuneTask(Task):
 
     @classmethod
     def evaluate(cls, checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
-                 pictures: int = 4, progress=None, **scorer_options) -> dict:
+                 pictures: int = 4, progress=None, dataroot: str | None = None) -> dict:
         """Score a fine-tune of this task on every key frame of ``split`` (default: the version's val split);
-        writes OUT/metrics.json and OUT/pictures/*.png (OUT defaults to RUN/eval_<task>_<split>)."""
+        writes OUT/metrics.json and OUT/pictures/*.png (OUT defaults to RUN/eval_<task>_<split>); ``dataroot``:
+        this machine's copy of the shards' dataroot, where the scorer reads it (default: the recorded path)."""
         from .evaluation import run_evaluation
 
-        return run_evaluation(cls, checkpoint, shards, split, out_dir, max_samples, pictures, progress,
-                              **scorer_options)
+        return run_evaluation(cls, checkpoint, shards, split, out_dir, max_samples, pictures, progress, dataroot)
 
     # the data-efficiency experiment (``train.data_efficiency``)
     title = ""                    # what its report calls the task

@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from visionpad.io_utils import atomic_write_json
+from visionpad.safe_paths import redact
 from visionpad.shards.splits import default_splits
 
 from ...datasets import StreamingLoader
@@ -23,8 +24,9 @@ class Scorer:
     """A task's side of the loop: one key frame's prediction scored (:meth:`add`), drawn (:meth:`picture`), and
     the result after the last one (:meth:`finish`)."""
 
-    def __init__(self, model, cfg, ds, split: str):
-        self.model, self.cfg, self.ds, self.split = model, cfg, ds, split
+    def __init__(self, model, cfg, ds, split: str, dataroot: str | None = None):
+        # dataroot: this machine's copy of the shards' dataroot (None: the path index.json records)
+        self.model, self.cfg, self.ds, self.split, self.dataroot = model, cfg, ds, split, dataroot
 
     def add(self, batch: dict) -> None:
         raise NotImplementedError
@@ -51,7 +53,7 @@ def evaluation_split(shards: str, split: str | None) -> str:
 
 @torch.no_grad()
 def run_evaluation(task, checkpoint, shards: str, split: str | None = None, out_dir=None, max_samples=None,
-                   pictures: int = 4, progress=None, **scorer_options) -> dict:
+                   pictures: int = 4, progress=None, dataroot: str | None = None) -> dict:
     """Score ``checkpoint`` (a fine-tune of ``task``, a Task class) on every key frame of ``split``; writes
     OUT/metrics.json and OUT/pictures/*.png (OUT defaults to RUN/eval_<task>_<split>)."""
     model, cfg = load_trained(checkpoint, task.name, "cpu")
@@ -59,7 +61,7 @@ def run_evaluation(task, checkpoint, shards: str, split: str | None = None, out_
     out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_{task.name}_{split}")
     ds = build.dataset(cfg, shards, "evaluate", fields=task.dataset_fields(cfg), split=split)
     trained_scenes_scored(checkpoint, ds.scene_names)
-    scorer = task.scorer(model, cfg, ds, split, **scorer_options)
+    scorer = task.scorer(model, cfg, ds, split, dataroot)
     for n, batch in enumerate(StreamingLoader(ds)):
         scorer.add(batch)
         if n < pictures:
@@ -69,7 +71,7 @@ def run_evaluation(task, checkpoint, shards: str, split: str | None = None, out_
         if max_samples and n + 1 >= max_samples:
             break
     out_dir.mkdir(parents=True, exist_ok=True)
-    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, **scorer.finish(out_dir, max_samples)}
+    res = {"checkpoint": str(checkpoint), "shards": redact(shards), "split": split, **scorer.finish(out_dir, max_samples)}
     logged = scorer.logged(res)
     if logged is not None:
         atomic_write_json(out_dir / "metrics.json", res)

@@ -45,6 +45,9 @@ def add_arguments(p):
     p.add_argument("--json", default=None, help="write the metrics here")
     p.add_argument("--out", default=None, help="a downstream task: folder for the results and pictures")
     p.add_argument("--pictures", type=int, default=4, help="a downstream task: samples to draw")
+    p.add_argument("--dataroot", default=None,
+                   help="this machine's copy of the dataroot the shards were made from (default: the path index.json "
+                        "records): detection's devkit tables, depth's exact ground truth of a synthetic world")
     from visionpad.cli.training import add_threads_argument
 
     add_threads_argument(p)
@@ -59,12 +62,12 @@ def _task(args):
 
         # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError
         return (lambda progress: evaluate(args.checkpoint, args.shards, args.split, args.max_samples, args.max_depth,
-                                          progress=progress), format_table, (ShardError, ValueError))
+                                          dataroot=args.dataroot, progress=progress), format_table, (ShardError, ValueError))
     from visionpad.train.tasks import get_task
 
     task = get_task(args.task)
     return (lambda progress: task.evaluate(args.checkpoint, args.shards, args.split, args.out, args.max_samples,
-                                           args.pictures, progress=progress),
+                                           args.pictures, progress=progress, dataroot=args.dataroot),
             task.format_result, (*task.evaluation_errors(), ShardError, ValueError))
 
 

@@ -32,27 +32,50 @@ def labels_path(gts_root: Path | str, scene_name: str, sample_token: str) -> Pat
     return Path(gts_root) / scene_name / sample_token / "labels.npz"
 
 
-def decode_labels(data: bytes, where: str) -> OccLabels:
-    """Parse and check labels.npz bytes: the three arrays, uint8 (masks 0/1), shape OCC3D_DIMS, labels 0..17."""
+NPY_HEADER_MAX_BYTES = 4096   # an .npy header is 64-4096 bytes (numpy.lib.format)
+
+
+def _member(zf: zipfile.ZipFile, k: str, where: str) -> np.ndarray:
+    """Array ``k`` of a labels.npz, its declared size, shape and dtype checked before its data is read: a member
+    whose header claims more than OCC3D_DIMS uint8 is refused without allocating it."""
+    want = int(np.prod(OCC3D_DIMS))
+    name = f"{k}.npy"
+    if name not in zf.namelist():
+        have = sorted(n.removesuffix(".npy") for n in zf.namelist())
+        raise OccLabelError(f"{where}: no array {k!r} (has {have}; Occ3D labels.npz holds {', '.join(LABEL_ARRAYS)})")
     try:
-        z = np.load(io.BytesIO(data), allow_pickle=False)
+        with zf.open(name) as f:
+            version = np.lib.format.read_magic(f)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                           (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if read_header is None:
+                raise OccLabelError(f"{where}: field {k!r} is .npy format {version}, expected 1.0 or 2.0")
+            shape, fortran, dtype = read_header(f)
+            if shape != OCC3D_DIMS:
+                raise OccLabelError(f"{where}: field {k!r} has shape {shape}, expected {OCC3D_DIMS}")
+            if dtype != np.uint8:
+                raise OccLabelError(f"{where}: field {k!r} has dtype {dtype}, expected uint8")
+            size = zf.getinfo(name).file_size
+            if size > want + NPY_HEADER_MAX_BYTES:
+                raise OccLabelError(f"{where}: field {k!r} declares {size} bytes, at most "
+                                    f"{want + NPY_HEADER_MAX_BYTES} for {OCC3D_DIMS} uint8")
+            raw = f.read(want + 1)
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
+        raise OccLabelError(f"{where}: field {k!r} unreadable ({e})") from None
+    if len(raw) != want:
+        raise OccLabelError(f"{where}: field {k!r} holds {len(raw)} bytes of data, expected {want}")
+    return np.frombuffer(raw, np.uint8).reshape(OCC3D_DIMS, order="F" if fortran else "C")
+
+
+def decode_labels(data: bytes, where: str) -> OccLabels:
+    """Parse and check labels.npz bytes: the three arrays, uint8 (masks 0/1), shape OCC3D_DIMS, labels 0..17; each
+    member's size, shape and dtype checked before it is read (:func:`_member`)."""
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
         raise OccLabelError(f"{where}: not a readable .npz ({e})") from None
-    arrays = {}
-    with z:
-        for k in LABEL_ARRAYS:
-            if k not in z.files:
-                raise OccLabelError(f"{where}: no array {k!r} (has {sorted(z.files)}; Occ3D labels.npz holds "
-                                    f"{', '.join(LABEL_ARRAYS)})")
-            try:
-                a = z[k]
-            except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
-                raise OccLabelError(f"{where}: field {k!r} unreadable ({e})") from None
-            if a.shape != OCC3D_DIMS:
-                raise OccLabelError(f"{where}: field {k!r} has shape {a.shape}, expected {OCC3D_DIMS}")
-            if a.dtype != np.uint8:
-                raise OccLabelError(f"{where}: field {k!r} has dtype {a.dtype}, expected uint8")
-            arrays[k] = a
+    with zf:
+        arrays = {k: _member(zf, k, where) for k in LABEL_ARRAYS}
     top = int(arrays["semantics"].max())
     if top >= NUM_CLASSES:
         raise OccLabelError(f"{where}: field 'semantics' holds label {top}, expected 0..{NUM_CLASSES - 1}")

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from visionpad.render import _torch_impl
+from visionpad.io_utils import private_dir
 from visionpad.render.constants import (ALPHA_THRESHOLD, EPS2D, FOV_CLAMP_MARGIN, MAX_ALPHA, QUAT_NORM_EPS,
                                         TRANSMITTANCE_THRESHOLD)
 from visionpad.render.culling import usable_gaussians
@@ -48,7 +49,8 @@ def extension():
             from torch.utils import cpp_extension
 
             d = _build_dir()
-            d.mkdir(parents=True, exist_ok=True)
+            private_dir(d.parent, "compiled-extension cache")  # a planted library there would be loaded
+            private_dir(d, "compiled-extension cache")
             import platform
 
             # glibc's vector math library (libmvec) for exp on x86-64 Linux; elsewhere the scalar exp is used

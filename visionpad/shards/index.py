@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 from visionpad.io_utils import atomic_write_json
+from visionpad.safe_paths import UnsafeName, check_name
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.schema import SCHEMA_VERSION
@@ -24,6 +26,8 @@ OCC_MISSING_NAME = "occupancy_missing.jsonl"  # key frames without a labels.npz 
 MAP_MISSING_NAME = "map_missing.jsonl"        # key frames whose location has no maps/expansion/<location>.json
 PIXEL_CENTRES = "opencv (integer coordinates are pixel centres)"
 TABLES = ("cams", "keyframes")                # the two Arrow IPC files of every shard (``schema``)
+SHARD_NAME = re.compile(r"shard-[0-9]{5,9}")  # the writer's names: shard-00000, its files shard-00000.cams.arrow
+MAX_INDEX_BYTES = 256 << 20                   # trainval's index is ~50 KB; a larger file is not an index
 
 
 class _Reader:
@@ -113,8 +117,21 @@ class ShardRecord:
     @classmethod
     def read(cls, r: _Reader) -> "ShardRecord":
         name, scenes, scene_names = r.str("name"), r.strings("scenes"), r.strings("scene_names")
+        if not SHARD_NAME.fullmatch(name):
+            raise ShardError(f"{r.where}: field {r.path}.name: expected the writer's shard-NNNNN, got {name!r:.80}")
+        try:
+            for field, values in (("scenes", scenes), ("scene_names", scene_names)):
+                for i, v in enumerate(values):
+                    check_name(v, f"{r.where}: field {r.path}.{field}[{i}]")
+        except UnsafeName as e:
+            raise ShardError(str(e)) from None
         files = r.object("files")
-        return cls(name, scenes, scene_names, {t: FileRecord.read(files.object(t)) for t in TABLES})
+        records = {t: FileRecord.read(files.object(t)) for t in TABLES}
+        for t, f in records.items():  # a file name is never a path: it cannot leave the shard folder
+            if f.file != f"{name}.{t}.arrow":
+                raise ShardError(f"{r.where}: field {r.path}.files.{t}.file: expected {name}.{t}.arrow, got "
+                                 f"{f.file!r:.80}")
+        return cls(name, scenes, scene_names, records)
 
     def nbytes(self) -> int:
         return sum(f.bytes for f in self.files.values())
@@ -228,15 +245,19 @@ def read_index(folder: Path | str) -> ShardIndex:
     fs, root, _ = store.filesystem(folder)
     p = f"{root}/{INDEX_NAME}"
     try:
-        text = store.read_bytes(fs, p)
+        text = store.read_bytes(fs, p, max_bytes=MAX_INDEX_BYTES)
     except OSError as e:
         raise store.remote_error(p, e) from None
+    except ValueError as e:  # larger than MAX_INDEX_BYTES
+        raise ShardError(f"{p}: {e}") from None
     if text is None:
         raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)")
     try:
         obj = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ShardError(f"{p}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ShardError(f"{p}: not a shard index (JSON nested too deeply to read)") from None
     return ShardIndex.from_json(obj, p)
 
 

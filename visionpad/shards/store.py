@@ -29,7 +29,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import HASH_CHUNK_BYTES, fsync_dir, tmp_path_for
+from visionpad.io_utils import HASH_CHUNK_BYTES, create_tmp, fsync_dir, private_dir
+from visionpad.safe_paths import redact
 from visionpad.shards.errors import ShardError
 
 logger = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ def filesystem(source: Path | str):
         try:
             fs, path = pafs.FileSystem.from_uri(source)
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as e:
-            raise ShardError(f"{source}: not a usable filesystem URI ({str(e).splitlines()[0]})") from None
+            raise ShardError(f"{redact(source)}: not a usable filesystem URI ({str(e).splitlines()[0]})") from None
         return fs, path.rstrip("/"), isinstance(fs, pafs.LocalFileSystem)
     return pafs.LocalFileSystem(), source.rstrip("/"), True
 
@@ -81,7 +82,7 @@ def s3_filesystem(uri: str):
 
     u = urlsplit(uri)
     if not u.netloc:
-        raise ShardError(f"{uri}: an S3 URI names a bucket: s3://bucket/prefix")
+        raise ShardError(f"{redact(uri)}: an S3 URI names a bucket: s3://bucket/prefix")
     kw = {}
     for k, v in parse_qsl(u.query, keep_blank_values=True):
         if k in S3_STR_OPTIONS:
@@ -91,7 +92,7 @@ def s3_filesystem(uri: str):
         elif k in S3_FLOAT_OPTIONS:
             kw[k] = float(v)
         else:
-            raise ShardError(f"{uri}: unknown S3 option {k!r} (known: "
+            raise ShardError(f"{redact(uri)}: unknown S3 option {k!r} (known: "
                              f"{', '.join(S3_STR_OPTIONS + S3_BOOL_OPTIONS + S3_FLOAT_OPTIONS)})")
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     if endpoint and "endpoint_override" not in kw:
@@ -198,16 +199,15 @@ def download_to_cache(fs, path: str, record, cache_dir: Path | str) -> tuple[Pat
     sha256 (content-addressed: a changed remote file is a new entry, never a stale hit). Downloaded once (chunked,
     retried), hashed while written, fsynced and renamed into place; a copy whose bytes do not match is an error and
     is not kept, so a fresh download is already verified."""
-    cache_dir = Path(cache_dir)
+    cache_dir = private_dir(cache_dir, "shard cache")  # a copy planted there would be memory-mapped
     dest = cache_dir / f"{record.sha256}.arrow"
-    if dest.is_file() and dest.stat().st_size == record.bytes:
+    if dest.is_file() and not dest.is_symlink() and dest.stat().st_size == record.bytes:
         return dest, False
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(dest)
+    fd, tmp = create_tmp(dest)
     h = hashlib.sha256()
     src = RetryingFile(fs, path, record.bytes)
     try:
-        with open(tmp, "wb") as out:
+        with os.fdopen(fd, "wb") as out:
             while chunk := src.read(HASH_CHUNK_BYTES):
                 h.update(chunk)
                 out.write(chunk)
@@ -247,14 +247,20 @@ def upload_file(fs, local: Path, path: str) -> None:
     STATS["uploaded_bytes"] += size
 
 
-def read_bytes(fs, path: str) -> bytes | None:
-    """A small remote object's bytes, or None when it does not exist."""
+def read_bytes(fs, path: str, max_bytes: int | None = None) -> bytes | None:
+    """A small object's bytes, or None when it does not exist; ValueError, before reading, when it holds more than
+    ``max_bytes``."""
     def get():
         try:
             with fs.open_input_stream(path) as f:
-                return f.read()
+                if max_bytes is None:
+                    return f.read()
+                data = f.read(max_bytes + 1)
         except FileNotFoundError:
             return None
+        if len(data) > max_bytes:
+            raise ValueError(f"more than {max_bytes} bytes: not a file this toolkit wrote")
+        return data
     return retry(f"read {path}", get)
 
 

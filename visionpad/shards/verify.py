@@ -1,19 +1,25 @@
 """Is a shard folder what its index says? One file at a time (:func:`check_file`, which every reader calls on
-open) and the whole folder (:func:`verify`, ``visionpad shards verify``)."""
+open) and the whole folder (:func:`verify`, ``visionpad shards verify``).
+
+Files from someone else are checked before anything is allocated from them: the table's schema and version and the
+absence of compressed bodies on every open (:func:`check_table`), and, once per file when it is hashed, every
+record batch's buffers and offsets in full (:func:`validate_table`), so that no later read can run past a buffer."""
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import atomic_write_json, cache_root, sha256_file
+from visionpad.io_utils import UnsafeCache, atomic_write_json, cache_root, check_private, private_dir, sha256_file
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
+from visionpad.shards.ipc_body import MalformedIPC, compressed_batches
 
 TABLE_SCHEMAS = {"cams": schema.CAM_SCHEMA, "keyframes": schema.KEYFRAME_SCHEMA}
 MODES = ("sha256", "size", "none")
@@ -23,22 +29,41 @@ def _cache_path() -> Path:
     return cache_root() / "verified.json"
 
 
-_VERIFIED: dict = {}      # this process's verdicts: real path -> [size, mtime_ns, sha256]
+# this process's verdicts: real path -> [size, mtime_ns, inode, ctime_ns, sha256, VERDICT]; a file rewritten in place
+# (even with its mtime set back) has another ctime, a file put in its place another inode
+_VERIFIED: dict = {}
+VERDICT = "hashed+validated"
 _VERIFIED_NEW: set = set()  # verdicts not yet written to the cache file
 
 
 def _cached_verdicts() -> dict:
+    """This machine's verdicts, when this user's own file holds them: verdicts someone else could have written are
+    not believed (every file is hashed again, with one notice)."""
     if not _VERIFIED:
+        p = _cache_path()
         try:
-            _VERIFIED.update(json.loads(_cache_path().read_text()))
+            check_private(p, "shard verdict cache")
+            _VERIFIED.update(json.loads(p.read_text()))
+        except UnsafeCache as e:
+            logging.getLogger(__name__).warning("%s", e)
         except (OSError, ValueError):
             pass
     return _VERIFIED
 
 
-def _remember(key: str, size: int, mtime_ns: int, sha: str) -> None:
-    _VERIFIED[key] = [size, mtime_ns, sha]
+def _stamp(path: str) -> list:
+    st = os.stat(path)
+    return [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
+
+
+def _remember(key: str, stamp: list, sha: str) -> None:
+    _VERIFIED[key] = [*stamp, sha, VERDICT]
     _VERIFIED_NEW.add(key)
+
+
+def remember_verified(path: str, record: FileRecord) -> None:
+    """Keep the verdict of a local file hashed and validated elsewhere (a download hashed while it was written)."""
+    _remember(os.path.realpath(path), _stamp(path), record.sha256)
 
 
 def save_verdicts() -> None:
@@ -48,20 +73,22 @@ def save_verdicts() -> None:
         return
     try:
         p = _cache_path()
-        p.parent.mkdir(parents=True, exist_ok=True)
+        private_dir(p.parent, "cache")
         atomic_write_json(p, _VERIFIED, indent=None)
         _VERIFIED_NEW.clear()
-    except OSError:
+    except (OSError, UnsafeCache):  # an unusable cache only costs a re-hash in the next process
         pass
 
 
-def check_file(fs, path: str, record: FileRecord, mode: str = "sha256", use_cache: bool = True) -> str | None:
+def check_file(fs, path: str, record: FileRecord, mode: str = "sha256", use_cache: bool = True,
+               kind: str | None = None) -> str | None:
     """The problem of one shard file against its index record (``mode`` none: exists; size: + byte count;
-    sha256: + content hash), as one line, or None. Shared by ``shards verify`` and every reader.
+    sha256: + content hash and, with the table ``kind``, :func:`validate_table`), as one line, or None. Shared by
+    ``shards verify`` and every reader.
 
     A local file's sha256 verdict is kept per machine (``$VISIONPAD_CACHE/verified.json``, default
-    ``~/.cache/visionpad``) under its size and modification time, so each file is hashed once until it is
-    rewritten, not by every process that opens it."""
+    ``~/.cache/visionpad``) under its size, modification time, inode and change time, so each file is hashed and
+    validated once until it is rewritten, not by every process that opens it."""
     try:
         info = store.retry(f"stat {path}", lambda: fs.get_file_info(path))
     except OSError as e:
@@ -75,7 +102,8 @@ def check_file(fs, path: str, record: FileRecord, mode: str = "sha256", use_cach
     if mode == "sha256":
         local = isinstance(fs, pafs.LocalFileSystem)
         key = os.path.realpath(path) if local else None
-        if local and use_cache and _cached_verdicts().get(key) == [info.size, info.mtime_ns, record.sha256]:
+        stamp = _stamp(path) if local else None
+        if local and use_cache and _cached_verdicts().get(key) == [*stamp, record.sha256, VERDICT]:
             return None
         if local:
             digest = sha256_file(path)
@@ -86,15 +114,57 @@ def check_file(fs, path: str, record: FileRecord, mode: str = "sha256", use_cach
                 raise store.remote_error(path, e) from None
         if digest != record.sha256:
             return f"{path}: sha256 does not match index.json (file changed or corrupt)"
-        if local:
-            _remember(key, info.size, info.mtime_ns, record.sha256)
+        if kind is not None:
+            problem = validate_file(fs, path, kind, record.bytes)
+            if problem:
+                return problem
+        if local and kind is not None:
+            _remember(key, stamp, record.sha256)
     return None
 
 
-def check_table(reader: pa.ipc.RecordBatchFileReader, path: str) -> None:
-    """ShardError unless an opened table carries this toolkit's schema version (every reader checks this)."""
-    if reader.schema.metadata.get(b"schema_version", b"").decode() != schema.SCHEMA_VERSION:
+def check_table(reader: pa.ipc.RecordBatchFileReader, path: str, kind: str, source=None, size: int = 0) -> None:
+    """ShardError unless an opened table is this toolkit's: its schema version and exact schema for ``kind``, and,
+    given its ``source`` file of ``size`` bytes, no compressed body (checked on every open, before any batch is
+    read: pyarrow decompresses a batch whole, whatever size its header claims)."""
+    version = (reader.schema.metadata or {}).get(b"schema_version", b"").decode(errors="replace")
+    if version != schema.SCHEMA_VERSION:
         raise ShardError(f"shard file {path}: schema_version is not {schema.SCHEMA_VERSION}")
+    if not reader.schema.equals(TABLE_SCHEMAS[kind], check_metadata=False):
+        raise ShardError(f"shard file {path}: its columns are not the {schema.SCHEMA_VERSION} {kind} schema")
+    if source is not None:
+        try:
+            n = compressed_batches(source, size)
+        except MalformedIPC as e:
+            raise ShardError(f"shard file {path}: not a well-formed Arrow IPC file ({e})") from None
+        if n:
+            raise ShardError(f"shard file {path}: {n} record batch(es) with a compressed body: refused (prep writes "
+                             "none, and a compressed body is decompressed whole when it is read)")
+
+
+def validate_table(reader: pa.ipc.RecordBatchFileReader, path: str) -> None:
+    """Every record batch's buffers, offsets and values checked in full (Arrow's ``validate(full=True)``): a table
+    whose offsets point past its buffers is refused here, once, instead of being read past them later."""
+    for i in range(reader.num_record_batches):
+        try:
+            reader.get_batch(i).validate(full=True)
+        except (pa.ArrowInvalid, pa.ArrowIndexError) as e:
+            reason = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+            raise ShardError(f"shard file {path}: record batch {i} is not valid Arrow data ({reason})") from None
+
+
+def validate_file(fs, path: str, kind: str, size: int) -> str | None:
+    """The problem of one table file (:func:`check_table` with its source, then :func:`validate_table`), or None."""
+    try:
+        with store.open_ipc_source(fs, path, size) as src:
+            r = pa.ipc.open_file(src)
+            check_table(r, path, kind, src, size)
+            validate_table(r, path)
+    except ShardError as e:
+        return str(e).removeprefix("shard file ")
+    except pa.ArrowInvalid as e:
+        return f"{path}: not a readable Arrow IPC file ({str(e).splitlines()[0][:160]})"
+    return None
 
 
 def verify(folder: Path | str, hashes: bool = True) -> list[str]:
@@ -108,19 +178,14 @@ def verify(folder: Path | str, hashes: bool = True) -> list[str]:
     for _, table, f in idx.files():
         p = f"{root}/{f.file}"
         problem = check_file(fs, p, f, "sha256" if hashes else "size", use_cache=False)  # always re-hash
-        if problem:
-            problems.append(problem)
-            continue
-        try:
+        if not problem:
+            problem = validate_file(fs, p, table, f.bytes)
+        if not problem:
             with store.open_ipc_source(fs, p, f.bytes) as src:
                 r = pa.ipc.open_file(src)
-                if not r.schema.equals(TABLE_SCHEMAS[table], check_metadata=False):
-                    problems.append(f"{p}: schema differs from {schema.SCHEMA_VERSION} {table} schema")
-                elif r.schema.metadata.get(b"schema_version", b"").decode() != schema.SCHEMA_VERSION:
-                    problems.append(f"{p}: schema_version metadata is not {schema.SCHEMA_VERSION}")
-                elif sum(r.get_batch(i).num_rows for i in range(r.num_record_batches)) != f.rows:
-                    problems.append(f"{p}: row count differs from index.json ({f.rows})")
-        except pa.ArrowInvalid as e:
-            problems.append(f"{p}: not a readable Arrow IPC file ({e})")
+                if sum(r.get_batch(i).num_rows for i in range(r.num_record_batches)) != f.rows:
+                    problem = f"{p}: row count differs from index.json ({f.rows})"
+        if problem:
+            problems.append(problem)
     save_verdicts()
     return problems

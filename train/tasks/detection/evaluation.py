@@ -15,6 +15,7 @@ import numpy as np
 
 from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
+from visionpad.safe_paths import safe_child
 from visionpad.io_utils import atomic_write_json, write_png
 from visionpad.shards.splits import registered_parent, resolve_split
 
@@ -33,9 +34,9 @@ def grid_reach_m(cfg) -> float:
 class DetectionScorer(Scorer):
     """Predictions of every key frame as submission records (global frame); the devkit scores them at the end."""
 
-    def __init__(self, model, cfg, ds, split, dataroot: str | None = None):
-        super().__init__(model, cfg, ds, split)
-        self.dataroot, self.results = dataroot, {}
+    def __init__(self, model, cfg, ds, split, dataroot=None):
+        super().__init__(model, cfg, ds, split, dataroot)
+        self.results = {}
 
     def add(self, batch):
         self.det = self.model.det_head.decode(self.model(batch))[0]
@@ -51,8 +52,8 @@ class DetectionScorer(Scorer):
         img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         # the first camera's own ego pose is the reference frame, so its T_ref_cam is its T_ego_cam
         cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, channel, gt)
-        write_png(folder / f"{tok}_bev.png", bev)
-        write_png(folder / f"{tok}_{channel}.png", cam)
+        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"), bev)
+        write_png(safe_child(folder, f"{tok}_{channel}", suffix=".png"), cam)
 
     def finish(self, out_dir, max_samples):
         """OUT/results_nusc.json, then the devkit's scores as defined and clipped to the grid's reach (not for a
@@ -67,7 +68,12 @@ class DetectionScorer(Scorer):
                            len(self.results))
             return res
         source, split = self.ds.src.index.source, self.split
-        nusc = NuScenes(source.version, self.dataroot or source.dataroot, verbose=False)
+        root = self.dataroot or source.dataroot
+        if not (Path(root) / source.version).is_dir():
+            raise ValueError(f"the devkit's tables of {source.version} are not under {root} (the dataroot "
+                             f"{'given' if self.dataroot else 'the shards were prepared from'}): pass --dataroot with "
+                             "this machine's copy")
+        nusc = NuScenes(source.version, root, verbose=False)
         res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
         res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(self.cfg))
         return res

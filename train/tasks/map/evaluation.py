@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from visionpad.safe_paths import safe_child
 from visionpad.io_utils import write_png
 from visionpad.map.canvas import parse_canvas
 from visionpad.map.classes import BEVFUSION_CLASSES, MAP_CLASSES, UNIAD_THINGS
@@ -26,8 +27,8 @@ REGIONS = (("whole_canvas", "every cell of the canvas"), ("model_grid", "the cel
 class MapScorer(Scorer):
     """BEVFusion's and UniAD's IoU accumulators, over the whole canvas and inside the model's grid."""
 
-    def __init__(self, model, cfg, ds, split):
-        super().__init__(model, cfg, ds, split)
+    def __init__(self, model, cfg, ds, split, dataroot=None):
+        super().__init__(model, cfg, ds, split, dataroot)
         self.canvas = parse_canvas(cfg.map_canvas)
         self.bev = {r: BevfusionIoU() for r, _ in REGIONS}
         self.uni = {r: UniadIoU() for r, _ in REGIONS}
@@ -43,11 +44,11 @@ class MapScorer(Scorer):
     def picture(self, batch, folder):
         tok, channel, prob = batch["sample_token"][0], self.ds.channels[0], self.prob
         gt, in_grid = batch["map"]["masks"][0].numpy(), batch["map"]["in_grid"][0].numpy()
-        write_png(folder / f"{tok}_bev.png",
+        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"),
                   bev_grid(prob, gt, in_grid, f"{batch['scene_name'][0]} {tok[:8]}: prediction vs ground truth"))
         img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         T_ref_cam = batch["T_ego_cam"][0, 0].numpy().astype(np.float64)  # the first camera's ego pose is the ref
-        write_png(folder / f"{tok}_{channel}.png",
+        write_png(safe_child(folder, f"{tok}_{channel}", suffix=".png"),
                   camera_pair(img, batch["K"][0, 0].numpy(), T_ref_cam, self.canvas, prob, gt, channel))
 
     def finish(self, out_dir, max_samples):

@@ -13,6 +13,7 @@ from visionpad.geometry.lidar import T_cam_lidar, lidar_depth_map
 from visionpad.io_utils import atomic_write_json
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.render import covered_depth
+from visionpad.safe_paths import redact
 from visionpad.synth import gt as synth_gt
 
 from ....datasets import Boxes, LidarPoints, StreamingLoader
@@ -126,7 +127,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
             progress()
         if max_samples and n >= max_samples:
             break
-    res = {"checkpoint": str(checkpoint), "shards": shards, "split": split, "samples": n, "trained_scenes_scored": leaked,
+    res = {"checkpoint": str(checkpoint), "shards": redact(shards), "split": split, "samples": n, "trained_scenes_scored": leaked,
            "depth_lidar": lid.result(), "image": {"psnr": float(np.mean(psnrs)) if psnrs else None,
                                                    "l1": float(np.mean(l1s)) if l1s else None}}
     if has_gt:

@@ -95,11 +95,12 @@ class PretrainTask(Task):
         write_preview(path, batch, outputs, self.cfg)
 
     @classmethod
-    def evaluate(cls, checkpoint, shards, split=None, out_dir=None, max_samples=None, pictures=4, progress=None):
+    def evaluate(cls, checkpoint, shards, split=None, out_dir=None, max_samples=None, pictures=4, progress=None,
+                 dataroot=None):
         """Depth, image and velocity metrics (``visionpad evaluate --task depth``; no pictures, no OUT)."""
         from .evaluation import evaluate
 
-        return evaluate(checkpoint, shards, split, max_samples, progress=progress)
+        return evaluate(checkpoint, shards, split, max_samples, dataroot=dataroot, progress=progress)
 
     @classmethod
     def format_result(cls, res):
