@@ -157,7 +157,7 @@ class AdjacentFrameDataset(IterableDataset):
         m = self.src.meta
         self.channels = chans = sampling.channel_order(m.channel)
         src = self.src.index.source
-        names = resolve_split(split, src.dataroot, src.version)
+        names = resolve_split(split, src.local_dataroot(), src.version, src.splits)
         if scenes is not None:
             names = set(scenes) if names is None else names & set(scenes)
         scene_ok = np.ones(len(m.token), bool) if names is None else np.isin(m.scene_name, sorted(names))

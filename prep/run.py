@@ -13,7 +13,7 @@ from pathlib import Path
 
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
 from visionpad.safe_paths import redact
-from visionpad.shards import schema, store
+from visionpad.shards import dataroots, schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
                                     OccupancyInfo, ShardIndex, ShardRecord, Source, write_index)
@@ -95,7 +95,9 @@ def _attach_occupancy(scenes, occ_root: Path) -> list[dict]:
                 kf["occ_file"], kf["occ_bytes"] = str(p), p.stat().st_size
             else:
                 kf["occ_file"], kf["occ_bytes"] = "", 0
-                missing.append({"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(p)})
+                # relative to --occ-root: the shard folder names no local path
+                missing.append({"sample_token": kf["sample_token"], "scene": sc.name,
+                                "expected": str(p.relative_to(occ_root))})
     return missing
 
 
@@ -106,7 +108,8 @@ def _attach_maps(scenes, dataroot: Path) -> tuple[dict, list[dict]]:
                                                             for kf in sc.keyframes})}
     maps = {loc: {"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
             for loc, p in files.items() if p.is_file()}
-    missing = [{"sample_token": kf["sample_token"], "scene": sc.name, "expected": str(files[kf["map_location"]])}
+    missing = [{"sample_token": kf["sample_token"], "scene": sc.name,  # relative to the dataroot, as the map is
+                "expected": str(files[kf["map_location"]].relative_to(dataroot))}
                for sc in scenes for kf in sc.keyframes if kf["map_location"] not in maps]
     return maps, missing
 
@@ -231,17 +234,38 @@ def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish) -> None:
             finish(write(job))
 
 
+# PrepOptions that are local paths or how this machine ran: not written into the shards
+LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging")
+
+
+def _custom_splits(dataroot: Path, version: str) -> dict | None:
+    """The dataroot's own ``<version>/splits.json`` (split -> scene names), recorded so that no reader needs the
+    dataroot to resolve them; PrepError when it is not that."""
+    p = dataroot / version / "splits.json"
+    if not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise PrepError(f"{p}: not readable JSON ({e})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) and all(isinstance(n, str) for n in v)
+                                             for v in data.values()):
+        raise PrepError(f"{p}: expected an object of split name -> list of scene names")
+    return data
+
+
 def _index(opt: PrepOptions, dataroot: Path, scenes, results, rejected, occ_missing, maps, map_missing) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
+    dataroot_id = dataroots.fingerprint(dataroot, opt.version)
+    dataroots.remember(dataroot_id, dataroot)   # this machine finds it again; the index names no path
     return ShardIndex(
-        source=Source(str(dataroot), opt.version, opt.split),
-        options={k: v for k, v in asdict(opt).items() if k not in ("dataroot", "out", "workers", "executor",
-                                                                   "ray_address")},
+        source=Source("", opt.version, opt.split, dataroot_id, _custom_splits(dataroot, opt.version)),
+        options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS},
         num_scenes=len(scenes), num_images=sum(s.files["cams"].rows for s in shards),
         num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
         occupancy=None if not opt.occ_root else OccupancyInfo(
-            "occ3d-nuscenes", str(resolve_occ_root(opt.occ_root)),
+            "occ3d-nuscenes", "",  # the labels' local folder is not written into the shards
             sum(res.get("occ_labelled", 0) for res in results), len(occ_missing)),
         map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(sorted(maps)),
                     tuple(maps[k]["sha256"] for k in sorted(maps)),

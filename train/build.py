@@ -94,7 +94,7 @@ def holdout_names(cfg: Config, shards: str) -> list[str]:
         return []
     idx = read_index(shards)
     split = resolve_train_split(cfg.train_split, shards)
-    names = resolve_split(split, idx.source.dataroot, idx.source.version)
+    names = resolve_split(split, idx.source.local_dataroot(), idx.source.version, idx.source.splits)
     by_token = {t: n for sh in idx.shards for t, n in zip(sh.scenes, sh.scene_names) if names is None or n in names}
     if cfg.holdout_scenes >= len(by_token):
         raise ConfigError(f"holdout_scenes={cfg.holdout_scenes} leaves no training scene: the train split of {shards} "

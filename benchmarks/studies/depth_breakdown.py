@@ -31,7 +31,7 @@ def breakdown(checkpoint: str, shards: str, split: str) -> dict:
     model, cfg = load_model(checkpoint)
     max_depth = default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, verify="size")
-    gt_dir = images_dir(ds.src.index.source.dataroot)
+    gt_dir = images_dir(ds.src.index.source.local_dataroot())
     if not gt_dir.is_dir():
         raise SystemExit(f"{gt_dir} does not exist: the breakdown needs the synthetic world's exact depth")
     edges = [e for e in EDGES_M if e < max_depth] + [max_depth]

@@ -40,7 +40,11 @@ def test_hand_written_occ3d_folder_round_trips_exactly(det_root, det_nusc, tmp_p
     missing = [json.loads(l) for l in (out / "occupancy_missing.jsonl").read_text().splitlines()]
     assert [m["sample_token"] for m in missing] == [kfs[0][1]]
     idx = json.loads((out / "index.json").read_text())
-    assert idx["occupancy"]["labelled_keyframes"] == len(kfs) - 1 and idx["occupancy"]["root"] == str(gts)
+    # the labels' local folder is not written into a shard folder (docs/files-from-others.md); the missing file is
+    # named relative to it
+    assert idx["occupancy"]["labelled_keyframes"] == len(kfs) - 1 and idx["occupancy"]["root"] == ""
+    assert str(gts) not in (out / "index.json").read_text() and missing[0]["expected"].endswith("labels.npz")
+    assert not missing[0]["expected"].startswith("/")
     ds = AdjacentFrameDataset(str(out), offsets=(), fields=(Occupancy(),), shuffle=False)
     assert ds.num_samples == len(kfs) - 1
     want_counts = np.zeros(oc.NUM_CLASSES, np.int64)

@@ -201,23 +201,32 @@ def test_no_dependency_floor_admits_a_release_with_a_known_code_execution_hole()
     assert "2.6.0" in deps["torch"] and "14.0.1" in deps["pyarrow"] and "4.8.1.78" in deps["opencv-python-headless"]
 
 
-def test_evaluation_reads_the_users_own_dataroot_and_says_so_when_the_recorded_one_is_absent(det_shards, det_root,
-                                                                                           tmp_path):
+def test_a_shard_folder_names_no_local_path(occ_shards, det_root):
+    from visionpad.shards.index import read_index
+
+    texts = [p.read_text() for p in occ_shards.iterdir() if p.suffix in (".json", ".jsonl")]
+    root = str(det_root.resolve())
+    assert texts and not any(root in t or str(det_root) in t for t in texts)
+    src = read_index(occ_shards).source
+    assert src.dataroot == "" and len(src.dataroot_id) == 16 and src.local_dataroot() == root  # found here
+
+
+def test_evaluation_elsewhere_reads_the_users_own_dataroot_and_says_so_when_it_is_unknown(det_shards, det_root,
+                                                                                         synth_root, tmp_path,
+                                                                                         monkeypatch):
     from visionpad.train.finetune import run_finetune
     from visionpad.train.tasks.detection.task import evaluate_detection
 
     from ..train.test_finetune import det_cfg
 
-    folder = tmp_path / "shards"
-    shutil.copytree(det_shards, folder)
-    idx = json.loads((folder / "index.json").read_text())
-    idx["source"]["dataroot"] = "/data/of/the/publisher"   # where someone else's machine kept it
-    (folder / "index.json").write_text(json.dumps(idx))
     run = tmp_path / "run"
-    run_finetune(det_cfg(steps=1), str(folder), str(run))
+    run_finetune(det_cfg(steps=1), str(det_shards), str(run))
     ck = run / "checkpoints" / "last.pt"
-    with pytest.raises(ValueError, match="not under /data/of/the/publisher .*pass --dataroot") as e:
-        evaluate_detection(ck, str(folder), "val", tmp_path / "e1", pictures=0)
+    monkeypatch.setenv("VISIONPAD_CACHE", str(tmp_path / "another-machine"))  # where prep never ran
+    with pytest.raises(ValueError, match="not known on this machine: pass --dataroot") as e:
+        evaluate_detection(ck, str(det_shards), "val", tmp_path / "e1", pictures=0)
     assert "\n" not in str(e.value)
-    res = evaluate_detection(ck, str(folder), "val", tmp_path / "e2", pictures=0, dataroot=str(det_root))
+    with pytest.raises(ValueError, match="tables are not the ones the shards were prepared from"):
+        evaluate_detection(ck, str(det_shards), "val", tmp_path / "e2", pictures=0, dataroot=str(synth_root))
+    res = evaluate_detection(ck, str(det_shards), "val", tmp_path / "e3", pictures=0, dataroot=str(det_root))
     assert "official" in res and "clipped" in res

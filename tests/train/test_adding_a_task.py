@@ -77,8 +77,8 @@ def test_a_task_from_its_two_folders_trains_validates_and_evaluates_through_the_
     from visionpad.train.encoder_init import load_trained
 
     src = read_index(str(det_shards)).source
-    nusc = NuScenes(src.version, src.dataroot, verbose=False)
-    val = resolve_split("val", src.dataroot, src.version)
+    nusc = NuScenes(src.version, src.local_dataroot(), verbose=False)
+    val = resolve_split("val", src.local_dataroot(), src.version)
     counts = {s["token"]: len(s["anns"]) for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in val}
     model, cfg = load_trained(run / "checkpoints" / "last.pt", "crowd")
     ds = build.dataset(cfg, str(det_shards), "evaluate", fields=(), split="val")

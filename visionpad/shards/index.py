@@ -139,15 +139,41 @@ class ShardRecord:
 
 @dataclass(frozen=True)
 class Source:
-    """The nuScenes dataroot the shards were prepared from (``evaluate`` reads its tables through the devkit)."""
+    """The nuScenes dataroot the shards were prepared from (``evaluate`` reads its tables through the devkit), named
+    by the fingerprint of its tables (``shards.dataroots``); ``dataroot`` is a path only in indexes written before
+    the fingerprint (this toolkit writes "" there: a published folder names no local path). ``splits``: the
+    dataroot's own ``<version>/splits.json`` (scene names per split) when it has one."""
 
     dataroot: str
     version: str
     split: str | None
+    dataroot_id: str = ""
+    splits: dict | None = None
 
     @classmethod
     def read(cls, r: _Reader) -> "Source":
-        return cls(r.str("dataroot"), r.str("version"), r.str("split", optional=True))
+        dataroot = r.str("dataroot")
+        # an index names its dataroot one way: by a path (written before the fingerprint) or by the fingerprint,
+        # then with the recorded splits beside it (null when the dataroot has none)
+        new_form = dataroot == "" or "dataroot_id" in r.obj
+        dataroot_id = r.str("dataroot_id", optional=not new_form) or ""
+        if new_form and "splits" not in r.obj:
+            raise ShardError(f"{r.where}: field {r._name('splits')} is missing")
+        splits = r.object("splits", optional=True)
+        if splits is not None:
+            splits = {k: splits.strings(k) for k in splits.obj}
+        return cls(dataroot, r.str("version"), r.str("split", optional=True), dataroot_id, splits)
+
+    def local_dataroot(self, given: str | None = None) -> str | None:
+        """This machine's copy of the dataroot (``given``, checked; else the one prep recorded here; else the path an
+        earlier index recorded, when it exists); None when it is not known here."""
+        from visionpad.shards.dataroots import locate
+
+        if self.dataroot_id or given is not None:
+            found = locate(self.dataroot_id, self.version, given)
+            if found is not None:
+                return found
+        return self.dataroot if self.dataroot and (Path(self.dataroot) / self.version).is_dir() else None
 
 
 @dataclass(frozen=True)

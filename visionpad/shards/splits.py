@@ -38,9 +38,11 @@ def registered_parent(name: str) -> str | None:
     return _REGISTERED[name][1] if name in _REGISTERED else None
 
 
-def resolve_split(split: str | None, dataroot: str | None = None, version: str | None = None) -> set[str] | None:
-    """Scene names of ``split``: a devkit split (train, val, mini_train, ...) or a name in the dataroot's own
-    ``<version>/splits.json``; None for no split (every scene). SplitError naming both sources otherwise."""
+def resolve_split(split: str | None, dataroot: str | None = None, version: str | None = None,
+                  recorded: dict | None = None) -> set[str] | None:
+    """Scene names of ``split``: a devkit split (train, val, mini_train, ...), a name in the dataroot's own
+    ``<version>/splits.json`` as the index recorded it (``recorded``) or as the dataroot holds it; None for no split
+    (every scene). SplitError naming the sources otherwise."""
     if split is None:
         return None
     if split in _REGISTERED:
@@ -50,6 +52,8 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
     splits = create_splits_scenes(verbose=False)
     if split in splits:
         return set(splits[split])
+    if recorded and split in recorded:
+        return set(recorded[split])
     custom = Path(dataroot) / version / "splits.json" if dataroot and version else None
     if custom is not None and custom.exists():
         data = json.loads(custom.read_text())

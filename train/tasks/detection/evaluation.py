@@ -68,11 +68,11 @@ class DetectionScorer(Scorer):
                            len(self.results))
             return res
         source, split = self.ds.src.index.source, self.split
-        root = self.dataroot or source.dataroot
-        if not (Path(root) / source.version).is_dir():
-            raise ValueError(f"the devkit's tables of {source.version} are not under {root} (the dataroot "
-                             f"{'given' if self.dataroot else 'the shards were prepared from'}): pass --dataroot with "
-                             "this machine's copy")
+        root = source.local_dataroot(self.dataroot)
+        if root is None:
+            where = f" (recorded as {source.dataroot})" if source.dataroot else ""
+            raise ValueError(f"the dataroot the shards were prepared from{where} is not known on this machine: pass "
+                             "--dataroot with your copy of it (the devkit scores against its tables)")
         nusc = NuScenes(source.version, root, verbose=False)
         res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
         res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(self.cfg))

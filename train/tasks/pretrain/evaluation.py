@@ -77,8 +77,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     max_depth = max_depth or default_max_depth(cfg)
     ds = build.dataset(cfg, shards, "evaluate", fields=EVAL_FIELDS, split=split)
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    gt_dir = synth_gt.images_dir(dataroot or ds.src.index.source.dataroot)
-    has_gt = gt_dir.is_dir()
+    root = ds.src.index.source.local_dataroot(dataroot)
+    gt_dir = synth_gt.images_dir(root) if root else None
+    has_gt = gt_dir is not None and gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
     # the synthetic world's per-pixel velocity splits exact-GT pixels into static and moving ones
     exact_static, exact_moving = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
