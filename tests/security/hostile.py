@@ -63,11 +63,16 @@ def with_column(t: pa.Table, name: str, values) -> pa.Table:
 
 
 def peak_rss_mb(code: str, env: dict | None = None) -> tuple[float, str]:
-    """(peak RSS in MB of a fresh Python process running ``code``, its last output line); the process prints
-    what ``code`` prints, and its peak is read with ``resource`` when it ends."""
+    """(peak RSS in MB of a fresh Python process running ``code``, its last output line). The peak is the process's
+    own high-water mark (Linux ``VmHWM``): ``resource``'s ``ru_maxrss`` keeps, across fork and exec, the peak of the
+    parent that started it, which would hide what the child itself allocated; ``resource`` where /proc is absent."""
     script = textwrap.dedent(code) + textwrap.dedent("""
         import resource as _r
-        print("PEAK_KB", _r.getrusage(_r.RUSAGE_SELF).ru_maxrss)
+        try:
+            _kb = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+        except OSError:
+            _kb = _r.getrusage(_r.RUSAGE_SELF).ru_maxrss
+        print("PEAK_KB", _kb)
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     lines = out.stdout.strip().splitlines()
