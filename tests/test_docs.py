@@ -92,3 +92,45 @@ def test_the_readme_is_a_front_page():
 
     for name in task_names():  # the task table names every registered task
         assert f"| `{name}` |" in text, name
+
+
+def _groups(sub, argv):
+    """(option groups: each flag with its values, positionals in order) of a subcommand's arguments."""
+    options, positionals, i = [], [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok.startswith("-") and "=" not in tok:
+            a = sub._option_string_actions[tok]
+            n = 0 if a.nargs == 0 else 1 if a.nargs is None else a.nargs
+            options.append(argv[i:i + 1 + n])
+            i += 1 + n
+        else:
+            (options if tok.startswith("-") else positionals).append([tok] if tok.startswith("-") else tok)
+            i += 1
+    return options, positionals
+
+
+def test_every_documented_command_parses_the_same_with_its_arguments_in_any_order():
+    import argparse
+
+    from visionpad.cli.main import build_parser, parse
+
+    checked = 0
+    for page in PAGES:
+        for line in commands(page):
+            argv = shlex.split(line)[1:]
+            command, rest = argv[0], argv[1:]
+            sub = next(a for a in build_parser(command)._actions
+                       if isinstance(a, argparse._SubParsersAction)).choices[command]
+            if any(isinstance(a, argparse._SubParsersAction) for a in sub._actions):
+                continue  # config show: a subcommand of a subcommand keeps its order
+            want = vars(parse(argv)[1])
+            options, positionals = _groups(sub, rest)
+            orders = [[*positionals, *[t for g in options for t in g]],           # overrides first
+                      [*[t for g in reversed(options) for t in g], *positionals],  # options reversed, overrides last
+                      [t for pair in zip(positionals + [None] * len(options), options + [None] * len(positionals))
+                       for item in pair if item is not None for t in (item if isinstance(item, list) else [item])]]
+            for order in orders:
+                assert vars(parse([command, *order])[1]) == want, (page.name, line, order)
+            checked += 1
+    assert checked > 15

@@ -85,10 +85,27 @@ def _command_of(argv) -> str | None:
     return None
 
 
+def parse(argv: list[str]) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
+    """(parser, arguments) of a command line. A subcommand's options and its positionals (``key=value`` overrides
+    among them) are read wherever they stand (argparse's intermixed parsing): requeue scripts write them in every
+    order. Only a subcommand with subcommands of its own (``config show``) is read by the plain parser."""
+    command = _command_of(argv)
+    parser = build_parser(command)
+    if command is None:
+        return parser, parser.parse_args(argv)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    if any(isinstance(a, argparse._SubParsersAction) for a in sub._actions):
+        return parser, parser.parse_args(argv)
+    i = argv.index(command)
+    top = parser.parse_args(argv[:i])  # the options before the subcommand: -v
+    args = sub.parse_intermixed_args(argv[i + 1:])
+    args.verbose, args.command = top.verbose, command
+    return parser, args
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(_command_of(argv))
-    args = parser.parse_args(argv)
+    parser, args = parse(argv)
     handler = TqdmLogHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=[handler])

@@ -23,7 +23,8 @@ def markdown() -> str:
         out = ["# Command line", "",
                "Generated from the commands' own help (`python -m visionpad.cli.reference > docs/cli.md`): "
                "`visionpad --help` and `visionpad COMMAND --help` print the same. The training commands also take config "
-               "`key=value` overrides ([configuration](configuration.md)).",
+               "`key=value` overrides ([configuration](configuration.md)); a command's options and overrides are read "
+               "wherever they stand on the line.",
                "", "| command | what it does |", "|---|---|"]
         out += [f"| [`{name}`](#visionpad-{name}) | {help_.replace('%%', '%')} |" for name, (_, help_) in COMMANDS.items()]
         for name in COMMANDS:
