@@ -122,7 +122,7 @@ def _save(meta: CameraMeta, folder: Path) -> None:
     """Write ``folder`` whole or not at all (a temp folder beside it, fsynced, renamed)."""
     tmp = folder.with_name(f".{folder.name}.tmp.{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp.mkdir(mode=0o700)  # this user's only, whatever the umask: an entry others could write is refused
     try:
         for a in ARRAYS:
             with open(tmp / f"{a}.npy", "wb") as f:

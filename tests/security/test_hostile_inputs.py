@@ -230,3 +230,20 @@ def test_evaluation_elsewhere_reads_the_users_own_dataroot_and_says_so_when_it_i
         evaluate_detection(ck, str(det_shards), "val", tmp_path / "e2", pictures=0, dataroot=str(synth_root))
     res = evaluate_detection(ck, str(det_shards), "val", tmp_path / "e3", pictures=0, dataroot=str(det_root))
     assert "official" in res and "clipped" in res
+
+
+def test_the_caches_this_toolkit_writes_are_private_whatever_the_umask(shards, tmp_path, monkeypatch):
+    from visionpad.datasets import AdjacentFrameDataset
+    from visionpad.io_utils import check_private
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("VISIONPAD_CACHE", str(cache))
+    old = os.umask(0o002)   # a group-writable default, as on many desktops
+    try:
+        AdjacentFrameDataset(str(shards), shuffle=False, offsets=())
+        AdjacentFrameDataset(str(shards), shuffle=False, offsets=())   # and read back
+    finally:
+        os.umask(old)
+    for p in [cache / "meta", *(cache / "meta").iterdir()]:
+        if p.is_dir():
+            check_private(p, "cache")
