@@ -7,10 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from visionpad.io_utils import atomic_write_json
-from visionpad.safe_paths import redact
+from visionpad.io_utils import atomic_write_json, write_png
+from visionpad.safe_paths import redact, safe_child
 from visionpad.shards.splits import default_splits
 
 from ...datasets import StreamingLoader
@@ -32,7 +33,19 @@ class Scorer:
         raise NotImplementedError
 
     def picture(self, batch: dict, folder: Path) -> None:
-        """PNGs of the key frame ``add`` has just scored, in ``folder``."""
+        """PNGs of the key frame ``add`` has just scored, in ``folder`` (:meth:`write_pictures`)."""
+
+    def first_camera(self, batch: dict) -> tuple[np.ndarray, str]:
+        """(RGB uint8 [H, W, 3] image, channel) of the sample's first camera, the one the pictures show."""
+        img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        return img, self.ds.channels[0]
+
+    def write_pictures(self, batch: dict, folder: Path, bev: np.ndarray, camera: np.ndarray) -> None:
+        """FOLDER/<sample token>_bev.png and FOLDER/<sample token>_<first channel>.png, named from the shards' names
+        only through ``safe_child`` (a path that stays under FOLDER)."""
+        tok = batch["sample_token"][0]
+        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"), bev)
+        write_png(safe_child(folder, f"{tok}_{self.ds.channels[0]}", suffix=".png"), camera)
 
     def finish(self, out_dir: Path, max_samples: int | None) -> dict:
         """The result's entries after the split's frames (checkpoint, shards and split are the loop's)."""

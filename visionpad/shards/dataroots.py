@@ -61,9 +61,10 @@ def locate(dataroot_id: str, version: str, given: str | None = None) -> str | No
     """This machine's copy of the dataroot of ``dataroot_id``: ``given`` (checked: its tables must be the ones the
     shards were made from), else the one prep recorded here when it still holds those tables; None when unknown."""
     if given is not None:
-        if dataroot_id and fingerprint(given, version) != dataroot_id:
+        found = fingerprint(given, version) if dataroot_id else None
+        if found is not None and found != dataroot_id:
             raise ValueError(f"--dataroot {given}: its {version} tables are not the ones the shards were prepared from "
-                             f"(fingerprint {fingerprint(given, version)}, the shards' {dataroot_id})")
+                             f"(fingerprint {found}, the shards' {dataroot_id})")
         return given
     path = _read().get(dataroot_id)
     if path and (Path(path) / version).is_dir():

@@ -15,8 +15,7 @@ import numpy as np
 
 from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
-from visionpad.safe_paths import safe_child
-from visionpad.io_utils import atomic_write_json, write_png
+from visionpad.io_utils import atomic_write_json
 from visionpad.shards.splits import registered_parent, resolve_split
 
 from .pictures import bev_picture, camera_picture, gt_as_detections
@@ -45,15 +44,14 @@ class DetectionScorer(Scorer):
         self.results[tok] = boxes_to_global(self.det, T_global_ref, tok)
 
     def picture(self, batch, folder):
-        det, cfg, channel, tok = self.det, self.cfg, self.ds.channels[0], batch["sample_token"][0]
+        det, cfg, tok = self.det, self.cfg, batch["sample_token"][0]
         gt = gt_as_detections(batch["boxes"][0])
         bev = bev_picture(gt, det, cfg.grid_min, cfg.grid_max, title=f"{batch['scene_name'][0]} {tok[:8]}: "
                           "GT thin, predictions thick")
-        img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        img, channel = self.first_camera(batch)
         # the first camera's own ego pose is the reference frame, so its T_ref_cam is its T_ego_cam
         cam = camera_picture(img, batch["K"][0, 0].numpy(), batch["T_ego_cam"][0, 0].numpy(), det, channel, gt)
-        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"), bev)
-        write_png(safe_child(folder, f"{tok}_{channel}", suffix=".png"), cam)
+        self.write_pictures(batch, folder, bev, cam)
 
     def finish(self, out_dir, max_samples):
         """OUT/results_nusc.json, then the devkit's scores as defined and clipped to the grid's reach (not for a

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from visionpad.safe_paths import safe_child
-from visionpad.io_utils import write_png
 from visionpad.map.canvas import parse_canvas
 from visionpad.map.classes import BEVFUSION_CLASSES, MAP_CLASSES, UNIAD_THINGS
 from visionpad.map.metrics import BevfusionIoU, UniadIoU
@@ -42,14 +40,13 @@ class MapScorer(Scorer):
             self.uni[region].add(prob[THING_IDX], prob[DRIVABLE], things, gt[DRIVABLE], valid)
 
     def picture(self, batch, folder):
-        tok, channel, prob = batch["sample_token"][0], self.ds.channels[0], self.prob
+        tok, prob = batch["sample_token"][0], self.prob
         gt, in_grid = batch["map"]["masks"][0].numpy(), batch["map"]["in_grid"][0].numpy()
-        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"),
-                  bev_grid(prob, gt, in_grid, f"{batch['scene_name'][0]} {tok[:8]}: prediction vs ground truth"))
-        img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        img, channel = self.first_camera(batch)
         T_ref_cam = batch["T_ego_cam"][0, 0].numpy().astype(np.float64)  # the first camera's ego pose is the ref
-        write_png(safe_child(folder, f"{tok}_{channel}", suffix=".png"),
-                  camera_pair(img, batch["K"][0, 0].numpy(), T_ref_cam, self.canvas, prob, gt, channel))
+        self.write_pictures(batch, folder,
+                            bev_grid(prob, gt, in_grid, f"{batch['scene_name'][0]} {tok[:8]}: prediction vs ground truth"),
+                            camera_pair(img, batch["K"][0, 0].numpy(), T_ref_cam, self.canvas, prob, gt, channel))
 
     def finish(self, out_dir, max_samples):
         c, cfg = self.canvas, self.cfg

@@ -9,8 +9,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from visionpad.safe_paths import safe_child
-from visionpad.io_utils import write_png
 from visionpad.occupancy.classes import OCC3D_CLASSES, SEMANTIC_CLASSES, occ3d_voxel_centres
 from visionpad.occupancy.metrics import OccupancyMetric
 from visionpad.occupancy.model import predict_semantics
@@ -36,16 +34,14 @@ class OccupancyScorer(Scorer):
         self.reach.add(gt, self.pred, mask & inside)
 
     def picture(self, batch, folder):
-        tok, channel, pred = batch["sample_token"][0], self.ds.channels[0], self.pred
+        tok, pred = batch["sample_token"][0], self.pred
         gt, mask = batch["occupancy"]["semantics"][0].numpy(), batch["occupancy"]["mask_camera"][0].numpy()
-        write_png(safe_child(folder, f"{tok}_bev", suffix=".png"),
-                  side_by_side(pred, gt, mask, f"{batch['scene_name'][0]} {tok[:8]}"))
-        img = (batch["images"][0, 0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        img, channel = self.first_camera(batch)
         # the first camera's ego pose is the reference frame: T_cam_occ = inv(T_ego_cam) @ T_ref_occ
         T_cam_occ = np.linalg.inv(batch["T_ego_cam"][0, 0].numpy().astype(np.float64)) @ \
             batch["T_ref_occ"][0].numpy().astype(np.float64)
-        write_png(safe_child(folder, f"{tok}_{channel}", suffix=".png"),
-                  camera_side_by_side(img, batch["K"][0, 0].numpy(), T_cam_occ, pred, gt, channel))
+        self.write_pictures(batch, folder, side_by_side(pred, gt, mask, f"{batch['scene_name'][0]} {tok[:8]}"),
+                            camera_side_by_side(img, batch["K"][0, 0].numpy(), T_cam_occ, pred, gt, channel))
 
     def finish(self, out_dir, max_samples):
         return {"frames": self.whole.frames,
