@@ -4,7 +4,8 @@ Sample fields (V cameras in shard channel order, float32 unless noted):
 
 * ``images [V,3,H,W]`` RGB in [0, 1]; ``K [V,3,3]`` (OpenCV pixel-centre convention);
   ``T_ego_cam [V,4,4]``, ``T_global_ego [V,4,4]`` (float64, each image's own ego pose);
-  ``timestamp_us [V]`` int64; ``token`` (list of sample_data tokens); ``scene`` (scene token);
+  ``timestamp_us [V]`` int64; ``token`` (list of sample_data tokens); ``channel`` (list of the V camera names);
+  ``scene`` (scene token);
   ``scene_name``; ``sample_token``.
 * ``adjacent[offset]`` for every offset (default -1, +1) along each camera's own prev/next chain:
   the same fields plus ``dt_s [V]`` (adjacent minus current, seconds), ``T_camadj_cam [V,4,4]``
@@ -31,10 +32,15 @@ W x H (the model's input and render sizes) and its ``K`` scaled to match; None d
 ``source``: a shard folder or a URI (``s3://bucket/prefix``); a remote source with ``cache_dir`` (default
 ``$VISIONPAD_SHARD_CACHE``) is downloaded once into it and read locally from then on (``ShardSource``).
 
+``cameras``: the channel names read (default: every camera of the shards, in ``visionpad.conventions.camera_order``;
+the first is the reference camera whose ego pose is the volume's frame); a name the shards lack is a ValueError.
+
 ``exclude_scenes``: scene names left out before the subset is drawn (a run's held-out train scenes,
 ``train.build.holdout_names``); part of the saved loader state's identity.
 
-Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames):
+Missing neighbours (scene start/end, or a step longer than ``max_gap_us``, e.g. dropped frames; default
+``sampling.auto_max_gap_us``: 200 ms, or 1.5 x the median key-frame gap in key-frame-only shards, where the adjacent
+frames are the neighbouring key frames):
 ``missing='skip'`` drops the sample; ``missing='mask'`` keeps it with ``valid`` False and the
 current frame in place of the neighbour (``dt_s`` 0, identity transforms). Pairs never cross scenes.
 
@@ -63,7 +69,7 @@ from .source import ShardSource
 from .subsets import select_scenes
 
 logger = logging.getLogger(__name__)
-DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
+DEFAULT_MAX_GAP_US = sampling.DEFAULT_MAX_GAP_US
 MISSING = ("skip", "mask")
 ON_BAD_IMAGE = ("skip", "raise")
 # the earlier keyword spelling of the fields: name -> the field it asks for (value True, or the size)
@@ -96,11 +102,11 @@ class AdjacentFrameDataset(IterableDataset):
     def __init__(self, source: str, *, subset: float = 1.0, subset_seed: int = 0, seed: int = 0,
                  shuffle: bool = True, offsets=(-1, 1), augment: AugmentConfig | None = None,
                  split: str | None = None, scenes=None, anchor: str = "keyframes", missing: str = "skip",
-                 max_gap_us: int = DEFAULT_MAX_GAP_US, batch_size: int = 1, world_size: int | None = None,
+                 max_gap_us: int | None = None, batch_size: int = 1, world_size: int | None = None,
                  rank: int | None = None, rank_mode: str = "pad", fields=(), verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
                  cache_dir: str | None = None, history=(), global_batch: int | None = None, exclude_scenes=(),
-                 **deprecated):
+                 cameras=(), **deprecated):
         super().__init__()
         if missing not in MISSING:
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -110,7 +116,7 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"anchor must be 'keyframes' or 'sweeps', got {anchor!r}")
         if int(batch_size) != batch_size or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-        if int(max_gap_us) != max_gap_us or max_gap_us < 0:
+        if max_gap_us is not None and (int(max_gap_us) != max_gap_us or max_gap_us < 0):
             raise ValueError(f"max_gap_us must be an integer >= 0, got {max_gap_us!r}")
         if int(seed) != seed or seed < 0 or int(subset_seed) != subset_seed or subset_seed < 0:
             raise ValueError(f"seed and subset_seed must be integers >= 0, got {seed!r}, {subset_seed!r}")
@@ -127,7 +133,10 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"fields must be visionpad.datasets.fields pieces, got {self.fields!r}")
         self.history = tuple(sorted(int(h) for h in history))
         self.exclude_scenes = tuple(sorted(exclude_scenes))  # scene names left out (a run's held-out scenes)
+        self.cameras = tuple(cameras)                        # the cameras read (() = every camera of the shards)
         self.src = ShardSource(source, verify=verify, cache_dir=cache_dir)
+        if max_gap_us is None:
+            max_gap_us = sampling.auto_max_gap_us(self.src.meta)
         self.offsets = tuple(int(o) for o in offsets)
         if 0 in self.offsets:
             raise ValueError("offsets must be non-zero")
@@ -155,7 +164,8 @@ class AdjacentFrameDataset(IterableDataset):
     # ---------------------------------------------------------------- index
     def _build(self, split, scenes):
         m = self.src.meta
-        self.channels = chans = sampling.channel_order(m.channel)
+        self.channels = chans = sampling.select_cameras(sampling.channel_order(m.channel), self.cameras,
+                                                        self.src.source)
         src = self.src.index.source
         names = resolve_split(split, src.local_dataroot(), src.version, src.splits)
         if scenes is not None:
@@ -231,7 +241,8 @@ class AdjacentFrameDataset(IterableDataset):
                 "offsets": list(self.offsets), "global_batch": self.global_batch, "batch_size": self.batch_size,
                 "rank_mode": self.rank_mode, "missing": self.missing, "anchor": self.anchor,
                 **({"history": list(self.history)} if self.history else {}),
-                **({"exclude_scenes": list(self.exclude_scenes)} if self.exclude_scenes else {})}
+                **({"exclude_scenes": list(self.exclude_scenes)} if self.exclude_scenes else {}),
+                **({"cameras": list(self.channels)} if self.cameras else {})}
 
     def global_consumed(self) -> int:
         """Epoch positions consumed by all ranks together: whole global batches (one process: every sample)."""
@@ -251,7 +262,7 @@ class AdjacentFrameDataset(IterableDataset):
                                "cannot know how far; use visionpad.datasets.StreamingLoader (exact resume with "
                                "workers) or iterate the dataset in this process")
         return {**self.identity(), "epoch": self.epoch, "global_consumed": self.global_consumed(),
-                "world_size": self.world_size, "samples_consumed": self.consumed}
+                "world_size": self.world_size, "samples_consumed": self.consumed, "channels": list(self.channels)}
 
     def load_state_dict(self, state: dict) -> None:
         state = dict(state)

@@ -58,13 +58,21 @@ class LidarPoints(SampleField):
 @dataclass(frozen=True)
 class Boxes(SampleField):
     """``boxes``: the key frame's annotations in the reference ego frame (``augment``: centre, size_wlh, yaw,
-    velocity, category, instance, num_lidar_pts)."""
+    velocity, category, instance, num_lidar_pts; -1 points = unknown, as Lyft's tables write it). ``class_map``:
+    (category, detection class or None) pairs (``visionpad.detection.class_map``): a listed category is renamed to
+    its class ("" where it is left out), so that the detector's targets and pictures see the mapped classes."""
 
+    class_map: tuple = ()
     name = "boxes"
 
     def add(self, out, cur, kf, where):
-        if kf is not None:
-            out["boxes"] = kf["boxes_ego"]
+        if kf is None:
+            return
+        boxes = kf["boxes_ego"]
+        if self.class_map:
+            m = dict(self.class_map)
+            boxes = {**boxes, "category": [m[c] or "" if c in m else c for c in boxes["category"]]}
+        out["boxes"] = boxes
 
 
 @dataclass(frozen=True)

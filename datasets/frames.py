@@ -54,35 +54,55 @@ def _decode(src, r: int, f: int) -> np.ndarray:  # BGR
     return img
 
 
-def _images(src, rows, factors):
-    """RGB uint8 [V, H, W, 3]: the BGR->RGB conversion writes straight into the stacked array (no separate
-    stacking copy); a list when the cameras differ in size."""
+def _images(src, rows, factors, min_size):
+    """(RGB uint8 [V, H, W, 3], the per-camera (sx, sy) resize or None): the BGR->RGB conversion writes straight
+    into the stacked array (no separate stacking copy). Cameras of different sizes (a Lyft-like rig) are each resized
+    to one size first (the mixed-size rule, :func:`common_size`)."""
     imgs = [_decode(src, r, f) for r, f in zip(rows, factors)]
+    scales = None
     if any(i.shape != imgs[0].shape for i in imgs):
-        return [cv2.cvtColor(i, cv2.COLOR_BGR2RGB) for i in imgs]
+        W, H = common_size(imgs, min_size)
+        scales = [(W / i.shape[1], H / i.shape[0]) for i in imgs]
+        imgs = [cv2.resize(i, (W, H), interpolation=cv2.INTER_AREA if W * H < i.shape[0] * i.shape[1] else
+                           cv2.INTER_LINEAR) for i in imgs]
     out = np.empty((len(imgs),) + imgs[0].shape, np.uint8)
     for v, i in enumerate(imgs):
         cv2.cvtColor(i, cv2.COLOR_BGR2RGB, dst=out[v])
-    return out
+    return out, scales
+
+
+def common_size(images, min_size) -> tuple[int, int]:
+    """The mixed-size rule: when a frame's cameras differ in size, every image is resized on its own axes to one
+    (W, H), its K scaled to match (``scale_K``, pixel-area convention), so each camera keeps its whole field of view
+    and its own intrinsics (a telephoto camera keeps its narrow view, at the common pixel count). (W, H) is
+    ``min_size`` (the model's input / render size) when given, else the first (reference) camera's size."""
+    if min_size is not None:
+        return int(min_size[0]), int(min_size[1])
+    return int(images[0].shape[1]), int(images[0].shape[0])
 
 
 def read_frame(src, rows, min_size=None) -> dict:
-    """The images ``rows`` of a ShardSource as numpy: images, K (scaled to any decode reduction), T_ego_cam,
-    T_global_ego, timestamp_us, token."""
+    """The images ``rows`` of a ShardSource as numpy: images, K (scaled to any decode reduction and to the
+    mixed-size rule), T_ego_cam, T_global_ego, timestamp_us, token."""
     m = src.meta
     factors = [reduction(int(m.width[r]), int(m.height[r]), min_size) for r in rows]
     K = m.K[rows].copy()
     for v, f in enumerate(factors):
         if f > 1:  # libjpeg's scaled IDCT averages f x f blocks: the pixel-area resize of scale_K
             K[v] = scale_K(K[v], 1.0 / f, 1.0 / f)
-    return {"images": _images(src, rows, factors), "K": K, "T_ego_cam": m.T_ego_cam[rows].copy(),
+    images, scales = _images(src, rows, factors, min_size)
+    if scales is not None:
+        for v, (sx, sy) in enumerate(scales):
+            K[v] = scale_K(K[v], sx, sy)
+    return {"images": images, "K": K, "T_ego_cam": m.T_ego_cam[rows].copy(),
             "T_global_ego": m.T_global_ego[rows].copy(), "timestamp_us": m.timestamp_us[rows].copy(),
-            "token": [str(t) for t in m.token[rows]]}
+            "token": [str(t) for t in m.token[rows]], "channel": [str(c) for c in m.channel[rows]]}
 
 
 def finish_frame(f: dict) -> dict:
     """An augmented numpy frame as tensors: images [V,3,H,W] float32 in [0, 1] (a view of HWC memory; collate makes
-    it contiguous), K [V,3,3] and T_ego_cam [V,4,4] float32, T_global_ego float64, timestamp_us int64, token."""
+    it contiguous), K [V,3,3] and T_ego_cam [V,4,4] float32, T_global_ego float64, timestamp_us int64, token and
+    channel (lists of V names)."""
     x = f["images"] if isinstance(f["images"], np.ndarray) else np.stack(f["images"])
     # numpy, single-threaded: torch's intra-op pool made this 10x slower on a loaded 2-core machine
     x = x.astype(np.float32)
@@ -92,7 +112,7 @@ def finish_frame(f: dict) -> dict:
             "T_ego_cam": torch.from_numpy(f["T_ego_cam"].astype(np.float32)),
             "T_global_ego": torch.from_numpy(f["T_global_ego"]),
             "timestamp_us": torch.from_numpy(f["timestamp_us"].astype(np.int64)),
-            "token": f["token"]}
+            "token": f["token"], "channel": f["channel"]}
 
 
 def relative_frame(a: dict, cur: dict) -> dict:

@@ -5,22 +5,46 @@ dataset's arguments, in the manner of ``partition``.
 * :func:`chain_links`: each image's prev / next row along its camera's chain (-1 where there is none);
 * :func:`current_frames`: the samples' current images ``[S, V]`` (key frames, or every sweep of the first camera
   with the other cameras' nearest images), ordered by scene name then time;
-* :func:`walk`: ``o`` steps along each camera's chain, never across a scene or a gap longer than ``max_gap_us``.
+* :func:`walk`: ``o`` steps along each camera's chain, never across a scene or a gap longer than ``max_gap_us``
+  (:func:`auto_max_gap_us` by default).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from visionpad.conventions import CAMERA_CHANNELS
+from visionpad.conventions import camera_order
 
 ANCHORS = ("keyframes", "sweeps")
+DEFAULT_MAX_GAP_US = 200_000  # per chain step: 50/100 ms normally, 150 ms over one dropped frame
+# key-frame-only data (Lyft, ~5 Hz, no sweeps): adjacent frames are the neighbouring key frames, up to this many
+# times the median gap between consecutive images of a camera (200 ms -> 300 ms: trigger jitter passes, a missing
+# key frame does not)
+KEYFRAME_ONLY_GAP_FACTOR = 1.5
 
 
-def channel_order(channels) -> list[str]:
-    """The distinct ``channels``: the nuScenes cameras in ``CAMERA_CHANNELS`` order, then any others by name."""
-    present = set(channels)
-    return [c for c in CAMERA_CHANNELS if c in present] + sorted(present - set(CAMERA_CHANNELS))
+channel_order = camera_order  # the cameras of a sample (``visionpad.conventions.camera_order``)
+
+
+def select_cameras(present: list[str], cameras, source: str = "shards") -> list[str]:
+    """``present`` (in camera order) or the ``cameras`` of them, in that order; ValueError naming the ones the
+    shards lack."""
+    if not cameras:
+        return list(present)
+    unknown = [c for c in cameras if c not in present]
+    if unknown:
+        raise ValueError(f"cameras: {', '.join(unknown)} not in {source} (its cameras: {', '.join(present)})")
+    return [c for c in present if c in set(cameras)]
+
+
+def auto_max_gap_us(meta) -> int:
+    """The default longest chain step: DEFAULT_MAX_GAP_US where the shards hold sweeps; for key-frame-only shards
+    KEYFRAME_ONLY_GAP_FACTOR x the median gap between consecutive images of a camera."""
+    if not len(meta.is_key_frame) or not bool(np.all(meta.is_key_frame)):
+        return DEFAULT_MAX_GAP_US
+    has = meta.next_row >= 0
+    gaps = meta.timestamp_us[meta.next_row[has]] - meta.timestamp_us[has]
+    return int(round(KEYFRAME_ONLY_GAP_FACTOR * float(np.median(gaps)))) if len(gaps) else DEFAULT_MAX_GAP_US
 
 
 def chain_links(token: np.ndarray, prev: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +67,7 @@ def current_frames(meta, scene_tokens, channels, anchor: str, max_gap_us: int) -
     keep_scene = np.isin(meta.scene, list(scene_tokens))
     groups = {}
     if anchor == "keyframes":
-        for r in np.nonzero(keep_scene & meta.is_key_frame)[0]:
+        for r in np.nonzero(keep_scene & meta.is_key_frame & np.isin(meta.channel, list(channels)))[0]:
             groups.setdefault(meta.sample[r], [-1] * V)[ch_idx[meta.channel[r]]] = r
     else:
         for sc in scene_tokens:

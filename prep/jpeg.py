@@ -1,4 +1,6 @@
-"""Cheap structural JPEG checks (no full decode) and optional resizing."""
+"""Cheap structural image checks (no full decode), and the conversions prep applies: resizing, PNG -> JPEG and
+undistortion. Shards hold JPEG only, so that every reader keeps libjpeg's reduced-size decode and the header check
+before any allocation (``datasets.frames``)."""
 
 from __future__ import annotations
 
@@ -6,36 +8,59 @@ import cv2
 import numpy as np
 
 from visionpad.geometry.camera import scale_K
-from visionpad.jpeg_header import MAX_IMAGE_PIXELS, jpeg_size
+from visionpad.jpeg_header import MAX_IMAGE_PIXELS, image_kind, jpeg_size, png_size
 
 RESIZE_JPEG_QUALITY = 95
+# PNG sources (T4-format rigs) are stored as JPEG at this quality: the loader's reduced-size decode needs JPEG, and
+# at 95 a synthetic frame differs from its PNG by a mean 0.6 grey levels (benchmarks/results/data.md, "PNG sources")
+PNG_JPEG_QUALITY = 95
 
 
-def check_jpeg(data: bytes, width: int, height: int, decode: bool) -> str | None:
-    """None when ``data`` is a usable JPEG of ``width x height`` (0 = unknown), else the reason."""
+def check_image(data, width: int, height: int, decode: bool) -> tuple[str | None, str]:
+    """(None when ``data`` is a usable JPEG or PNG of ``width x height`` (0 = unknown), else the reason; its kind)."""
+    kind = image_kind(data)
     try:
-        w, h = jpeg_size(data)
+        w, h = png_size(data) if kind == "png" else jpeg_size(data)
     except ValueError as e:
-        return str(e)
+        return str(e), kind
     if width > 0 and height > 0 and (w, h) != (width, height):
-        return f"size {w}x{h} differs from sample_data {width}x{height}"
+        return f"size {w}x{h} differs from sample_data {width}x{height}", kind
     if w * h > MAX_IMAGE_PIXELS:
-        return f"size {w}x{h} is more than the {MAX_IMAGE_PIXELS} pixels a reader decodes"
-    if decode:
+        return f"size {w}x{h} is more than the {MAX_IMAGE_PIXELS} pixels a reader decodes", kind
+    if decode and kind == "jpeg":
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None or img.shape[:2] != (h, w):
-            return "undecodable JPEG data"
-    return None
+            return "undecodable JPEG data", kind
+    return None, kind
+
+
+def check_jpeg(data, width: int, height: int, decode: bool) -> str | None:
+    """None when ``data`` is a usable JPEG of ``width x height`` (0 = unknown), else the reason."""
+    reason, kind = check_image(data, width, height, decode)
+    return reason if reason is not None or kind == "jpeg" else "not a JPEG (no SOI marker)"
+
+
+def convert(data, K: np.ndarray, size: tuple[int, int] | None, distortion=(), quality: int = RESIZE_JPEG_QUALITY):
+    """(JPEG bytes, K [3, 3], (w, h)) of an image decoded from ``data`` (JPEG or PNG), undistorted with the OpenCV
+    ``distortion`` coefficients when given (onto the same K: straight lines come out straight, pixels whose source
+    lies outside the image are black), resized to ``size`` (pixel-area; K with scale_K) when given. ValueError
+    when it does not decode."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("undecodable image data")
+    if len(distortion):
+        img = cv2.undistort(img, K, np.asarray(distortion, np.float64), newCameraMatrix=K)
+    h0, w0 = img.shape[:2]
+    if size is not None:
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        K = scale_K(K, size[0] / w0, size[1] / h0)
+    ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG re-encode failed")
+    return enc.tobytes(), K, (img.shape[1], img.shape[0])
 
 
 def resize_jpeg(data: bytes, K: np.ndarray, width: int, height: int) -> tuple[bytes, np.ndarray]:
     """Decode, resize to ``width x height`` (pixel-area), re-encode; K adjusted with scale_K."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError("undecodable JPEG data")
-    h0, w0 = img.shape[:2]
-    out = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-    ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, RESIZE_JPEG_QUALITY])
-    if not ok:
-        raise ValueError("JPEG re-encode failed")
-    return enc.tobytes(), scale_K(K, width / w0, height / h0)
+    b, K, _ = convert(data, K, (width, height))
+    return b, K

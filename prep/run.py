@@ -14,7 +14,8 @@ from pathlib import Path
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
 from visionpad.safe_paths import redact
 from visionpad.shards import dataroots, schema, store
-from visionpad.shards.errors import ShardError
+from visionpad.shards.errors import ShardError, SplitError
+from visionpad.shards.splits import read_splits_file
 from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
                                     OccupancyInfo, ShardIndex, ShardRecord, Source, write_index)
 
@@ -44,6 +45,7 @@ class PrepOptions:
     staging: str | None = None                  # local folder a remote --out is written in first (default: cache)
     executor: str = "local"                     # local (this machine's process pool, --workers) | ray (Ray tasks)
     ray_address: str | None = None              # executor=ray: the cluster to join (None: RAY_ADDRESS, else a local one)
+    cameras: tuple | None = None                # camera channels taken (None: every camera sensor of the tables)
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -236,6 +238,8 @@ def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish) -> None:
 
 # PrepOptions that are local paths or how this machine ran: not written into the shards
 LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging")
+# options added later, written only when set: the index of a prep without them stays as it was
+OMITTED_WHEN_NONE = ("cameras",)
 
 
 def _custom_splits(dataroot: Path, version: str) -> dict | None:
@@ -245,13 +249,9 @@ def _custom_splits(dataroot: Path, version: str) -> dict | None:
     if not p.is_file():
         return None
     try:
-        data = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise PrepError(f"{p}: not readable JSON ({e})") from None
-    if not isinstance(data, dict) or not all(isinstance(v, list) and all(isinstance(n, str) for n in v)
-                                             for v in data.values()):
-        raise PrepError(f"{p}: expected an object of split name -> list of scene names")
-    return data
+        return read_splits_file(p)
+    except SplitError as e:
+        raise PrepError(str(e)) from None
 
 
 def _index(opt: PrepOptions, dataroot: Path, scenes, results, rejected, occ_missing, maps, map_missing) -> ShardIndex:
@@ -261,7 +261,8 @@ def _index(opt: PrepOptions, dataroot: Path, scenes, results, rejected, occ_miss
     dataroots.remember(dataroot_id, dataroot)   # this machine finds it again; the index names no path
     return ShardIndex(
         source=Source("", opt.version, opt.split, dataroot_id, _custom_splits(dataroot, opt.version)),
-        options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS},
+        options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS and
+                 not (k in OMITTED_WHEN_NONE and v is None)},
         num_scenes=len(scenes), num_images=sum(s.files["cams"].rows for s in shards),
         num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
         occupancy=None if not opt.occ_root else OccupancyInfo(
@@ -297,7 +298,7 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
         raise PrepError(f"--out: {e}") from None
     dataroot = Path(opt.dataroot).resolve()
     nusc = load_nuscenes(str(dataroot), opt.version)
-    scenes = scan(nusc, opt.split)
+    scenes = scan(nusc, opt.split, opt.cameras)
     sizes = _preflight(dataroot, scenes)
     occ_missing = _occupancy_labels(opt, scenes)
     maps, map_missing = _map_expansion(opt, scenes, dataroot)

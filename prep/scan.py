@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from visionpad.conventions import LIDAR_CHANNEL, camera_order
 from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
 from visionpad.safe_paths import UnsafeName, check_name, relative_file
 from visionpad.shards.splits import resolve_split
@@ -41,105 +41,307 @@ def load_nuscenes(dataroot: str, version: str):
     if not root.is_dir():
         raise PrepError(f"dataroot {dataroot!r} is not a directory")
     if not (root / version).is_dir():
-        found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "sample_data.json").is_file())
         raise PrepError(f"version folder {str(root / version)!r} not found (versions here: {found or 'none'})")
     from nuscenes.nuscenes import NuScenes
 
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             return NuScenes(version=version, dataroot=str(root), verbose=False)
-    except (AssertionError, FileNotFoundError, KeyError, IndexError, json.JSONDecodeError, Exception) as e:
+    except KeyError as e:  # the devkit's reverse index follows a link to a record that is not there
+        where = dangling_link(root / version, str(e.args[0]) if e.args else "")
+        raise PrepError(f"nuscenes-devkit could not load {version} from {dataroot}: "
+                        f"{where or f'KeyError: {e}'}") from e
+    except (AssertionError, FileNotFoundError, IndexError, json.JSONDecodeError, Exception) as e:
         raise PrepError(f"nuscenes-devkit could not load {version} from {dataroot}: {type(e).__name__}: {e}") from e
+
+
+def dangling_link(folder: Path, token: str) -> str | None:
+    """Which record links to ``token`` that no table holds: "sample_data X: its calibrated_sensor_token T is not in
+    calibrated_sensor.json" (None when no record does)."""
+    for f in sorted(folder.glob("*.json")):
+        try:
+            rows = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        for r in rows if isinstance(rows, list) else []:
+            for k, v in (r.items() if isinstance(r, dict) else ()):
+                if v == token and k.endswith("_token"):
+                    return f"{f.stem} {r.get('token')}: its {k} {token} is not in {k[:-len('_token')]}.json"
+    return None
+
+
+# The median gap between consecutive images of one camera, in the tables' unit, that says "microseconds": camera
+# rates from 0.2 Hz to 1 kHz. Nanoseconds put it above (a 12 Hz camera: 8.3e7), seconds below (0.083).
+MICROSECOND_GAP_RANGE = (1_000, 5_000_000)
+
+
+def timestamp_us(value, where: str) -> int:
+    """A table's timestamp as integer microseconds: ints pass, floats (Lyft writes ``1556675185903083.2``) are
+    rounded to the nearest microsecond (ties to even); anything else is a PrepError naming ``where``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+        raise PrepError(f"{where}: timestamp {value!r} is not a number of microseconds")
+    return value if isinstance(value, int) else int(round(value))
+
+
+def check_time_unit(gaps: list, table: str = "sample_data.json") -> None:
+    """PrepError unless the median of ``gaps`` (consecutive images of one camera, in the tables' own unit) is a
+    microsecond gap (MICROSECOND_GAP_RANGE)."""
+    if not gaps:
+        return
+    med = float(np.median(gaps))
+    lo, hi = MICROSECOND_GAP_RANGE
+    if not lo <= med <= hi:
+        unit = "nanoseconds" if med > hi else "seconds or milliseconds"
+        raise PrepError(f"{table} timestamp: the median gap between consecutive images of a camera is {med:.6g}, "
+                        f"expected microseconds ({lo}-{hi}); these look like {unit}")
+
+
+def _get(nusc, table: str, tok: str):
+    """The record ``tok`` of ``table``, None when the table has none (a link out of an extract)."""
+    if not tok:
+        return None
+    try:
+        return nusc.get(table, tok)
+    except KeyError:
+        return None
+
+
+def _need(nusc, table: str, tok: str, whose: str) -> dict:
+    rec = _get(nusc, table, tok)
+    if rec is None:
+        raise PrepError(f"{whose}: its {table} {tok!r} is not in {table}.json")
+    return rec
 
 
 def _pose(rec) -> list[float]:
     return pose_matrix_np(rec["translation"], rec["rotation"]).reshape(-1).tolist()
 
 
-def _camera_channels(nusc, sample) -> list[str]:
-    chans = [ch for ch, tok in sample["data"].items() if nusc.get("sample_data", tok)["sensor_modality"] == "camera"]
-    order = {c: i for i, c in enumerate(CAMERA_CHANNELS)}
-    return sorted(chans, key=lambda c: (order.get(c, len(order)), c))
+def camera_channels(nusc, cameras=None) -> list[str]:
+    """The rig's cameras: the sensor table's ``camera`` sensors in ``camera_order``, or ``cameras`` of them (in
+    that order; PrepError naming the ones the table lacks)."""
+    have = camera_order(s["channel"] for s in nusc.sensor if s["modality"] == "camera")
+    if not cameras:
+        return have
+    unknown = [c for c in cameras if c not in have]
+    if unknown:
+        raise PrepError(f"--cameras: {', '.join(unknown)} not among the camera sensors of sensor.json "
+                        f"({', '.join(have) or 'none'})")
+    return [c for c in have if c in set(cameras)]
 
 
-def scan_scene(nusc, scene) -> SceneRecords:
+class _Notices:
+    """One warning per scene, channel and kind of broken link."""
+
+    def __init__(self, scene: str):
+        self.scene, self.seen = scene, set()
+
+    def __call__(self, channel: str, kind: str, msg: str, *args) -> None:
+        if (channel, kind) not in self.seen:
+            self.seen.add((channel, kind))
+            logger.warning("scene %s %s: " + msg, self.scene, channel, *args)
+
+
+def _scene_samples(nusc, scene, by_scene: dict, note: _Notices) -> list[dict]:
+    """The scene's samples along its next links from ``first_sample_token``; where the first one is not in the
+    table (an extract), the scene's samples by time; a link out of the table ends the walk."""
+    s = _get(nusc, "sample", scene["first_sample_token"])
+    if s is None:
+        note("-", "first", "first_sample_token %s is not in sample.json; its samples are taken by time",
+             scene["first_sample_token"])
+        return sorted(by_scene.get(scene["token"], []), key=lambda r: r["timestamp"])
+    samples = [s]
+    while samples[-1]["next"]:
+        nxt = _get(nusc, "sample", samples[-1]["next"])
+        if nxt is None:
+            note("-", "sample", "next sample %s is not in sample.json; the scene ends at %s", samples[-1]["next"],
+                 samples[-1]["token"])
+            break
+        samples.append(nxt)
+    return samples
+
+
+def _step(nusc, sd: dict, direction: str, sample_set: set, seen: set, ch: str, note: _Notices):
+    """The image ``direction`` (prev / next) of ``sd``; None at the chain's end, at an image already taken (a link
+    cycle), or where the link leaves the scene or the table (one notice per scene, channel and kind)."""
+    tok = sd[direction]
+    if not tok or tok in seen:
+        return None
+    nxt = _get(nusc, "sample_data", tok)
+    if nxt is None:
+        note(ch, direction + "-table", "%s link %s is not in sample_data.json; chain cut", direction, tok)
+    elif nxt["sample_token"] not in sample_set:
+        note(ch, direction + "-scene", "%s link leaves the scene at %s; chain cut", direction, sd["token"])
+        nxt = None
+    return nxt
+
+
+def _chain(nusc, first: dict, sample_set: set, seen: set, ch: str, note: _Notices) -> list[dict]:
+    """One run of a camera's images, in time order: back from ``first`` along prev, then on along next, never
+    through an image in ``seen`` (which it joins)."""
+    seen.add(first["token"])
+    back = [first]
+    while (prev := _step(nusc, back[-1], "prev", sample_set, seen, ch, note)) is not None:
+        seen.add(prev["token"])
+        back.append(prev)
+    chain = back[::-1]
+    while (nxt := _step(nusc, chain[-1], "next", sample_set, seen, ch, note)) is not None:
+        seen.add(nxt["token"])
+        chain.append(nxt)
+    return chain
+
+
+def _segments(nusc, scene, samples: list, sample_set: set, ch: str, note: _Notices) -> list[list[dict]]:
+    """A camera's images in the scene as runs of linked images, in time order: a run starts from each key frame's
+    image not reached yet, so a link cut in the middle of a scene loses only the sweeps between two key frames."""
+    seen: set = set()
+    runs = []
+    for s in samples:
+        tok = s["data"].get(ch)
+        if not tok or tok in seen:
+            continue
+        first = _get(nusc, "sample_data", tok)
+        if first is None:
+            note(ch, "key", "key-frame image %s of sample %s is not in sample_data.json", tok, s["token"])
+            continue
+        runs.append(_chain(nusc, first, sample_set, seen, ch, note))
+    return sorted(runs, key=lambda r: r[0]["timestamp"])
+
+
+def _camera_records(nusc, scene, chain: list[dict], ch: str) -> list[dict]:
+    whose = lambda sd: f"sample_data {sd['token']} ({ch}, scene {scene['name']})"
+    cs_recs = [_need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose(sd)) for sd in chain]
+    ep_recs = [_need(nusc, "ego_pose", sd["ego_pose_token"], whose(sd)) for sd in chain]
+    T_ec = pose_matrices_np([c["translation"] for c in cs_recs], [c["rotation"] for c in cs_recs])
+    T_ge = pose_matrices_np([e["translation"] for e in ep_recs], [e["rotation"] for e in ep_recs])
+    ts = [timestamp_us(sd["timestamp"], whose(sd)) for sd in chain]
+    out = []
+    for i, sd in enumerate(chain):
+        cs = cs_recs[i]
+        K = np.asarray(cs["camera_intrinsic"], np.float64).reshape(-1)
+        if K.shape != (9,):
+            raise PrepError(f"calibrated_sensor {cs['token']} ({ch}): camera_intrinsic has {K.size} values, expected "
+                            "a 3x3 matrix")
+        rec = {
+            "token": sd["token"], "scene_token": scene["token"], "scene_name": scene["name"],
+            "sample_token": sd["sample_token"], "channel": ch, "timestamp_us": ts[i],
+            "is_key_frame": bool(sd["is_key_frame"]), "prev_token": chain[i - 1]["token"] if i > 0 else "",
+            "next_token": chain[i + 1]["token"] if i + 1 < len(chain) else "",
+            "prev_gap_us": ts[i] - ts[i - 1] if i > 0 else -1,
+            "next_gap_us": ts[i + 1] - ts[i] if i + 1 < len(chain) else -1,
+            "K": K.tolist(), "T_ego_cam": T_ec[i].reshape(-1).tolist(), "T_global_ego": T_ge[i].reshape(-1).tolist(),
+            "width": int(sd["width"]), "height": int(sd["height"]),
+            "source_width": int(sd["width"]), "source_height": int(sd["height"]),
+            "filename": sd["filename"], "ego_pose_token": sd["ego_pose_token"],
+            "calibrated_sensor_token": sd["calibrated_sensor_token"],
+        }
+        dist = distortion_of(cs, ch)
+        if dist:  # only where the tables carry one: a nuScenes record (and its shard spec) stays as it was
+            rec["distortion"] = dist
+        out.append(rec)
+    return out
+
+
+def distortion_of(cs: dict, ch: str) -> list[float]:
+    """The OpenCV distortion coefficients ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])`` of a calibrated_sensor record
+    (nuImages' ``camera_distortion``, T4's ``distortion``), [] when it has none or all are zero; PrepError for a
+    model OpenCV's undistortion does not take."""
+    d = cs.get("camera_distortion", cs.get("distortion")) or []
+    try:
+        d = [float(x) for x in d]
+    except (TypeError, ValueError):
+        raise PrepError(f"calibrated_sensor {cs['token']} ({ch}): camera_distortion is not a list of numbers") from None
+    if not any(d):
+        return []
+    if len(d) not in DISTORTION_LENGTHS or not all(np.isfinite(d)):
+        raise PrepError(f"calibrated_sensor {cs['token']} ({ch}): camera_distortion has {len(d)} coefficients; "
+                        f"expected {', '.join(map(str, DISTORTION_LENGTHS))} finite values (OpenCV's pinhole model: "
+                        "k1 k2 p1 p2 [k3 [k4 k5 k6]]); fisheye lenses are not supported")
+    return d
+
+
+DISTORTION_LENGTHS = (4, 5, 8)
+
+
+def box_velocity(nusc, ann_tok: str):
+    """The devkit's ``box_velocity``; where an annotation's prev/next link points out of the table (an extract) the
+    devkit raises KeyError, and the same centred difference is taken over the neighbours that exist."""
+    try:
+        return nusc.box_velocity(ann_tok)
+    except KeyError:
+        pass
+    cur = nusc.get("sample_annotation", ann_tok)
+    prev = _get(nusc, "sample_annotation", cur["prev"]) or cur
+    nxt = _get(nusc, "sample_annotation", cur["next"]) or cur
+    if prev is nxt:
+        return np.array([np.nan] * 3)
+    t = lambda a: 1e-6 * nusc.get("sample", a["sample_token"])["timestamp"]
+    dt = t(nxt) - t(prev)
+    if dt <= 0 or dt > VELOCITY_MAX_DT_S:
+        return np.array([np.nan] * 3)
+    return (np.asarray(nxt["translation"]) - np.asarray(prev["translation"])) / dt
+
+
+VELOCITY_MAX_DT_S = 1.5  # the devkit's box_velocity max_time_diff
+
+
+def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None) -> SceneRecords:
+    """One scene's records. ``channels``: the cameras taken (default: every camera of the sensor table);
+    ``by_scene``: scene token -> its samples (for a scene whose first sample is missing); ``gaps`` collects the raw
+    timestamp gaps between consecutive images of a camera (for :func:`check_time_unit`)."""
     out = SceneRecords(token=scene["token"], name=scene["name"])
-    samples = []
-    tok = scene["first_sample_token"]
-    while tok:
-        s = nusc.get("sample", tok)
-        samples.append(s)
-        tok = s["next"]
+    note = _Notices(scene["name"])
+    samples = _scene_samples(nusc, scene, by_scene or {}, note)
+    if not samples:
+        raise PrepError(f"scene {scene['name']}: no sample of it in sample.json")
     sample_set = {s["token"] for s in samples}
-    channels = _camera_channels(nusc, samples[0])
+    channels = [ch for ch in (channels or camera_channels(nusc)) if any(ch in s["data"] for s in samples)]
     for ch in channels:
-        sd = nusc.get("sample_data", samples[0]["data"][ch])
-        while sd["prev"]:
-            prev = nusc.get("sample_data", sd["prev"])
-            if prev["sample_token"] not in sample_set:
-                logger.warning("scene %s %s: prev link leaves the scene at %s; chain cut", scene["name"], ch, sd["token"])
-                break
-            sd = prev
-        chain = [sd]
-        while chain[-1]["next"]:
-            nxt = nusc.get("sample_data", chain[-1]["next"])
-            if nxt["sample_token"] not in sample_set:
-                logger.warning("scene %s %s: next link leaves the scene at %s; chain cut", scene["name"], ch, chain[-1]["token"])
-                break
-            chain.append(nxt)
-        cs_recs = [nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]) for sd in chain]
-        ep_recs = [nusc.get("ego_pose", sd["ego_pose_token"]) for sd in chain]
-        T_ec = pose_matrices_np([c["translation"] for c in cs_recs], [c["rotation"] for c in cs_recs])
-        T_ge = pose_matrices_np([e["translation"] for e in ep_recs], [e["rotation"] for e in ep_recs])
-        for i, sd in enumerate(chain):
-            cs = cs_recs[i]
-            prev_tok = chain[i - 1]["token"] if i > 0 else ""
-            next_tok = chain[i + 1]["token"] if i + 1 < len(chain) else ""
-            out.cams.append({
-                "token": sd["token"], "scene_token": scene["token"], "scene_name": scene["name"],
-                "sample_token": sd["sample_token"], "channel": ch, "timestamp_us": int(sd["timestamp"]),
-                "is_key_frame": bool(sd["is_key_frame"]), "prev_token": prev_tok, "next_token": next_tok,
-                "prev_gap_us": int(sd["timestamp"] - chain[i - 1]["timestamp"]) if i > 0 else -1,
-                "next_gap_us": int(chain[i + 1]["timestamp"] - sd["timestamp"]) if next_tok else -1,
-                "K": np.asarray(cs["camera_intrinsic"], np.float64).reshape(-1).tolist(),
-                "T_ego_cam": T_ec[i].reshape(-1).tolist(), "T_global_ego": T_ge[i].reshape(-1).tolist(),
-                "width": int(sd["width"]), "height": int(sd["height"]),
-                "source_width": int(sd["width"]), "source_height": int(sd["height"]),
-                "filename": sd["filename"], "ego_pose_token": sd["ego_pose_token"],
-                "calibrated_sensor_token": sd["calibrated_sensor_token"],
-            })
-            out.files.append((sd["filename"], sd["token"], "camera"))
-    attr_name = {a["token"]: a["name"] for a in nusc.attribute}
-    location = nusc.get("log", scene["log_token"])["location"]
+        for chain in _segments(nusc, scene, samples, sample_set, ch, note):
+            if gaps is not None:
+                gaps.extend(b["timestamp"] - a["timestamp"] for a, b in zip(chain, chain[1:]))
+            out.cams.extend(_camera_records(nusc, scene, chain, ch))
+            out.files.extend((c["filename"], c["token"], "camera") for c in out.cams[-len(chain):])
+    log = _need(nusc, "log", scene["log_token"], f"scene {scene['name']}")
+    location = log["location"]
     pose_of = {c["token"]: c["T_global_ego"] for c in out.cams if c["is_key_frame"]}
-    for i, s in enumerate(samples):
-        lidar_tok = s["data"].get(LIDAR_CHANNEL, "")
-        rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],
-               "timestamp_us": int(s["timestamp"]), "prev_sample": s["prev"], "next_sample": s["next"],
-               "cam_channels": channels, "cam_tokens": [s["data"][ch] for ch in channels],
-               "lidar_token": lidar_tok, "lidar_filename": "",
-               "lidar_T_ego_lidar": np.eye(4).reshape(-1).tolist(), "lidar_T_global_ego": np.eye(4).reshape(-1).tolist(),
-               # the map patch's frame: the first camera's key-frame ego pose (``prep.map_vectors``)
-               "map_location": location, "map_T_global_ref": pose_of.get(s["data"].get(channels[0], ""), [])}
-        if lidar_tok:
-            sd = nusc.get("sample_data", lidar_tok)
-            rec["lidar_T_ego_lidar"] = _pose(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))
-            rec["lidar_T_global_ego"] = _pose(nusc.get("ego_pose", sd["ego_pose_token"]))
-            rec["lidar_filename"] = sd["filename"]
-            out.files.append((sd["filename"], lidar_tok, "lidar"))
-        boxes = []
-        for ann_tok in s["anns"]:
-            a = nusc.get("sample_annotation", ann_tok)
-            v = nusc.box_velocity(ann_tok)
-            boxes.append({"token": ann_tok, "instance_token": a["instance_token"], "category": a["category_name"],
-                          "attribute": attr_name[a["attribute_tokens"][0]] if a["attribute_tokens"] else "",
-                          "center": [float(x) for x in a["translation"]], "size_wlh": [float(x) for x in a["size"]],
-                          "rotation_wxyz": [float(x) for x in a["rotation"]], "velocity": [float(x) for x in v],
-                          "num_lidar_pts": int(a["num_lidar_pts"])})
-        rec["boxes"] = boxes
-        out.keyframes.append(rec)
+    for s in samples:
+        out.keyframes.append(_keyframe(nusc, scene, s, channels, location, pose_of, out.files))
     check_names(out, location)
     return out
+
+
+def _keyframe(nusc, scene, s, channels, location, pose_of, files) -> dict:
+    attr_name = {a["token"]: a["name"] for a in nusc.attribute}
+    lidar_tok = s["data"].get(LIDAR_CHANNEL, "")
+    first_cam = next((s["data"][ch] for ch in channels if ch in s["data"]), "")
+    rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],
+           "timestamp_us": timestamp_us(s["timestamp"], f"sample {s['token']}"), "prev_sample": s["prev"],
+           "next_sample": s["next"], "cam_channels": channels, "cam_tokens": [s["data"].get(ch, "") for ch in channels],
+           "lidar_token": lidar_tok, "lidar_filename": "",
+           "lidar_T_ego_lidar": np.eye(4).reshape(-1).tolist(), "lidar_T_global_ego": np.eye(4).reshape(-1).tolist(),
+           # the map patch's frame: the reference camera's key-frame ego pose (``prep.map_vectors``)
+           "map_location": location, "map_T_global_ref": pose_of.get(first_cam, [])}
+    if lidar_tok:
+        sd = _need(nusc, "sample_data", lidar_tok, f"sample {s['token']} {LIDAR_CHANNEL}")
+        whose = f"sample_data {lidar_tok} ({LIDAR_CHANNEL}, scene {scene['name']})"
+        rec["lidar_T_ego_lidar"] = _pose(_need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose))
+        rec["lidar_T_global_ego"] = _pose(_need(nusc, "ego_pose", sd["ego_pose_token"], whose))
+        rec["lidar_filename"] = sd["filename"]
+        files.append((sd["filename"], lidar_tok, "lidar"))
+    boxes = []
+    for ann_tok in s["anns"]:
+        a = _need(nusc, "sample_annotation", ann_tok, f"sample {s['token']}")
+        v = box_velocity(nusc, ann_tok)
+        attrs = [attr_name[t] for t in a["attribute_tokens"] if t in attr_name]
+        boxes.append({"token": ann_tok, "instance_token": a["instance_token"], "category": a["category_name"],
+                      "attribute": attrs[0] if attrs else "",
+                      "center": [float(x) for x in a["translation"]], "size_wlh": [float(x) for x in a["size"]],
+                      "rotation_wxyz": [float(x) for x in a["rotation"]], "velocity": [float(x) for x in v],
+                      "num_lidar_pts": int(a["num_lidar_pts"])})
+    rec["boxes"] = boxes
+    return rec
 
 
 def check_names(out: SceneRecords, location: str) -> None:
@@ -160,10 +362,19 @@ def check_names(out: SceneRecords, location: str) -> None:
         raise PrepError(str(e)) from None
 
 
-def scan(nusc, split: str | None) -> list[SceneRecords]:
-    """Every scene (of ``split``) in name order."""
+def scan(nusc, split: str | None, cameras=None) -> list[SceneRecords]:
+    """Every scene (of ``split``) in name order, with the cameras ``cameras`` (default: all of the sensor table)."""
     names = resolve_split(split, nusc.dataroot, nusc.version)
     scenes = sorted((s for s in nusc.scene if names is None or s["name"] in names), key=lambda s: s["name"])
     if not scenes:
         raise PrepError(f"no scene of split {split!r} in {nusc.dataroot}/{nusc.version}")
-    return [scan_scene(nusc, s) for s in scenes]
+    channels = camera_channels(nusc, cameras)
+    if not channels:
+        raise PrepError(f"{nusc.dataroot}/{nusc.version}/sensor.json lists no camera sensor")
+    by_scene: dict = {}
+    for s in nusc.sample:
+        by_scene.setdefault(s["scene_token"], []).append(s)
+    gaps: list = []
+    out = [scan_scene(nusc, s, channels, by_scene, gaps) for s in scenes]
+    check_time_unit(gaps)
+    return out

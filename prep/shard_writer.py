@@ -135,17 +135,22 @@ def _write_cams(path: Path, root: Path, job: dict, rejected: list) -> dict:
     size = job["image_size"]
 
     def process(arena: Arena, batch):
-        rows, keep, small = [], [], []
+        """(rows kept, their JPEG column): the arena's bytes as they are, or, where a row is resized, a PNG or
+        distorted, new JPEG bytes for every row of the batch."""
+        rows, keep, new = [], [], []
         for i, (rec, _) in enumerate(batch):
             row = dict(rec)
+            row.pop("distortion", None)
             with arena.view(i) as data:
-                reason = jpeg.check_jpeg(data, rec["source_width"], rec["source_height"], job["check_decode"])
-                if reason is None and size is not None:
+                reason, kind = jpeg.check_image(data, rec["source_width"], rec["source_height"], job["check_decode"])
+                dist = rec.get("distortion", ())
+                if reason is None and (size is not None or kind == "png" or dist):
                     try:
-                        b, K = jpeg.resize_jpeg(data, np.asarray(rec["K"]).reshape(3, 3), size[0], size[1])
+                        quality = jpeg.PNG_JPEG_QUALITY if kind == "png" else jpeg.RESIZE_JPEG_QUALITY
+                        b, K, (row["width"], row["height"]) = jpeg.convert(
+                            data, np.asarray(rec["K"]).reshape(3, 3), size, dist, quality)
                         row["K"] = K.reshape(-1).tolist()
-                        row["width"], row["height"] = size
-                        small.append(b)
+                        new.append((len(rows), b))
                     except ValueError as e:
                         reason = str(e)
             if reason is not None:
@@ -154,10 +159,15 @@ def _write_cams(path: Path, root: Path, job: dict, rejected: list) -> dict:
                 continue
             rows.append(row)
             keep.append(i)
-        if size is not None:
-            return rows, pa.array(small, type=pa.large_binary())
         blob = arena.array()
-        return rows, blob if len(keep) == len(batch) else blob.take(pa.array(keep, type=pa.int64()))
+        if len(keep) != len(batch):
+            blob = blob.take(pa.array(keep, type=pa.int64()))
+        if new:
+            data = blob.to_pylist()
+            for j, b in new:
+                data[j] = b
+            blob = pa.array(data, type=pa.large_binary())
+        return rows, blob
 
     recs = [(rec, root / rec["filename"]) for sc in job["scenes"] for rec in sc["cams"]]
     return _write_table(path, schema.CAM_SCHEMA, "jpeg", _chunks(recs, schema.CAM_BATCH_ROWS), process)

@@ -89,7 +89,8 @@ def export_encoder(checkpoint, out) -> dict:
                      "loss_weights": {k: getattr(cfg, k) for k in LOSS_KEYS}, "loss_enabled": {
                          "velocity": cfg.use_velocity, "photometric": cfg.use_photometric}},
         "data": {"shards_fingerprint": data.get("dataset"), "train_split": cfg.train_split, "subset": cfg.subset,
-                 "scene_names": scenes.get("scene_names"), "scene_tokens": scenes.get("scene_tokens", data.get("scenes"))},
+                 "scene_names": scenes.get("scene_names"), "scene_tokens": scenes.get("scene_tokens", data.get("scenes")),
+                 "cameras": data.get("channels")},
         "evaluation": _last_depth_evaluation(run),
         "versions": {"visionpad": _version("visionpad"), "torch": torch.__version__},
         "weights": {"file": WEIGHTS_NAME, "sha256": sha256_file(weights), "tensors": len(tensors),
@@ -102,14 +103,22 @@ def export_encoder(checkpoint, out) -> dict:
     return card
 
 
+def _cameras(data: dict) -> str:
+    """The cameras a run trained on, as the card says them (any number: the encoder has no per-camera weights)."""
+    cams = data.get("cameras")
+    if not cams:
+        return "the rig's cameras (any number: no per-camera weights)"
+    return f"{len(cams)} cameras ({', '.join(cams)}; the reference camera first, any other set works too)"
+
+
 def card_markdown(card: dict) -> str:
     e, t, d, ev = card["encoder"], card["training"], card["data"], card["evaluation"]
     lines = ["# VisionPAD pre-trained encoder", "",
              f"Camera-only 3D encoder (ConvNeXt {tuple(e['backbone_depths'])} x {tuple(e['backbone_dims'])}, neck "
              f"{e['feat_channels']} ch at stride {e['feat_stride']}, input {e['input_size'][0]}x{e['input_size'][1]}) "
-             f"lifting six cameras into a {tuple(e['grid_dims'])} volume of {e['voxel_channels']} channels over "
-             f"{tuple(e['grid_min'])} - {tuple(e['grid_max'])} m in the CAM_FRONT ego frame, {e['input_frames']} input "
-             f"frame(s). Preset `{card['preset']}`.", "",
+             f"lifting {_cameras(d)} into a {tuple(e['grid_dims'])} volume of {e['voxel_channels']} channels over "
+             f"{tuple(e['grid_min'])} - {tuple(e['grid_max'])} m in the reference camera's ego frame, "
+             f"{e['input_frames']} input frame(s). Preset `{card['preset']}`.", "",
              "## Training", "",
              f"- {t['steps']} steps, {t['seconds']:.0f} s of training, seed {t['seed']}" if t["seconds"] is not None
              else f"- {t['steps']} steps, seed {t['seed']}",

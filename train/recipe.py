@@ -39,6 +39,7 @@ import torch.distributed as dist
 
 from visionpad import threads
 from visionpad.config import Config, save_config
+from visionpad.io_utils import atomic_write_json
 from visionpad.shards.splits import HOLDOUT, default_splits
 
 from ..datasets import StreamingLoader
@@ -154,7 +155,10 @@ class Recipe:
         torch.manual_seed(cfg.seed)  # the model's initial weights are a function of the seed
         if self.device.type == "cpu":
             torch.use_deterministic_algorithms(True, warn_only=True)
-        self.model = self.task.build_model(cfg).to(self.device)
+        self.model = self.task.build_model(cfg)
+        if cfg.backbone_init and ck is None:  # a fresh run; a resumed one continues its own weights
+            self._backbone_init()
+        self.model = self.model.to(self.device)
         self.dataset = self._build_dataset(ck)
         self.task.setup(cfg, self.model, self.dataset, self.device)
         self.loader = StreamingLoader(self.dataset, num_workers=cfg.num_workers)
@@ -192,6 +196,16 @@ class Recipe:
                 error = e
         if not _agree(error is None, self.world, self.device):
             raise error or RunLocked(f"{self.folder.root}: rank 0 could not lock the run folder (see its message)")
+
+    def _backbone_init(self) -> None:
+        """The backbone's weights from ``backbone_init`` (ImageNet ConvNeXt); what loaded is logged and written to
+        RUN/backbone_init.json."""
+        from visionpad.model.backbone_weights import load_backbone
+
+        rep = load_backbone(self.model.backbone, self.cfg.backbone_init)
+        logger.info("%s", rep.line())
+        if self.rank == 0:
+            atomic_write_json(self.folder.root / "backbone_init.json", rep.as_dict())
 
     def _build_dataset(self, ck):
         """The task's dataset with the run's global batch: the checkpoint's when resuming (on any number of ranks),

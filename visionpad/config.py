@@ -140,6 +140,18 @@ def _eval_max_samples(c):
         return "-1 (the task's default) or an integer >= 1"
 
 
+def _backbone_init(c):
+    """\"\", or a file while init is \"\" or \"scratch\" (a pre-training checkpoint's encoder sets the backbone itself)"""
+    return None if not c.backbone_init or c.init in ("", "scratch") else \
+        "\"\" with init=CHECKPOINT: the checkpoint's encoder sets the backbone; use one of them"
+
+
+def _cameras(c):
+    """comma-separated channel names, each named once"""
+    names = c.camera_names()
+    return None if all(names) and len(set(names)) == len(names) else "comma-separated channel names, each once"
+
+
 def _eval_split(c):
     """'holdout' needs holdout_scenes > 0"""
     if c.eval_split == "holdout" and not c.holdout_scenes:
@@ -184,6 +196,9 @@ def _map_canvas(c):
 @dataclass
 class Config:
     preset: str = key("cpu-tiny", RUN, "the preset these values started from (cpu-tiny | light | paper)")
+    backbone_init: str = key("", ENCODER, "a ConvNeXt checkpoint (timm, facebook, mmpretrain or SparK names) the "
+        "backbone starts from when a run starts (ImageNet weights; with init=scratch for a fine-tune); \"\" = random",
+        check=_backbone_init, absent=SAME)
     backbone_depths: tuple = key((1, 1, 2, 1), ENCODER, "ConvNeXt blocks per stage", encoder=True)
     backbone_dims: tuple = key((16, 32, 64, 128), ENCODER, "ConvNeXt channels per stage", encoder=True)
     backbone_drop_path: float = key(0.0, ENCODER, "stochastic depth rate of the backbone (paper: 0.2)", at_least=0)
@@ -293,7 +308,8 @@ class Config:
     threads: int = key(0, SCHEDULE, "CPU threads of torch per training process (--threads); 0 = the machine's cores "
         "shared out over ranks and loader workers (visionpad.threads)", at_least=0, absent=SAME)
     lr: float = key(2e-3, SCHEDULE, "cpu-tiny trains from scratch; light/paper use the paper's 2e-4", above=0)
-    backbone_lr_mult: float = key(1.0, SCHEDULE, "paper: 0.1 (its backbone starts from ImageNet weights)", above=0)
+    backbone_lr_mult: float = key(1.0, SCHEDULE, "the backbone's learning rate / lr; paper: 0.1, its backbone starts "
+        "from ImageNet weights (backbone_init)", above=0)
     weight_decay: float = key(0.01, SCHEDULE, "AdamW weight decay", at_least=0)
     warmup_steps: int = key(20, SCHEDULE, "linear learning-rate warm-up, then cosine decay", at_least=0)
     min_lr_ratio: float = key(1e-3, SCHEDULE, "final learning rate / lr", within="(0, 1]")
@@ -302,6 +318,12 @@ class Config:
     schedule_steps: int = key(0, SCHEDULE, "length of the lr schedule; 0 = epochs x steps per epoch", at_least=0)
     train_split: str = key("", SCHEDULE, "devkit split of the training scenes; \"\" = the train split of the shards' "
         "version (mini_train, train), so val scenes never train; \"all\" = every scene")
+    cameras: str = key("", SCHEDULE, "cameras read, comma-separated channel names (\"\" = every camera of the "
+        "shards, nuScenes six first, then others by name; the first is the reference camera)", check=_cameras,
+        absent=SAME)
+    max_gap_ms: float = key(0.0, SCHEDULE, "longest step from an image to its adjacent frame; 0 = auto: 200 ms (a "
+        "dropped 12 Hz sweep), or 1.5 x the key-frame gap where the shards hold key frames only", at_least=0,
+        absent=SAME)
     anchor: str = key("keyframes", SCHEDULE, "training samples: key frames (~2 Hz, the paper's) or every sweep (~12 "
         "Hz)", choices=("keyframes", "sweeps"))
     nonfinite_patience: int = key(5, SCHEDULE, "non-finite steps in a row before a run stops (each one is skipped)",
@@ -332,6 +354,8 @@ class Config:
     task: str = key("pretrain", FINETUNE, "a registered task (a folder of train/tasks/)", check=_task_name)
     init: str = key("", FINETUNE, "fine-tune: \"scratch\" or the pre-training checkpoint the encoder loads")
     bev_flip: bool = key(False, FINETUNE, "fine-tune augmentation: random BEV mirror of x and/or y")
+    class_map: str = key("", DETECTION, "JSON file {category: detection class or null} for tables whose categories "
+        "are not nuScenes' (Lyft: docs/examples/lyft_class_map.json); \"\" = the devkit's mapping", absent=SAME)
     det_hidden: int = key(64, DETECTION, "channels of the BEV detection head", at_least=1)
     det_top_k: int = key(100, DETECTION, "peaks decoded per sample (the devkit allows 500)", at_least=1)
     det_min_overlap: float = key(0.1, DETECTION, "heatmap Gaussian radius: IoU a shifted box keeps (CenterPoint: "
@@ -355,6 +379,14 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def camera_names(self) -> tuple[str, ...]:
+        """The ``cameras`` key as names (() = every camera of the shards)."""
+        return tuple(n.strip() for n in self.cameras.split(",")) if self.cameras.strip() else ()
+
+    def max_gap_us(self) -> int | None:
+        """The ``max_gap_ms`` key in microseconds (None = the dataset's automatic rule)."""
+        return int(round(self.max_gap_ms * 1000)) if self.max_gap_ms > 0 else None
 
     def history_offsets(self) -> tuple[int, ...]:
         """Camera sweeps back of each historical input frame, nearest first (empty for one input frame)."""

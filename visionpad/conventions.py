@@ -69,9 +69,17 @@ vectors into the (augmented) reference ego frame with ``T_ref_mapref`` and raste
 LIDAR_TOP sensor's pose (its masks ``[C, x, y]`` in the lidar frame, x right and y forward on nuScenes' rig), UniAD
 in the LIDAR_TOP key frame's ego pose, rotated to image axes.
 
+Cameras
+-------
+A rig's cameras are the ``camera`` sensors of its sensor table, any number and any names, in the order of
+:func:`camera_order`: the nuScenes six in nuScenes order first, then any others by name (Lyft's
+``CAM_FRONT_ZOOMED`` after them, a converted rig's ``CAMERA_0..7`` in name order). The first camera of that order is
+the *reference camera*: its ego pose is the frame of the model's volume (on nuScenes, CAM_FRONT).
+
 Time
 ----
-Timestamps are integer microseconds (int64); time differences for velocities are seconds (float).
+Timestamps are integer microseconds (int64); time differences for velocities are seconds (float). Tables that write
+float microseconds (Lyft) are rounded to the nearest microsecond at prep (ties to even).
 """
 
 CAMERA_CHANNELS = (
@@ -83,5 +91,11 @@ CAMERA_CHANNELS = (
     "CAM_BACK_RIGHT",
 )
 """The six nuScenes cameras in the order the converters (and our shards) use."""
+
+
+def camera_order(channels) -> list[str]:
+    """The distinct ``channels``: the nuScenes cameras in ``CAMERA_CHANNELS`` order, then any others by name."""
+    present = set(channels)
+    return [c for c in CAMERA_CHANNELS if c in present] + sorted(present - set(CAMERA_CHANNELS))
 
 LIDAR_CHANNEL = "LIDAR_TOP"

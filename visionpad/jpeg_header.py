@@ -43,3 +43,28 @@ def jpeg_size(data, check_end: bool = True) -> tuple[int, int]:
             break
         i += 2 + seg
     raise ValueError("corrupt header (no frame header before the scan)")
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_IHDR_END = 8 + 8 + 13          # signature, IHDR length and type, IHDR data
+
+
+def image_kind(data) -> str:
+    """"png" when ``data`` starts with the PNG signature, else "jpeg" (checked by :func:`jpeg_size`)."""
+    return "png" if bytes(data[:8]) == PNG_SIGNATURE else "jpeg"
+
+
+def png_size(data, check_end: bool = True) -> tuple[int, int]:
+    """(width, height) from a PNG's IHDR chunk; ValueError with the reason if malformed. With ``check_end``, the
+    IEND chunk must close the file (a truncated file has none)."""
+    n = len(data)
+    if n < PNG_IHDR_END or bytes(data[:8]) != PNG_SIGNATURE:
+        raise ValueError("not a PNG (no signature and IHDR chunk)")
+    if bytes(data[12:16]) != b"IHDR" or int.from_bytes(bytes(data[8:12]), "big") != 13:
+        raise ValueError("corrupt PNG header (the first chunk is not a 13-byte IHDR)")
+    if check_end and (n < PNG_IHDR_END + 12 or bytes(data[n - 8:n - 4]) != b"IEND"):
+        raise ValueError("truncated PNG (no IEND chunk at the end)")
+    w, h = int.from_bytes(bytes(data[16:20]), "big"), int.from_bytes(bytes(data[20:24]), "big")
+    if w == 0 or h == 0:
+        raise ValueError(f"corrupt PNG header (size {w}x{h})")
+    return w, h

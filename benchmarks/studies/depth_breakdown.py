@@ -1,7 +1,10 @@
 """Where is the depth error? Pooled per-pixel AbsRel against the synthetic world's exact depth, split by
 ground-truth distance and by static / moving pixels (the world's per-pixel velocity), and per camera.
 
-  python -m benchmarks.studies.depth_breakdown --checkpoint C --shards S [--split mini_val]
+  python -m benchmarks.studies.depth_breakdown --checkpoint C --shards S [--split mini_val] [--untrained]
+
+``--untrained``: the same model at its initial weights (the checkpoint's config and seed, no step taken), the
+baseline the trained figures are read against. Cameras are the shards' own (any rig).
 
 ``share`` is the bin's part of the pooled AbsRel sum: it says which pixels a better model would have
 to fix. (``visionpad evaluate`` averages per image, as the Monodepth2 protocol does; the pooled figure
@@ -17,7 +20,6 @@ import torch
 
 from benchmarks.common import machine
 
-from visionpad.conventions import CAMERA_CHANNELS
 from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.synth.gt import exact_depth_and_speed, images_dir
 from visionpad.train.tasks.pretrain.evaluation import (MIN_EVAL_DEPTH_M, MOVING_MPS, default_max_depth,
@@ -27,8 +29,13 @@ EDGES_M = (0.5, 4, 8, 12, 16, 20, 24, 30, 36, 48, 80)
 
 
 @torch.no_grad()
-def breakdown(checkpoint: str, shards: str, split: str) -> dict:
+def breakdown(checkpoint: str, shards: str, split: str, untrained: bool = False) -> dict:
     model, cfg = load_model(checkpoint)
+    if untrained:
+        from visionpad.train import build
+
+        torch.manual_seed(cfg.seed)  # a run's initial weights are a function of its seed (train.recipe)
+        model = build.pretrain_model(cfg).eval()
     max_depth = default_max_depth(cfg)
     ds = AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, verify="size")
     gt_dir = images_dir(ds.src.index.source.local_dataroot())
@@ -38,7 +45,7 @@ def breakdown(checkpoint: str, shards: str, split: str) -> dict:
     W, H = cfg.render_size
     sums = np.zeros((2, len(edges) - 1))   # [static / moving, bin]
     counts = np.zeros_like(sums)
-    cam_sum, cam_n = np.zeros(len(CAMERA_CHANNELS)), np.zeros(len(CAMERA_CHANNELS))
+    cam_sum, cam_n = np.zeros(len(ds.channels)), np.zeros(len(ds.channels))
     for batch in StreamingLoader(ds):
         depth = rendered_depth(model(batch, with_adjacent=False))
         for v in range(depth.shape[0]):
@@ -60,7 +67,7 @@ def breakdown(checkpoint: str, shards: str, split: str) -> dict:
             n = counts[moving, i]
             rows.append({"range_m": [edges[i], edges[i + 1]], "pixels": name, "fraction": n / counts.sum(),
                          "abs_rel": sums[moving, i] / max(n, 1), "share": sums[moving, i] / total})
-    cams = {ch: cam_sum[i] / max(cam_n[i], 1) for i, ch in enumerate(CAMERA_CHANNELS)}
+    cams = {ch: cam_sum[i] / max(cam_n[i], 1) for i, ch in enumerate(ds.channels)}
     return {"pooled_abs_rel": total / counts.sum(), "rows": rows, "cameras": cams}
 
 
@@ -69,9 +76,11 @@ def main() -> None:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--shards", required=True)
     ap.add_argument("--split", default="mini_val")
+    ap.add_argument("--untrained", action="store_true", help="the checkpoint's model at its initial weights")
     a = ap.parse_args()
-    r = breakdown(a.checkpoint, a.shards, a.split)
-    print(f"# {machine()}\n# {a.checkpoint} on {a.split}: pooled AbsRel (exact GT) {r['pooled_abs_rel']:.4f}\n")
+    r = breakdown(a.checkpoint, a.shards, a.split, a.untrained)
+    what = f"{a.checkpoint} untrained" if a.untrained else a.checkpoint
+    print(f"# {machine()}\n# {what} on {a.split}: pooled AbsRel (exact GT) {r['pooled_abs_rel']:.4f}\n")
     print("| GT depth m | pixels | fraction of pixels | AbsRel | share of the error |\n|---|---|---|---|---|")
     for row in r["rows"]:
         lo, hi = row["range_m"]

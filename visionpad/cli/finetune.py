@@ -30,6 +30,9 @@ def add_arguments(p):
     p.add_argument("--init", required=True, help="pre-training checkpoint, or 'scratch'")
     p.add_argument("--labels", type=float, default=None,
                    help="fraction of the labelled training scenes (0, 1] (config key subset; default 1)")
+    p.add_argument("--class-map", default=None,
+                   help="detection: JSON {category: detection class or null} for tables with other category names "
+                        "(config key class_map; example docs/examples/lyft_class_map.json)")
 
 
 def run(args) -> int:
@@ -41,7 +44,8 @@ def run(args) -> int:
     task = args.task or (None if "task" in override_keys(args.overrides) else "detection")
     try:
         resume = resume_mode(args)
-        cfg = run_config(args, {"task": task, "init": args.init, "subset": args.labels}, flag_names={"subset": "--labels"})
+        cfg = run_config(args, {"task": task, "init": args.init, "subset": args.labels, "class_map": args.class_map},
+                         flag_names={"subset": "--labels", "class_map": "--class-map"})
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

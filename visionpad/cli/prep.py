@@ -43,6 +43,9 @@ def add_arguments(p):
     p.add_argument("--strict", action="store_true",
                    help="fail on any rejected image (or key frame without Occ3D labels) instead of listing it")
     p.add_argument("--check-decode", action="store_true", help="fully decode every JPEG while checking")
+    p.add_argument("--cameras", default=None,
+                   help="comma-separated camera channels to take (default: every camera sensor of sensor.json, "
+                        "nuScenes six first, then others by name)")
 
 
 def run(args) -> int:
@@ -51,7 +54,8 @@ def run(args) -> int:
                           workers=args.workers, image_size=parse_image_size(args.image_size),
                           shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode,
                           occ_root=args.occ_root, staging=args.staging, executor=args.executor,
-                          ray_address=args.ray_address)
+                          ray_address=args.ray_address,
+                          cameras=tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else None)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)
     except PrepError as e:

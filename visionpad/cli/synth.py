@@ -12,6 +12,7 @@ from __future__ import annotations
 from tqdm import tqdm
 
 from visionpad.synth import SynthOptions, generate
+from visionpad.synth.rig import RIGS
 
 
 def add_arguments(p):
@@ -41,6 +42,8 @@ def add_arguments(p):
                    help="metadata scale only: the full tables, but every image and LIDAR_TOP file a hard link to one "
                         "placeholder (no rendering, no visionpad_gt, no Occ3D labels): a trainval-sized world "
                         "(--version v1.0-trainval --scenes 850 --seconds 20) in minutes")
+    p.add_argument("--rig", default=d.rig, choices=list(RIGS),
+                   help="sensor rig: " + "; ".join(f"{r.name}: {r.about}" for r in RIGS.values()))
     p.add_argument("--workers", type=int, default=1)
 
 
@@ -50,7 +53,7 @@ def run(args) -> int:
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
                        all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
                        side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers,
-                       placeholder=args.placeholder_images)
+                       placeholder=args.placeholder_images, rig=args.rig)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")

@@ -31,10 +31,14 @@ CLASS_COLORS_BGR = {"car": (255, 158, 0), "truck": (80, 127, 255), "bus": (80, 1
 
 
 def detection_name(category: str) -> str | None:
-    """nuScenes category (``vehicle.car``) -> detection class (``car``), or None (not evaluated)."""
+    """nuScenes category (``vehicle.car``) -> detection class (``car``) by the devkit's own rule, or None (not
+    evaluated); a category named like a detection class (``car``, as Lyft's tables and a class map write them) is
+    that class."""
     from nuscenes.eval.detection.utils import category_to_detection_name
 
-    return category_to_detection_name(category)
+    if category in CLASS_INDEX:
+        return category
+    return category_to_detection_name(category) if category else None
 
 
 def attribute_for(name: str, vx: float, vy: float) -> str:

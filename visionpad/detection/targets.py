@@ -62,9 +62,9 @@ def box_targets(boxes: dict, grid_min, grid_max, grid_dims, min_overlap: float =
 
     Returns ``heatmap [n_cls, X, Y]``, ``reg [10, X, Y]``, ``reg_weight [10, X, Y]`` (1 at each positive's
     cell, velocity entries 0 when unknown), ``index [M', 3]`` (class, i, j of each box kept) float32/int64.
-    Boxes of no detection class, without a LiDAR point (the devkit never scores those; mmdetection3d's
-    ``use_valid_flag``) or with their centre outside the grid (x, y and z) are dropped. When two
-    boxes share a cell, the later one's regression target is kept (both heatmap peaks stay)."""
+    Boxes of no detection class, without a LiDAR point (0 points: the devkit never scores those; mmdetection3d's
+    ``use_valid_flag``; -1 = unknown, kept as the devkit keeps it) or with their centre outside the grid (x, y and
+    z) are dropped. When two boxes share a cell, the later one's regression target is kept (both heatmap peaks stay)."""
     from visionpad.detection.classes import DETECTION_CLASSES, detection_name
 
     X, Y = int(grid_dims[0]), int(grid_dims[1])
@@ -75,7 +75,7 @@ def box_targets(boxes: dict, grid_min, grid_max, grid_dims, min_overlap: float =
     kept = []
     for m, cat in enumerate(boxes["category"]):
         name = detection_name(cat)
-        if name is None or ("num_lidar_pts" in boxes and boxes["num_lidar_pts"][m] <= 0):
+        if name is None or ("num_lidar_pts" in boxes and boxes["num_lidar_pts"][m] == 0):  # -1: unknown, kept
             continue
         cx, cy, cz = (float(v) for v in boxes["center"][m])
         if not grid_min[2] <= cz < grid_max[2]:

@@ -1,6 +1,6 @@
 """The encoder shared by pre-training and every downstream task: image backbone -> neck -> view
-transform -> volume V [B, C, X, Y, Z] in the reference ego frame (the ego pose of the current
-CAM_FRONT image; each camera is placed in it through its own ego pose).
+transform -> volume V [B, C, X, Y, Z] in the reference ego frame (the ego pose of the current image of the
+reference camera, CAM_FRONT on nuScenes; each camera, any number of them, is placed in it through its own ego pose).
 
 Subclasses keep the encoder's parameters at the top level (``backbone.*``, ``neck.*``,
 ``view_transform.*``), so a pre-training checkpoint's encoder loads into a fine-tune model by name. The encoder

@@ -1,9 +1,10 @@
 """VisionPAD assembly: a thin module over the pure functions of geometry/, render/ and the parts.
 
 Frames: the volume lives in the *reference ego frame*, the ego pose of the current frame's first
-camera (CAM_FRONT); every camera is placed in it through its own ego pose
-(``T_ref_cam = inv(T_global_ego[0]) T_global_ego[v] T_ego_cam[v]``), because the six cameras fire
-up to ~43 ms apart. Warped renders for camera v use the ego frame of that camera's adjacent image.
+camera, the reference camera (CAM_FRONT on nuScenes); every camera, any number of them, is placed in it through its
+own ego pose (``T_ref_cam = inv(T_global_ego[0]) T_global_ego[v] T_ego_cam[v]``), because a rig's cameras fire
+apart (nuScenes' six up to ~43 ms, Lyft's up to ~83 ms). Warped renders for camera v use the ego frame of that
+camera's adjacent image.
 
 Plain settings (``EncoderSpec``, :class:`DecoderSpec`, :class:`RenderSpec`, :class:`WarpSpec`); a config becomes
 them in ``visionpad.train.build``.

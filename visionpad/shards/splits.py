@@ -49,28 +49,63 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
         return set(_REGISTERED[split][0])
     from nuscenes.utils.splits import create_splits_scenes
 
+    custom = Path(dataroot) / version / "splits.json" if dataroot and version else None
+    own = dict(recorded or {})
+    if not own and custom is not None and custom.is_file():
+        own = read_splits_file(custom)
     splits = create_splits_scenes(verbose=False)
+    # the devkit's split names are nuScenes' scene lists: a dataroot of another version (Lyft's v1.01-train, an
+    # in-house rig) that names its own "train" / "val" in splits.json means its own
+    if version not in SPLITS_OF_VERSION and split in own:
+        return set(own[split])
     if split in splits:
         return set(splits[split])
-    if recorded and split in recorded:
-        return set(recorded[split])
-    custom = Path(dataroot) / version / "splits.json" if dataroot and version else None
-    if custom is not None and custom.exists():
-        data = json.loads(custom.read_text())
-        if split in data:
-            return set(data[split])
+    if split in own:
+        return set(own[split])
     raise SplitError(f"unknown split {split!r}: not a devkit split ({', '.join(sorted(splits))})"
                      + (f" nor in {custom}" if custom is not None else ""))
 
 
+def read_splits_file(path: Path) -> dict:
+    """``<version>/splits.json``: {split name: [scene names]}; SplitError naming the file otherwise."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise SplitError(f"{path}: not a readable JSON object of split -> scene names ({e})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) and all(isinstance(n, str) for n in v)
+                                             for v in data.values()):
+        raise SplitError(f"{path}: expected a JSON object of split name -> list of scene names")
+    return data
+
+
 def default_splits(shards: str) -> tuple[str | None, str | None]:
-    """(train split, val split) of the devkit for the shards' version; (None, None) if it defines none."""
-    return SPLITS_OF_VERSION.get(read_index(shards).source.version, (None, None))
+    """(train split, val split) of the shards: the devkit's for its versions; for another version the ``train`` and
+    ``val`` of the dataroot's splits.json as prep recorded it; (None, None) when there is no split information."""
+    src = read_index(shards).source
+    if src.version in SPLITS_OF_VERSION:
+        return SPLITS_OF_VERSION[src.version]
+    own = src.splits or {}
+    return ("train" if "train" in own else None), ("val" if "val" in own else None)
 
 
 def resolve_train_split(name: str, shards: str) -> str | None:
-    """The dataset ``split`` of a training run: ``name``; ``"all"`` -> every scene (None); ``""`` -> the
-    devkit's train split of the shards' version, so that a plain run never trains on val scenes."""
+    """The dataset ``split`` of a training run: ``name``; ``"all"`` -> every scene (None); ``""`` -> the train
+    split of the shards (:func:`default_splits`), so that a plain run never trains on val scenes; SplitError when
+    the shards have none (a version without split information needs an explicit choice)."""
     if name == ALL_SCENES:
         return None
-    return name or default_splits(shards)[0]
+    if name:
+        return name
+    train = default_splits(shards)[0]
+    if train is None:
+        version = read_index(shards).source.version
+        raise SplitError(f"train_split: the shards' version {version!r} has no train split (not a devkit version, "
+                         "and its dataroot's splits.json, if any, names no \"train\"): set train_split=all to train "
+                         "on every scene, or name a split")
+    src = read_index(shards).source
+    if src.version not in SPLITS_OF_VERSION and "val" in (src.splits or {}):
+        both = set(src.splits["train"]) & set(src.splits["val"])
+        if both:
+            raise SplitError(f"train_split: splits.json's train and val share {len(both)} scene(s) (first "
+                             f"{sorted(both)[0]}): a run would train on val scenes")
+    return train

@@ -1,10 +1,15 @@
-"""The real nuScenes sensor rig (log n015, Singapore) that the synthetic world mounts.
+"""The sensor rigs the synthetic world mounts (``visionpad synth --rig NAME``, :data:`RIGS`).
 
-Values of the calibrated_sensor records of nuScenes log n015 (as in mmdetection3d's nuScenes demo info). Intrinsics are for
-1600x900 and are scaled to the chosen resolution with :func:`visionpad.geometry.camera.scale_K`.
+The default is the real nuScenes rig: values of the calibrated_sensor records of nuScenes log n015 (as in
+mmdetection3d's nuScenes demo info), intrinsics for 1600x900 scaled to the chosen resolution with
+:func:`visionpad.geometry.camera.scale_K`. The others are the rigs users bring in nuScenes format: a ring of generic
+cameras, a Lyft-like rig of mixed sizes with a telephoto camera and PNG images, and a key-frame-only rig with float
+timestamps.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,3 +51,119 @@ def camera_tick(frame_index: int) -> int:
     as evenly as possible over 20 lidar scans, so consecutive frames are 50 or 100 ms apart and
     every 6th camera frame lands exactly on a key-frame tick (every 10th)."""
     return (frame_index * LIDAR_HZ) // CAMERA_HZ
+
+
+# ------------------------------------------------------------------------------------------------- rigs
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera of a rig: pinhole intrinsics at its own reference size, its mount on the ego and its trigger."""
+
+    fx: float
+    cx: float
+    cy: float
+    translation: tuple            # cam -> ego (m)
+    rotation: tuple               # cam -> ego quaternion (w, x, y, z)
+    offset_ms: float              # trigger offset from the lidar tick
+    size: tuple = (REAL_WIDTH, REAL_HEIGHT)   # (W, H) of its images on the real rig
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A sensor rig the synthetic world can mount: its cameras in writing order, the rig size that ``--width x
+    --height`` stands for (each camera keeps its own size relative to it), rates and the file conventions."""
+
+    name: str
+    cameras: dict                 # channel -> CameraSpec
+    ref_size: tuple = (REAL_WIDTH, REAL_HEIGHT)
+    camera_hz: int = CAMERA_HZ
+    keyframe_hz: int = KEYFRAME_HZ
+    fileformat: str = "jpg"       # jpg | png
+    float_timestamps: bool = False  # Lyft-style float microseconds in sample / sample_data / ego_pose
+    about: str = ""
+
+    def image_size(self, channel: str, width: int, height: int) -> tuple[int, int]:
+        """(w, h) of ``channel``'s images when the rig's reference size is written as ``width x height``."""
+        cw, ch = self.cameras[channel].size
+        return max(1, int(round(cw * width / self.ref_size[0]))), max(1, int(round(ch * height / self.ref_size[1])))
+
+    def intrinsics(self, channel: str, width: int, height: int) -> np.ndarray:
+        """3x3 K of ``channel`` at its image size for ``width x height`` (OpenCV convention)."""
+        c = self.cameras[channel]
+        w, h = self.image_size(channel, width, height)
+        K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fx, c.cy], [0.0, 0.0, 1.0]])
+        return scale_K(K, w / c.size[0], h / c.size[1])
+
+    def camera_tick(self, frame_index: int) -> int:
+        """Lidar tick (50 ms grid) on which camera frame ``frame_index`` fires: ``camera_hz`` exposures spread as
+        evenly as possible over LIDAR_HZ scans (for 12 Hz: 50 or 100 ms apart, every 6th on a key-frame tick)."""
+        return (frame_index * LIDAR_HZ) // self.camera_hz
+
+
+def _facing(yaw_deg: float) -> tuple:
+    """cam -> ego quaternion (w, x, y, z) of a level camera looking along ego yaw ``yaw_deg`` (x right, y down,
+    z forward in the camera; x forward, y left, z up in the ego frame)."""
+    from visionpad.geometry.poses import rotmat_to_quat_np
+
+    a = np.deg2rad(yaw_deg)
+    fwd = np.array([np.cos(a), np.sin(a), 0.0])
+    right = np.array([np.sin(a), -np.cos(a), 0.0])
+    R = np.stack([right, np.array([0.0, 0.0, -1.0]), fwd], 1)
+    return tuple(float(x) for x in rotmat_to_quat_np(R))
+
+
+def _nuscenes() -> Rig:
+    return Rig("nuscenes", {ch: CameraSpec(*v) for ch, v in CAMERAS.items()},
+               about="the nuScenes six (log n015), 12 Hz sweeps between 2 Hz key frames, JPEG")
+
+
+RING_CAMERAS = 8
+RING_FX = 1142.0        # 70 deg horizontal field of view at 1600 px: neighbouring cameras (45 deg apart) overlap
+
+
+def _ring() -> Rig:
+    cams = {}
+    for i in range(RING_CAMERAS):
+        yaw = 360.0 * i / RING_CAMERAS
+        a = np.deg2rad(yaw)
+        cams[f"CAMERA_{i}"] = CameraSpec(RING_FX, 800.0, 450.0, (1.0 + 0.5 * np.cos(a), 0.5 * np.sin(a), 1.6),
+                                         _facing(yaw), -5.0 * i)
+    return Rig("ring8", cams, about="eight generic cameras CAMERA_0..7 on a ring, 45 deg apart, 12 Hz, JPEG")
+
+
+# Lyft Level 5's rig in nuScenes format: 1920x1080 front cameras, 1224x1024 others, a telephoto CAM_FRONT_ZOOMED
+# (fx about 3960 px against about 1110); here with PNG images, as T4-format converters write them.
+LYFT_WIDE, LYFT_SIDE = (1920, 1080), (1224, 1024)
+
+
+def _mixed() -> Rig:
+    side = lambda yaw, t, off: CameraSpec(1110.0, 612.0, 512.0, t, _facing(yaw), off, LYFT_SIDE)
+    cams = {
+        "CAM_FRONT": CameraSpec(1110.0, 960.0, 540.0, (1.70, 0.0, 1.50), _facing(0.0), -35.0, LYFT_WIDE),
+        "CAM_FRONT_ZOOMED": CameraSpec(3960.0, 960.0, 540.0, (1.70, 0.10, 1.50), _facing(0.0), -33.0, LYFT_WIDE),
+        "CAM_FRONT_LEFT": side(55.0, (1.55, 0.50, 1.50), -43.0),
+        "CAM_FRONT_RIGHT": side(-55.0, (1.55, -0.50, 1.50), -27.0),
+        "CAM_BACK_LEFT": side(110.0, (1.00, 0.50, 1.55), -1.0),
+        "CAM_BACK_RIGHT": side(-110.0, (1.00, -0.50, 1.55), -20.0),
+        "CAM_BACK": side(180.0, (0.05, 0.0, 1.55), -10.0),
+    }
+    return Rig("mixed", cams, ref_size=LYFT_WIDE, fileformat="png",
+               about="Lyft-like: 7 cameras, 1920x1080 fronts and 1224x1024 others, a telephoto CAM_FRONT_ZOOMED, PNG")
+
+
+KEYFRAME_ONLY_HZ = 5    # Lyft Level 5: key frames only, about 5 Hz, camera images of a key frame staggered ~83 ms
+
+
+def _keyframes() -> Rig:
+    cams = {ch: CameraSpec(*v[:5], -83.0 * i / (len(CAMERAS) - 1)) for i, (ch, v) in enumerate(CAMERAS.items())}
+    return Rig("keyframes", cams, camera_hz=KEYFRAME_ONLY_HZ, keyframe_hz=KEYFRAME_ONLY_HZ, float_timestamps=True,
+               about="key frames only at 5 Hz (no sweeps), float microsecond timestamps, images staggered over 83 ms")
+
+
+RIGS = {r.name: r for r in (_nuscenes(), _ring(), _mixed(), _keyframes())}
+DEFAULT_RIG = "nuscenes"
+
+
+def get_rig(name: str) -> Rig:
+    if name not in RIGS:
+        raise ValueError(f"unknown rig {name!r}; rigs: {', '.join(RIGS)}")
+    return RIGS[name]

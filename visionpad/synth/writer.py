@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from visionpad.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from visionpad.conventions import LIDAR_CHANNEL
 from visionpad.geometry.camera import scale_K
 from kornia.geometry.conversions import rotation_matrix_to_quaternion
 import torch
@@ -101,6 +101,7 @@ class SynthOptions:
     side_streets: float = 0.5    # share of the scenes with a side street (every scene with cross_traffic has one)
     map_expansion: bool = True   # write maps/expansion/<location>.json (nuScenes map expansion v1.3)
     workers: int = 1
+    rig: str = rig.DEFAULT_RIG   # the sensor rig mounted (synth.rig.RIGS): its cameras, sizes, rates, file format
     placeholder: bool = False    # metadata scale only: every table as usual, but no pixels rendered (one shared
                                  # placeholder JPEG and LIDAR_TOP file, hard-linked under every filename; no
                                  # visionpad_gt, no Occ3D labels; see PLACEHOLDER_LIDAR_PTS)
@@ -112,15 +113,17 @@ PLACEHOLDER_DIR = "visionpad_gt/placeholder"
 
 
 def placeholder_files(root: Path, width: int, height: int) -> dict[str, Path]:
-    """The shared placeholder files of a placeholder world: {".jpg": a mid-grey width x height JPEG, ".pcd.bin": a
-    LIDAR_TOP scan of 64 points on a 10 m ring}; written once, every blob file is a hard link to one of them."""
+    """The shared placeholder files of a placeholder world: {".jpg" / ".png": a mid-grey width x height image,
+    ".pcd.bin": a LIDAR_TOP scan of 64 points on a 10 m ring}; written once, every blob file is a hard link to one."""
     d = root / PLACEHOLDER_DIR
     d.mkdir(parents=True, exist_ok=True)
-    jpg = cv2.imencode(".jpg", np.full((height, width, 3), 128, np.uint8))[1].tobytes()
+    grey = np.full((height, width, 3), 128, np.uint8)
+    jpg, png = (cv2.imencode(e, grey)[1].tobytes() for e in (".jpg", ".png"))
     a = np.linspace(-np.pi, np.pi, 64, endpoint=False)
     pts = np.stack([10 * np.cos(a), 10 * np.sin(a), np.zeros_like(a), np.full_like(a, 15.0), np.zeros_like(a)], 1)
-    out = {".jpg": d / f"camera_{width}x{height}.jpg", ".pcd.bin": d / "lidar.pcd.bin"}
-    for ext, data in ((".jpg", jpg), (".pcd.bin", pts.astype(np.float32).tobytes())):
+    out = {".jpg": d / f"camera_{width}x{height}.jpg", ".png": d / f"camera_{width}x{height}.png",
+           ".pcd.bin": d / "lidar.pcd.bin"}
+    for ext, data in ((".jpg", jpg), (".png", png), (".pcd.bin", pts.astype(np.float32).tobytes())):
         if not out[ext].exists() or out[ext].read_bytes() != data:
             atomic_write_bytes(out[ext], data)
     return out
@@ -158,6 +161,16 @@ def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) 
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
     return (names + extra)[:n]
+
+
+DEVKIT_VERSIONS = ("v1.0-mini", "v1.0-trainval")
+
+
+def own_splits(names: list[str], val_fraction: float) -> dict:
+    """``<version>/splits.json`` of a world whose version the devkit has no splits for (``v1.01-train``, as Lyft's):
+    {"train": [...], "val": [...]}, the first round(val_fraction * n) scenes (at least one, never all) val."""
+    n_val = min(len(names) - 1, max(1, int(round(val_fraction * len(names)))))
+    return {"train": names[n_val:], "val": names[:n_val]}
 
 
 def scene_cell_m(seconds: float) -> float:
@@ -208,8 +221,9 @@ def _pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
     return pix @ np.linalg.inv(K).T
 
 
-def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions):
-    w, h, ss = opt.width, opt.height, opt.supersample
+def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions, size=None, fileformat="jpg"):
+    w, h = size or (opt.width, opt.height)
+    ss = opt.supersample
     R, o = T_global_cam[:3, :3], T_global_cam[:3, 3]
     rays = _pixel_rays(K, w, h)
     dirs = rays @ R.T
@@ -228,7 +242,8 @@ def _render_camera(scene, t, T_global_cam, K, opt: SynthOptions):
     depth = np.where(np.isfinite(depth), depth, 0.0).reshape(h, w).astype(np.float32)
     vel = raycast.velocity_of(scene, hit).reshape(h, w, 3).astype(np.float16)
     bgr = (np.clip(rgb[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
-    ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
+    params = [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality] if fileformat == "jpg" else []
+    ok, jpg = cv2.imencode("." + fileformat, bgr, params)
     assert ok
     return jpg.tobytes(), depth, vel, hit.reshape(h, w).astype(np.int32)
 
@@ -248,12 +263,12 @@ def _render_lidar(scene, t, T_global_lidar):
     return pts.astype(np.float32), hit[keep]
 
 
-def _calibration(rng, channel):
+def _calibration(rng, channel, the_rig: rig.Rig):
     if channel == LIDAR_CHANNEL:
         t, q, K = rig.LIDAR_TRANSLATION, rig.LIDAR_ROTATION, []
     else:
-        fx, cx, cy, t, q, _ = rig.CAMERAS[channel]
-        K = None
+        c = the_rig.cameras[channel]
+        t, q, K = c.translation, c.rotation, None
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     ang = rng.uniform(-1, 1) * CALIB_ROT_JITTER_RAD
@@ -269,7 +284,8 @@ def occ3d_labels(scene, tsec, T_ge, calib, opt: SynthOptions) -> OccLabels:
     """The key frame's Occ3D labels: semantics, and the visibility from the rig's cameras and LIDAR_TOP."""
     sem = synth_occ.semantics(scene, tsec, T_ge)
     occupied = sem != FREE
-    cams = [(calib[ch][1], calib[ch][2], opt.width, opt.height) for ch in CAMERA_CHANNELS]
+    the_rig = rig.get_rig(opt.rig)
+    cams = [(calib[ch][1], calib[ch][2], *the_rig.image_size(ch, opt.width, opt.height)) for ch in the_rig.cameras]
     return OccLabels(sem, synth_occ.lidar_mask(scene, tsec, T_ge, calib[LIDAR_CHANNEL][1], occupied),
                      synth_occ.camera_mask(scene, tsec, T_ge, cams, occupied))
 
@@ -302,6 +318,8 @@ class _SceneWriter:
 
     def __init__(self, opt: SynthOptions, idx: int, name: str):
         self.opt, self.idx, self.name, self.S = opt, idx, name, opt.seed
+        self.rig = rig.get_rig(opt.rig)
+        self.channels = tuple(self.rig.cameras) + (LIDAR_CHANNEL,)
         self.scene, self.rng = world_scene(opt, idx)
         self.root = Path(opt.out)
         self.rows = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
@@ -323,13 +341,13 @@ class _SceneWriter:
         rows["log"].append({"token": log_tok, "logfile": self.logfile, "vehicle": self.logfile[:4],
                             "date_captured": date, "location": loc})
         scene_tok = token(S, "scene", idx)
-        self.n_samples = n = max(2, int(round(opt.seconds * rig.KEYFRAME_HZ)))
-        self.ticks_per_sample = rig.LIDAR_HZ // rig.KEYFRAME_HZ
+        self.n_samples = n = max(2, int(round(opt.seconds * self.rig.keyframe_hz)))
+        self.ticks_per_sample = rig.LIDAR_HZ // self.rig.keyframe_hz
         self.n_ticks = self.ticks_per_sample * (n - 1) + 1
         self.sample_toks = toks = [token(S, "sample", idx, m) for m in range(n)]
         self.sample_ts = [self.t0 + m * self.ticks_per_sample * rig.LIDAR_PERIOD_US for m in range(n)]
         for m in range(n):
-            rows["sample"].append({"token": toks[m], "timestamp": self.sample_ts[m], "scene_token": scene_tok,
+            rows["sample"].append({"token": toks[m], "timestamp": self.stamp(self.sample_ts[m]), "scene_token": scene_tok,
                                    "prev": toks[m - 1] if m > 0 else "", "next": toks[m + 1] if m + 1 < n else ""})
         rows["scene"].append({"token": scene_tok, "name": self.name, "description": "visionpad synthetic street",
                               "log_token": log_tok, "nbr_samples": n,
@@ -337,18 +355,23 @@ class _SceneWriter:
 
     def _calibration(self) -> None:
         S, idx = self.S, self.idx
-        sensor_tok = {ch: token(S, "sensor", ch) for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)}
+        sensor_tok = {ch: token(S, "sensor", ch) for ch in self.channels}
         self.calib = {}
-        for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,):
-            T, K = _calibration(self.rng, ch)
+        for ch in self.channels:
+            T, K = _calibration(self.rng, ch, self.rig)
             if ch != LIDAR_CHANNEL:
-                K = rig.intrinsics(ch, self.opt.width, self.opt.height)
+                K = self.rig.intrinsics(ch, self.opt.width, self.opt.height)
             cs_tok = token(S, "calibrated_sensor", idx, ch)
             rec = _pose_record(cs_tok, T)
             rec["sensor_token"] = sensor_tok[ch]
             rec["camera_intrinsic"] = [] if ch == LIDAR_CHANNEL else [[float(x) for x in r] for r in K]
             self.rows["calibrated_sensor"].append(rec)
             self.calib[ch] = (cs_tok, T, K)
+
+    def stamp(self, ts: int):
+        """A timestamp as the rig's tables write it: integer microseconds, or (float_timestamps) float microseconds
+        with a fraction, as Lyft's tables have them (a deterministic fraction of the integer value)."""
+        return ts + (ts % 997) / 1000.0 + 0.0005 if self.rig.float_timestamps else ts
 
     def sample_for_tick(self, tick: int) -> str:
         return self.sample_toks[min(self.n_samples - 1, -(-tick // self.ticks_per_sample))]
@@ -363,7 +386,7 @@ class _SceneWriter:
                 "token": toks[i], "sample_token": self.sample_for_tick(tick), "ego_pose_token": toks[i],
                 "calibrated_sensor_token": self.calib[ch][0],
                 "filename": f"{folder}/{ch}/{self.logfile}__{ch}__{ts}{ext}", "fileformat": fileformat,
-                "width": w, "height": h, "timestamp": ts, "is_key_frame": bool(key),
+                "width": w, "height": h, "timestamp": self.stamp(ts), "is_key_frame": bool(key),
                 "prev": toks[i - 1] if i > 0 else "", "next": toks[i + 1] if i + 1 < len(frames) else ""})
         self.rows["sample_data"] += recs
         return toks, recs
@@ -384,7 +407,7 @@ class _SceneWriter:
         lidar_T, lidar_q = _ego_poses(scene, [(ts - t0) / 1e6 for ts, *_ in frames])
         for tok_, (ts, k, key, _), rec, T_ge, q in zip(toks, frames, recs, lidar_T, lidar_q):
             tsec = (ts - t0) / 1e6
-            self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
+            self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, self.stamp(ts)))
             if self.blank:
                 _link(self.blank[".pcd.bin"], self.blob_path(rec))
                 if key:
@@ -407,27 +430,34 @@ class _SceneWriter:
                          occ3d_labels(scene, tsec, T_ge, self.calib, opt))
 
     def cameras(self) -> None:
-        """Cameras at 12 Hz on the 50 ms lidar grid, per-camera trigger offsets, dropped sweeps."""
-        opt, t0, rng = self.opt, self.t0, self.rng
-        for ch in CAMERA_CHANNELS:
-            offset_us = int(round(rig.CAMERAS[ch][5] * 1000))
+        """Cameras at the rig's rate on the 50 ms lidar grid (nuScenes: 12 Hz), per-camera trigger offsets, dropped
+        sweeps."""
+        opt, t0, rng, the_rig = self.opt, self.t0, self.rng, self.rig
+        per_key = the_rig.camera_hz // the_rig.keyframe_hz
+        ext = "." + the_rig.fileformat
+        for ch, cam in the_rig.cameras.items():
+            offset_us = int(round(cam.offset_ms * 1000))
             frames = []
-            for i in range(rig.CAMERA_HZ // rig.KEYFRAME_HZ * (self.n_samples - 1) + 1):
-                key = i % (rig.CAMERA_HZ // rig.KEYFRAME_HZ) == 0
+            for i in range(per_key * (self.n_samples - 1) + 1):
+                key = i % per_key == 0
                 if not key and rng.random() < opt.drop_prob:
                     continue
-                tick = rig.camera_tick(i)
+                tick = the_rig.camera_tick(i)
                 jitter = int(rng.integers(-TRIGGER_JITTER_US, TRIGGER_JITTER_US + 1))
-                frames.append((t0 + tick * rig.LIDAR_PERIOD_US + offset_us + jitter, tick, key, ".jpg"))
-            toks, recs = self.write_sd(ch, frames, "jpg", opt.width, opt.height)
+                frames.append((t0 + tick * rig.LIDAR_PERIOD_US + offset_us + jitter, tick, key, ext))
+            w, h = the_rig.image_size(ch, opt.width, opt.height)
+            toks, recs = self.write_sd(ch, frames, the_rig.fileformat, w, h)
             _, T_ec, K = self.calib[ch]
             cam_T, cam_q = _ego_poses(self.scene, [(ts - t0) / 1e6 for ts, *_ in frames])
+            blank = self.blank if not self.blank or (w, h) == (opt.width, opt.height) else \
+                placeholder_files(self.root, w, h)
             for tok_, (ts, _, _, _), rec, T_ge, q in zip(toks, frames, recs, cam_T, cam_q):
-                self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, ts))
-                if self.blank:
-                    _link(self.blank[".jpg"], self.blob_path(rec))
+                self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, self.stamp(ts)))
+                if blank:
+                    _link(blank[ext], self.blob_path(rec))
                     continue
-                jpg, depth, vel, obj = _render_camera(self.scene, (ts - t0) / 1e6, T_ge @ T_ec, K, opt)
+                jpg, depth, vel, obj = _render_camera(self.scene, (ts - t0) / 1e6, T_ge @ T_ec, K, opt, (w, h),
+                                                      the_rig.fileformat)
                 self.blob_path(rec).write_bytes(jpg)
                 with open(self.gt_dir / "images" / f"{tok_}.npz", "wb") as f:
                     np.savez_compressed(f, depth=depth, velocity=vel, object=obj)
@@ -514,7 +544,7 @@ def generate(opt: SynthOptions, progress=None) -> Path:
                             for t, lv in VISIBILITY]
     tables["sensor"] = [{"token": token(S, "sensor", ch), "channel": ch,
                          "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"}
-                        for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,)]
+                        for ch in tuple(rig.get_rig(opt.rig).cameras) + (LIDAR_CHANNEL,)]
     mask = np.zeros((64, 64), np.uint8)
     mask[:, 24:40] = 255
     png = cv2.imencode(".png", mask)[1].tobytes()
@@ -528,6 +558,8 @@ def generate(opt: SynthOptions, progress=None) -> Path:
             atomic_write_json(root / "maps" / "expansion" / f"{location}.json", js, indent=None)
     for name, rows in tables.items():
         atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
+    if opt.version not in DEVKIT_VERSIONS:  # the devkit has no split of another version: the dataroot names its own
+        atomic_write_json(root / opt.version / "splits.json", own_splits(names, opt.val_fraction))
     atomic_write_json(synth_gt.readme_path(root),
                       {"about": "VisionPAD synthetic-world ground truth (not part of nuScenes)",
                        "world_version": WORLD_VERSION, "files": GT_README, "options": asdict(opt)})

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from visionpad.detection.class_map import read_class_map
 from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
-from visionpad.shards.splits import registered_parent, resolve_split
+from visionpad.shards.splits import SPLITS_OF_VERSION, registered_parent, resolve_split
 
 from .pictures import bev_picture, camera_picture, gt_as_detections
 from ..evaluation import Scorer
@@ -72,8 +73,10 @@ class DetectionScorer(Scorer):
             raise ValueError(f"the dataroot the shards were prepared from{where} is not known on this machine: pass "
                              "--dataroot with your copy of it (the devkit scores against its tables)")
         nusc = NuScenes(source.version, root, verbose=False)
-        res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit")
-        res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(self.cfg))
+        class_map = read_class_map(self.cfg.class_map) if self.cfg.class_map else None
+        res["official"] = score_submission(nusc, result_path, split, out_dir / "devkit", class_map=class_map)
+        res["clipped"] = score_submission(nusc, result_path, split, out_dir / "devkit_clipped", grid_reach_m(self.cfg),
+                                          class_map)
         return res
 
     def logged(self, res):
@@ -102,10 +105,70 @@ class _SplitPart:
         return getattr(self._nusc, name)
 
 
-def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+class _MappedTables:
+    """The devkit's NuScenes whose annotations read as the nuScenes category of their mapped class
+    (``class_map.devkit_category``), with only the attributes the devkit knows, and whose ``box_velocity`` survives
+    links out of the tables (``prep.scan.box_velocity``): the devkit's own ground-truth loader then scores a rig's
+    own categories. Everything else is the wrapped object's."""
+
+    def __init__(self, nusc, class_map):
+        from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES
+
+        from visionpad.detection.class_map import devkit_category
+
+        self._nusc, self._map, self._cat = nusc, class_map, devkit_category
+        known = {a["token"] for a in nusc.attribute if a["name"] in ATTRIBUTE_NAMES}
+        self._known = known
+
+    def get(self, table, token):
+        rec = self._nusc.get(table, token)
+        if table != "sample_annotation":
+            return rec
+        return {**rec, "category_name": self._cat(rec["category_name"], self._map),
+                "attribute_tokens": [t for t in rec["attribute_tokens"] if t in self._known][:1]}
+
+    def box_velocity(self, token, max_time_diff: float = 1.5):
+        from ....prep.scan import box_velocity
+
+        return box_velocity(self._nusc, token)
+
+    def __getattr__(self, name):
+        return getattr(self._nusc, name)
+
+
+def detection_eval_of(nusc, config, result_path: str, sample_tokens, output_dir: str):
+    """The devkit's DetectionEval on given sample tokens: its own prediction and ground-truth loaders
+    (``load_prediction_of_sample_tokens``, ``load_gt_of_sample_tokens``, as its ``__init__`` uses them for a custom
+    split), its centre-distance and range filters, then its ``evaluate`` / ``main``; only the samples come from
+    here, for a version the devkit has no splits for (Lyft's ``v1.01-train`` with its own splits.json) or a class
+    map. (Its ``__init__`` takes a split name and looks it up in the devkit's nuScenes splits first.)"""
+    import os
+
+    from nuscenes.eval.common.loaders import (add_center_dist, filter_eval_boxes, load_gt_of_sample_tokens,
+                                              load_prediction_of_sample_tokens)
+    from nuscenes.eval.detection.data_classes import DetectionBox
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    ev = DetectionEval.__new__(DetectionEval)
+    ev.nusc, ev.result_path, ev.eval_set, ev.output_dir, ev.verbose, ev.cfg = \
+        nusc, result_path, "sample tokens", output_dir, False, config
+    ev.plot_dir = os.path.join(output_dir, "plots")
+    os.makedirs(ev.plot_dir, exist_ok=True)
+    ev.pred_boxes, ev.meta = load_prediction_of_sample_tokens(result_path, config.max_boxes_per_sample, DetectionBox,
+                                                              sample_tokens=sample_tokens)
+    ev.gt_boxes = load_gt_of_sample_tokens(nusc, sample_tokens, DetectionBox)
+    ev.pred_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, ev.pred_boxes), config.class_range)
+    ev.gt_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, ev.gt_boxes), config.class_range)
+    ev.sample_tokens = ev.gt_boxes.sample_tokens
+    return ev
+
+
+def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None,
+                   class_map: dict | None = None) -> dict:
     """DetectionEval(detection_cvpr_2019) -> its metrics summary, plus the GT box count per class it scored.
     ``clip_range_m`` caps every class range (the devkit's own filter then drops farther boxes). A registered split
-    (``shards.splits.registered_split``) is scored as the part of its devkit split it is (:class:`_SplitPart`)."""
+    (``shards.splits.registered_split``) is scored as the part of its devkit split it is (:class:`_SplitPart`); a
+    version the devkit has no splits for, or a ``class_map``, through :func:`detection_eval_of`."""
     from nuscenes.eval.detection.config import config_factory
     from nuscenes.eval.detection.data_classes import DetectionConfig
     from nuscenes.eval.detection.evaluate import DetectionEval
@@ -115,11 +178,16 @@ def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_rang
         d = dc.serialize()
         d["class_range"] = {k: min(v, clip_range_m) for k, v in d["class_range"].items()}
         dc = DetectionConfig.deserialize(d)
+    own = class_map is not None or nusc.version not in SPLITS_OF_VERSION
     parent = registered_parent(split)
-    if parent is not None:
+    if parent is not None and not own:
         nusc, split = _SplitPart(nusc, split_sample_tokens(nusc, split)), parent
-    with contextlib.redirect_stdout(io.StringIO()):
-        ev = DetectionEval(nusc, dc, str(result_path), split, str(out_dir), verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        if own:
+            ev = detection_eval_of(_MappedTables(nusc, class_map), dc, str(result_path),
+                                   split_sample_tokens(nusc, split), str(out_dir))
+        else:
+            ev = DetectionEval(nusc, dc, str(result_path), split, str(out_dir), verbose=False)
         summary = ev.main(plot_examples=0, render_curves=False)
     counts = {c: 0 for c in DETECTION_CLASSES}
     for b in ev.gt_boxes.all:
@@ -139,7 +207,8 @@ def empty_metrics() -> dict:
             "note": "no predictions at all: NDS and mAP are 0 (the devkit raises on an empty submission)"}
 
 
-def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None) -> dict:
+def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_range_m: float | None = None,
+                     class_map: dict | None = None) -> dict:
     """Check a submission file against the split (every sample present, valid names and values) and score
     it with the devkit; an empty submission scores 0 with a warning."""
     import json
@@ -152,7 +221,7 @@ def score_submission(nusc, result_path: Path, split: str, out_dir: Path, clip_ra
     if not any(sub["results"].values()):
         logger.warning("%s: no predictions at all for %s: NDS and mAP are 0", result_path, split)
         return empty_metrics()
-    return devkit_metrics(nusc, result_path, split, out_dir, clip_range_m)
+    return devkit_metrics(nusc, result_path, split, out_dir, clip_range_m, class_map)
 
 
 def format_detection(res: dict) -> str:

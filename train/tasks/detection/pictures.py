@@ -41,7 +41,7 @@ def gt_as_detections(boxes: dict) -> dict:
     no detection class or without a LiDAR point (never scored) are left out."""
     names = [detection_name(c) for c in boxes["category"]]
     pts = boxes.get("num_lidar_pts", np.ones(len(names), int))
-    keep = [i for i, n in enumerate(names) if n is not None and pts[i] > 0]
+    keep = [i for i, n in enumerate(names) if n is not None and pts[i] != 0]  # -1 points: unknown
     return {"score": np.ones(len(keep)), "label": np.array([DETECTION_CLASSES.index(names[i]) for i in keep], int),
             "center": np.asarray(boxes["center"], float).reshape(-1, 3)[keep],
             "size_wlh": np.asarray(boxes["size_wlh"], float).reshape(-1, 3)[keep],

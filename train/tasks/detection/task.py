@@ -40,10 +40,20 @@ class DetectionTask(FinetuneTask):
         return detector(cfg)
 
     @classmethod
+    def dataset_fields(cls, cfg):
+        """The boxes, renamed by the run's ``class_map`` when it has one."""
+        if not cfg.class_map:
+            return cls.fields
+        from visionpad.detection.class_map import read_class_map
+
+        return (Boxes(tuple(sorted(read_class_map(cfg.class_map).items()))),)
+
+    @classmethod
     def evaluation_errors(cls):
+        from visionpad.detection.class_map import ClassMapError
         from visionpad.detection.submission import SubmissionError
 
-        return (SubmissionError,)
+        return (SubmissionError, ClassMapError)
 
     def losses(self, net, batch):
         from visionpad.detection.targets import batch_targets

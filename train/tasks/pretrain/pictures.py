@@ -115,8 +115,5 @@ def compare_grids(grids: list[np.ndarray]) -> np.ndarray:
 
 def write_preview(path: Path, batch: dict, out: dict, cfg) -> None:
     """A training step's preview (batch element 0: a training sample)."""
-    from visionpad.conventions import CAMERA_CHANNELS
-
-    V = out["color"].shape[1]
-    chans = list(CAMERA_CHANNELS[:V]) if V <= len(CAMERA_CHANNELS) else None
+    chans = batch["channel"][0] if "channel" in batch else None
     write_png(path, preview_grid(batch, out, cfg, chans, f"training sample, step {Path(path).stem[4:].lstrip('0') or 0}"))
