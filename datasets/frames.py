@@ -63,7 +63,8 @@ def _images(src, rows, factors, min_size):
     if any(i.shape != imgs[0].shape for i in imgs):
         W, H = common_size(imgs, min_size)
         scales = [(W / i.shape[1], H / i.shape[0]) for i in imgs]
-        imgs = [cv2.resize(i, (W, H), interpolation=cv2.INTER_AREA if W * H < i.shape[0] * i.shape[1] else
+        imgs = [i if i.shape[:2] == (H, W) else
+                cv2.resize(i, (W, H), interpolation=cv2.INTER_AREA if W * H < i.shape[0] * i.shape[1] else
                            cv2.INTER_LINEAR) for i in imgs]
     out = np.empty((len(imgs),) + imgs[0].shape, np.uint8)
     for v, i in enumerate(imgs):

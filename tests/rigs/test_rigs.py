@@ -142,3 +142,27 @@ def test_prep_pretrain_render_evaluate_finetune(rig, tmp_path):
             json.loads((root / "world" / VERSION[name] / "sample_annotation.json").read_text())}
     assert {"vehicle.truck", "movable_object.barrier"} <= cats  # the map has something to do
     assert 0 <= det["official"]["nds"] <= 1 and gt["car"] > 0 and gt["truck"] == 0 and gt["barrier"] == 0
+
+
+def test_the_nuscenes_rig_is_the_real_one():
+    """The default rig's cameras are the n015 calibration at every size (what the world wrote before rigs)."""
+    from visionpad.conventions import CAMERA_CHANNELS
+    from visionpad.synth import rig
+
+    r = RIGS["nuscenes"]
+    assert tuple(r.cameras) == CAMERA_CHANNELS and (r.camera_hz, r.keyframe_hz, r.fileformat) == (12, 2, "jpg")
+    for ch in CAMERA_CHANNELS:
+        for w, h in ((320, 180), (64, 36), (1600, 900)):
+            assert r.image_size(ch, w, h) == (w, h)
+            np.testing.assert_array_equal(r.intrinsics(ch, w, h), rig.intrinsics(ch, w, h))
+    assert [r.camera_tick(i) for i in range(13)] == [rig.camera_tick(i) for i in range(13)]
+    ring = RIGS["ring8"]
+    yaws = [np.degrees(np.arctan2(*rig_forward(ring, ch)[[1, 0]])) % 360 for ch in ring.cameras]
+    np.testing.assert_allclose(yaws, np.arange(0, 360, 45), atol=1e-9)
+
+
+def rig_forward(r, ch):
+    """The camera's optical axis (its z) in the ego frame."""
+    from visionpad.geometry.poses import quat_to_rotmat_np
+
+    return quat_to_rotmat_np(np.asarray(r.cameras[ch].rotation))[:, 2]
