@@ -78,15 +78,18 @@ def to_device(batch, device):
 
 
 def _attempt_store(world: int):
-    """The rendezvous store of a worker started by torchrun, namespaced by its restart attempt. Why: with torchrun's
-    agent store (the default) the store outlives a restart, and the default process group's keys are the same in
-    every attempt, so the workers of a restart read the dead attempt's addresses and gloo fails to connect (seen with
-    torch 2.13, `--max-restarts`); a prefix per attempt gives every restart a clean rendezvous."""
+    """The rendezvous store of a worker started by torchrun. With torchrun's agent store (its default) the store
+    outlives a restart and the default process group's keys are the same in every attempt, so the workers of a
+    restart read the dead attempt's addresses and gloo fails to connect (seen with torch 2.13, `--max-restarts`): the
+    keys are namespaced by the restart count, as torch's own default does. That count is each agent's own, so a node
+    that rejoins an elastic job (``--nnodes MIN:MAX``) with another count would never meet the others: elastic
+    membership needs ``TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1`` on every agent (docs/cluster.md), and then rank 0 hosts
+    a fresh store on a fresh port for every rendezvous round, which needs no namespace."""
     agent = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"  # the agent hosts it; else rank 0 does
     store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world,
                           is_master=not agent and int(os.environ["RANK"]) == 0,
                           timeout=datetime.timedelta(minutes=10))
-    return dist.PrefixStore(f"visionpad/attempt_{os.environ['TORCHELASTIC_RESTART_COUNT']}", store)
+    return dist.PrefixStore(f"visionpad/attempt_{os.environ['TORCHELASTIC_RESTART_COUNT']}", store) if agent else store
 
 
 def setup_distributed():
