@@ -1,11 +1,12 @@
 """Upload a finished local shard folder to object storage (``visionpad prep --out s3://bucket/prefix``).
 
-prep writes into a local staging folder first (the same crash-safe writer and resume as a local ``--out``),
-then publishes it: each shard's tables, then its done-record (on the store, a done-record means its tables are
-whole), the rejection lists, and ``index.json`` last, so a reader never sees an index naming objects that are not
-all there. A shard whose done-record on the store equals the local one and whose objects have the expected sizes
-is kept, so a publish interrupted half-way resumes where it stopped. Objects of an earlier prep that the new
-index does not list are deleted after it is written.
+prep writes into a local staging folder first (the same crash-safe writer and resume as a local ``--out``; on Ray
+the tasks upload their tables themselves and the folder holds only the done-records), then publishes it: each
+shard's tables, then its done-record (on the store, a done-record means its tables are whole), the rejection lists,
+and ``index.json`` last, so a reader never sees an index naming objects that are not all there. A shard whose
+done-record on the store equals the local one and whose objects have the expected sizes is kept, so a publish
+interrupted half-way resumes where it stopped. Objects of an earlier prep that the new index does not list are
+deleted after it is written.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import pyarrow.fs as pafs
 
 from visionpad.io_utils import cache_root
 from visionpad.shards import store
+from visionpad.shards.errors import ShardError
 from visionpad.shards.index import INDEX_NAME, OCC_MISSING_NAME, REJECTED_NAME, ShardIndex, ShardRecord
 
 logger = logging.getLogger(__name__)
@@ -51,7 +53,14 @@ def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> d
             kept += 1
             continue
         for f in sh.files.values():
-            store.upload_file(fs, staging / f.file, f"{root}/{f.file}")
+            if (staging / f.file).exists():
+                store.upload_file(fs, staging / f.file, f"{root}/{f.file}")
+                continue
+            # written to the store by its Ray task (no shared folder): it must be there, whole, before the index
+            info = store.retry("stat", lambda p=f"{root}/{f.file}": fs.get_file_info(p))
+            if info.type != pafs.FileType.File or info.size != f.bytes:
+                raise ShardError(f"{root}/{f.file}: expected on the store with {f.bytes} bytes (its task uploaded "
+                                 "it), found " + ("nothing" if info.type != pafs.FileType.File else f"{info.size}"))
         store.upload_file(fs, done, f"{root}/{done.name}")
         uploaded += 1
         if progress:

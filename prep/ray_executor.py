@@ -5,13 +5,18 @@ driver writes each ``.done.json`` as results arrive and ``index.json`` last, as 
 the same way. A task whose worker process dies (a node lost, an OOM kill) is re-run by Ray up to ``RAY_TASK_RETRIES``
 times; an error inside the task (bad input) is not retried and ends prep with its own one-line message.
 
-Where the shards go: every task writes into prep's output folder, so on several machines that folder must be one
-every node sees (a shared file system as ``--out``, or ``--staging`` on one for an ``s3://`` output, which the driver
-uploads after the last shard)."""
+Where the shards go: with a local ``--out`` every task writes into it, so on several machines it must be a folder
+every node sees (a shared file system). With an object-store ``--out`` (``s3://``) nothing is shared: each task
+writes its shard into a temporary folder of its own node, uploads the two tables to the store itself and returns
+the shard's records (:func:`writing_to_store`); the driver keeps only the done-records, and publishes them and
+``index.json`` last, after every table is on the store."""
 
 from __future__ import annotations
 
 import logging
+import shutil
+import tempfile
+from pathlib import Path
 
 from .errors import PrepError
 
@@ -52,3 +57,26 @@ def run_on_ray(jobs: list, write, address: str | None = None):
             ray.cancel(ref, force=True)
         if started:
             ray.shutdown()
+
+
+def writing_to_store(write, uri: str):
+    """``write`` as a task that needs no shared folder: the shard is written in a temporary folder of the node the
+    task runs on, its tables uploaded to ``uri`` (an object store; credentials and endpoint from the node's own
+    AWS_* variables), the folder removed; returns ``write``'s records, marked ``on_store``. A task re-run after its
+    node died writes and uploads the same bytes again (the objects are replaced whole)."""
+
+    def task(job: dict) -> dict:
+        from visionpad.shards import store
+
+        tmp = Path(tempfile.mkdtemp(prefix=f"visionpad-{job['name']}-"))
+        try:
+            res = write({**job, "out": str(tmp)})
+            fs, root, _ = store.filesystem(uri)
+            for f in res["files"].values():
+                store.upload_file(fs, tmp / f["file"], f"{root}/{f['file']}")
+            return {**res, "on_store": True}
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    return task
+

@@ -220,12 +220,14 @@ def _jobs(opt: PrepOptions, scenes, sizes, maps: dict, out: Path, dataroot: Path
     return jobs, reused
 
 
-def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish) -> None:
-    """Every job through ``write``: on Ray, in a process pool, or here; ``finish(result)`` as each one ends."""
+def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish, out_local: bool = True) -> None:
+    """Every job through ``write``: on Ray, in a process pool, or here; ``finish(result)`` as each one ends. On Ray
+    with an object-store ``--out`` each task uploads its own shard (no folder shared between the nodes)."""
     if opt.executor == "ray" and jobs:
-        from .ray_executor import run_on_ray
+        from .ray_executor import run_on_ray, writing_to_store
 
-        for res in run_on_ray(jobs, write, opt.ray_address):
+        task = write if out_local else writing_to_store(write, opt.out)
+        for res in run_on_ray(jobs, task, opt.ray_address):
             finish(res)
     elif opt.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(min(opt.workers, len(jobs))) as ex:
@@ -312,7 +314,7 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
         if progress:
             progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
 
-    _write_shards(opt, jobs, write, finish)
+    _write_shards(opt, jobs, write, finish, out_local)
     results.sort(key=lambda r: r["name"])
     rejected = [r for res in results for r in res["rejected"]]
     if rejected and opt.strict:
