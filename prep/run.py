@@ -153,6 +153,9 @@ def _reusable(out: Path, name: str, spec: str) -> dict | None:
 
 
 EXECUTORS = ("local", "ray")
+# what the shard writer makes of the same records: 2 = PNG sources and distorted cameras stored as JPEG (1 rejected
+# PNGs); part of a shard's spec, so that a done-record written by another writer is not reused on resume
+SHARD_WRITER_VERSION = 2
 
 
 def _occupancy_labels(opt: PrepOptions, scenes) -> list[dict]:
@@ -200,7 +203,8 @@ def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
 
 def _jobs(opt: PrepOptions, scenes, sizes, maps: dict, out: Path, dataroot: Path) -> tuple[list[dict], list[dict]]:
     """(shards to write, records of the shards already written with the same content, verified and kept)."""
-    fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode}
+    fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode,
+                "writer": SHARD_WRITER_VERSION}
     jobs, reused = [], []
     for i, group in enumerate(_plan(scenes, sizes, opt.shard_size_mb * 2**20)):
         name = f"shard-{i:05d}"

@@ -29,8 +29,10 @@ def slow_writer(starts: Path):
     def write(job):  # pickled by value into the Ray workers
         import time as _t
 
+        import ray as _ray
+
         with open(starts, "a") as f:
-            f.write(job["name"] + "\n")
+            f.write(f"{job['name']} {_ray.get_runtime_context().get_node_id()}\n")
         _t.sleep(TASK_S)
         return write_shard(job)
 
@@ -66,14 +68,20 @@ def test_prep_on_a_ray_cluster_without_a_shared_folder(synth_root, shards, tmp_p
 
             t = threading.Thread(target=prep)
             t.start()
-            deadline = time.time() + 120
-            while time.time() < deadline and not list(staging.glob("*.done.json")):
-                time.sleep(0.05)
-            assert list(staging.glob("*.done.json")), "no shard finished"
             # not the node the driver is connected to (on one machine it joins any raylet; cluster_utils refuses
             # to remove that one): the driver's raylet socket, as cluster_utils.remove_node compares it
             mine = ray._private.worker._global_node._raylet_socket_name
             victim = next(n for n in nodes if n._raylet_socket_name != mine)
+
+            def running_on_victim():  # a task started there whose shard is not done yet
+                lines = (tmp_path / "starts").read_text().split("\n") if (tmp_path / "starts").exists() else []
+                return any(ln.endswith(victim.node_id) and not (staging / f"{ln.split()[0]}.done.json").exists()
+                           for ln in lines if ln)
+
+            deadline = time.time() + 120
+            while time.time() < deadline and not running_on_victim():
+                time.sleep(0.02)
+            assert running_on_victim(), "no task ran on the second worker node"
             cluster.remove_node(victim)  # its raylet is killed, with the task it was running
             while t.is_alive():
                 seen_tables += [p.name for p in staging.glob("*.arrow")]
@@ -95,5 +103,5 @@ def test_prep_on_a_ray_cluster_without_a_shared_folder(synth_root, shards, tmp_p
     assert [sh["files"] for sh in remote["shards"]] == [sh["files"] for sh in local["shards"]]
     assert result["summary"]["shards"] == len(local["shards"]) > 2
     assert {f["file"] for sh in remote["shards"] for f in sh["files"].values()} <= names
-    starts = (tmp_path / "starts").read_text().split()
+    starts = [ln.split()[0] for ln in (tmp_path / "starts").read_text().splitlines()]
     assert len(starts) > len(set(starts)) == len(local["shards"])  # the removed node's task ran again elsewhere

@@ -79,6 +79,8 @@ def test_ray_prep_to_s3(synth_root, shards, tmp_path):
     saved = os.environ.get("AWS_ENDPOINT_URL")
     with s3_server() as (endpoint, _proxy):
         os.environ["AWS_ENDPOINT_URL"] = endpoint
+        ray.shutdown()  # the tasks upload their shards themselves: Ray's workers start with the endpoint set
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
         try:
             make_bucket(endpoint, "vp-ray")
             run_prep(opts(synth_root, uri, executor="ray", staging=str(tmp_path / "staging")))
