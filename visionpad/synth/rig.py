@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from visionpad.geometry.camera import scale_K
+from visionpad.geometry.poses import rotmat_to_quat_np
 
 REAL_WIDTH, REAL_HEIGHT = 1600, 900
 
@@ -102,8 +103,6 @@ class Rig:
 def _facing(yaw_deg: float) -> tuple:
     """cam -> ego quaternion (w, x, y, z) of a level camera looking along ego yaw ``yaw_deg`` (x right, y down,
     z forward in the camera; x forward, y left, z up in the ego frame)."""
-    from visionpad.geometry.poses import rotmat_to_quat_np
-
     a = np.deg2rad(yaw_deg)
     fwd = np.array([np.cos(a), np.sin(a), 0.0])
     right = np.array([np.sin(a), -np.cos(a), 0.0])
