@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from visionpad import conventions
 from visionpad.conventions import camera_order
 
 ANCHORS = ("keyframes", "sweeps")
@@ -29,12 +30,10 @@ channel_order = camera_order  # the cameras of a sample (``visionpad.conventions
 def select_cameras(present: list[str], cameras, source: str = "shards") -> list[str]:
     """``present`` (in camera order) or the ``cameras`` of them, in that order; ValueError naming the ones the
     shards lack."""
-    if not cameras:
-        return list(present)
-    unknown = [c for c in cameras if c not in present]
+    chosen, unknown = conventions.select_cameras(present, cameras)
     if unknown:
         raise ValueError(f"cameras: {', '.join(unknown)} not in {source} (its cameras: {', '.join(present)})")
-    return [c for c in present if c in set(cameras)]
+    return chosen
 
 
 def auto_max_gap_us(meta) -> int:

@@ -10,10 +10,9 @@ import numpy as np
 from visionpad.geometry.camera import scale_K
 from visionpad.jpeg_header import MAX_IMAGE_PIXELS, image_kind, jpeg_size, png_size
 
-RESIZE_JPEG_QUALITY = 95
-# PNG sources (T4-format rigs) are stored as JPEG at this quality: the loader's reduced-size decode needs JPEG, and
-# at 95 a synthetic frame differs from its PNG by a mean 0.6 grey levels (benchmarks/results/data.md, "PNG sources")
-PNG_JPEG_QUALITY = 95
+# every image prep encodes (resized, PNG sources, undistorted) is stored as JPEG at this quality: the loader's
+# reduced-size decode needs JPEG (its fidelity to a PNG source: benchmarks/results/data.md#rigs)
+JPEG_QUALITY = 95
 
 
 def check_image(data, width: int, height: int, decode: bool) -> tuple[str | None, str]:
@@ -34,13 +33,7 @@ def check_image(data, width: int, height: int, decode: bool) -> tuple[str | None
     return None, kind
 
 
-def check_jpeg(data, width: int, height: int, decode: bool) -> str | None:
-    """None when ``data`` is a usable JPEG of ``width x height`` (0 = unknown), else the reason."""
-    reason, kind = check_image(data, width, height, decode)
-    return reason if reason is not None or kind == "jpeg" else "not a JPEG (no SOI marker)"
-
-
-def convert(data, K: np.ndarray, size: tuple[int, int] | None, distortion=(), quality: int = RESIZE_JPEG_QUALITY):
+def convert(data, K: np.ndarray, size: tuple[int, int] | None, distortion=(), quality: int = JPEG_QUALITY):
     """(JPEG bytes, K [3, 3], (w, h)) of an image decoded from ``data`` (JPEG or PNG), undistorted with the OpenCV
     ``distortion`` coefficients when given (onto the same K: straight lines come out straight, pixels whose source
     lies outside the image are black), resized to ``size`` (pixel-area; K with scale_K) when given. ValueError
@@ -59,8 +52,3 @@ def convert(data, K: np.ndarray, size: tuple[int, int] | None, distortion=(), qu
         raise ValueError("JPEG re-encode failed")
     return enc.tobytes(), K, (img.shape[1], img.shape[0])
 
-
-def resize_jpeg(data: bytes, K: np.ndarray, width: int, height: int) -> tuple[bytes, np.ndarray]:
-    """Decode, resize to ``width x height`` (pixel-area), re-encode; K adjusted with scale_K."""
-    b, K, _ = convert(data, K, (width, height))
-    return b, K

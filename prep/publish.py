@@ -31,14 +31,16 @@ def default_staging(uri: str) -> Path:
     return base / "prep-staging" / hashlib.sha256(uri.encode()).hexdigest()[:16]
 
 
+def _object_size(fs, path: str) -> int | None:
+    """The size of the object ``path``, None when there is none."""
+    info = store.retry("stat", lambda: fs.get_file_info(path))
+    return info.size if info.type == pafs.FileType.File else None
+
+
 def _on_store(fs, root: str, shard: ShardRecord, done_bytes: bytes) -> bool:
     if store.read_bytes(fs, f"{root}/{shard.name}.done.json") != done_bytes:
         return False
-    for f in shard.files.values():
-        info = store.retry("stat", lambda p=f"{root}/{f.file}": fs.get_file_info(p))
-        if info.type != pafs.FileType.File or info.size != f.bytes:
-            return False
-    return True
+    return all(_object_size(fs, f"{root}/{f.file}") == f.bytes for f in shard.files.values())
 
 
 def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> dict:
@@ -57,10 +59,10 @@ def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> d
                 store.upload_file(fs, staging / f.file, f"{root}/{f.file}")
                 continue
             # written to the store by its Ray task (no shared folder): it must be there, whole, before the index
-            info = store.retry("stat", lambda p=f"{root}/{f.file}": fs.get_file_info(p))
-            if info.type != pafs.FileType.File or info.size != f.bytes:
+            size = _object_size(fs, f"{root}/{f.file}")
+            if size != f.bytes:
                 raise ShardError(f"{root}/{f.file}: expected on the store with {f.bytes} bytes (its task uploaded "
-                                 "it), found " + ("nothing" if info.type != pafs.FileType.File else f"{info.size}"))
+                                 f"it), found {'nothing' if size is None else size}")
         store.upload_file(fs, done, f"{root}/{done.name}")
         uploaded += 1
         if progress:

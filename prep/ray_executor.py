@@ -62,7 +62,7 @@ def run_on_ray(jobs: list, write, address: str | None = None):
 def writing_to_store(write, uri: str):
     """``write`` as a task that needs no shared folder: the shard is written in a temporary folder of the node the
     task runs on, its tables uploaded to ``uri`` (an object store; credentials and endpoint from the node's own
-    AWS_* variables), the folder removed; returns ``write``'s records, marked ``on_store``. A task re-run after its
+    AWS_* variables), the folder removed; returns ``write``'s records. A task re-run after its
     node died writes and uploads the same bytes again (the objects are replaced whole)."""
 
     def task(job: dict) -> dict:
@@ -74,7 +74,7 @@ def writing_to_store(write, uri: str):
             fs, root, _ = store.filesystem(uri)
             for f in res["files"].values():
                 store.upload_file(fs, tmp / f["file"], f"{root}/{f['file']}")
-            return {**res, "on_store": True}
+            return res
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 

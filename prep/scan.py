@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from visionpad.conventions import LIDAR_CHANNEL, camera_order
+from visionpad.conventions import LIDAR_CHANNEL, camera_order, select_cameras
 from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
 from visionpad.safe_paths import UnsafeName, check_name, relative_file
 from visionpad.shards.splits import resolve_split
@@ -122,13 +122,11 @@ def camera_channels(nusc, cameras=None) -> list[str]:
     """The rig's cameras: the sensor table's ``camera`` sensors in ``camera_order``, or ``cameras`` of them (in
     that order; PrepError naming the ones the table lacks)."""
     have = camera_order(s["channel"] for s in nusc.sensor if s["modality"] == "camera")
-    if not cameras:
-        return have
-    unknown = [c for c in cameras if c not in have]
+    chosen, unknown = select_cameras(have, cameras)
     if unknown:
         raise PrepError(f"--cameras: {', '.join(unknown)} not among the camera sensors of sensor.json "
                         f"({', '.join(have) or 'none'})")
-    return [c for c in have if c in set(cameras)]
+    return chosen
 
 
 class _Notices:
@@ -306,14 +304,14 @@ def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None) -> SceneRec
     log = _need(nusc, "log", scene["log_token"], f"scene {scene['name']}")
     location = log["location"]
     pose_of = {c["token"]: c["T_global_ego"] for c in out.cams if c["is_key_frame"]}
+    attr_name = {a["token"]: a["name"] for a in nusc.attribute}
     for s in samples:
-        out.keyframes.append(_keyframe(nusc, scene, s, channels, location, pose_of, out.files))
+        out.keyframes.append(_keyframe(nusc, scene, s, channels, location, pose_of, attr_name, out.files))
     check_names(out, location)
     return out
 
 
-def _keyframe(nusc, scene, s, channels, location, pose_of, files) -> dict:
-    attr_name = {a["token"]: a["name"] for a in nusc.attribute}
+def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files) -> dict:
     lidar_tok = s["data"].get(LIDAR_CHANNEL, "")
     first_cam = next((s["data"][ch] for ch in channels if ch in s["data"]), "")
     rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],

@@ -146,9 +146,8 @@ def _write_cams(path: Path, root: Path, job: dict, rejected: list) -> dict:
                 dist = rec.get("distortion", ())
                 if reason is None and (size is not None or kind == "png" or dist):
                     try:
-                        quality = jpeg.PNG_JPEG_QUALITY if kind == "png" else jpeg.RESIZE_JPEG_QUALITY
                         b, K, (row["width"], row["height"]) = jpeg.convert(
-                            data, np.asarray(rec["K"]).reshape(3, 3), size, dist, quality)
+                            data, np.asarray(rec["K"]).reshape(3, 3), size, dist)
                         row["K"] = K.reshape(-1).tolist()
                         new.append((len(rows), b))
                     except ValueError as e:

@@ -98,4 +98,13 @@ def camera_order(channels) -> list[str]:
     present = set(channels)
     return [c for c in CAMERA_CHANNELS if c in present] + sorted(present - set(CAMERA_CHANNELS))
 
+
+def select_cameras(present: list[str], cameras) -> tuple[list[str], list[str]]:
+    """(the ``cameras`` of ``present`` in ``present``'s order, or all of ``present`` when ``cameras`` is empty; the
+    names of ``cameras`` that ``present`` lacks)."""
+    if not cameras:
+        return list(present), []
+    wanted = set(cameras)
+    return [c for c in present if c in wanted], [c for c in cameras if c not in set(present)]
+
 LIDAR_CHANNEL = "LIDAR_TOP"

@@ -81,7 +81,10 @@ def read_splits_file(path: Path) -> dict:
 def default_splits(shards: str) -> tuple[str | None, str | None]:
     """(train split, val split) of the shards: the devkit's for its versions; for another version the ``train`` and
     ``val`` of the dataroot's splits.json as prep recorded it; (None, None) when there is no split information."""
-    src = read_index(shards).source
+    return _default_splits(read_index(shards).source)
+
+
+def _default_splits(src) -> tuple[str | None, str | None]:
     if src.version in SPLITS_OF_VERSION:
         return SPLITS_OF_VERSION[src.version]
     own = src.splits or {}
@@ -96,15 +99,14 @@ def resolve_train_split(name: str, shards: str) -> str | None:
         return None
     if name:
         return name
-    train = default_splits(shards)[0]
-    if train is None:
-        version = read_index(shards).source.version
-        raise SplitError(f"train_split: the shards' version {version!r} has no train split (not a devkit version, "
-                         "and its dataroot's splits.json, if any, names no \"train\"): set train_split=all to train "
-                         "on every scene, or name a split")
     src = read_index(shards).source
-    if src.version not in SPLITS_OF_VERSION and "val" in (src.splits or {}):
-        both = set(src.splits["train"]) & set(src.splits["val"])
+    train, val = _default_splits(src)
+    if train is None:
+        raise SplitError(f"train_split: the shards' version {src.version!r} has no train split (not a devkit "
+                         "version, and its dataroot's splits.json, if any, names no \"train\"): set train_split=all "
+                         "to train on every scene, or name a split")
+    if src.version not in SPLITS_OF_VERSION and val is not None:
+        both = set(src.splits[train]) & set(src.splits[val])
         if both:
             raise SplitError(f"train_split: splits.json's train and val share {len(both)} scene(s) (first "
                              f"{sorted(both)[0]}): a run would train on val scenes")

@@ -29,6 +29,7 @@ from visionpad.geometry.poses import pose_matrices_np, rotmat_to_quat_np, quat_t
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json
 from visionpad.occupancy.classes import FREE
 from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
+from visionpad.shards.splits import SPLITS_OF_VERSION
 from visionpad.synth import gt as synth_gt
 from visionpad.synth import occupancy as synth_occ
 from visionpad.synth import raycast, rig, street_map, world
@@ -161,9 +162,6 @@ def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) 
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
     return (names + extra)[:n]
-
-
-DEVKIT_VERSIONS = ("v1.0-mini", "v1.0-trainval")
 
 
 def own_splits(names: list[str], val_fraction: float) -> dict:
@@ -558,7 +556,7 @@ def generate(opt: SynthOptions, progress=None) -> Path:
             atomic_write_json(root / "maps" / "expansion" / f"{location}.json", js, indent=None)
     for name, rows in tables.items():
         atomic_write_json(root / opt.version / f"{name}.json", rows, indent=None)
-    if opt.version not in DEVKIT_VERSIONS:  # the devkit has no split of another version: the dataroot names its own
+    if opt.version not in SPLITS_OF_VERSION:  # the devkit has no split of another version: the dataroot names its own
         atomic_write_json(root / opt.version / "splits.json", own_splits(names, opt.val_fraction))
     atomic_write_json(synth_gt.readme_path(root),
                       {"about": "VisionPAD synthetic-world ground truth (not part of nuScenes)",

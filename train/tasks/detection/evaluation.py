@@ -117,8 +117,7 @@ class _MappedTables:
         from visionpad.detection.class_map import devkit_category
 
         self._nusc, self._map, self._cat = nusc, class_map, devkit_category
-        known = {a["token"] for a in nusc.attribute if a["name"] in ATTRIBUTE_NAMES}
-        self._known = known
+        self._known = {a["token"] for a in nusc.attribute if a["name"] in ATTRIBUTE_NAMES}
 
     def get(self, table, token):
         rec = self._nusc.get(table, token)
