@@ -198,11 +198,17 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", default="runs/scale")
+def fraction_parser(doc: str) -> argparse.ArgumentParser:
+    """The options of a benchmark over fractions of trainval's structure: --work, --fractions, --workers."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--work", default="runs/scale", help="where the placeholder worlds are written (and reused)")
     ap.add_argument("--fractions", default="0.01,0.1,1.0")
     ap.add_argument("--workers", type=int, default=2)
+    return ap
+
+
+def main(argv=None):
+    ap = fraction_parser(__doc__)
     ap.add_argument("--workers-only", action="store_true",
                     help="measure the loader workers' memory again on the shards of an earlier run (results.json)")
     a = ap.parse_args(argv)

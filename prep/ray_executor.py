@@ -25,8 +25,11 @@ logger = logging.getLogger(__name__)
 RAY_TASK_RETRIES = 3   # re-runs of a task whose worker died (Ray's max_retries: system failures only)
 
 
-def run_on_ray(jobs: list, write, address: str | None = None):
-    """Yield ``write(job)`` of every job as its Ray task finishes (completion order)."""
+def run_on_ray(jobs, write, address: str | None = None, per_cpu: int = 2):
+    """Yield ``write(job)`` of every job of the iterable ``jobs`` as its Ray task finishes (completion order). At
+    most ``per_cpu`` tasks per CPU of the cluster are submitted at a time (counted again as tasks finish, so nodes
+    that join are used), and a job is drawn from ``jobs`` only then: its arguments are not all in the object store
+    and in the driver at once."""
     try:
         import ray
     except ImportError:
@@ -37,14 +40,24 @@ def run_on_ray(jobs: list, write, address: str | None = None):
             ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as e:
             raise PrepError(f"--ray-address {address}: cannot connect to a Ray cluster ({e})") from None
-    logger.info("prep on Ray: %d shard task(s), cluster resources %s", len(jobs), ray.cluster_resources())
+    logger.info("prep on Ray: cluster resources %s", ray.cluster_resources())
     task = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(write)
-    pending = [task.remote(job) for job in jobs]
+    jobs, pending = iter(jobs), []
+
+    def fill():
+        room = per_cpu * max(1, int(ray.cluster_resources().get("CPU", 1))) - len(pending)
+        for _ in range(room):
+            job = next(jobs, None)
+            if job is None:
+                break
+            pending.append(task.remote(job))
+
     try:
+        fill()
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             try:
-                yield ray.get(done[0])
+                res = ray.get(done[0])
             except ray.exceptions.RayTaskError as e:  # the task's own exception, re-raised as itself
                 cause = e.cause if isinstance(e.cause, BaseException) else None
                 if isinstance(cause, PrepError):
@@ -52,6 +65,8 @@ def run_on_ray(jobs: list, write, address: str | None = None):
                 raise PrepError(f"a shard task failed: {cause!r}" if cause else f"a shard task failed: {e}") from None
             except ray.exceptions.WorkerCrashedError as e:
                 raise PrepError(f"a shard task's worker died {RAY_TASK_RETRIES + 1} times: {e}") from None
+            fill()
+            yield res
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import pickle
 import shutil
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,7 +39,9 @@ class PrepOptions:
     split: str | None = None
     workers: int = 1
     image_size: tuple[int, int] | None = None   # None = original bytes passed through
-    shard_size_mb: float = 512.0                # whole scenes are grouped until a shard reaches this
+    shard_size_mb: float = 512.0                # whole scenes are grouped until a shard reaches this ...
+    shard_max_images: int = 20_000              # ... or this many images: bounds the records that the driver and a
+                                                # task hold (~3 KB each); real 1600x900 JPEGs reach 512 MB first
     strict: bool = False                        # a rejected image, or a location without its map expansion file,
                                                 # fails the run instead of being listed
     check_decode: bool = False                  # fully decode every JPEG (slower; finds entropy corruption)
@@ -57,23 +61,6 @@ def parse_image_size(s: str) -> tuple[int, int] | None:
     except (ValueError, AssertionError):
         raise PrepError(f"--image-size must be 'original' or WxH like 800x450, got {s!r}") from None
     return w, h
-
-
-def _preflight(dataroot: Path, scenes) -> dict[str, int]:
-    """Size of every file the shards need; PrepError with the exact count if any is missing."""
-    sizes, missing = {}, []
-    for sc in scenes:
-        for fn, tok, kind in sc.files:
-            p = dataroot / fn
-            try:
-                sizes[fn] = p.stat().st_size
-            except FileNotFoundError:
-                missing.append((fn, tok, kind))
-    if missing:
-        first = "\n".join(f"  {kind} {tok}: {fn}" for fn, tok, kind in missing[:PREFLIGHT_SHOW])
-        raise PrepError(f"preflight: {len(missing)} file(s) referenced by the tables are missing under "
-                        f"{dataroot} (first {min(PREFLIGHT_SHOW, len(missing))}):\n{first}\nno shard was written")
-    return sizes
 
 
 def resolve_occ_root(occ_root: str) -> Path:
@@ -103,28 +90,105 @@ def _attach_occupancy(scenes, occ_root: Path) -> list[dict]:
     return missing
 
 
-def _attach_maps(scenes, dataroot: Path) -> tuple[dict, list[dict]]:
-    """({location: {"file", "sha256", "patch_half_m"}} of the map files present, the key frames whose location has
-    none)."""
-    files = {loc: map_file(dataroot, loc) for loc in sorted({kf["map_location"] for sc in scenes
-                                                            for kf in sc.keyframes})}
-    maps = {loc: {"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
-            for loc, p in files.items() if p.is_file()}
-    missing = [{"sample_token": kf["sample_token"], "scene": sc.name,  # relative to the dataroot, as the map is
-                "expected": str(files[kf["map_location"]].relative_to(dataroot))}
-               for sc in scenes for kf in sc.keyframes if kf["map_location"] not in maps]
-    return maps, missing
+class _MapFiles:
+    """The map expansion file of each location, looked up and hashed once: {"file", "sha256", "patch_half_m"}, None
+    where the dataroot has none."""
+
+    def __init__(self, dataroot: Path):
+        self.dataroot, self.found = dataroot, {}
+
+    def __call__(self, location: str) -> dict | None:
+        if location not in self.found:
+            p = map_file(self.dataroot, location)
+            self.found[location] = ({"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
+                                    if p.is_file() else None)
+        return self.found[location]
+
+    def present(self) -> dict:
+        return {loc: m for loc, m in sorted(self.found.items()) if m is not None}
 
 
-def _plan(scenes, sizes, target_bytes) -> list[list]:
-    groups, cur, cur_bytes = [], [], 0
+def _map_missing(sc, maps: _MapFiles, dataroot: Path) -> list[dict]:
+    """The key frames of a scene whose location has no map expansion file (relative to the dataroot, as the map is)."""
+    return [{"sample_token": kf["sample_token"], "scene": sc.name,
+             "expected": str(map_file(dataroot, kf["map_location"]).relative_to(dataroot))}
+            for kf in sc.keyframes if maps(kf["map_location"]) is None]
+
+
+@dataclass
+class _Scanned:
+    """What the survey keeps of one scene: where its records lie in the spool, its source bytes, images, key frames."""
+    offset: int
+    length: int
+    nbytes: int
+    images: int
+    keyframes: int
+
+
+@dataclass
+class _Survey:
+    scenes: list          # _Scanned, in scan order
+    spool: object         # the scenes' records pickled one after another (an unlinked temp file: gone on any exit)
+    occ_missing: list     # key frames without Occ3D labels
+    maps: dict            # location -> map file record, for the locations that have one
+    map_missing: list     # key frames whose location has no map expansion file
+
+    def pickled(self, sc: _Scanned) -> bytes:
+        self.spool.seek(sc.offset)
+        return self.spool.read(sc.length)
+
+
+def _survey(opt: PrepOptions, nusc, dataroot: Path) -> _Survey:
+    """Pass 1: every scene scanned once and checked before a shard is written (files present, time unit, Occ3D
+    labels, map files; PrepError or warning as configured). Each scene's records go to a spool file as soon as they
+    are made (pickled: ~1 KB an image): the driver keeps ~100 bytes a scene instead of ~3.5 KB of Python objects an
+    image."""
+    occ_root = resolve_occ_root(opt.occ_root) if opt.occ_root else None
+    maps = _MapFiles(dataroot)
+    spool = tempfile.TemporaryFile(prefix="visionpad-prep-scan-")
+    survey = _Survey([], spool, [], {}, [])
+    missing, n_missing = [], 0
+    try:
+        for sc in scan(nusc, opt.split, opt.cameras):
+            nbytes = 0
+            for fn, tok, kind in sc.files:
+                try:
+                    nbytes += (dataroot / fn).stat().st_size
+                except FileNotFoundError:
+                    n_missing += 1
+                    if len(missing) < PREFLIGHT_SHOW:
+                        missing.append((fn, tok, kind))
+            if occ_root is not None:
+                survey.occ_missing.extend(_attach_occupancy([sc], occ_root))
+            survey.map_missing.extend(_map_missing(sc, maps, dataroot))
+            blob = pickle.dumps({"token": sc.token, "name": sc.name, "cams": sc.cams, "keyframes": sc.keyframes},
+                                protocol=pickle.HIGHEST_PROTOCOL)
+            survey.scenes.append(_Scanned(spool.tell(), len(blob), nbytes, len(sc.cams), len(sc.keyframes)))
+            spool.write(blob)
+        if n_missing:
+            first = "\n".join(f"  {kind} {tok}: {fn}" for fn, tok, kind in missing)
+            raise PrepError(f"preflight: {n_missing} file(s) referenced by the tables are missing under {dataroot} "
+                            f"(first {len(missing)}):\n{first}\nno shard was written")
+        survey.maps = maps.present()
+        _report_occupancy(opt, survey, occ_root)
+        _report_maps(opt, survey)
+    except BaseException:
+        spool.close()
+        raise
+    return survey
+
+
+def _plan(scenes: list, target_bytes: float, max_images: int) -> list[list]:
+    """Whole scenes, in order, grouped until a shard reaches ``target_bytes`` of source files or ``max_images``
+    images (a scene larger than either is a shard of its own)."""
+    groups, cur, cur_bytes, cur_images = [], [], 0, 0
     for sc in scenes:
-        b = sum(sizes[fn] for fn, _, _ in sc.files)
-        if cur and cur_bytes + b > target_bytes:
+        if cur and (cur_bytes + sc.nbytes > target_bytes or cur_images + sc.images > max_images):
             groups.append(cur)
-            cur, cur_bytes = [], 0
+            cur, cur_bytes, cur_images = [], 0, 0
         cur.append(sc)
-        cur_bytes += b
+        cur_bytes += sc.nbytes
+        cur_images += sc.images
     if cur:
         groups.append(cur)
     return groups
@@ -134,8 +198,8 @@ def _spec_hash(scenes_json, opts: dict) -> str:
     return hashlib.sha256(json.dumps([scenes_json, opts], sort_keys=True).encode()).hexdigest()
 
 
-def _reusable(out: Path, name: str, spec: str) -> dict | None:
-    """The shard's done-record if its files exist and verify against it (resume after a crash)."""
+def _done_record(out: Path, name: str, spec: str) -> dict | None:
+    """The shard's done-record in ``out`` when it was written for the same content (``spec``)."""
     done = out / f"{name}.done.json"
     if not done.exists():
         return None
@@ -143,12 +207,31 @@ def _reusable(out: Path, name: str, spec: str) -> dict | None:
         rec = json.loads(done.read_text())
     except json.JSONDecodeError:
         return None
-    if rec.get("spec") != spec:
+    return rec if rec.get("spec") == spec else None
+
+
+def _reusable(out: Path, name: str, spec: str, store_at=None) -> dict | None:
+    """The shard's done-record if its files verify against it (resume after a crash): in ``out``, or, with
+    ``store_at`` = (filesystem, root) of an object-store ``--out``, on the store, where a Ray task uploaded them
+    itself (size, then sha256 read back: the done-record is what the task hashed as it wrote)."""
+    rec = _done_record(out, name, spec)
+    if rec is None:
         return None
-    for f in rec["files"].values():
-        p = out / f["file"]
-        if not p.exists() or p.stat().st_size != f["bytes"] or sha256_file(p) != f["sha256"]:
-            return None
+    files = rec["files"].values()
+    if all((out / f["file"]).exists() and (out / f["file"]).stat().st_size == f["bytes"] and
+           sha256_file(out / f["file"]) == f["sha256"] for f in files):
+        return rec
+    if store_at is None:
+        return None
+    fs, root = store_at
+    try:
+        for f in files:
+            path = f"{root}/{f['file']}"
+            info = store.retry("stat", lambda path=path: fs.get_file_info(path))
+            if info.size != f["bytes"] or store.remote_sha256(fs, path, f["bytes"]) != f["sha256"]:
+                return None
+    except (OSError, ShardError):
+        return None
     return rec
 
 
@@ -156,35 +239,34 @@ EXECUTORS = ("local", "ray")
 # what the shard writer makes of the same records: 2 = PNG sources and distorted cameras stored as JPEG (1 rejected
 # PNGs); part of a shard's spec, so that a done-record written by another writer is not reused on resume
 SHARD_WRITER_VERSION = 2
+# jobs handed to each worker at a time: one it writes, one ready, so that a worker never waits on the driver
+# reading the next group from the spool, and the driver holds the records of a few shards, not of all
+JOBS_PER_WORKER = 2
 
 
-def _occupancy_labels(opt: PrepOptions, scenes) -> list[dict]:
-    """Attach the Occ3D labels of ``--occ-root`` to the key frames; the key frames without one (fatal with --strict)."""
-    if not opt.occ_root:
-        return []
-    occ_root = resolve_occ_root(opt.occ_root)
-    occ_missing = _attach_occupancy(scenes, occ_root)
-    n_kf = sum(len(sc.keyframes) for sc in scenes)
-    if occ_missing and opt.strict:
-        raise PrepError(f"--strict: {len(occ_missing)} of {n_kf} key frame(s) have no labels.npz under {occ_root}, "
-                        f"first: {occ_missing[0]['expected']}")
-    if occ_missing:
-        logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(occ_missing),
-                       n_kf, occ_root, OCC_MISSING_NAME)
-    return occ_missing
+def _report_occupancy(opt: PrepOptions, survey: _Survey, occ_root: Path | None) -> None:
+    """The key frames without Occ3D labels: fatal with --strict, else a warning."""
+    missing = survey.occ_missing
+    if occ_root is None or not missing:
+        return
+    n_kf = sum(sc.keyframes for sc in survey.scenes)
+    if opt.strict:
+        raise PrepError(f"--strict: {len(missing)} of {n_kf} key frame(s) have no labels.npz under {occ_root}, "
+                        f"first: {missing[0]['expected']}")
+    logger.warning("%d of %d key frame(s) have no Occ3D labels under %s (listed in %s)", len(missing), n_kf,
+                   occ_root, OCC_MISSING_NAME)
 
 
-def _map_expansion(opt: PrepOptions, scenes, dataroot: Path) -> tuple[dict, list[dict]]:
-    """Attach the map expansion to the key frames: (maps by location, key frames without one; fatal with --strict)."""
-    maps, map_missing = _attach_maps(scenes, dataroot)
-    if map_missing:
-        files = sorted({m["expected"] for m in map_missing})
-        if opt.strict:
-            raise PrepError(f"--strict: {len(map_missing)} key frame(s) have no map expansion (missing "
-                            f"{', '.join(files)})")
-        logger.warning("%d key frame(s) have no map expansion (missing %s; listed in %s): the map task cannot use "
-                       "them", len(map_missing), ", ".join(files), MAP_MISSING_NAME)
-    return maps, map_missing
+def _report_maps(opt: PrepOptions, survey: _Survey) -> None:
+    """The key frames whose location has no map expansion file: fatal with --strict, else a warning."""
+    missing = survey.map_missing
+    if not missing:
+        return
+    files = sorted({m["expected"] for m in missing})
+    if opt.strict:
+        raise PrepError(f"--strict: {len(missing)} key frame(s) have no map expansion (missing {', '.join(files)})")
+    logger.warning("%d key frame(s) have no map expansion (missing %s; listed in %s): the map task cannot use them",
+                   len(missing), ", ".join(files), MAP_MISSING_NAME)
 
 
 def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
@@ -201,42 +283,68 @@ def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
     return out
 
 
-def _jobs(opt: PrepOptions, scenes, sizes, maps: dict, out: Path, dataroot: Path) -> tuple[list[dict], list[dict]]:
-    """(shards to write, records of the shards already written with the same content, verified and kept)."""
+def _jobs(opt: PrepOptions, survey: _Survey, groups: list, out: Path, dataroot: Path, reused: list, store_at=None):
+    """Pass 2, one shard at a time: the job of each group of the plan, its scenes read back from the spool; a shard
+    already written with the same content (verified) is kept instead, its record appended to ``reused``."""
     fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode,
                 "writer": SHARD_WRITER_VERSION}
-    jobs, reused = [], []
-    for i, group in enumerate(_plan(scenes, sizes, opt.shard_size_mb * 2**20)):
+    for i, group in enumerate(groups):
         name = f"shard-{i:05d}"
-        scenes_json = [{"token": s.token, "name": s.name, "cams": s.cams, "keyframes": s.keyframes} for s in group]
-        group_maps = {loc: maps[loc] for loc in sorted({kf["map_location"] for s in group for kf in s.keyframes})
-                      if loc in maps}
+        pickled = [survey.pickled(sc) for sc in group]
+        scenes_json = [pickle.loads(b) for b in pickled]  # the spool this run wrote itself
+        group_maps = {loc: survey.maps[loc] for loc in sorted({kf["map_location"] for s in scenes_json
+                                                               for kf in s["keyframes"]}) if loc in survey.maps}
         spec = _spec_hash(scenes_json, {**fmt_opts, "maps": {k: (v["sha256"], v["patch_half_m"])
                                                             for k, v in group_maps.items()}})
-        rec = _reusable(out, name, spec)
+        rec = _reusable(out, name, spec, store_at)
         if rec is not None:
             reused.append(rec)
             continue
-        jobs.append({"name": name, "out": str(out), "dataroot": str(dataroot), "scenes": scenes_json, "spec": spec,
-                     "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps})
-    if reused:
-        logger.info("resuming: %d shard(s) verified and kept, %d to write", len(reused), len(jobs))
-    return jobs, reused
+        del scenes_json  # the job carries the pickled records: the driver holds ~1 KB an image while it waits
+        yield {"name": name, "out": str(out), "dataroot": str(dataroot), "scenes": pickled, "spec": spec,
+               "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps}
 
 
-def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish, out_local: bool = True) -> None:
-    """Every job through ``write``: on Ray, in a process pool, or here; ``finish(result)`` as each one ends. On Ray
-    with an object-store ``--out`` each task uploads its own shard (no folder shared between the nodes)."""
-    if opt.executor == "ray" and jobs:
+def worker_pool(opt: PrepOptions) -> ProcessPoolExecutor | None:
+    """The local pool of ``--workers`` processes, started before the devkit's tables are loaded. A worker forked
+    after the load shares the tables' pages with the driver, but every object it allocates lands in pages of the
+    driver's fragmented heap and copies them: 1.8 GB private per worker at trainval size, measured. A fork pool
+    starts all its processes at its first task, so one no-op forks them now (no __main__ guard needed, as with
+    fork)."""
+    if opt.executor != "local" or opt.workers <= 1:
+        return None
+    pool = ProcessPoolExecutor(opt.workers)
+    pool.submit(int).result()
+    return pool
+
+
+def _write_shards(opt: PrepOptions, jobs, n_jobs: int, write, finish, out_local: bool = True, pool=None) -> None:
+    """Every job of the iterable ``jobs`` (at most ``n_jobs``) through ``write``: on Ray, in ``pool``, or here;
+    ``finish(result)`` as each one ends. Jobs are drawn only as workers free up (JOBS_PER_WORKER each). On
+    Ray with an object-store ``--out`` each task uploads its own shard (no folder shared between the nodes)."""
+    if opt.executor == "ray" and n_jobs:
         from .ray_executor import run_on_ray, writing_to_store
 
         task = write if out_local else writing_to_store(write, opt.out)
-        for res in run_on_ray(jobs, task, opt.ray_address):
+        for res in run_on_ray(jobs, task, opt.ray_address, JOBS_PER_WORKER):
             finish(res)
-    elif opt.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(min(opt.workers, len(jobs))) as ex:
-            for res in ex.map(write, jobs):
-                finish(res)
+    elif pool is not None and n_jobs > 1:
+        pending: set = set()
+        try:
+            for job in jobs:
+                pending.add(pool.submit(write, job))
+                while len(pending) >= JOBS_PER_WORKER * opt.workers:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        finish(f.result())
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    finish(f.result())
+        except BaseException:
+            for f in pending:  # a failed shard ends the run: the queued ones are not started
+                f.cancel()
+            raise
     else:
         for job in jobs:
             finish(write(job))
@@ -246,6 +354,7 @@ def _write_shards(opt: PrepOptions, jobs: list[dict], write, finish, out_local: 
 LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging")
 # options added later, written only when set: the index of a prep without them stays as it was
 OMITTED_WHEN_NONE = ("cameras",)
+OMITTED_WHEN_DEFAULT = {"shard_max_images": 20_000}
 
 
 def _custom_splits(dataroot: Path, version: str) -> dict | None:
@@ -260,20 +369,22 @@ def _custom_splits(dataroot: Path, version: str) -> dict | None:
         raise PrepError(str(e)) from None
 
 
-def _index(opt: PrepOptions, dataroot: Path, scenes, results, rejected, occ_missing, maps, map_missing) -> ShardIndex:
+def _index(opt: PrepOptions, dataroot: Path, n_scenes: int, results, rejected, survey: _Survey) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
     dataroot_id = dataroots.fingerprint(dataroot, opt.version)
     dataroots.remember(dataroot_id, dataroot)   # this machine finds it again; the index names no path
+    maps, map_missing = survey.maps, survey.map_missing
     return ShardIndex(
         source=Source("", opt.version, opt.split, dataroot_id, _custom_splits(dataroot, opt.version)),
         options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS and
-                 not (k in OMITTED_WHEN_NONE and v is None)},
-        num_scenes=len(scenes), num_images=sum(s.files["cams"].rows for s in shards),
+                 not (k in OMITTED_WHEN_NONE and v is None) and
+                 not (k in OMITTED_WHEN_DEFAULT and v == OMITTED_WHEN_DEFAULT[k])},
+        num_scenes=n_scenes, num_images=sum(s.files["cams"].rows for s in shards),
         num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
         occupancy=None if not opt.occ_root else OccupancyInfo(
             "occ3d-nuscenes", "",  # the labels' local folder is not written into the shards
-            sum(res.get("occ_labelled", 0) for res in results), len(occ_missing)),
+            sum(res.get("occ_labelled", 0) for res in results), len(survey.occ_missing)),
         map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(sorted(maps)),
                     tuple(maps[k]["sha256"] for k in sorted(maps)),
                     tuple(sorted({m["expected"] for m in map_missing})),
@@ -292,53 +403,74 @@ def _publish(opt: PrepOptions, out: Path, out_fs, out_root: str, index: ShardInd
     return published
 
 
+def _convert(opt: PrepOptions, dataroot: Path, out_fs, out_root: str, out_local: bool, write, progress, pool):
+    """Load, survey and write every shard: (records written, records kept, the survey, the local output folder)."""
+    nusc = load_nuscenes(str(dataroot), opt.version)
+    survey = _survey(opt, nusc, dataroot)
+    with survey.spool:
+        out = _output_folder(opt, out_root, out_local)
+        groups = _plan(survey.scenes, opt.shard_size_mb * 2**20, opt.shard_max_images)
+        reused: list = []
+        results: list = []
+
+        def finish(res):
+            atomic_write_json(out / f"{res['name']}.done.json", res)
+            results.append(res)
+            if progress:
+                progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
+
+        # on Ray, tasks upload to an object-store --out themselves: a re-run finds their shards there
+        store_at = (out_fs, out_root) if not out_local and opt.executor == "ray" else None
+        jobs = _jobs(opt, survey, groups, out, dataroot, reused, store_at)
+        _write_shards(opt, jobs, len(groups), write, finish, out_local, pool)
+    return results, reused, survey, out
+
+
 def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     """Convert; returns a summary dict. ``progress(n_images)`` is called as shards finish. ``write``: the function
-    that writes one shard (``shard_writer.write_shard``; the tests inject worker faults through it)."""
+    that writes one shard (``shard_writer.write_shard``; the tests inject worker faults through it).
+
+    Two passes over the scenes keep the driver's memory at the devkit's own tables plus a few shards' records:
+    the survey scans and checks every scene and spools its records; then each shard's scenes are read back from the
+    spool as a worker frees up."""
     t0 = time.time()
     if opt.executor not in EXECUTORS:
         raise PrepError(f"--executor must be one of {', '.join(EXECUTORS)}, got {opt.executor!r}")
+    if opt.shard_max_images < 1:
+        raise PrepError(f"--shard-max-images must be at least 1, got {opt.shard_max_images}")
     try:
         out_fs, out_root, out_local = store.filesystem(opt.out)
     except ShardError as e:
         raise PrepError(f"--out: {e}") from None
     dataroot = Path(opt.dataroot).resolve()
-    nusc = load_nuscenes(str(dataroot), opt.version)
-    scenes = scan(nusc, opt.split, opt.cameras)
-    sizes = _preflight(dataroot, scenes)
-    occ_missing = _occupancy_labels(opt, scenes)
-    maps, map_missing = _map_expansion(opt, scenes, dataroot)
-    out = _output_folder(opt, out_root, out_local)
-    jobs, reused = _jobs(opt, scenes, sizes, maps, out, dataroot)
-    results = list(reused)
-
-    def finish(res):
-        atomic_write_json(out / f"{res['name']}.done.json", res)
-        results.append(res)
-        if progress:
-            progress(res["files"]["cams"]["rows"] + len(res["rejected"]))
-
-    _write_shards(opt, jobs, write, finish, out_local)
-    results.sort(key=lambda r: r["name"])
+    pool = worker_pool(opt)
+    try:
+        results, reused, survey, out = _convert(opt, dataroot, out_fs, out_root, out_local, write, progress, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    if reused:
+        logger.info("resumed: %d shard(s) verified and kept, %d written", len(reused), len(results))
+    results = sorted(results + reused, key=lambda r: r["name"])
     rejected = [r for res in results for r in res["rejected"]]
     if rejected and opt.strict:
         raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
-    atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in occ_missing).encode())
-    atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in map_missing).encode())
-    index = _index(opt, dataroot, scenes, results, rejected, occ_missing, maps, map_missing)
+    atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.occ_missing).encode())
+    atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.map_missing).encode())
+    index = _index(opt, dataroot, len(survey.scenes), results, rejected, survey)
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:
         logger.info("removed %d shard file(s) of an earlier prep that the new index does not list", stale)
     published = None if out_local else _publish(opt, out, out_fs, out_root, index)
     shards = index.shards
-    summary = {"scenes": len(scenes), "shards": len(shards), "images": index.num_images,
+    summary = {"scenes": len(survey.scenes), "shards": len(shards), "images": index.num_images,
                "keyframes": index.num_keyframes, "rejected": len(rejected), "bytes": sum(s.nbytes() for s in shards),
                "seconds": round(time.time() - t0, 3), "reused_shards": len(reused),
                "occ_labelled": index.occupancy.labelled_keyframes if index.occupancy else 0,
-               "occ_missing": len(occ_missing), "map_keyframes": index.map.labelled_keyframes,
-               "map_missing": len(map_missing), "published": published}
+               "occ_missing": len(survey.occ_missing), "map_keyframes": index.map.labelled_keyframes,
+               "map_missing": len(survey.map_missing), "published": published}
     logger.debug("prep done: %s", summary)
     return summary
 

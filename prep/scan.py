@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+from array import array
 import logging
 import contextlib
 from dataclasses import dataclass, field
@@ -87,9 +88,9 @@ def timestamp_us(value, where: str) -> int:
 def check_time_unit(gaps: list, table: str = "sample_data.json") -> None:
     """PrepError unless the median of ``gaps`` (consecutive images of one camera, in the tables' own unit) is a
     microsecond gap (MICROSECOND_GAP_RANGE)."""
-    if not gaps:
+    if not len(gaps):
         return
-    med = float(np.median(gaps))
+    med = float(np.median(np.asarray(gaps)))
     lo, hi = MICROSECOND_GAP_RANGE
     if not lo <= med <= hi:
         unit = "nanoseconds" if med > hi else "seconds or milliseconds"
@@ -360,8 +361,10 @@ def check_names(out: SceneRecords, location: str) -> None:
         raise PrepError(str(e)) from None
 
 
-def scan(nusc, split: str | None, cameras=None) -> list[SceneRecords]:
-    """Every scene (of ``split``) in name order, with the cameras ``cameras`` (default: all of the sensor table)."""
+def scan(nusc, split: str | None, cameras=None):
+    """Every scene (of ``split``) in name order, with the cameras ``cameras`` (default: all of the sensor table), one
+    :class:`SceneRecords` at a time: the caller keeps what it needs of each, so memory does not grow with the images.
+    The time unit of the whole dataset is checked after the last scene (:func:`check_time_unit`)."""
     names = resolve_split(split, nusc.dataroot, nusc.version)
     scenes = sorted((s for s in nusc.scene if names is None or s["name"] in names), key=lambda s: s["name"])
     if not scenes:
@@ -372,7 +375,7 @@ def scan(nusc, split: str | None, cameras=None) -> list[SceneRecords]:
     by_scene: dict = {}
     for s in nusc.sample:
         by_scene.setdefault(s["scene_token"], []).append(s)
-    gaps: list = []
-    out = [scan_scene(nusc, s, channels, by_scene, gaps) for s in scenes]
+    gaps = array("d")  # 8 bytes a gap, not a Python number: 9 MB at trainval size
+    for s in scenes:
+        yield scan_scene(nusc, s, channels, by_scene, gaps)
     check_time_unit(gaps)
-    return out

@@ -14,6 +14,7 @@ input, never on timing or the number of workers.
 from __future__ import annotations
 
 import os
+import pickle
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -229,11 +230,14 @@ def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
 
 
 def write_shard(job: dict) -> dict:
-    """Worker entry point. ``job``: name, out, dataroot, scenes (SceneRecords as dicts), options.
+    """Worker entry point. ``job``: name, out, dataroot, scenes (SceneRecords as dicts, or each one pickled: prep's
+    driver hands them on as the bytes it spooled, ~4x smaller than the objects), options.
 
     Returns the shard's index entry and the rejected images. Deterministic: the bytes depend only
     on the job, never on the worker or the time.
     """
+    # pickled by prep's own driver, which sends the job through pickle in any case (process pool, Ray)
+    job = {**job, "scenes": [pickle.loads(s) if isinstance(s, bytes) else s for s in job["scenes"]]}
     out = Path(job["out"])
     root = Path(job["dataroot"])
     name = job["name"]

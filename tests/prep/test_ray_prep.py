@@ -3,6 +3,7 @@ mid-shard re-run by Ray, an s3:// output, one-line errors. One Ray instance for 
 
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -83,8 +84,35 @@ def test_ray_prep_to_s3(synth_root, shards, tmp_path):
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
         try:
             make_bucket(endpoint, "vp-ray")
-            run_prep(opts(synth_root, uri, executor="ray", staging=str(tmp_path / "staging")))
+            staging = str(tmp_path / "staging")
+            last = json.loads((Path(shards) / "index.json").read_text())["shards"][-1]["name"]
+            written = tmp_path / "written"
+
+            def fails_last(job):  # the others finish first; then the run stops with one line
+                if job["name"] == last:
+                    time.sleep(3)
+                    raise PrepError(f"{job['name']}: the disk is full")
+                return write_shard(job)
+
+            with pytest.raises(PrepError, match="the disk is full"):
+                run_prep(opts(synth_root, uri, executor="ray", staging=staging), write=fails_last)
             fs, root = object_store.s3_filesystem(uri)
+            # a table a task uploaded, changed on the store since (same size): its shard is written again
+            with fs.open_input_stream(f"{root}/shard-00000.cams.arrow") as f:
+                damaged = bytearray(f.read())
+            damaged[len(damaged) // 2] ^= 0xFF
+            with fs.open_output_stream(f"{root}/shard-00000.cams.arrow") as f:
+                f.write(bytes(damaged))
+
+            def recording(job):
+                with open(written, "a") as f:
+                    f.write(job["name"] + "\n")
+                return write_shard(job)
+
+            s = run_prep(opts(synth_root, uri, executor="ray", staging=staging), write=recording)
+            # the re-run resumed: only the failed shard and the damaged one were written again
+            assert sorted(written.read_text().split()) == ["shard-00000", last]
+            assert s["reused_shards"] == s["shards"] - 2
             with fs.open_input_stream(f"{root}/index.json") as f:
                 remote = json.loads(f.read())
         finally:

@@ -29,6 +29,12 @@ class ExperimentOptions:
     arms: tuple = ("gs", "scratch")   # encoders fine-tuned (ARMS): gs = VisionPAD pre-training (Gaussian
                                       # splatting), volume = the UniPAD-style volume-rendering pre-training
                                       # (decoder=volume, same steps and losses), scratch = no pre-training
+    pretrain_scenes: tuple = ()       # unlabelled pre-training worlds of these sizes, disjoint from the labelled
+                                      # world (its generator's later scenes), each an arm fine-tuned like the others
+    pretrain_steps_per_scene: float = 0.0  # their budget rule: steps = this x scenes; 0 = the labelled world's own
+                                      # rate, pretrain_steps over its train scenes (800 / 18 = 44.4 a scene)
+    budget_scenes: int = 0            # the budget axis at fixed data: the pre-training world of this many scenes ...
+    budget_steps: tuple = ()          # ... pre-trained for each of these step counts
 
     @property
     def converge(self) -> bool:
@@ -45,6 +51,33 @@ SCHEDULES = ("epochs", "steps", "converge")
 ARMS = {"gs": "pretrained", "volume": "volume", "scratch": "scratch"}
 ARM_LABEL = {"pretrained": "gs (VisionPAD pre-training)", "volume": "volume (UniPAD-style pre-training)",
              "scratch": "scratch"}
+
+
+UNLABELLED_PREFIX = "u"
+
+
+def unlabelled_init(scenes: int, steps: int) -> str:
+    """The init name of the encoder pre-trained ``steps`` steps on an unlabelled world of ``scenes`` scenes."""
+    return f"{UNLABELLED_PREFIX}{scenes}-{steps}"
+
+
+def parse_unlabelled(init: str) -> tuple[int, int] | None:
+    """(scenes, steps) of an unlabelled arm's init name, None for the other arms."""
+    if init in ARM_LABEL or not init.startswith(UNLABELLED_PREFIX):
+        return None
+    scenes, _, steps = init[len(UNLABELLED_PREFIX):].partition("-")
+    return (int(scenes), int(steps)) if scenes.isdigit() and steps.isdigit() else None
+
+
+def arm_label(init: str) -> str:
+    u = parse_unlabelled(init)
+    return ARM_LABEL[init] if u is None else f"gs on {u[0]} unlabelled scenes ({u[1]} steps)"
+
+
+def arm_order(init: str) -> tuple:
+    """The arms in the tables: gs, volume, scratch, then the unlabelled ones by scenes and steps."""
+    u = parse_unlabelled(init)
+    return (list(ARM_LABEL).index(init), 0, 0) if u is None else (len(ARM_LABEL), *u)
 
 
 def schedule_values(opt: ExperimentOptions) -> dict:

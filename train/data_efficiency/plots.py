@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..tasks import get_task
-from .options import ARM_LABEL
+from .options import ARM_LABEL, arm_label
 from .statistics import summarise, task_of
 
 STYLE = {"pretrained": ("o-", "tab:blue"), "volume": ("^-.", "tab:green"), "scratch": ("s--", "tab:orange")}
@@ -59,12 +59,46 @@ def plot_curves(res: dict, png: Path) -> None:
     plt, fig, axes = _figure(len(fracs), (3.6, 3.4))
     for ax, f in zip(axes, fracs):
         for r in (r for r in res["runs"] if r["fraction"] == f):
-            c, colour = r.get("val_curve") or [], STYLE[r["init"]][1]
+            c, colour = r.get("val_curve") or [], STYLE.get(r["init"], ("", None))[1]
             if c:
                 ax.plot([s for s, _ in c], [v for _, v in c], color=colour, alpha=0.8, linewidth=1,
-                        label=ARM_LABEL[r["init"]] if r["seed"] == min(res["options"]["seeds"]) else None)
+                        label=arm_label(r["init"]) if r["seed"] == min(res["options"]["seeds"]) else None)
                 ax.axvline(r["best_step"], color=colour, alpha=0.25, linewidth=0.8)
         ax.set_title(f"{f:g} of the labels", fontsize=9)
         ax.set_xlabel("step (faint: chosen checkpoint)")
         ax.set_ylabel(f"held-out {metric}")
+    _finish(plt, fig, axes, png)
+
+
+def plot_unlabelled(res: dict, png: Path) -> None:
+    """The headline metrics against the scenes of the unlabelled pre-training worlds (budget rule), one line per label
+    fraction with its seed spread, scratch as that fraction's dashed line; x labels carry each world's cost."""
+    from .unlabelled_report import size_axis
+
+    task = get_task(task_of(res))
+    key = task.result_keys[0][0]
+    s = summarise(res, key)
+    recs = size_axis(res)
+    if not recs:
+        return
+    xs = [r["scenes"] for r in recs]
+    plt, fig, axes = _figure(len(task.headline), (5.4, 4.0))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, metric in zip(axes, task.headline):
+        for i, frac in enumerate(sorted({f for f, _ in s})):
+            pts = [(r["scenes"], s[(frac, r["init"])][metric]) for r in recs if (frac, r["init"]) in s]
+            if pts:
+                c = colours[i % len(colours)]
+                ax.errorbar([x for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
+                            color=c, capsize=3, label=f"{frac:g} of the labels")
+                if (frac, "scratch") in s:
+                    ax.axhline(s[(frac, "scratch")][metric][0], color=c, linestyle="--", linewidth=1,
+                               label=f"{frac:g}: scratch")
+        ax.set_xscale("log")
+        ax.set_xticks(xs)
+        ax.set_xticklabels([f"{r['scenes']}\n{r['steps']} st\n{r['pretrain_s'] / 3600:.1f} h" for r in recs],
+                           fontsize=7)
+        ax.set_xlabel("unlabelled pre-training scenes (steps, CPU hours)")
+        ax.set_ylabel(f"val {metric} (mean ± std over seeds)")
+        ax.set_title(f"val {metric} vs unlabelled pre-training data", fontsize=8)
     _finish(plt, fig, axes, png)

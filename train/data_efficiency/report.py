@@ -10,6 +10,7 @@ from ..tasks import get_task
 from .convergence import CONVERGED_SHARE
 from .options import ARM_LABEL, ARMS
 from .statistics import class_table, table, task_of, verdicts
+from .unlabelled_report import unlabelled_section
 
 
 def schedule_sentence(res: dict) -> str:
@@ -62,4 +63,6 @@ def write_report(res: dict, path: Path, png: str) -> None:
             what = "AP" if task.class_table == "ap_per_class" else "IoU"
             lines += [f"Per-class {what} ({label.split(' (')[0]}; mean over seeds; classes with ground truth):", "",
                       *class_table(res, key), ""]
+    suffix = "_converge" if res["options"]["schedule"] == "converge" else ""
+    lines += unlabelled_section(res, f"{task.headline[0].lower()}_vs_pretrain_scenes{suffix}.png")
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())

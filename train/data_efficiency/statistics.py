@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..tasks import get_task
-from .options import ARM_LABEL
+from .options import arm_label, arm_order
 
 
 def task_of(res: dict) -> str:
@@ -28,8 +28,7 @@ def summarise(res: dict, key: str | None = None) -> dict:
 
 def _in_order(groups: dict):
     """(fraction, init) groups by fraction, then in the arms' order."""
-    order = list(ARM_LABEL)
-    return sorted(groups.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1])))
+    return sorted(groups.items(), key=lambda kv: (kv[0][0], arm_order(kv[0][1])))
 
 
 def table(res: dict, key: str | None = None) -> list[str]:
@@ -37,7 +36,7 @@ def table(res: dict, key: str | None = None) -> list[str]:
     cols = list(next(iter(s.values())))
     lines = ["| labels | init | " + " | ".join(cols) + " | seeds |", "|---|---|" + "---|" * len(cols) + "---|"]
     for (frac, init), m in _in_order(s):
-        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(f"{m[c][0]:.4f} ± {m[c][1]:.4f}" for c in cols) +
+        lines.append(f"| {frac:g} | {arm_label(init)} | " + " | ".join(f"{m[c][0]:.4f} ± {m[c][1]:.4f}" for c in cols) +
                      f" | {m[cols[0]][2]} |")
     return lines
 
@@ -66,7 +65,7 @@ def verdicts(res: dict, key: str | None = None, metric: str | None = None) -> li
                 continue
             d = p[metric][0] - c[metric][0]
             word = _verdict(a, b, d, abs(d) > p[metric][1] + c[metric][1], min(p[metric][2], c[metric][2]))
-            lines.append(f"- {frac:g} of the labels: {ARM_LABEL[a]} {p[metric][0]:.4f} vs {ARM_LABEL[b]} "
+            lines.append(f"- {frac:g} of the labels: {arm_label(a)} {p[metric][0]:.4f} vs {arm_label(b)} "
                          f"{c[metric][0]:.4f} {metric} (difference {d:+.4f}; std {p[metric][1]:.4f} / "
                          f"{c[metric][1]:.4f}) -> **{word}**")
     return lines
@@ -97,5 +96,5 @@ def class_table(res: dict, key: str) -> list[str]:
         vals = [f"{np.mean([m[per][c] for m in ms]):.3f}" for c in present]
         last = (f"{np.mean([m['geometry_iou'] for m in ms]):.3f}" if occupancy
                 else f"{np.mean([m['tp_errors']['orient_err'] for m in ms]):.2f}")
-        lines.append(f"| {frac:g} | {ARM_LABEL[init]} | " + " | ".join(vals) + f" | {last} |")
+        lines.append(f"| {frac:g} | {arm_label(init)} | " + " | ".join(vals) + f" | {last} |")
     return lines

@@ -41,6 +41,16 @@ def add_arguments(p):
     p.add_argument("--arms", default=",".join(d.arms),
                    help="encoders fine-tuned, comma-separated: gs (VisionPAD pre-training), volume (the UniPAD-style "
                         "volume-rendering pre-training, decoder=volume), scratch")
+    p.add_argument("--pretrain-scenes", default="",
+                   help="unlabelled pre-training worlds of these sizes, comma-separated (e.g. 24,96,384): the labelled "
+                        "world's generator with other scenes, each pre-trained under the budget rule and fine-tuned "
+                        "beside scratch (the report's 'Pre-training on unlabelled scenes')")
+    p.add_argument("--pretrain-steps-per-scene", type=float, default=d.pretrain_steps_per_scene,
+                   help="budget rule of the unlabelled worlds: steps = this x scenes (0: --pretrain-steps over the "
+                        "labelled world's train scenes)")
+    p.add_argument("--budget-scenes", type=int, default=d.budget_scenes,
+                   help="budget axis at fixed data: the unlabelled world of this many scenes ...")
+    p.add_argument("--budget-steps", default="", help="... pre-trained for each of these step counts (comma-separated)")
     p.add_argument("overrides", nargs="*", help="config key=value overrides of every fine-tune")
 
 
@@ -56,9 +66,11 @@ def run(args) -> int:
         fr = tuple(float(x) for x in args.fractions.split(","))
         seeds = tuple(int(x) for x in args.seeds.split(","))
         arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
+        pretrain_scenes = tuple(int(x) for x in args.pretrain_scenes.split(",") if x.strip())
+        budget_steps = tuple(int(x) for x in args.budget_steps.split(",") if x.strip())
     except ValueError:
-        print(f"error: --fractions and --seeds are comma-separated numbers, got {args.fractions!r} / {args.seeds!r}",
-              file=sys.stderr)
+        print(f"error: --fractions, --seeds, --pretrain-scenes and --budget-steps are comma-separated numbers, got "
+              f"{args.fractions!r} / {args.seeds!r} / {args.pretrain_scenes!r} / {args.budget_steps!r}", file=sys.stderr)
         return 2
     if not all(0 < f <= 1 for f in fr):
         print(f"error: every label fraction must be in (0, 1], got {fr}", file=sys.stderr)
@@ -69,6 +81,8 @@ def run(args) -> int:
                             schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers, arms=arms,
                             converge_steps=args.converge_steps, converge_eval_every=args.converge_eval_every,
                             converge_patience=args.converge_patience, holdout_scenes=args.holdout_scenes,
+                            pretrain_scenes=pretrain_scenes, pretrain_steps_per_scene=args.pretrain_steps_per_scene,
+                            budget_scenes=args.budget_scenes, budget_steps=budget_steps,
                             finetune_overrides=ExperimentOptions().finetune_overrides + tuple(args.overrides))
     try:
         res = run_experiment(opt, stage=tqdm.write)

@@ -38,6 +38,9 @@ def add_arguments(p):
                    help="--executor ray: the Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
     p.add_argument("--image-size", default="original", help="'original' (bytes passed through) or WxH (re-encoded)")
     p.add_argument("--shard-size-mb", type=float, default=512.0, help="target shard size (whole scenes per shard)")
+    p.add_argument("--shard-max-images", type=int, default=PrepOptions.shard_max_images,
+                   help="at most this many images per shard, unless one scene has more (bounds the memory of "
+                        "prep's driver and of each task where images are small)")
     p.add_argument("--occ-root", default=None,
                    help="Occ3D gts folder (or its parent) holding <scene>/<sample_token>/labels.npz")
     p.add_argument("--strict", action="store_true",
@@ -52,7 +55,8 @@ def run(args) -> int:
     try:
         opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
                           workers=args.workers, image_size=parse_image_size(args.image_size),
-                          shard_size_mb=args.shard_size_mb, strict=args.strict, check_decode=args.check_decode,
+                          shard_size_mb=args.shard_size_mb,
+                          shard_max_images=args.shard_max_images, strict=args.strict, check_decode=args.check_decode,
                           occ_root=args.occ_root, staging=args.staging, executor=args.executor,
                           ray_address=args.ray_address,
                           cameras=tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else None)

@@ -32,6 +32,9 @@ def add_arguments(p):
                    help="add trucks, buses, trailers, construction vehicles, cycles and cones (all 10 detection classes)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction,
                    help="v1.0-trainval: share of scenes named from the devkit's val split")
+    p.add_argument("--scene-offset", type=int, default=d.scene_offset,
+                   help="v1.0-trainval: write the generator's scenes N.. (named from the devkit's train split after "
+                        "its first N names): unlabelled scenes disjoint from any world of N scenes")
     p.add_argument("--side-streets", type=float, default=d.side_streets,
                    help="share of the scenes with a side street, its intersection, zebra crossings and stop lines")
     p.add_argument("--no-map-expansion", action="store_true",
@@ -52,6 +55,7 @@ def run(args) -> int:
                        width=args.width, height=args.height, seed=args.seed, drop_prob=args.drop_prob,
                        supersample=args.supersample, cross_traffic=args.cross_traffic,
                        all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
+                       scene_offset=args.scene_offset,
                        side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers,
                        placeholder=args.placeholder_images, rig=args.rig)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:

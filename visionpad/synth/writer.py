@@ -98,6 +98,9 @@ class SynthOptions:
     cross_traffic: int = 0       # vehicles per scene crossing ahead on a side street (see world.make_scene)
     all_classes: bool = False    # add the other nuScenes detection classes (world._add_detection_classes)
     val_fraction: float = 0.25   # v1.0-trainval only: share of the scenes named from the devkit's val split
+    scene_offset: int = 0        # v1.0-trainval only: > 0 writes scenes offset .. offset+scenes-1 of the generator
+                                 # (content and tokens), all named from the devkit's train split after its first
+                                 # ``offset`` names: unlabelled scenes that no world of ``offset`` scenes holds
     occ3d: bool = True           # write gts/<scene>/<sample>/labels.npz (Occ3D-nuScenes format, ~1.3 s per key frame)
     side_streets: float = 0.5    # share of the scenes with a side street (every scene with cross_traffic has one)
     map_expansion: bool = True   # write maps/expansion/<location>.json (nuScenes map expansion v1.3)
@@ -162,6 +165,17 @@ def scene_names(n: int, version: str = "v1.0-mini", val_fraction: float = 0.25) 
     names = list(mini_val) + list(mini_train)
     extra = [s for pair in zip(val, train) for s in pair if s not in names]
     return (names + extra)[:n]
+
+
+def offset_scene_names(n: int, offset: int) -> list[str]:
+    """The names of a ``scene_offset`` world: the devkit's train names offset .. offset+n-1. A v1.0-trainval world of
+    ``offset`` scenes names its train scenes from train[:offset - n_val] and its val scenes from the val split, so
+    none of these is among its names, and its scene indices (content, tokens) are 0 .. offset-1."""
+    from nuscenes.utils.splits import train
+
+    if offset + n > len(train):
+        raise ValueError(f"scene_offset {offset} + {n} scenes is more than the devkit's {len(train)} train names")
+    return list(train)[offset:offset + n]
 
 
 def own_splits(names: list[str], val_fraction: float) -> dict:
@@ -508,14 +522,17 @@ def _build_scene(args):
 def generate(opt: SynthOptions, progress=None) -> Path:
     """Write the world; returns the dataroot. ``progress`` is called once per finished scene."""
     root = Path(opt.out)
-    names = scene_names(opt.scenes, opt.version, opt.val_fraction)
+    if opt.scene_offset and not opt.version.endswith("trainval"):
+        raise ValueError(f"scene_offset needs a v1.0-trainval world (the devkit's train names), got {opt.version}")
+    names = (offset_scene_names(opt.scenes, opt.scene_offset) if opt.scene_offset else
+             scene_names(opt.scenes, opt.version, opt.val_fraction))
     if len(names) < opt.scenes:
         raise ValueError(f"at most {len(names)} scenes (official scene names) are available, got {opt.scenes}")
     for d in (synth_gt.images_dir(root), synth_gt.gt_root(root) / "occupancy", root / "maps" / "expansion",
               root / opt.version):
         d.mkdir(parents=True, exist_ok=True)
     S = opt.seed
-    jobs = [(opt, i, n) for i, n in enumerate(names)]
+    jobs = [(opt, opt.scene_offset + i, n) for i, n in enumerate(names)]
     tables = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor",
                               "instance", "sample_annotation")}
     maps: dict[str, dict] = {}
