@@ -15,8 +15,6 @@ import hashlib
 import logging
 from pathlib import Path
 
-import pyarrow.fs as pafs
-
 from visionpad.io_utils import cache_root
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
@@ -31,16 +29,10 @@ def default_staging(uri: str) -> Path:
     return base / "prep-staging" / hashlib.sha256(uri.encode()).hexdigest()[:16]
 
 
-def _object_size(fs, path: str) -> int | None:
-    """The size of the object ``path``, None when there is none."""
-    info = store.retry("stat", lambda: fs.get_file_info(path))
-    return info.size if info.type == pafs.FileType.File else None
-
-
 def _on_store(fs, root: str, shard: ShardRecord, done_bytes: bytes) -> bool:
     if store.read_bytes(fs, f"{root}/{shard.name}.done.json") != done_bytes:
         return False
-    return all(_object_size(fs, f"{root}/{f.file}") == f.bytes for f in shard.files.values())
+    return all(store.object_size(fs, f"{root}/{f.file}") == f.bytes for f in shard.files.values())
 
 
 def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> dict:
@@ -59,7 +51,7 @@ def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> d
                 store.upload_file(fs, staging / f.file, f"{root}/{f.file}")
                 continue
             # written to the store by its Ray task (no shared folder): it must be there, whole, before the index
-            size = _object_size(fs, f"{root}/{f.file}")
+            size = store.object_size(fs, f"{root}/{f.file}")
             if size != f.bytes:
                 raise ShardError(f"{root}/{f.file}: expected on the store with {f.bytes} bytes (its task uploaded "
                                  f"it), found {'nothing' if size is None else size}")

@@ -227,8 +227,7 @@ def _reusable(out: Path, name: str, spec: str, store_at=None) -> dict | None:
     try:
         for f in files:
             path = f"{root}/{f['file']}"
-            info = store.retry("stat", lambda path=path: fs.get_file_info(path))
-            if info.size != f["bytes"] or store.remote_sha256(fs, path, f["bytes"]) != f["sha256"]:
+            if store.object_size(fs, path) != f["bytes"] or store.remote_sha256(fs, path, f["bytes"]) != f["sha256"]:
                 return None
     except (OSError, ShardError):
         return None
@@ -330,17 +329,19 @@ def _write_shards(opt: PrepOptions, jobs, n_jobs: int, write, finish, out_local:
             finish(res)
     elif pool is not None and n_jobs > 1:
         pending: set = set()
-        try:
-            for job in jobs:
-                pending.add(pool.submit(write, job))
-                while len(pending) >= JOBS_PER_WORKER * opt.workers:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        finish(f.result())
-            while pending:
+
+        def drain(limit: int) -> None:  # finish jobs until fewer than ``limit`` are queued
+            nonlocal pending
+            while len(pending) >= max(limit, 1):
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
                     finish(f.result())
+
+        try:
+            for job in jobs:
+                pending.add(pool.submit(write, job))
+                drain(JOBS_PER_WORKER * opt.workers)
+            drain(1)
         except BaseException:
             for f in pending:  # a failed shard ends the run: the queued ones are not started
                 f.cancel()
@@ -354,7 +355,7 @@ def _write_shards(opt: PrepOptions, jobs, n_jobs: int, write, finish, out_local:
 LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging")
 # options added later, written only when set: the index of a prep without them stays as it was
 OMITTED_WHEN_NONE = ("cameras",)
-OMITTED_WHEN_DEFAULT = {"shard_max_images": 20_000}
+OMITTED_WHEN_DEFAULT = {"shard_max_images": PrepOptions.shard_max_images}
 
 
 def _custom_splits(dataroot: Path, version: str) -> dict | None:
@@ -369,7 +370,7 @@ def _custom_splits(dataroot: Path, version: str) -> dict | None:
         raise PrepError(str(e)) from None
 
 
-def _index(opt: PrepOptions, dataroot: Path, n_scenes: int, results, rejected, survey: _Survey) -> ShardIndex:
+def _index(opt: PrepOptions, dataroot: Path, results, rejected, survey: _Survey) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
     dataroot_id = dataroots.fingerprint(dataroot, opt.version)
@@ -380,7 +381,7 @@ def _index(opt: PrepOptions, dataroot: Path, n_scenes: int, results, rejected, s
         options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS and
                  not (k in OMITTED_WHEN_NONE and v is None) and
                  not (k in OMITTED_WHEN_DEFAULT and v == OMITTED_WHEN_DEFAULT[k])},
-        num_scenes=n_scenes, num_images=sum(s.files["cams"].rows for s in shards),
+        num_scenes=len(survey.scenes), num_images=sum(s.files["cams"].rows for s in shards),
         num_keyframes=sum(s.files["keyframes"].rows for s in shards), num_rejected=len(rejected),
         occupancy=None if not opt.occ_root else OccupancyInfo(
             "occ3d-nuscenes", "",  # the labels' local folder is not written into the shards
@@ -458,7 +459,7 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.occ_missing).encode())
     atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.map_missing).encode())
-    index = _index(opt, dataroot, len(survey.scenes), results, rejected, survey)
+    index = _index(opt, dataroot, results, rejected, survey)
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:

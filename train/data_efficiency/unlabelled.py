@@ -37,7 +37,8 @@ def labelled_train_scenes(opt: ExperimentOptions) -> int:
     """Train scenes of the labelled world (its names from the devkit's train split)."""
     from nuscenes.utils.splits import train
 
-    return sum(n in set(train) for n in scene_names(opt.scenes, "v1.0-trainval"))
+    names = set(train)
+    return sum(n in names for n in scene_names(opt.scenes, "v1.0-trainval"))
 
 
 def budget_steps(opt: ExperimentOptions, scenes: int) -> int:
@@ -116,8 +117,7 @@ def prepare_unlabelled_world(opt: ExperimentOptions, out: Path, labelled_root: P
     if "startup_s" not in rec:
         idx = read_index(shards)
         rec.update(images=idx.num_images, keyframes=idx.num_keyframes,
-                   shard_mb=sum(s.nbytes() for s in idx.shards) / 2**20, startup_s=_startup_s(shards),
-                   disjoint=check_disjoint(labelled_root, root))
+                   shard_mb=sum(s.nbytes() for s in idx.shards) / 2**20, startup_s=_startup_s(shards))
         atomic_write_json(rec_path, rec)
     # checked on every run, not only when written: the labelled world may have been rebuilt since
     rec["disjoint"] = check_disjoint(labelled_root, root)

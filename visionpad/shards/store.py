@@ -264,6 +264,12 @@ def read_bytes(fs, path: str, max_bytes: int | None = None) -> bytes | None:
     return retry(f"read {path}", get)
 
 
+def object_size(fs, path: str) -> int | None:
+    """The size of the object ``path``, None when there is none."""
+    info = retry("stat", lambda: fs.get_file_info(path))
+    return info.size if info.type == pafs.FileType.File else None
+
+
 def list_names(fs, root: str) -> list[str]:
     """Names of the objects directly under ``root`` (none when the prefix does not exist yet)."""
     infos = retry(f"list {root}", lambda: fs.get_file_info(pafs.FileSelector(root, allow_not_found=True)))
