@@ -9,6 +9,7 @@ from ..tasks import get_task
 from .options import ARM_LABEL, arm_label
 from .statistics import summarise, task_of
 
+DODGE = 0.04  # log-x offset between label fractions' points at one world size (4 % of x: visible, not misread)
 STYLE = {"pretrained": ("o-", "tab:blue"), "volume": ("^-.", "tab:green"), "scratch": ("s--", "tab:orange")}
 
 
@@ -72,7 +73,8 @@ def plot_curves(res: dict, png: Path) -> None:
 
 def plot_unlabelled(res: dict, png: Path) -> None:
     """The headline metrics against the scenes of the unlabelled pre-training worlds (budget rule), one line per label
-    fraction with its seed spread, scratch as that fraction's dashed line; x labels carry each world's cost."""
+    fraction with its seed spread, scratch as that fraction's dashed line in its seed-spread band; x labels carry each
+    world's cost."""
     from .unlabelled_report import size_axis
 
     task = get_task(task_of(res))
@@ -89,16 +91,19 @@ def plot_unlabelled(res: dict, png: Path) -> None:
             pts = [(r["scenes"], s[(frac, r["init"])][metric]) for r in recs if (frac, r["init"]) in s]
             if pts:
                 c = colours[i % len(colours)]
-                ax.errorbar([x for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
+                dodge = 1 + DODGE * (i - 0.5)  # fractions side by side at one x, so their error bars do not overlap
+                ax.errorbar([x * dodge for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
                             color=c, capsize=3, label=f"{frac:g} of the labels")
                 if (frac, "scratch") in s:
-                    ax.axhline(s[(frac, "scratch")][metric][0], color=c, linestyle="--", linewidth=1,
-                               label=f"{frac:g}: scratch")
+                    mean, std = s[(frac, "scratch")][metric][:2]
+                    ax.axhline(mean, color=c, linestyle="--", linewidth=1, label=f"{frac:g}: scratch (± std band)")
+                    ax.axhspan(mean - std, mean + std, color=c, alpha=0.12, linewidth=0)
         ax.set_xscale("log")
         ax.set_xticks(xs)
+        ax.minorticks_off()  # a log axis' minor labels (3x10^1 ...) would crowd the world sizes
         ax.set_xticklabels([f"{r['scenes']}\n{r['steps']} st\n{r['pretrain_s'] / 3600:.1f} h" for r in recs],
                            fontsize=7)
-        ax.set_xlabel("unlabelled pre-training scenes (steps, CPU hours)")
+        ax.set_xlabel("unlabelled pre-training scenes (steps, pre-training wall hours)")
         ax.set_ylabel(f"val {metric} (mean ± std over seeds)")
         ax.set_title(f"val {metric} vs unlabelled pre-training data", fontsize=8)
     _finish(plt, fig, axes, png)
