@@ -60,14 +60,16 @@ def test_report_counts_the_whole_training_time_after_a_resume(tmp_path, monkeypa
         return run_training(cfg, build, out, **kw)
 
     monkeypatch.setattr(pt, "run_training", stop_at_2)
-    first = run_demo(opt)
+    run_demo(opt)
     assert "resumed" not in (tmp_path / "demo" / "report.md").read_text().split("## Held-out")[0]
     second = run_demo(opt)
     report = (tmp_path / "demo" / "report.md").read_text()
     rows = [json.loads(l) for l in (tmp_path / "demo" / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4]
     assert second["train_seconds"] == pytest.approx(rows[-1]["elapsed_s"], rel=0.5)
-    assert second["train_seconds"] > first["train_seconds"] * 0.9 and rows[-1]["elapsed_s"] > rows[1]["elapsed_s"]
+    # the resumed run's total carries the first call's time (step 2's cumulative elapsed) and adds its own steps';
+    # compared within one run's own clock, not against another call's wall time (that varies with the machine's load)
+    assert second["train_seconds"] > rows[1]["elapsed_s"] and rows[-1]["elapsed_s"] > rows[1]["elapsed_s"]
     assert "4 steps in" in report and "resumed at step 2" in report
     assert "Time per stage in this call: synth reused" in report
     assert (tmp_path / "demo" / "heldout_before_after.png").stat().st_size > 1000
