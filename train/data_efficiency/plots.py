@@ -87,11 +87,13 @@ def plot_unlabelled(res: dict, png: Path) -> None:
     plt, fig, axes = _figure(len(task.headline), (5.4, 4.0))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, metric in zip(axes, task.headline):
-        for i, frac in enumerate(sorted({f for f, _ in s})):
+        fracs = sorted({f for f, _ in s})
+        for i, frac in enumerate(fracs):
             pts = [(r["scenes"], s[(frac, r["init"])][metric]) for r in recs if (frac, r["init"]) in s]
             if pts:
                 c = colours[i % len(colours)]
-                dodge = 1 + DODGE * (i - 0.5)  # fractions side by side at one x, so their error bars do not overlap
+                # fractions side by side at one x, so their error bars do not overlap
+                dodge = 1 + DODGE * (i - (len(fracs) - 1) / 2)
                 ax.errorbar([x * dodge for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
                             color=c, capsize=3, label=f"{frac:g} of the labels")
                 if (frac, "scratch") in s:
