@@ -38,6 +38,13 @@ def _init_source(path) -> tuple[dict, dict]:
     return upgrade_dict(ck["config"]), ck["model"]
 
 
+def encoder_settings(checkpoint) -> tuple[str, dict]:
+    """(preset, {encoder key: value}) of an ``--init`` checkpoint or export: what a fine-tune's config needs for
+    the encoder to load (``ENCODER_KEYS``; the preset the pre-training started from, cpu-tiny when not recorded)."""
+    saved, _ = _init_source(checkpoint)
+    return str(saved.get("preset") or "cpu-tiny"), {k: saved[k] for k in ENCODER_KEYS if k in saved}
+
+
 def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     """Copy every encoder tensor (``ENCODER_PREFIXES``) of ``checkpoint`` (a pre-training checkpoint or an export)
     into ``model``; returns the keys left out (decoder, velocity head, ...), which are logged. Refused with InitError
@@ -49,7 +56,8 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     diff = [f for f in ENCODER_KEYS if norm(saved.get(f)) != norm(mine[f])]
     if diff:
         raise InitError(f"{checkpoint}: its encoder differs from this run's in " +
-                        ", ".join(f"{f} (checkpoint {saved.get(f)!r}, now {mine[f]!r})" for f in diff))
+                        ", ".join(f"{f} (checkpoint {saved.get(f)!r}, now {mine[f]!r})" for f in diff) +
+                        " (leave out --preset and these keys: finetune then takes them from the checkpoint)")
     check_finite({k: v for k, v in state.items() if k.startswith(ENCODER_PREFIXES)}, checkpoint)
     enc = lambda keys: {k for k in keys if k.startswith(ENCODER_PREFIXES)}
     want, have = enc(model.state_dict()), enc(state)

@@ -2,14 +2,30 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
 
+logger = logging.getLogger(__name__)
+
 WARMUP_START_RATIO = 1.0 / 3.0  # linear warm-up from lr/3, as the mmcv configs of the anchors
 
 
+def backbone_lr_notice(cfg) -> str | None:
+    """The one-line warning for a backbone that starts from random weights yet learns at a fraction of the rate (the
+    light and paper presets' 0.1 assumes the paper's ImageNet start, config ``backbone_init``), else None."""
+    if cfg.backbone_lr_mult < 1 and not cfg.backbone_init and cfg.init in ("", "scratch"):
+        return (f"backbone_lr_mult={cfg.backbone_lr_mult:g} (preset {cfg.preset}) with no backbone_init: the randomly "
+                "initialised backbone learns at that fraction of lr; set backbone_init=FILE (ImageNet weights) or "
+                "backbone_lr_mult=1")
+    return None
+
+
 def make_optimizer(model, cfg) -> torch.optim.Optimizer:
+    notice = backbone_lr_notice(cfg)
+    if notice:
+        logger.warning("%s", notice)
     backbone, rest = [], []
     for n, p in model.named_parameters():
         if p.requires_grad:

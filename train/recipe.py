@@ -173,6 +173,7 @@ class Recipe:
         self.opt = make_optimizer(self.model, cfg)
         self.sched = make_scheduler(self.opt, cfg, sched_total)
         self.step, self.best, self.ema, self.elapsed0, self.resumed_from = 0, math.inf, None, 0.0, None
+        self.cpu0 = 0.0
         self.best_val, self.evals_since_best, self.stopped_early = None, 0, False
         if ck is not None:
             self._resume(ck, last)
@@ -251,6 +252,7 @@ class Recipe:
         self.step, self.best, self.ema = ck["step"], ck["best"], ck["ema"]
         self.best_val, self.evals_since_best = ck.get("best_val"), int(ck.get("evals_since_best", 0))
         self.elapsed0, self.resumed_from = float(ck["elapsed_s"]), self.step
+        self.cpu0 = float(ck.get("cpu_s", math.nan))  # a checkpoint of an earlier toolkit has no CPU clock
         saved_world = (ck.get("data") or {}).get("world_size", self.world)
         logger.info("resumed at step %d (epoch %d, %d samples into it)%s", self.step, self.dataset.epoch,
                     self.dataset.global_consumed(),
@@ -269,6 +271,11 @@ class Recipe:
         """Training seconds of the whole run, the earlier parts of a resumed one included."""
         return self.elapsed0 + time.time() - self.t_start
 
+    def cpu_seconds(self) -> float:
+        """CPU seconds of this process (every thread) over the whole run: a cost that does not grow when another
+        job shares the cores, unlike the wall clock."""
+        return self.cpu0 + time.process_time() - self.cpu_start
+
     def save(self, name: str) -> None:
         """Checkpoint ``name`` (last.pt, best.pt) on rank 0, atomically."""
         if self.rank != 0:
@@ -276,7 +283,8 @@ class Recipe:
         state = {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                  "scheduler": self.sched.state_dict(), "data": self.loader.state_dict(), "rng": rng_state(),
                  "config": self.cfg.to_dict(), "step": self.step, "best": self.best, "ema": self.ema,
-                 "best_val": self.best_val, "evals_since_best": self.evals_since_best, "elapsed_s": self.elapsed()}
+                 "best_val": self.best_val, "evals_since_best": self.evals_since_best, "elapsed_s": self.elapsed(),
+                 "cpu_s": self.cpu_seconds()}
         save_checkpoint(self.folder.checkpoints / name, state)
 
     # ----------------------------------------------------------------- preemption
@@ -344,7 +352,7 @@ class Recipe:
 
     def train(self) -> dict:
         cfg, folder = self.cfg, self.folder
-        self.t_start = time.time()
+        self.t_start, self.cpu_start = time.time(), time.process_time()
         use_amp = cfg.amp and (self.device.type == "cuda" or cfg.amp_on_cpu)
         autocast = torch.autocast(self.device.type, dtype=torch.bfloat16) if use_amp else nullcontext()
         self.model.train()
@@ -366,7 +374,8 @@ class Recipe:
         checksum = float(sum(p.detach().double().sum() for p in self.model.parameters()))
         return {"steps": self.step, "final": record, "best_ema": self.best, "best_val": self.best_val,
                 "stopped_early": self.stopped_early, "out": str(folder.root),
-                "param_checksum": checksum, "elapsed_s": self.elapsed(), "resumed_from": self.resumed_from}
+                "param_checksum": checksum, "elapsed_s": self.elapsed(), "cpu_s": self.cpu_seconds(),
+                "threads": torch.get_num_threads(), "resumed_from": self.resumed_from}
 
     def _epoch(self, autocast, mfile) -> dict | None:
         """Steps over one pass of the loader, up to the run's last step or an early stop; the last step's record

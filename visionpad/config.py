@@ -415,6 +415,19 @@ PRESETS = {
 }
 LOSS_PRESETS = {"paper": dict(w_img=0.5, w_vel=1.0, w_pc=1.0, w_smooth=0.0),
                 "released-code": dict(w_img=0.15, w_vel=0.1, w_pc=10.0, w_smooth=0.001)}
+# pre-training recipes (``pretrain --recipe``): a loss preset and the keys set beside a size preset. ``measured`` is
+# the recipe every pre-training figure of benchmarks/results was made with (the released code's weights, no
+# backbone-input masking) and the default of ``visionpad pretrain``; ``paper`` is the paper's text (its weights, 30 %
+# masking).
+RECIPES = {"measured": ("released-code", ("mask_ratio=0",)), "paper": ("paper", ("mask_ratio=0.3",))}
+DEFAULT_RECIPE = "measured"
+
+
+def recipe(name: str) -> tuple[str, tuple]:
+    """(loss preset, key=value overrides) of a pre-training recipe."""
+    if name not in RECIPES:
+        raise ConfigError(f"unknown recipe {name!r}; recipes: {', '.join(sorted(RECIPES))}")
+    return RECIPES[name]
 
 
 # renamed keys: old name -> new name (the old one is read with a one-line notice)

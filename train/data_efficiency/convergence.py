@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from visionpad.shards.splits import HOLDOUT
+
 from .. import build
 from ..checkpoint import load_checkpoint
 from ..tasks import get_task
@@ -39,6 +41,8 @@ def converge_record(task: str, cfg, shards: str, run_dir: Path, summary: dict) -
     t = get_task(task)
     curve = validation_curve(Path(run_dir) / "metrics.jsonl", t.validator.metric)
     best = load_checkpoint(Path(run_dir) / "checkpoints" / "best.pt")
+    with build.holdout_split(cfg, shards):  # how many key frames the selection rests on
+        frames = build.dataset(cfg, shards, "evaluate", fields=t.dataset_fields(cfg), split=HOLDOUT).num_samples
     return {"best_step": int(best["step"]), "stopped_early": summary["stopped_early"], "val_curve": curve,
             "converged": flattened(curve, summary["steps"], t.converged_tol),
-            "holdout": build.holdout_names(cfg, shards)}
+            "holdout": build.holdout_names(cfg, shards), "holdout_frames": int(frames)}

@@ -35,6 +35,16 @@ class ExperimentOptions:
                                       # rate, pretrain_steps over its train scenes (800 / 18 = 44.4 a scene)
     budget_scenes: int = 0            # the budget axis at fixed data: the pre-training world of this many scenes ...
     budget_steps: tuple = ()          # ... pre-trained for each of these step counts
+    shards: str = ""                  # a shard folder of the user's ("" = the synthetic world): its splits, its labels
+    train_split: str = ""             # the split the fine-tunes draw their label fractions (and held-out scenes) from
+                                      # ("" = the shards' train split, "all" = every scene)
+    eval_split: str = ""              # the split every fine-tune is scored on ("" = the shards' val split)
+    arm_specs: tuple = ()             # (name, source) encoders the user names: a pre-training checkpoint, an export,
+                                      # or "backbone_init=FILE" (an ImageNet start); each fine-tuned beside scratch
+    pretrain_shards: tuple = ()       # pre-train the arm PRETRAIN_ARM on this shard folder first (recipe below)
+    pretrain_recipe: str = "measured"  # the pre-training recipe of the gs / volume / unlabelled / PRETRAIN_ARM arms
+    pretrain_preset: str = "cpu-tiny"  # ... and its size preset
+    threads: int = 0                  # torch threads of every fine-tune (config key threads; 0 = the machine's rule)
 
     @property
     def converge(self) -> bool:
@@ -47,6 +57,7 @@ class ExperimentOptions:
 
 
 SCHEDULES = ("epochs", "steps", "converge")
+PRETRAIN_ARM = "pt"  # the arm that --pretrain-shards pre-trains
 # arm -> the ``init`` name its runs carry (gs keeps "pretrained": the runs of earlier experiments stay valid)
 ARMS = {"gs": "pretrained", "volume": "volume", "scratch": "scratch"}
 ARM_LABEL = {"pretrained": "gs (VisionPAD pre-training)", "volume": "volume (UniPAD-style pre-training)",
@@ -70,14 +81,20 @@ def parse_unlabelled(init: str) -> tuple[int, int] | None:
 
 
 def arm_label(init: str) -> str:
+    """What the tables call an arm: the built-in ones by their method, the unlabelled ones by world and steps, a
+    user's arm by its name."""
+    if init in ARM_LABEL:
+        return ARM_LABEL[init]
     u = parse_unlabelled(init)
-    return ARM_LABEL[init] if u is None else f"gs on {u[0]} unlabelled scenes ({u[1]} steps)"
+    return init if u is None else f"gs on {u[0]} unlabelled scenes ({u[1]} steps)"
 
 
 def arm_order(init: str) -> tuple:
-    """The arms in the tables: gs, volume, scratch, then the unlabelled ones by scenes and steps."""
+    """The arms in the tables: gs, volume, scratch, the unlabelled ones by scenes and steps, then a user's by name."""
+    if init in ARM_LABEL:
+        return (list(ARM_LABEL).index(init), 0, 0, "")
     u = parse_unlabelled(init)
-    return (list(ARM_LABEL).index(init), 0, 0) if u is None else (len(ARM_LABEL), *u)
+    return (len(ARM_LABEL), *u, "") if u is not None else (len(ARM_LABEL) + 1, 0, 0, init)
 
 
 def schedule_values(opt: ExperimentOptions) -> dict:

@@ -6,11 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..tasks import get_task
-from .options import ARM_LABEL, arm_label
+from .options import arm_label, arm_order
 from .statistics import summarise, task_of
 
 DODGE = 0.04  # log-x offset between label fractions' points at one world size (4 % of x: visible, not misread)
 STYLE = {"pretrained": ("o-", "tab:blue"), "volume": ("^-.", "tab:green"), "scratch": ("s--", "tab:orange")}
+OTHER_FORMATS = ("D-", "v-", "P-", "X-", "*-")  # a user's or an unlabelled arm: matplotlib's next colour
 
 
 def _figure(panels: int, size: tuple[float, float]):
@@ -38,12 +39,14 @@ def plot(res: dict, png: Path) -> None:
     s = summarise(res, key)
     fractions = sorted({f for f, _ in s})
     plt, fig, axes = _figure(len(task.headline), (5.0, 3.8))
+    inits = sorted({i for _, i in s}, key=arm_order)
     for ax, metric in zip(axes, task.headline):
-        for init, (fmt, _) in STYLE.items():
-            fr = sorted(f for f, i in s if i == init)
+        for n, init in enumerate(inits):
+            fmt = STYLE.get(init, (OTHER_FORMATS[n % len(OTHER_FORMATS)], None))[0]
+            fr = sorted(f for f, i in s if i == init and metric in s[(f, i)])
             if fr:
                 ax.errorbar(fr, [s[(f, init)][metric][0] for f in fr], yerr=[s[(f, init)][metric][1] for f in fr],
-                            fmt=fmt, capsize=3, label=ARM_LABEL[init])
+                            fmt=fmt, capsize=3, label=arm_label(init))
         ax.set_xscale("log")
         ax.set_xticks(fractions)
         ax.set_xticklabels([f"{f:g}" for f in fractions])
@@ -71,41 +74,60 @@ def plot_curves(res: dict, png: Path) -> None:
     _finish(plt, fig, axes, png)
 
 
+def _unlabelled_panel(ax, s: dict, recs: list[dict], metric: str, x_of, colours) -> None:
+    """One panel: per label fraction the metric at each pre-training run (x = ``x_of(record)``) with its seed
+    spread, scratch as that fraction's dashed line in its seed-spread band."""
+    fracs = sorted({f for f, _ in s})
+    for i, frac in enumerate(fracs):
+        pts = [(x_of(r), s[(frac, r["init"])][metric]) for r in recs if (frac, r["init"]) in s]
+        if pts:
+            c = colours[i % len(colours)]
+            # fractions side by side at one x, so their error bars do not overlap
+            dodge = 1 + DODGE * (i - (len(fracs) - 1) / 2)
+            ax.errorbar([x * dodge for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
+                        color=c, capsize=3, label=f"{frac:g} of the labels")
+            if (frac, "scratch") in s:
+                mean, std = s[(frac, "scratch")][metric][:2]
+                ax.axhline(mean, color=c, linestyle="--", linewidth=1, label=f"{frac:g}: scratch (± std band)")
+                ax.axhspan(mean - std, mean + std, color=c, alpha=0.12, linewidth=0)
+    ax.set_xscale("log")
+    ax.minorticks_off()  # a log axis' minor labels (3x10^1 ...) would crowd the ticks
+
+
 def plot_unlabelled(res: dict, png: Path) -> None:
-    """The headline metrics against the scenes of the unlabelled pre-training worlds (budget rule), one line per label
-    fraction with its seed spread, scratch as that fraction's dashed line in its seed-spread band; x labels carry each
-    world's cost."""
-    from .unlabelled_report import size_axis
+    """The headline metrics against the scenes of the unlabelled pre-training worlds (budget rule; x labels carry
+    each run's steps, the cost that does not depend on the machine's load), and, where the budget axis was run, a
+    second row against the pre-training steps at its fixed world."""
+    from .unlabelled_report import budget_axis, size_axis
 
     task = get_task(task_of(res))
-    key = task.result_keys[0][0]
-    s = summarise(res, key)
-    recs = size_axis(res)
-    if not recs:
+    s = summarise(res, task.result_keys[0][0])
+    size, budget = size_axis(res), budget_axis(res)
+    if not size and not budget:
         return
-    xs = [r["scenes"] for r in recs]
-    plt, fig, axes = _figure(len(task.headline), (5.4, 4.0))
+    rows = [r for r in (size, budget) if r]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(task.headline)
+    fig, axes = plt.subplots(len(rows), n, figsize=(5.4 * n, 4.0 * len(rows)), dpi=110, squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, metric in zip(axes, task.headline):
-        fracs = sorted({f for f, _ in s})
-        for i, frac in enumerate(fracs):
-            pts = [(r["scenes"], s[(frac, r["init"])][metric]) for r in recs if (frac, r["init"]) in s]
-            if pts:
-                c = colours[i % len(colours)]
-                # fractions side by side at one x, so their error bars do not overlap
-                dodge = 1 + DODGE * (i - (len(fracs) - 1) / 2)
-                ax.errorbar([x * dodge for x, _ in pts], [m[0] for _, m in pts], yerr=[m[1] for _, m in pts], fmt="o-",
-                            color=c, capsize=3, label=f"{frac:g} of the labels")
-                if (frac, "scratch") in s:
-                    mean, std = s[(frac, "scratch")][metric][:2]
-                    ax.axhline(mean, color=c, linestyle="--", linewidth=1, label=f"{frac:g}: scratch (± std band)")
-                    ax.axhspan(mean - std, mean + std, color=c, alpha=0.12, linewidth=0)
-        ax.set_xscale("log")
-        ax.set_xticks(xs)
-        ax.minorticks_off()  # a log axis' minor labels (3x10^1 ...) would crowd the world sizes
-        ax.set_xticklabels([f"{r['scenes']}\n{r['steps']} st\n{r['pretrain_s'] / 3600:.1f} h" for r in recs],
-                           fontsize=7)
-        ax.set_xlabel("unlabelled pre-training scenes (steps, pre-training wall hours)")
-        ax.set_ylabel(f"val {metric} (mean ± std over seeds)")
-        ax.set_title(f"val {metric} vs unlabelled pre-training data", fontsize=8)
-    _finish(plt, fig, axes, png)
+    for row, recs in zip(axes, rows):
+        by_steps = recs is budget
+        for ax, metric in zip(row, task.headline):
+            _unlabelled_panel(ax, s, recs, metric, (lambda r: r["steps"]) if by_steps else (lambda r: r["scenes"]),
+                              colours)
+            if by_steps:
+                ax.set_xticks([r["steps"] for r in recs])
+                ax.set_xticklabels([f"{r['steps']:,}" for r in recs], fontsize=7)
+                ax.set_xlabel(f"pre-training steps ({recs[0]['scenes']}-scene world)")
+                ax.set_title(f"val {metric} vs pre-training steps at fixed data", fontsize=8)
+            else:
+                ax.set_xticks([r["scenes"] for r in recs])
+                ax.set_xticklabels([f"{r['scenes']}\n{r['steps']:,} steps" for r in recs], fontsize=7)
+                ax.set_xlabel("unlabelled pre-training scenes (steps by the budget rule)")
+                ax.set_title(f"val {metric} vs unlabelled pre-training data", fontsize=8)
+            ax.set_ylabel(f"val {metric} (mean ± std over seeds)")
+    _finish(plt, fig, axes.ravel(), png)

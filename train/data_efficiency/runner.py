@@ -5,31 +5,35 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
-from visionpad.config import make_config
-from visionpad.io_utils import atomic_write_json, cached_json
+from visionpad.config import make_config, recipe
+from visionpad.io_utils import atomic_write_bytes, atomic_write_json
 from visionpad.machine import machine_description
+from visionpad.safe_paths import redact
+from visionpad.shards.index import read_index
 
 from .. import build
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..demo_recipe import DEMO_LOSS_PRESET, DEMO_RECIPE
-from ..finetune import run_finetune
+from ..demo_recipe import DEMO_RECIPE
 from ..pretrain import run_pretrain
 from ..tasks import finetune_task_names, get_task
 from ..tasks.pretrain.evaluation import evaluate
-from .convergence import converge_record
-from .options import ARMS, SCHEDULES, ExperimentOptions, parse_unlabelled, schedule_values
+from .grid import done, run_local, run_ray
+from .keys import file_key, keep_folder_of, key_of, keyed_json
+from .options import ARM_LABEL, ARMS, PRETRAIN_ARM, SCHEDULES, ExperimentOptions, parse_unlabelled, schedule_values
 from .plots import plot, plot_curves, plot_unlabelled
 from .report import write_report
 from .unlabelled import pretraining_runs, unlabelled_arms
 from .world import prepare_world
 
 logger = logging.getLogger(__name__)
+ARM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,39}")  # a name that is safe in a run folder's name
 
 
 def check_options(opt: ExperimentOptions) -> None:
@@ -53,17 +57,37 @@ def check_options(opt: ExperimentOptions) -> None:
     if sizes and max(sizes) + opt.scenes > len(train):
         raise ValueError(f"a pre-training world of {max(sizes)} scenes after the labelled world's {opt.scenes} needs "
                          f"more than the devkit's {len(train)} train scene names")
+    recipe(opt.pretrain_recipe)  # a ConfigError naming the recipes
+    if sizes and opt.shards:
+        raise ValueError("--pretrain-scenes makes synthetic worlds disjoint from the synthetic labelled world; with "
+                         "--shards name your pre-trained encoders with --arm or --pretrain-shards")
+    if len(opt.pretrain_shards) > 1:
+        raise ValueError(f"--pretrain-shards takes one shard folder (several in one pre-training need weighted "
+                         f"streams), got {len(opt.pretrain_shards)}")
+    names = [n for n, _ in opt.arm_specs] + ([PRETRAIN_ARM] if opt.pretrain_shards else [])
+    for n in names:
+        if not ARM_NAME.fullmatch(n) or n in ARM_LABEL or n in ARMS or parse_unlabelled(n):
+            raise ValueError(f"--arm {n!r}: an arm's name is letters, digits, '-' and '_' (at most 40), not one of "
+                             f"{', '.join(sorted({*ARMS, *ARM_LABEL}))}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"--arm names must differ, got {', '.join(names)}")
+    if names and "scratch" not in opt.arms:
+        raise ValueError("the named arms are judged against scratch: arms must include scratch")
 
 
-def pretrain_config(steps: int, arm: str = "gs"):
-    """The pre-training config of every arm: cpu-tiny, the demo recipe, ``steps`` steps on the train scenes."""
-    return make_config("cpu-tiny", DEMO_RECIPE, loss_preset=DEMO_LOSS_PRESET, values={
-        "train_split": "train", "max_steps": steps, "schedule_steps": steps, "seed": 0,
+def pretrain_config(steps: int, arm: str = "gs", opt: ExperimentOptions | None = None):
+    """The pre-training config of every pre-trained arm: ``opt.pretrain_preset`` (cpu-tiny) with the recipe
+    ``opt.pretrain_recipe`` (measured), ``steps`` steps on the train scenes."""
+    loss_preset, keys = recipe(opt.pretrain_recipe if opt else "measured")
+    return make_config(opt.pretrain_preset if opt else "cpu-tiny", keys, loss_preset=loss_preset, values={
+        "train_split": opt.train_split if opt else "train", "max_steps": steps, "schedule_steps": steps, "seed": 0,
         **({"decoder": "volume"} if arm == "volume" else {})})
 
 
 def pretrain_once(pcfg, shards: Path, pt_dir: Path, what: str, stage) -> Path:
-    """PT_DIR/checkpoints/last.pt of one pre-training, kept when it has finished its steps, else resumed."""
+    """PT_DIR/checkpoints/last.pt of one pre-training, kept when the same config, code and shards made it and it
+    has finished its steps, else resumed (an interrupted start of it) or made again (:mod:`.keys`)."""
+    keep_folder_of(pt_dir, key_of(config=pcfg.to_dict(), data=read_index(shards).fingerprint), stage)
     pt_last = pt_dir / "checkpoints" / "last.pt"
     if pt_last.exists() and load_checkpoint(pt_last)["step"] >= pcfg.max_steps:
         stage(f"pretrain ({what}): finished, kept ({pt_last})")
@@ -74,28 +98,37 @@ def pretrain_once(pcfg, shards: Path, pt_dir: Path, what: str, stage) -> Path:
     return pt_last
 
 
+def depth_of(checkpoint: Path, shards: Path, split: str, path: Path) -> dict:
+    """The rendered-depth evaluation of a pre-training checkpoint on ``split``, kept at ``path`` under its key."""
+    return keyed_json(path, key_of(checkpoint=file_key(checkpoint), data=read_index(shards).fingerprint, split=split),
+                      lambda: evaluate(checkpoint, str(shards), split=split))
+
+
 def pretrain_arms(opt: ExperimentOptions, out: Path, shards: Path, stage) -> tuple[dict, dict]:
     """({init name: last.pt} of the pre-trained arms, {depth key: its val depth evaluation}): each arm pre-trained
     once on every train scene, no labels, and its rendered depth beside an untrained encoder's."""
     checkpoints, depth = {}, {}
     for arm in [a for a in opt.arms if a != "scratch"]:
-        pcfg = pretrain_config(opt.pretrain_steps, arm)
+        pcfg = pretrain_config(opt.pretrain_steps, arm, opt)
         pt_last = pretrain_once(pcfg, shards, out / ("pretrain" if arm == "gs" else f"pretrain_{arm}"), arm, stage)
         checkpoints[ARMS[arm]] = pt_last
         arm_tag = "" if arm == "gs" else f"_{arm}"
-        depth["untrained" + arm_tag] = untrained_depth(out, shards, pcfg, arm_tag)
-        depth["pretrained" + arm_tag] = cached_json(out / f"depth_pretrained{arm_tag}.json",
-                                                    lambda c=pt_last: evaluate(c, str(shards), split="val"))
+        split = eval_split_of(opt, shards)
+        depth["untrained" + arm_tag] = untrained_depth(out, shards, pcfg, split, arm_tag)
+        depth["pretrained" + arm_tag] = depth_of(pt_last, shards, split, out / f"depth_pretrained{arm_tag}.json")
     return checkpoints, depth
 
 
-def untrained_depth(out: Path, shards: Path, pcfg, arm_tag: str = "") -> dict:
-    """The val depth evaluation of the arm's seeded, untrained model (the reference of every pre-training)."""
+def untrained_depth(out: Path, shards: Path, pcfg, split: str = "val", arm_tag: str = "") -> dict:
+    """The depth evaluation of the arm's seeded, untrained model (the reference of every pre-training)."""
     torch.manual_seed(pcfg.seed)
     untrained = out / f"pretrain{arm_tag}_untrained.pt"
-    if not untrained.exists():
+    made = out / f"pretrain{arm_tag}_untrained.key"
+    key = key_of(config=pcfg.to_dict())
+    if not untrained.exists() or not made.exists() or made.read_text() != key:
         save_checkpoint(untrained, {"model": build.pretrain_model(pcfg).state_dict(), "config": pcfg.to_dict()})
-    return cached_json(out / f"depth_untrained{arm_tag}.json", lambda: evaluate(untrained, str(shards), split="val"))
+        atomic_write_bytes(made, key.encode())
+    return depth_of(untrained, shards, split, out / f"depth_untrained{arm_tag}.json")
 
 
 def pretrain_unlabelled(opt: ExperimentOptions, out: Path, shards: Path, stage) -> tuple[dict, list, dict | None]:
@@ -105,53 +138,86 @@ def pretrain_unlabelled(opt: ExperimentOptions, out: Path, shards: Path, stage) 
         return {}, [], None
 
     def pretrain(world_shards, folder, steps, what):
-        return pretrain_once(pretrain_config(steps), world_shards, folder, what, stage)
+        return pretrain_once(pretrain_config(steps, opt=opt), world_shards, folder, what, stage)
 
     checkpoints, records = unlabelled_arms(opt, out, out / "data" / "synth", shards, pretrain,
-                                           lambda c: evaluate(c, str(shards), split="val"), stage)
-    return checkpoints, records, untrained_depth(out, shards, pretrain_config(opt.pretrain_steps))
+                                           lambda c, path: depth_of(c, shards, "val", path), stage)
+    return checkpoints, records, untrained_depth(out, shards, pretrain_config(opt.pretrain_steps, opt=opt))
 
 
-def finetune_one(opt: ExperimentOptions, shards: Path, rd: Path, cfg, stage) -> dict:
-    """One fine-tune (resumed when its folder holds one) scored on the val split by the task's evaluation."""
-    task = get_task(opt.task)
-    stage(f"finetune {rd.name}")
-    t = time.time()
-    s = run_finetune(cfg, str(shards), str(rd), resume=(rd / "checkpoints" / "last.pt").exists(), overwrite=True)
-    train_s = time.time() - t
-    # converge: the checkpoint the held-out scenes chose; scored on the val split it never saw
-    ck = rd / "checkpoints" / ("best.pt" if opt.converge else "last.pt")
-    r = task.evaluate(ck, str(shards), "val", pictures=2)
-    extra = converge_record(opt.task, cfg, str(shards), rd, s) if opt.converge else {}
-    return {"steps": s["steps"], "train_s": train_s, **{k: r[k] for k, _ in task.result_keys},
-            "scenes": json.loads((rd / "scenes.json").read_text())["scene_names"], **extra}
+def user_arms(opt: ExperimentOptions, out: Path, stage) -> tuple[dict, dict, dict]:
+    """The arms the user names (``arm_specs``) and the one ``pretrain_shards`` pre-trains: ({init: checkpoint or
+    ""}, {init: config values of its fine-tunes}, {init: depth evaluation of a pre-training checkpoint})."""
+    from ..encoder_init import InitError, encoder_settings
+
+    specs = list(opt.arm_specs)
+    if opt.pretrain_shards:
+        pcfg = pretrain_config(opt.pretrain_steps, "gs", opt)  # on the train split of that folder
+        last = pretrain_once(pcfg, Path(opt.pretrain_shards[0]), out / f"pretrain_{PRETRAIN_ARM}",
+                             f"{PRETRAIN_ARM}: {opt.pretrain_shards[0]}", stage)
+        specs.append((PRETRAIN_ARM, str(last)))
+    checkpoints, values, presets = {}, {}, {}
+    for name, source in specs:
+        if source.startswith("backbone_init="):
+            checkpoints[name], values[name] = "", {"backbone_init": source.split("=", 1)[1]}
+            continue
+        try:
+            presets[name], enc = encoder_settings(source)
+        except InitError as e:
+            raise ValueError(f"--arm {name}: {e}") from None
+        checkpoints[name], values[name] = source, enc
+    encoders = {json.dumps(v, sort_keys=True) for n, v in values.items() if checkpoints[n]}
+    if len(encoders) > 1:
+        raise ValueError("the arms' checkpoints have different encoder settings: scratch and every arm must share one "
+                         "encoder (" + ", ".join(f"{n}: {presets[n]}" for n in presets) + ")")
+    return checkpoints, values, presets
 
 
-def finetune_runs(opt: ExperimentOptions, out: Path, shards: Path, checkpoints: dict, stage) -> list[dict]:
-    """Every (fraction, arm, seed) fine-tune: the arms of ``opt.arms``, then the unlabelled ones of
-    ``checkpoints``."""
-    task, runs = get_task(opt.task), []
-    inits = [ARMS[a] for a in opt.arms] + [i for i in checkpoints if parse_unlabelled(i)]
+def finetune_config(opt: ExperimentOptions, init: str, checkpoint: str, frac: float, seed: int, arm_values: dict,
+                    encoder: dict, preset: str):
+    """One fine-tune's config: the preset, the demo recipe's keys and the user's overrides; the arm's encoder."""
+    return make_config(preset, [*DEMO_RECIPE, *opt.finetune_overrides], values={
+        **encoder, **arm_values, "task": opt.task, "init": checkpoint or "scratch", "subset": frac, "seed": seed,
+        "train_split": opt.train_split, "preview_every": 0, "log_every": 20,
+        **({"threads": opt.threads} if opt.threads else {}), **schedule_values(opt)})
+
+
+def finetune_jobs(opt: ExperimentOptions, out: Path, shards: Path, checkpoints: dict, arm_values: dict | None = None,
+                  presets: dict | None = None) -> list[dict]:
+    """Every (fraction, arm, seed) fine-tune as a job (:mod:`.grid`): the arms of ``opt.arms``, the unlabelled ones,
+    then the user's (``arm_values``)."""
+    task, jobs = get_task(opt.task), []
+    arm_values, presets = arm_values or {}, presets or {}
+    inits = [ARMS[a] for a in opt.arms] + [i for i in checkpoints if parse_unlabelled(i)] + list(arm_values)
+    # scratch and the backbone_init arms get the encoder of the user's checkpoints (one, checked), else the preset's
+    encoder = next((v for n, v in arm_values.items() if checkpoints.get(n)), {})
+    preset = opt.pretrain_preset if not presets else next(iter(presets.values()))
+    fp, eval_split = read_index(shards).fingerprint, eval_split_of(opt, shards)
     for frac in opt.fractions:
-        for init in inits:
+        for init in dict.fromkeys(inits):
             for seed in opt.seeds:
                 tag = f"{task.tag}_{frac:g}_{init}_s{seed}"
-                rd = out / f"finetune{opt.suffix}" / tag
-                cfg = make_config("cpu-tiny", [*DEMO_RECIPE, *opt.finetune_overrides], values={
-                    "task": opt.task, "init": str(checkpoints.get(init, "scratch")), "subset": frac, "seed": seed,
-                    "train_split": "train", "preview_every": 0, "log_every": 20, **schedule_values(opt)})
-                runs.append({"fraction": frac, "init": init, "seed": seed,
-                             **cached_json(out / f"finetune{opt.suffix}" / f"{tag}.json",
-                                           lambda cfg=cfg, rd=rd: finetune_one(opt, shards, rd, cfg, stage))})
-    return runs
+                ck = str(checkpoints.get(init, ""))
+                cfg = finetune_config(opt, init, ck, frac, seed, arm_values.get(init, {}), encoder, preset)
+                made = {**cfg.to_dict(), "init": file_key(ck) if ck else "scratch"}
+                if cfg.backbone_init:
+                    made["backbone_init"] = file_key(cfg.backbone_init)
+                jobs.append({"task": opt.task, "shards": str(shards), "folder": str(out / f"finetune{opt.suffix}" / tag),
+                             "json": str(out / f"finetune{opt.suffix}" / f"{tag}.json"), "config": cfg.to_dict(),
+                             "converge": opt.converge, "eval_split": eval_split, "fraction": frac, "init": init,
+                             "seed": seed, "key": key_of(config=made, data=fp, eval_split=eval_split)})
+    return jobs
 
 
-def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
-    stage = stage or (lambda s: logger.info("%s", s))
+def prepare(opt: ExperimentOptions, stage) -> dict:
+    """Everything before the fine-tunes (data, pre-trainings, depth), and the fine-tune jobs: {"shards", "jobs",
+    "depth", "unlabelled", "timing", "arm_sources"}."""
     check_options(opt)
     out = Path(opt.out)
     t0 = time.time()
-    shards = prepare_world(opt, out, stage)
+    shards = Path(opt.shards) if opt.shards else prepare_world(opt, out, stage)
+    if opt.shards:
+        check_user_shards(opt)
     timing = {"data_s": time.time() - t0}
     t0 = time.time()
     checkpoints, depth = pretrain_arms(opt, out, shards, stage)
@@ -159,14 +225,68 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     checkpoints.update(unlabelled_checkpoints)
     if untrained is not None:
         depth.setdefault("untrained", untrained)
+    mine, values, presets = user_arms(opt, out, stage)
+    checkpoints.update({n: c for n, c in mine.items() if c})
     timing["pretrain_s"] = time.time() - t0
-    t0 = time.time()
-    runs = finetune_runs(opt, out, shards, checkpoints, stage)
-    timing["finetune_s"] = time.time() - t0
-    res = {"options": asdict(opt), "machine": machine_description(), "timing_s": timing, "depth": {
-        k: v["depth_lidar"]["metric"]["abs_rel"] for k, v in depth.items()}, "runs": runs}
-    if unlabelled:
-        res["unlabelled"] = unlabelled
+    return {"shards": shards, "jobs": finetune_jobs(opt, out, shards, checkpoints, values, presets), "depth": depth,
+            "unlabelled": unlabelled, "timing": timing,
+            "arm_sources": {n: src for n, src in opt.arm_specs} | ({PRETRAIN_ARM: str(mine[PRETRAIN_ARM])}
+                                                                   if PRETRAIN_ARM in mine else {})}
+
+
+def eval_split_of(opt: ExperimentOptions, shards) -> str:
+    """The split the fine-tunes are scored on: ``eval_split``, else the shards' val split (ValueError without one)."""
+    from visionpad.shards.splits import default_splits
+
+    split = opt.eval_split or default_splits(str(shards))[1]
+    if not split:
+        raise ValueError(f"{opt.shards or shards}: no val split in these shards' version or splits.json: pass "
+                         "--eval-split")
+    return split
+
+
+def check_user_shards(opt: ExperimentOptions) -> None:
+    """A user's shard folder: readable, its splits known, the labels the task needs present (one line otherwise)."""
+    from visionpad.shards.splits import resolve_split, resolve_train_split
+
+    idx = read_index(opt.shards)
+    names = {n for sh in idx.shards for n in sh.scene_names}
+    try:
+        train = resolve_train_split(opt.train_split, opt.shards)
+    except ValueError as e:
+        raise ValueError(f"--train-split: {e}") from None
+    for what, split in (("--train-split", train), ("--eval-split", eval_split_of(opt, opt.shards))):
+        if split is None or split == "all":
+            continue
+        try:
+            want = resolve_split(split, idx.source.local_dataroot(), idx.source.version, idx.source.splits)
+        except (KeyError, ValueError) as e:
+            raise ValueError(f"{opt.shards}: {what} {split!r}: {e}") from None
+        if want is not None and not (set(want) & names):
+            raise ValueError(f"{opt.shards}: {what} {split!r} names none of the shards' {len(names)} scenes")
+    if opt.task == "occupancy" and idx.occupancy is None:
+        raise ValueError(f"{opt.shards}: no occupancy labels in these shards (prep with --occ-root): --task occupancy "
+                         "needs them")
+    if opt.task == "map" and idx.map is None:
+        raise ValueError(f"{opt.shards}: no map layers in these shards (a dataroot with maps/expansion): --task map "
+                         "needs them")
+
+
+def gather(opt: ExperimentOptions, prepared: dict, runs: list[dict]) -> dict:
+    """The results, their figures and OUT/report*.md from the finished runs."""
+    out = Path(opt.out)
+    res = {"options": asdict(opt), "machine": machine_description(), "timing_s": prepared["timing"],
+           "depth": {k: v["depth_lidar"]["metric"]["abs_rel"] for k, v in prepared["depth"].items()},
+           "runs": [{"fraction": j["fraction"], "init": j["init"], "seed": j["seed"], **r}
+                    for j, r in zip(prepared["jobs"], runs)]}
+    if opt.shards:
+        idx = read_index(opt.shards)
+        res["data"] = {"shards": redact(opt.shards), "fingerprint": idx.fingerprint, "version": idx.source.version,
+                       "eval_split": eval_split_of(opt, opt.shards),
+                       "scenes": sum(len(sh.scenes) for sh in idx.shards), "keyframes": idx.num_keyframes,
+                       "arms": prepared["arm_sources"]}
+    if prepared["unlabelled"]:
+        res["unlabelled"] = prepared["unlabelled"]
     if "gs" not in opt.arms:  # the report's depth line names the Gaussian arm's figures
         res["depth"].setdefault("pretrained", float("nan"))
         res["depth"].setdefault("untrained", float("nan"))
@@ -175,7 +295,35 @@ def run_experiment(opt: ExperimentOptions, stage=None) -> dict:
     plot(res, out / png)
     if opt.converge:
         plot_curves(res, out / "validation_curves.png")
-    if unlabelled:
+    if prepared["unlabelled"]:
         plot_unlabelled(res, out / f"{get_task(opt.task).headline[0].lower()}_vs_pretrain_scenes{opt.suffix}.png")
     write_report(res, out / f"report{opt.suffix}.md", png)
     return res
+
+
+def run_experiment(opt: ExperimentOptions, stage=None, executor: str = "local", ray_address: str | None = None,
+                   ray_cpus: float = 1.0, ray_gpus: float = 0.0) -> dict:
+    """Prepare, run every fine-tune not yet done (``executor``: local | ray, :mod:`.grid`), gather the report."""
+    stage = stage or (lambda s: logger.info("%s", s))
+    prepared = prepare(opt, stage)
+    t0 = time.time()
+    if executor == "ray":
+        runs = run_ray(prepared["jobs"], ray_address, ray_cpus, ray_gpus, stage)
+    elif executor == "local":
+        runs = run_local(prepared["jobs"], stage)
+    else:
+        raise ValueError(f"executor must be local or ray, got {executor!r}")
+    prepared["timing"]["finetune_s"] = time.time() - t0
+    return gather(opt, prepared, runs)
+
+
+def gather_finished(opt: ExperimentOptions, stage=None) -> dict:
+    """``--gather``: the report from the finished result JSONs of a planned grid; ValueError naming the missing."""
+    prepared = prepare(opt, stage or (lambda s: logger.info("%s", s)))
+    runs = [done(j) for j in prepared["jobs"]]
+    missing = [Path(j["folder"]).name for j, r in zip(prepared["jobs"], runs) if r is None]
+    if missing:
+        raise ValueError(f"{len(missing)} of {len(runs)} runs are not finished (first {missing[0]}): run their plan "
+                         "lines, then --gather")
+    prepared["timing"]["finetune_s"] = float("nan")
+    return gather(opt, prepared, runs)

@@ -6,6 +6,7 @@ import numpy as np
 
 from ..tasks import get_task
 from .options import arm_label, arm_order
+from .paired import CONFIDENCE, frames_too_few, paired_difference, verdict
 
 
 def task_of(res: dict) -> str:
@@ -41,33 +42,54 @@ def table(res: dict, key: str | None = None) -> list[str]:
     return lines
 
 
-def _verdict(a: str, b: str, d: float, separable: bool, seeds: int) -> str:
-    if seeds < 2:
-        return "one seed: no verdict"
-    if not separable:
-        return "no separable difference"
-    if b == "scratch":
-        return "helps" if d > 0 else "hurts"
-    return f"{a if d > 0 else b} is better".replace("pretrained", "gs")
+def comparisons(res: dict) -> list[tuple[str, str]]:
+    """(arm, base) pairs judged: every pre-trained arm against scratch, then gs against volume (the paper's
+    comparison of renderers)."""
+    inits = sorted({r["init"] for r in res["runs"]}, key=arm_order)
+    pairs = [(i, "scratch") for i in inits if i != "scratch"] if "scratch" in inits else []
+    return pairs + ([("pretrained", "volume")] if {"pretrained", "volume"} <= set(inits) else [])
 
 
-def verdicts(res: dict, key: str | None = None, metric: str | None = None) -> list[str]:
-    """Per fraction and pre-trained arm: does pre-training help, i.e. is the arm's mean ``metric`` above scratch's
-    by more than the two standard deviations added (non-overlapping +-1 std intervals)? With both pre-trained arms,
-    the same test between them (the paper's comparison of renderers)."""
+def paired_line(res: dict, key: str, metric: str, frac: float, a: str, b: str, cache: dict) -> str | None:
+    """One comparison's sentence: both means, the paired difference, its interval and what it rests on, the verdict
+    (:mod:`.paired`), and a warning when the val frames alone cannot separate the arms' spread."""
     s = summarise(res, key)
-    metric = metric or get_task(task_of(res)).headline[0]
+    p, c = s.get((frac, a)), s.get((frac, b))
+    if not p or not c or metric not in p or metric not in c:
+        return None
+    d = paired_difference(res, key, metric, frac, a, b, cache=cache)
+    if d is None:
+        return None
+    if b == "scratch":
+        word = verdict(d)
+    else:
+        name = lambda i: arm_label(i).split(" (")[0]
+        word = verdict(d, f"{name(a)} is better", f"{name(b)} is better")
+    rests = (f"{d['frames']} val frames and {d['seeds']} seeds" if d["by"] == "frames and seeds" else
+             f"{d['seeds']} seeds (not re-scored by frame)")
+    line = (f"- {frac:g} of the labels: {arm_label(a)} {p[metric][0]:.4f} vs {arm_label(b)} {c[metric][0]:.4f} "
+            f"{metric}; paired difference {d['diff']:+.4f}, {CONFIDENCE:.0%} interval [{d['low']:+.4f}, "
+            f"{d['high']:+.4f}] over {rests} -> **{word}**")
+    if frames_too_few(d, p[metric][1] + c[metric][1]):
+        line += (f" (warning: the {d['frames']} val frames alone give [{d['frames_low']:+.4f}, "
+                 f"{d['frames_high']:+.4f}], wider than the seeds' spread: too few to separate the arms)")
+    return line
+
+
+def verdicts(res: dict, key: str | None = None, metric: str | None = None, cache: dict | None = None) -> list[str]:
+    """Per fraction and comparison (:func:`comparisons`): the paired difference of ``metric`` for the same seed
+    and label subset with its bootstrap interval over val frames and seeds, and the verdict it gives
+    (:mod:`.paired`); ``cache``: the re-scored draws, shared by the calls of one report."""
+    task = get_task(task_of(res))
+    key = key or task.result_keys[0][0]
+    metric = metric or task.headline[0]
+    cache = {} if cache is None else cache
     lines = []
-    for frac in sorted({f for f, _ in s}):
-        for a, b in (("pretrained", "scratch"), ("volume", "scratch"), ("pretrained", "volume")):
-            p, c = s.get((frac, a)), s.get((frac, b))
-            if not p or not c or metric not in p or metric not in c:
-                continue
-            d = p[metric][0] - c[metric][0]
-            word = _verdict(a, b, d, abs(d) > p[metric][1] + c[metric][1], min(p[metric][2], c[metric][2]))
-            lines.append(f"- {frac:g} of the labels: {arm_label(a)} {p[metric][0]:.4f} vs {arm_label(b)} "
-                         f"{c[metric][0]:.4f} {metric} (difference {d:+.4f}; std {p[metric][1]:.4f} / "
-                         f"{c[metric][1]:.4f}) -> **{word}**")
+    for frac in sorted({r["fraction"] for r in res["runs"]}):
+        for a, b in comparisons(res):
+            line = paired_line(res, key, metric, frac, a, b, cache)
+            if line:
+                lines.append(line)
     return lines
 
 

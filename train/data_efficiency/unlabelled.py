@@ -18,7 +18,7 @@ import shutil
 import time
 from pathlib import Path
 
-from visionpad.io_utils import atomic_write_json, cached_json
+from visionpad.io_utils import atomic_write_json
 from visionpad.shards.index import INDEX_NAME, read_index
 from visionpad.synth import SynthOptions, generate, world_matches
 from visionpad.synth.writer import scene_names
@@ -99,7 +99,8 @@ def prepare_unlabelled_world(opt: ExperimentOptions, out: Path, labelled_root: P
     sopt = world_options(opt, root, scenes)
     rec = json.loads(rec_path.read_text()) if rec_path.exists() else {}
     if not world_matches(root, sopt):
-        stale = [p for p in (shards, rec_path, *(out / "pretrain_unlabelled").glob(f"{scenes}-*")) if p.exists()]
+        stale = [p for p in (shards, rec_path, *(out / "pretrain_unlabelled").glob(f"{scenes}-*"),
+                             *(out / "pretrain_unlabelled").glob(f"depth_{scenes}-*.json")) if p.exists()]
         for p in stale:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
         stage(f"synth: pre-training world of {scenes} scenes (scenes {opt.scenes}..{opt.scenes + scenes - 1} of the "
@@ -137,8 +138,8 @@ def pretrain_losses(metrics: Path) -> dict:
 def unlabelled_arms(opt: ExperimentOptions, out: Path, labelled_root: Path, labelled_shards: Path, pretrain,
                     evaluate, stage) -> tuple[dict, list]:
     """({init name: last.pt}, [record of each pre-training run]) of every unlabelled pre-training. ``pretrain(
-    shards, folder, steps, what)`` trains one (kept when finished); ``evaluate(checkpoint)`` scores its rendered
-    depth on the labelled world's val scenes."""
+    shards, folder, steps, what)`` trains one (kept when finished); ``evaluate(checkpoint, path)`` scores its
+    rendered depth on the labelled world's val scenes (kept at ``path``)."""
     checkpoints, records = {}, []
     worlds: dict = {}
     for scenes, steps in pretraining_runs(opt):
@@ -149,9 +150,11 @@ def unlabelled_arms(opt: ExperimentOptions, out: Path, labelled_root: Path, labe
         folder = out / "pretrain_unlabelled" / f"{scenes}-{steps}"
         last = pretrain(shards, folder, steps, f"{scenes} unlabelled scenes")
         checkpoints[name] = last
-        depth = cached_json(folder.parent / f"depth_{scenes}-{steps}.json", lambda c=last: evaluate(c))
+        depth = evaluate(last, folder.parent / f"depth_{scenes}-{steps}.json")
+        ck = load_checkpoint(last)
         records.append({"init": name, "scenes": scenes, "steps": steps, "world": world,
-                        "pretrain_s": float(load_checkpoint(last).get("elapsed_s", float("nan"))),
+                        "pretrain_s": float(ck.get("elapsed_s", float("nan"))),
+                        "pretrain_cpu_s": float(ck.get("cpu_s", float("nan"))),
                         "losses": pretrain_losses(folder / "metrics.jsonl"),
                         "depth_abs_rel": depth["depth_lidar"]["metric"]["abs_rel"],
                         "size_axis": scenes in opt.pretrain_scenes and steps == budget_steps(opt, scenes),

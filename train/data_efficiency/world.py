@@ -5,12 +5,16 @@ is written again, and everything derived from it removed."""
 from __future__ import annotations
 
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
-from visionpad.shards.index import INDEX_NAME, read_index
+from visionpad.io_utils import atomic_write_bytes
+from visionpad.shards.index import INDEX_NAME
 from visionpad.synth import SynthOptions, generate, world_matches
+from visionpad.synth.gt import readme_path
 
 from ...prep import PrepOptions, run_prep
+from .keys import file_key, key_of
 from .options import ExperimentOptions
 
 
@@ -22,7 +26,7 @@ def prepare_world(opt: ExperimentOptions, out: Path, stage) -> Path:
                         width=opt.width, height=opt.height, seed=opt.world_seed, supersample=1, all_classes=True,
                         occ_voxel=1.0, occ3d=occupancy, workers=opt.workers)
     if not world_matches(root, sopt):
-        stale = sorted({p for p in (shards, out / "pretrain", out / "finetune", *out.glob("pretrain_*"),
+        stale = sorted({p for p in (shards, out / "pretrain", *out.glob("finetune*"), *out.glob("pretrain_*"),
                                     *out.glob("depth_*.json")) if p.exists()})
         if stale:  # everything after the world is derived from it: a new world starts them again
             stage(f"the world of {out} is rebuilt (other options or toolkit): removing what was derived from the "
@@ -32,8 +36,21 @@ def prepare_world(opt: ExperimentOptions, out: Path, stage) -> Path:
         stage(f"synth: {opt.scenes} scenes x {opt.seconds} s, all detection classes, v1.0-trainval"
               + (", Occ3D labels" if occupancy else ""))
         generate(sopt)
-    if not (shards / INDEX_NAME).exists() or (occupancy and read_index(shards).occupancy is None):
+    popt = PrepOptions(dataroot=str(root), version="v1.0-trainval", out=str(shards), workers=opt.workers,
+                       shard_size_mb=8.0, occ_root=str(root / "gts") if occupancy else None)
+    # the shards are keyed by the world they were made from and the prep (its options and the code version)
+    made, key = out / "data" / "shards.made_by", key_of(world=file_key(readme_path(root)), prep=shard_options(popt))
+    if shards.exists() and (not made.exists() or made.read_text() != key):
+        stage(f"{shards}: made from another world or by other code: prepared again")
+        shutil.rmtree(shards)
+    if not (shards / INDEX_NAME).exists():
         stage("prep")
-        run_prep(PrepOptions(dataroot=str(root), version="v1.0-trainval", out=str(shards), workers=opt.workers,
-                             shard_size_mb=8.0, occ_root=str(root / "gts") if occupancy else None))
+        run_prep(popt)
+        atomic_write_bytes(made, key.encode())
     return shards
+
+
+def shard_options(popt: PrepOptions) -> dict:
+    """The prep options that change a shard's bytes (not where it is written, nor how many workers)."""
+    where = ("out", "workers", "dataroot", "occ_root", "staging", "executor", "ray_address")
+    return {k: v for k, v in asdict(popt).items() if k not in where} | {"occupancy": popt.occ_root is not None}

@@ -130,3 +130,15 @@ class FinetuneTask(Task):
     def table_columns(view: dict) -> dict:
         """The report's columns of one run's result view {column: value}."""
         raise NotImplementedError
+
+    @staticmethod
+    def frames_of(view: dict) -> int:
+        """How many scored key frames a result view's ``frame_records`` hold (0: none kept)."""
+        return 0
+
+    @staticmethod
+    def resampled(view: dict, weights) -> dict:
+        """{headline metric: value} of a result view re-scored with its key frames drawn ``weights`` [F] times
+        (integers; the experiment's bootstrap over val frames); a headline metric missing here is bootstrapped over
+        seeds alone."""
+        return {}

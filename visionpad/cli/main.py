@@ -7,6 +7,7 @@ import importlib
 import logging
 import sys
 
+from visionpad.cli import INVOCATION
 from visionpad.train.tasks import finetune_task_names
 
 _DOWNSTREAM = ", ".join(finetune_task_names())  # the registry's names: listing them imports no task
@@ -100,6 +101,7 @@ def parse(argv: list[str]) -> tuple[argparse.ArgumentParser, argparse.Namespace]
     top = parser.parse_args(argv[:i])  # the options before the subcommand: -v
     args = sub.parse_intermixed_args(argv[i + 1:])
     args.verbose, args.command = top.verbose, command
+    INVOCATION["argv"] = argv[i + 1:]  # the subcommand's own words, as given (data-efficiency --plan repeats them)
     return parser, args
 
 

@@ -18,11 +18,11 @@ def positive_int(text: str) -> int:
     return v
 
 
-def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper") -> None:
+def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper", preset_default: str | None = "cpu-tiny") -> None:
     """--shards, --out, --preset, --max-steps, --resume, --overwrite, --threads and key=value overrides."""
     p.add_argument("--shards", required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--preset", default="cpu-tiny", help=preset_help)
+    p.add_argument("--preset", default=preset_default, help=preset_help)
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after N optimizer steps (default: epochs decide)")
     p.add_argument("--resume", action="store_true",
                    help="continue OUT/checkpoints/last.pt exactly (on any number of ranks that divides the global "

@@ -53,16 +53,26 @@ def scores(hist: np.ndarray) -> dict:
     }
 
 
+def weighted_scores(frames: list, weights: np.ndarray) -> dict:
+    """:func:`scores` of the frames' confusion matrices (``frame_records``) summed with integer ``weights`` [F] (how
+    often each frame is drawn: the data-efficiency experiment's bootstrap over val frames)."""
+    hist = np.tensordot(np.asarray(weights, np.int64), np.asarray(frames, np.int64), axes=1)
+    return scores(hist)
+
+
 class OccupancyMetric:
-    """Accumulates the confusion matrix frame by frame."""
+    """Accumulates the confusion matrix frame by frame, and keeps each frame's (``frame_records``)."""
 
     def __init__(self):
         self.hist = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
         self.frames = 0
+        self.per_frame: list = []
 
     def add(self, gt: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> None:
-        self.hist += confusion(gt, pred, mask)
+        c = confusion(gt, pred, mask)
+        self.hist += c
+        self.per_frame.append(c.tolist())
         self.frames += 1
 
     def result(self) -> dict:
-        return {"frames": self.frames, **scores(self.hist)}
+        return {"frames": self.frames, **scores(self.hist), "frame_records": self.per_frame}

@@ -15,6 +15,7 @@ import numpy as np
 
 from visionpad.detection.class_map import read_class_map
 from visionpad.detection.classes import DETECTION_CLASSES
+from visionpad.detection.frame_ap import frame_records
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
 from visionpad.shards.splits import SPLITS_OF_VERSION, registered_parent, resolve_split
@@ -192,12 +193,14 @@ def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_rang
     for b in ev.gt_boxes.all:
         counts[b.detection_name] += 1
     n_pred = len(ev.pred_boxes.all)
+    # the devkit's matching per frame: the data-efficiency experiment's bootstrap over val frames re-scores mAP
+    frames = frame_records(ev.gt_boxes, ev.pred_boxes, list(dc.class_names), list(dc.dist_ths))
     return {"nds": summary["nd_score"], "map": summary["mean_ap"],
             "tp_errors": {k: summary["tp_errors"][k] for k in TP_METRICS},
             "ap_per_class": summary["mean_dist_aps"], "tp_errors_per_class": summary["label_tp_errors"],
             "gt_boxes_per_class": counts,
             "classes_present": [c for c in DETECTION_CLASSES if counts[c]], "predictions_scored": n_pred,
-            "class_range_m": dc.class_range}
+            "class_range_m": dc.class_range, "frame_records": frames}
 
 
 def empty_metrics() -> dict:

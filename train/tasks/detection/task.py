@@ -76,6 +76,17 @@ class DetectionTask(FinetuneTask):
                 "val_nds": r["official"]["nds"], "val_map": r["official"]["map"]}
 
     @staticmethod
+    def frames_of(m):
+        return len(m.get("frame_records", {}).get("tokens", []))
+
+    @staticmethod
+    def resampled(m, weights):
+        """mAP re-scored (``visionpad.detection.frame_ap``); NDS's TP errors are not, so it is bootstrapped over seeds."""
+        from visionpad.detection.frame_ap import weighted_map
+
+        return {"mAP": weighted_map(m["frame_records"], weights)} if "frame_records" in m else {}
+
+    @staticmethod
     def table_columns(m):
         return {"NDS": m["nds"], "mAP": m["map"], **{name: m["tp_errors"][k] for name, k in TP_COLUMNS
                                                     if k in m["tp_errors"]}}

@@ -66,6 +66,20 @@ class MapTask(FinetuneTask):
                 "val_miou": r["whole_canvas"]["bevfusion"]["miou"]}
 
     @staticmethod
+    def frames_of(m):
+        return len(m["bevfusion"].get("frame_records", []))
+
+    @staticmethod
+    def resampled(m, weights):
+        from visionpad.map.metrics import BevfusionIoU, UniadIoU
+
+        b, u = m["bevfusion"], m["uniad"]
+        if "frame_records" not in b or "frame_records" not in u:
+            return {}
+        return {"mIoU": BevfusionIoU().weighted(b["frame_records"], weights)["miou"],
+                "lanes_IoU": UniadIoU().weighted(u["frame_records"], weights)["iou"]["lanes"]}
+
+    @staticmethod
     def table_columns(m):
         b, u = m["bevfusion"], m["uniad"]["iou"]
         return {"mIoU": b["miou"], "lanes_IoU": u["lanes"], "drivable_IoU_uniad": u["drivable"],

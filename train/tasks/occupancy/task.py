@@ -97,6 +97,19 @@ class OccupancyTask(FinetuneTask):
                 "val_geometry_iou_grid": r["model_grid"]["geometry_iou"]}
 
     @staticmethod
+    def frames_of(m):
+        return len(m.get("frame_records", []))
+
+    @staticmethod
+    def resampled(m, weights):
+        from visionpad.occupancy.metrics import weighted_scores
+
+        if "frame_records" not in m:
+            return {}
+        s = weighted_scores(m["frame_records"], weights)
+        return {"mIoU": s["miou"], "IoU_geo": s["geometry_iou"]}
+
+    @staticmethod
     def table_columns(m):
         return {"mIoU": m["miou"], "IoU_geo": m["geometry_iou"], "IoU_free": m["free_iou"]}
 
