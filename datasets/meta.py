@@ -35,6 +35,9 @@ from . import sampling
 logger = logging.getLogger(__name__)
 META_VERSION = 1   # of the cached layout below; a new version is a new folder (old ones are simply unused)
 NAME_COLUMNS = ("token", "scene_token", "scene_name", "sample_token", "channel")
+# links to the same camera's neighbours: a name, or "" at a scene's ends (an unchecked one would become a
+# fixed-width array of rows x its length when the links are resolved)
+LINK_COLUMNS = ("prev_token", "next_token")
 META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
                 "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
 
@@ -77,9 +80,9 @@ ARRAYS = [f.name for f in fields(CameraMeta) if f.name != "folder"]
 def check_names(t: pa.Table, where: str) -> None:
     """ShardError unless every value of the name columns is a safe name (``safe_paths.NAME_PATTERN``): tokens,
     channels and scene names become file names of renders, pictures and caches."""
-    for c in NAME_COLUMNS:
+    for c in (*NAME_COLUMNS, *LINK_COLUMNS):
         col = t.column(c)
-        ok = pc.match_substring_regex(col, f"^{NAME_PATTERN}$")
+        ok = pc.match_substring_regex(col, f"^{NAME_PATTERN}$" if c in NAME_COLUMNS else f"^({NAME_PATTERN})?$")
         if not pc.all(ok).as_py():
             bad = col.filter(pc.invert(ok))[0].as_py()
             raise ShardError(f"{where}: column {c}: {bad!r:.80} is not a name of letters, digits, '.', '_' and '-' "

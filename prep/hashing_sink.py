@@ -142,9 +142,15 @@ def will_need(paths) -> None:
             os.close(fd)
 
 
-def open_for_read(path: Path):
+def open_for_read(path: Path, files, kind: str):
+    """(unbuffered file, size) of a source file of the dataroot ``files`` (``visionpad.safe_files.SourceFiles``:
+    inside its root, a regular file, at most its kind's bytes); PrepError naming the file otherwise."""
+    from visionpad.safe_files import UnsafeFile
+
     try:
-        return open(path, "rb", buffering=0)
+        return files.open(path, kind)
+    except UnsafeFile as e:
+        raise PrepError(str(e)) from None
     except OSError as e:
         raise PrepError(f"{path}: cannot open it ({e.strerror or e}); it passed the preflight, so it changed "
                         "during the run") from e
@@ -166,14 +172,15 @@ class Arena:
             self.buf = bigger
         return memoryview(self.buf)[self.offsets[-1]:end]
 
-    def read_files(self, paths: list, pool: ThreadPoolExecutor) -> None:
+    def read_files(self, paths: list, pool: ThreadPoolExecutor, opener) -> None:
         """Append the files' bytes (``None``: an empty value), read straight into the arena,
-        several files at once: a cold disk serves concurrent reads much faster than one by one."""
+        several files at once: a cold disk serves concurrent reads much faster than one by one.
+        ``opener(path)``: (file, size), the size checked before anything is allocated (:func:`open_for_read`)."""
         files = []
         try:
             for p in paths:
-                f = None if p is None else open_for_read(p)
-                files.append((p, f, 0 if f is None else os.fstat(f.fileno()).st_size))
+                f, n = (None, 0) if p is None else opener(p)
+                files.append((p, f, n))
             start = self.offsets[-1]
             self._reserve(sum(n for _, _, n in files)).release()
             slots = []

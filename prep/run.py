@@ -50,6 +50,7 @@ class PrepOptions:
     executor: str = "local"                     # local (this machine's process pool, --workers) | ray (Ray tasks)
     ray_address: str | None = None              # executor=ray: the cluster to join (None: RAY_ADDRESS, else a local one)
     cameras: tuple | None = None                # camera channels taken (None: every camera sensor of the tables)
+    follow_links: bool = False                  # follow symbolic links out of the dataroot (its folders on other disks)
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -301,7 +302,8 @@ def _jobs(opt: PrepOptions, survey: _Survey, groups: list, out: Path, dataroot: 
             continue
         del scenes_json  # the job carries the pickled records: the driver holds ~1 KB an image while it waits
         yield {"name": name, "out": str(out), "dataroot": str(dataroot), "scenes": pickled, "spec": spec,
-               "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps}
+               "image_size": opt.image_size, "check_decode": opt.check_decode, "maps": group_maps,
+               "follow_links": opt.follow_links, "occ_root": str(resolve_occ_root(opt.occ_root)) if opt.occ_root else ""}
 
 
 def worker_pool(opt: PrepOptions) -> ProcessPoolExecutor | None:
@@ -352,7 +354,7 @@ def _write_shards(opt: PrepOptions, jobs, n_jobs: int, write, finish, out_local:
 
 
 # PrepOptions that are local paths or how this machine ran: not written into the shards
-LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging")
+LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging", "follow_links")
 # options added later, written only when set: the index of a prep without them stays as it was
 OMITTED_WHEN_NONE = ("cameras",)
 OMITTED_WHEN_DEFAULT = {"shard_max_images": PrepOptions.shard_max_images}

@@ -22,10 +22,12 @@ import numpy as np
 import pyarrow as pa
 
 from visionpad.io_utils import create_tmp, fsync_dir
+from visionpad.safe_files import SourceFiles, UnsafeFile
 from visionpad.shards import schema
 
 from . import jpeg
 from .errors import PrepError
+from . import hashing_sink
 from .hashing_sink import Arena, HashingSink, will_need
 
 ARENAS = 2                    # batches in flight: one written and hashed while the next is read (3 measured no faster)
@@ -49,8 +51,8 @@ class _TableWriter:
     read ahead on a thread while the other's batch is written and hashed. Atomic: temp file,
     fsync, rename, directory fsync."""
 
-    def __init__(self, path: Path, sch: pa.Schema, blob: str):
-        self.path, self.sch = path, sch
+    def __init__(self, path: Path, sch: pa.Schema, blob: str, opener):
+        self.path, self.sch, self.opener = path, sch, opener
         self.blob_idx = sch.get_field_index(blob)
         self.meta_sch = sch.remove(self.blob_idx)
         self.arenas = _process_arenas()
@@ -64,7 +66,7 @@ class _TableWriter:
     def _read_into(self, k: int, paths: list, pool: ThreadPoolExecutor) -> None:
         self.sink.wait_for(self.marks[k])  # the arena's previous batch is hashed: it may be overwritten
         self.arenas[k].clear()
-        self.arenas[k].read_files(paths, pool)
+        self.arenas[k].read_files(paths, pool, self.opener)
 
     def write_batches(self, batches, process) -> None:
         """``batches``: lists of (row, path or None). ``process(arena, batch)`` returns the meta rows
@@ -118,8 +120,8 @@ class _TableWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def _write_table(path: Path, sch: pa.Schema, blob: str, batches: list, process) -> dict:
-    tw = _TableWriter(path, sch, blob)
+def _write_table(path: Path, sch: pa.Schema, blob: str, batches: list, process, opener) -> dict:
+    tw = _TableWriter(path, sch, blob, opener)
     try:
         tw.write_batches(batches, process)
         return tw.close()
@@ -170,19 +172,24 @@ def _write_cams(path: Path, root: Path, job: dict, rejected: list) -> dict:
         return rows, blob
 
     recs = [(rec, root / rec["filename"]) for sc in job["scenes"] for rec in sc["cams"]]
-    return _write_table(path, schema.CAM_SCHEMA, "jpeg", _chunks(recs, schema.CAM_BATCH_ROWS), process)
+    files = SourceFiles(root, job.get("follow_links", False))
+    return _write_table(path, schema.CAM_SCHEMA, "jpeg", _chunks(recs, schema.CAM_BATCH_ROWS), process,
+                        lambda p: hashing_sink.open_for_read(p, files, "camera image"))
 
 
-def _occupancy(kf: dict) -> tuple[bytes, list]:
+def _occupancy(kf: dict, occ_files) -> tuple[bytes, list]:
     """(labels.npz bytes as stored, camera-visible voxels per label) of a key frame, checked by the reader
-    that training uses; (b"", []) when the key frame has no labels."""
+    that training uses; (b"", []) when the key frame has no labels. ``occ_files``: the Occ3D folder's
+    ``SourceFiles`` (the file inside it, regular, its size checked before it is read)."""
     from visionpad.occupancy.labels import OccLabelError, class_counts, decode_labels
 
     if not kf.get("occ_file"):
         return b"", []
     try:
-        data = Path(kf["occ_file"]).read_bytes()
+        data = occ_files.read_bytes(kf["occ_file"], "occupancy labels")
         return data, class_counts(decode_labels(data, kf["occ_file"])).tolist()
+    except UnsafeFile as e:
+        raise PrepError(str(e)) from None
     except OSError as e:
         raise PrepError(f"{kf['occ_file']}: cannot read ({e.strerror})") from None
     except OccLabelError as e:
@@ -216,7 +223,7 @@ def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
                 raise PrepError(f"{kf['lidar_filename']}: {n} bytes is not a multiple of 5 float32 "
                                 "(x, y, z, intensity, ring)")
             row["num_points"] = n // 20
-            row["occ_labels"], row["occ_class_counts"] = _occupancy(kf)
+            row["occ_labels"], row["occ_class_counts"] = _occupancy(kf, occ_files)
             labelled[0] += bool(row["occ_labels"])
             row["map_location"], row["map_T_global_ref"], row["map_elements"] = _map(kf, job)
             mapped[0] += bool(row["map_location"])
@@ -225,7 +232,10 @@ def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
 
     kfs = [(kf, root / kf["lidar_filename"] if kf["lidar_filename"] else None)
            for sc in job["scenes"] for kf in sc["keyframes"]]
-    rec = _write_table(path, schema.KEYFRAME_SCHEMA, "points", _chunks(kfs, schema.KEYFRAME_BATCH_ROWS), process)
+    files = SourceFiles(root, job.get("follow_links", False))
+    occ_files = SourceFiles(job.get("occ_root") or root, job.get("follow_links", False))
+    rec = _write_table(path, schema.KEYFRAME_SCHEMA, "points", _chunks(kfs, schema.KEYFRAME_BATCH_ROWS), process,
+                       lambda p: hashing_sink.open_for_read(p, files, "lidar sweep"))
     return rec, labelled[0], mapped[0]
 
 

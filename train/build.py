@@ -10,6 +10,7 @@ from visionpad.losses.pretrain import PretrainLossSpec
 from visionpad.model.encoder import EncoderSpec
 from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSpec
 from visionpad.model.volume_pad import FieldSpec, VolumePAD
+from visionpad.safe_paths import redact
 from visionpad.shards.index import read_index
 from visionpad.shards.splits import HOLDOUT, registered_split, resolve_split, resolve_train_split
 
@@ -98,7 +99,7 @@ def holdout_names(cfg: Config, shards: str) -> list[str]:
     names = resolve_split(split, idx.source.local_dataroot(), idx.source.version, idx.source.splits)
     by_token = {t: n for sh in idx.shards for t, n in zip(sh.scenes, sh.scene_names) if names is None or n in names}
     if cfg.holdout_scenes >= len(by_token):
-        raise ConfigError(f"holdout_scenes={cfg.holdout_scenes} leaves no training scene: the train split of {shards} "
+        raise ConfigError(f"holdout_scenes={cfg.holdout_scenes} leaves no training scene: the train split of {redact(shards)} "
                           f"has {len(by_token)}")
     return sorted(by_token[t] for t in holdout_scenes(list(by_token), cfg.holdout_scenes))
 

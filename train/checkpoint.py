@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from visionpad.config import upgrade_dict
-from visionpad.io_utils import atomic_write_bytes
+from visionpad.io_utils import atomic_write_bytes, check_torch_archive
 
 MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 # what rebuilds numpy data in a pickle: the array type, the dtype and the classes of the dtypes the first release
@@ -101,7 +101,16 @@ def save_checkpoint(path: Path, state: dict) -> None:
     atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
 
 
+# the most bytes a checkpoint's archive may unpack to: a paper-preset pre-training checkpoint with its optimizer
+# state is ~1.5 GB
+MAX_CHECKPOINT_BYTES = 8 << 30
+
+
 def _restricted_load(payload: bytes, path: Path):
+    try:
+        check_torch_archive(payload, str(path), MAX_CHECKPOINT_BYTES)
+    except ValueError as e:
+        raise ResumeError(str(e)) from None
     try:
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:

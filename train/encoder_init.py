@@ -77,6 +77,20 @@ def load_encoder(model: torch.nn.Module, checkpoint, cfg: Config) -> list[str]:
     return dropped
 
 
+def check_model_size(cfg: Config, state: dict, checkpoint) -> None:
+    """InitError when the checkpoint's config describes a model with more parameters than its weights hold (a tiny
+    file whose config asks for a huge network): the model is first built on the meta device, which allocates
+    nothing."""
+    from .tasks import fresh_model
+
+    with torch.device("meta"):
+        want = sum(p.numel() for p in fresh_model(cfg).parameters())
+    have = sum(v.numel() for v in state.values() if isinstance(v, torch.Tensor))
+    if want > have:
+        raise InitError(f"{checkpoint}: its config describes a model of {want} parameters, its weights hold {have} "
+                        "values: not a checkpoint of that model")
+
+
 def load_trained(checkpoint, task: str, device="cpu"):
     """(model of ``task`` in eval mode, config) of a checkpoint; InitError for another task's (a pre-training
     checkpoint for ``task="pretrain"``, a fine-tune's for its task)."""
@@ -90,6 +104,7 @@ def load_trained(checkpoint, task: str, device="cpu"):
     check_finite(ck["model"], checkpoint)
     from .tasks import fresh_model
 
+    check_model_size(cfg, ck["model"], checkpoint)
     model = fresh_model(cfg)
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg

@@ -95,7 +95,8 @@ def export_encoder(checkpoint, out) -> dict:
         "versions": {"visionpad": _version("visionpad"), "torch": torch.__version__},
         "weights": {"file": WEIGHTS_NAME, "sha256": sha256_file(weights), "tensors": len(tensors),
                     "parameters": int(sum(t.numel() for t in tensors.values()))},
-        "source_checkpoint": str(checkpoint),
+        # the checkpoint by its bytes and file name: a published card names no folder of the exporting machine
+        "source_checkpoint": {"file": checkpoint.name, "sha256": sha256_file(checkpoint)},
     }
     atomic_write_json(out / CARD_NAME, card)
     atomic_write_bytes(out / CARD_MD_NAME, card_markdown(card).encode())

@@ -47,7 +47,7 @@ from . import build
 from .checkpoint import (ResumeError, check_compatible, check_finite, load_checkpoint, rng_state, save_checkpoint,
                          set_rng_state)
 from .optim import make_optimizer, make_scheduler
-from .run_folder import RunFolder, RunLocked
+from .run_folder import RunFolder, RunLocked, own_subfolder
 from .tensorboard_log import TensorBoardLog
 
 logger = logging.getLogger(__name__)
@@ -464,7 +464,7 @@ class Recipe:
         """Rank 0: the task's validation metrics of the current model (``val_*``); best.pt when it is the best."""
         cfg, task = self.cfg, self.task
         t0 = time.time()
-        vdir = self.folder.root / "validation"
+        vdir = own_subfolder(self.folder.root, "validation")
         model_pt = vdir / "model.pt"  # outside RUN/checkpoints: evaluating it is not an evaluation of the run's files
         save_checkpoint(model_pt, {"model": self.model.state_dict(), "config": cfg.to_dict(), "step": self.step})
         val = task.validator

@@ -28,6 +28,24 @@ class RunLocked(RuntimeError):
     """Another process holds the run folder."""
 
 
+class LinkedFolder(ValueError):
+    """A run folder's own subfolder (or file) is a symbolic link: writing through it would change files elsewhere."""
+
+
+def own_subfolder(root, name: str) -> Path:
+    """RUN/NAME created as a folder of the run (what evaluation, validation and TensorBoard write into), refused
+    when it is a symbolic link: a stranger's run folder may have planted one towards any folder of this machine.
+    Checked after the ``mkdir`` too (``lstat``: a link is never followed here)."""
+    path = Path(root) / name
+    if path.is_symlink():
+        raise LinkedFolder(f"{path}: a symbolic link: a run folder holds its own files; remove the link or evaluate "
+                           "into another --out")
+    path.mkdir(parents=True, exist_ok=True)
+    if path.is_symlink() or not path.is_dir():
+        raise LinkedFolder(f"{path}: not a folder of the run (replaced while it was created): refused")
+    return path
+
+
 class FolderLock:
     """An exclusive ``flock`` on RUN/.lock, held while the run lives. The kernel drops it when the holding process
     ends in any way (kill -9 included), so a lock left by a dead run is simply taken, with a notice naming it; the

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .run_folder import TENSORBOARD_NAME
+from .run_folder import TENSORBOARD_NAME, own_subfolder
 
 logger = logging.getLogger(__name__)
 FOLDER = TENSORBOARD_NAME
@@ -54,7 +54,7 @@ class TensorBoardLog:
             return
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(str(Path(run) / FOLDER), purge_step=purge_step)
+        self.writer = SummaryWriter(str(own_subfolder(run, FOLDER)), purge_step=purge_step)
 
     def config(self, cfg_dict: dict) -> None:
         """The resolved config as hparams (every key; tuples as text) and as one JSON text entry."""

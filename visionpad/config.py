@@ -87,10 +87,17 @@ def _sizes(c, k):
         return "(W, H) positive integers"
 
 
+# the most voxels a grid may have: 100x the paper's 180 x 180 x 5 (a checkpoint's config that asks for more is
+# refused before its volume is allocated)
+MAX_GRID_CELLS = 1 << 24
+
+
 def _grid_dims(c):
-    """(X, Y, Z) positive integers"""
+    """(X, Y, Z) positive integers, at most 16,777,216 voxels (MAX_GRID_CELLS)"""
     if len(c.grid_dims) != 3 or any(int(x) != x or x < 1 for x in c.grid_dims):
         return "(X, Y, Z) positive integers"
+    if c.grid_dims[0] * c.grid_dims[1] * c.grid_dims[2] > MAX_GRID_CELLS:
+        return f"(X, Y, Z) of at most {MAX_GRID_CELLS} voxels"
 
 
 def _grid_bounds(c):
@@ -575,7 +582,8 @@ def upgrade_dict(d: dict) -> dict:
 
 
 def config_from_dict(d: dict) -> Config:
-    """The Config of a saved dict (``upgrade_dict`` first); a missing or unknown key is a ConfigError."""
+    """The Config of a saved dict (``upgrade_dict`` first), every value checked as ``validate`` checks a new one (a
+    checkpoint's config is someone else's file); a missing or unknown key is a ConfigError."""
     d = upgrade_dict(d)
     by_name = {f.name for f in fields(Config)}
     unknown, missing = set(d) - by_name, by_name - set(d)
@@ -583,7 +591,17 @@ def config_from_dict(d: dict) -> Config:
         raise ConfigError("not a config of this toolkit: " + ", ".join(
             x for x in (f"unknown keys {sorted(unknown)}" if unknown else "",
                         f"missing keys {sorted(missing)}" if missing else "") if x))
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    for f in fields(Config):  # types first: a bound cannot be compared with a value of another type
+        try:
+            _typed(f, getattr(cfg, f.name))
+        except ConfigError as e:
+            raise ConfigError(f"saved config: {e}") from None
+    try:
+        validate(cfg)
+    except ConfigError as e:
+        raise ConfigError(f"saved config: {e}") from None
+    return cfg
 
 
 def save_config(cfg: Config, path) -> None:

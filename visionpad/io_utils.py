@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import io
 import json
 import os
 import stat
@@ -163,3 +164,25 @@ def cached_json(path: Path | str, fn):
     if not path.exists():
         atomic_write_json(path, fn())
     return json.loads(path.read_text())
+
+
+def check_torch_archive(payload: bytes, where: str, max_bytes: int) -> None:
+    """ValueError unless a ``torch.save`` file's zip archive holds only stored entries (torch writes no compressed
+    one; a DEFLATE entry would be inflated whole by ``torch.load``, whatever its size on disk) of at most
+    ``max_bytes`` together. A payload that is not a zip (torch's legacy format) is left to ``torch.load``."""
+    import zipfile
+
+    if not payload.startswith(b"PK"):
+        return
+    try:
+        with zipfile.ZipFile(io.BytesIO(payload)) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, ValueError) as e:
+        raise ValueError(f"{where}: not a readable torch archive ({e})") from None
+    packed = [i.filename for i in infos if i.compress_type != zipfile.ZIP_STORED]
+    if packed:
+        raise ValueError(f"{where}: {len(packed)} compressed entr{'y' if len(packed) == 1 else 'ies'} (first "
+                         f"{packed[0]!r:.80}): refused, torch.save writes none and torch.load would inflate it whole")
+    total = sum(i.file_size for i in infos)
+    if total > max_bytes:
+        raise ValueError(f"{where}: its entries hold {total} bytes, more than {max_bytes}: refused")

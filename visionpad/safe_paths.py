@@ -68,3 +68,12 @@ def redact(uri: str) -> str:
     if "@" in netloc:
         netloc = "<redacted>@" + netloc.rsplit("@", 1)[1]
     return urlunsplit((parts.scheme, netloc, parts.path, "<redacted>" if parts.query else "", parts.fragment))
+
+
+_URI = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*://[^\s'\"<>]+")
+
+
+def redact_text(text: str) -> str:
+    """``text`` with every URI in it redacted (:func:`redact`): the one filter of everything the command line prints
+    (its error lines and log lines), so that a credential given in a URI is never shown, whichever message names it."""
+    return _URI.sub(lambda m: redact(m.group(0)), str(text))

@@ -133,7 +133,7 @@ def no_map_root(synth_root, tmp_path_factory):
 
 def test_a_dataroot_without_the_map_is_listed_and_the_map_task_refuses(no_map_root, tmp_path, capsys):
     out = tmp_path / "shards"
-    s = run_prep(PrepOptions(dataroot=str(no_map_root), out=str(out)))
+    s = run_prep(PrepOptions(dataroot=str(no_map_root), out=str(out), follow_links=True))
     idx = read_index(out)
     assert s["map_missing"] == idx.num_keyframes and s["map_keyframes"] == 0
     listed = [json.loads(l) for l in (out / MAP_MISSING_NAME).read_text().splitlines()]
@@ -147,7 +147,7 @@ def test_a_dataroot_without_the_map_is_listed_and_the_map_task_refuses(no_map_ro
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("error: ") and "maps/expansion/" in err[-1] and "no key frame" in err[-1]
     with pytest.raises(PrepError, match=r"--strict: \d+ key frame\(s\) have no map expansion \(missing .*maps/expansion/"):
-        run_prep(PrepOptions(dataroot=str(no_map_root), out=str(tmp_path / "strict"), strict=True))
+        run_prep(PrepOptions(dataroot=str(no_map_root), out=str(tmp_path / "strict"), strict=True, follow_links=True))
 
 
 def test_a_broken_map_file_is_one_line(synth_root, tmp_path):
@@ -160,7 +160,7 @@ def test_a_broken_map_file_is_one_line(synth_root, tmp_path):
     bad = sorted((root / "maps" / "expansion").glob("*.json"))[0]
     bad.write_text('{"version": "1.3", "canvas_edge": [10, 10], "polygon": [')
     with pytest.raises(PrepError) as e:
-        run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "s")))
+        run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "s"), follow_links=True))
     assert str(bad) in str(e.value) and "\n" not in str(e.value)
 
 

@@ -231,8 +231,8 @@ def test_a_split_of_the_dataroots_splits_json_works_in_prep_and_the_dataset_alik
     names = sorted(s["name"] for s in json.loads((root / "v1.0-mini" / "scene.json").read_text()))
     mine = names[1:3]
     (root / "v1.0-mini" / "splits.json").write_text(json.dumps({"my_split": mine}))
-    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "all")))
-    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "mine"), split="my_split"))
+    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "all"), follow_links=True))
+    run_prep(PrepOptions(dataroot=str(root), out=str(tmp_path / "mine"), split="my_split", follow_links=True))
     idx = read_index(tmp_path / "mine")
     assert sorted(n for sh in idx.shards for n in sh.scene_names) == mine
     ds = AdjacentFrameDataset(str(tmp_path / "all"), offsets=(), split="my_split", verify="size")

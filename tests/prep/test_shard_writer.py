@@ -45,10 +45,10 @@ def test_file_vanishing_after_preflight_is_a_clear_error(synth_root, tmp_path, m
     victim = sorted((root / "sweeps" / "CAM_FRONT").glob("*.jpg"))[3]
     real = st.open_for_read
 
-    def open_and_remove(path):
+    def open_and_remove(path, *rule):
         if path == victim:
             victim.unlink()
-        return real(path)
+        return real(path, *rule)
 
     monkeypatch.setattr(st, "open_for_read", open_and_remove)
     out = tmp_path / "s"

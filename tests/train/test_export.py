@@ -41,6 +41,9 @@ def test_export_writes_the_encoder_and_a_card_and_init_loads_it_bit_for_bit(pret
     assert card["training"]["seconds"] > 0 and card["data"]["shards_fingerprint"] == ck["data"]["dataset"]
     assert card["data"]["scene_names"] and card["versions"]["torch"] == torch.__version__
     assert "encoder.safetensors" in (out / "model_card.md").read_text()
+    # the card names the source checkpoint by its bytes, not by a folder of this machine
+    assert card["source_checkpoint"] == {"file": pretrained.name, "sha256": sha256_file(pretrained)}
+    assert str(pretrained.parent) not in (out / "model_card.json").read_text()
     # --init DIR, --init DIR/encoder.safetensors and --init CKPT give the same encoder and the same first loss
     models = {}
     for name, init in (("dir", out), ("file", out / "encoder.safetensors"), ("ckpt", pretrained)):

@@ -17,7 +17,7 @@ from visionpad.shards.splits import default_splits
 from ...datasets import StreamingLoader
 from .. import build
 from ..encoder_init import load_trained
-from ..run_folder import trained_scenes_scored
+from ..run_folder import own_subfolder, trained_scenes_scored
 from ..tensorboard_log import log_evaluation
 
 
@@ -60,7 +60,7 @@ class Scorer:
 def evaluation_split(shards: str, split: str | None) -> str:
     split = split or default_splits(shards)[1]
     if split is None:
-        raise ValueError(f"{shards}: no default evaluation split for this nuScenes version; pass --split")
+        raise ValueError(f"{redact(shards)}: no default evaluation split for this nuScenes version; pass --split")
     return split
 
 
@@ -71,7 +71,8 @@ def run_evaluation(task, checkpoint, shards: str, split: str | None = None, out_
     OUT/metrics.json and OUT/pictures/*.png (OUT defaults to RUN/eval_<task>_<split>)."""
     model, cfg = load_trained(checkpoint, task.name, "cpu")
     split = evaluation_split(shards, split)
-    out_dir = Path(out_dir or Path(checkpoint).resolve().parent.parent / f"eval_{task.name}_{split}")
+    out_dir = Path(out_dir) if out_dir else own_subfolder(Path(checkpoint).resolve().parent.parent,
+                                                          f"eval_{task.name}_{split}")
     ds = build.dataset(cfg, shards, "evaluate", fields=task.dataset_fields(cfg), split=split)
     trained_scenes_scored(checkpoint, ds.scene_names)
     scorer = task.scorer(model, cfg, ds, split, dataroot)

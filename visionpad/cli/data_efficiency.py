@@ -94,13 +94,13 @@ def add_arguments(p):
     p.add_argument("overrides", nargs="*", help="config key=value overrides of every fine-tune")
 
 
-def run(args) -> int:
-    import sys
+class UsageError(ValueError):
+    """A flag's value that the experiment cannot take (the one line the command prints)."""
 
-    from tqdm import tqdm
 
-    from visionpad.config import ConfigError
-    from visionpad.train.data_efficiency import ExperimentOptions, run_experiment, table, verdicts
+def options_from(args):
+    """The ExperimentOptions of the command line (UsageError naming the flag)."""
+    from visionpad.train.data_efficiency import ExperimentOptions
 
     try:
         fr = tuple(float(x) for x in args.fractions.split(","))
@@ -110,56 +110,70 @@ def run(args) -> int:
         pretrain_scenes = tuple(int(x) for x in args.pretrain_scenes.split(",") if x.strip())
         budget_steps = tuple(int(x) for x in args.budget_steps.split(",") if x.strip())
     except ValueError:
-        print(f"error: --fractions, --seeds, --pretrain-scenes and --budget-steps are comma-separated numbers, got "
-              f"{args.fractions!r} / {args.seeds!r} / {args.pretrain_scenes!r} / {args.budget_steps!r}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--fractions, --seeds, --pretrain-scenes and --budget-steps are comma-separated numbers, got "
+                         f"{args.fractions!r} / {args.seeds!r} / {args.pretrain_scenes!r} / {args.budget_steps!r}") from None
     if not all(0 < f <= 1 for f in fr):
-        print(f"error: every label fraction must be in (0, 1], got {fr}", file=sys.stderr)
-        return 2
+        raise UsageError(f"every label fraction must be in (0, 1], got {fr}")
     specs = []
     for a in args.arm:
         name, eq, source = a.partition("=")
         if not eq or not name or not source:
-            print(f"error: --arm expects NAME=CHECKPOINT or NAME=backbone_init=FILE, got {a!r}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--arm expects NAME=CHECKPOINT or NAME=backbone_init=FILE, got {a!r}")
         specs.append((name, source))
     if sum(bool(x) for x in (args.plan, args.only, args.gather)) > 1:
-        print("error: --plan, --only and --gather are steps apart: give one of them", file=sys.stderr)
-        return 2
+        raise UsageError("--plan, --only and --gather are steps apart: give one of them")
     out = args.out or ("runs/data_efficiency" if args.task == "detection" else f"runs/data_efficiency_{args.task}")
-    opt = ExperimentOptions(out=out, task=args.task, scenes=args.scenes, seconds=args.seconds, width=args.width,
-                            height=args.height, pretrain_steps=args.pretrain_steps, fractions=fr, seeds=seeds,
-                            schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers, arms=arms,
-                            converge_steps=args.converge_steps, converge_eval_every=args.converge_eval_every,
-                            converge_patience=args.converge_patience, holdout_scenes=args.holdout_scenes,
-                            pretrain_scenes=pretrain_scenes, pretrain_steps_per_scene=args.pretrain_steps_per_scene,
-                            budget_scenes=args.budget_scenes, budget_steps=budget_steps,
-                            finetune_overrides=ExperimentOptions().finetune_overrides + tuple(args.overrides),
-                            shards=args.shards, train_split=args.train_split, eval_split=args.eval_split,
-                            arm_specs=tuple(specs), pretrain_shards=tuple(args.pretrain_shards),
-                            pretrain_recipe=args.pretrain_recipe, pretrain_preset=args.pretrain_preset,
-                            threads=args.threads)
+    return ExperimentOptions(out=out, task=args.task, scenes=args.scenes, seconds=args.seconds, width=args.width,
+                             height=args.height, pretrain_steps=args.pretrain_steps, fractions=fr, seeds=seeds,
+                             schedule=args.schedule, epochs=args.epochs, steps=args.steps, workers=args.workers,
+                             arms=arms, converge_steps=args.converge_steps, converge_eval_every=args.converge_eval_every,
+                             converge_patience=args.converge_patience, holdout_scenes=args.holdout_scenes,
+                             pretrain_scenes=pretrain_scenes, pretrain_steps_per_scene=args.pretrain_steps_per_scene,
+                             budget_scenes=args.budget_scenes, budget_steps=budget_steps,
+                             finetune_overrides=ExperimentOptions().finetune_overrides + tuple(args.overrides),
+                             shards=args.shards, train_split=args.train_split, eval_split=args.eval_split,
+                             arm_specs=tuple(specs), pretrain_shards=tuple(args.pretrain_shards),
+                             pretrain_recipe=args.pretrain_recipe, pretrain_preset=args.pretrain_preset,
+                             threads=args.threads)
+
+
+def plan_or_one(opt, args, stage) -> None:
+    """--plan FILE (prepare, then one command line per missing fine-tune) or --only TAG (one fine-tune)."""
     from visionpad.cli import INVOCATION
-    from visionpad.shards.errors import ShardError
     from visionpad.train.data_efficiency.grid import run_job, write_plan
-    from visionpad.train.data_efficiency.runner import gather_finished, prepare
+    from visionpad.train.data_efficiency.runner import prepare
+
+    prepared = prepare(opt, stage)
+    if args.plan:
+        argv = ["visionpad", "data-efficiency", *_without_plan(INVOCATION["argv"])]
+        n = write_plan(prepared["jobs"], argv, args.plan)
+        print(f"plan: {n} of {len(prepared['jobs'])} fine-tunes to run, one command line each, in {args.plan}; "
+              "then the same command with --gather")
+        return
+    job = [j for j in prepared["jobs"] if j["folder"].endswith("/" + args.only)]
+    if not job:
+        raise UsageError(f"--only {args.only!r}: not a run of this grid (its runs: "
+                         f"{', '.join(j['folder'].rsplit('/', 1)[1] for j in prepared['jobs'][:4])} ...)")
+    run_job(job[0], stage)
+    print(f"done: {args.only}")
+
+
+def run(args) -> int:
+    import sys
+
+    from tqdm import tqdm
+
+    from visionpad.config import ConfigError
+    from visionpad.shards.errors import ShardError
+    from visionpad.train.data_efficiency import run_experiment, table, verdicts
+    from visionpad.train.data_efficiency.runner import gather_finished
     from visionpad.train.encoder_init import InitError
+    from visionpad.train.tasks import get_task
 
     try:
+        opt = options_from(args)
         if args.plan or args.only:
-            prepared = prepare(opt, tqdm.write)
-            if args.plan:
-                argv = ["visionpad", "data-efficiency", *_without_plan(INVOCATION["argv"])]
-                n = write_plan(prepared["jobs"], argv, args.plan)
-                print(f"plan: {n} of {len(prepared['jobs'])} fine-tunes to run, one command line each, in {args.plan}; "
-                      "then the same command with --gather")
-                return 0
-            job = [j for j in prepared["jobs"] if j["folder"].endswith("/" + args.only)]
-            if not job:
-                raise ValueError(f"--only {args.only!r}: not a run of this grid (its runs: "
-                                 f"{', '.join(j['folder'].rsplit('/', 1)[1] for j in prepared['jobs'][:4])} ...)")
-            run_job(job[0], tqdm.write)
-            print(f"done: {args.only}")
+            plan_or_one(opt, args, tqdm.write)
             return 0
         if args.gather:
             res = gather_finished(opt, tqdm.write)
@@ -169,8 +183,6 @@ def run(args) -> int:
     except (ConfigError, ValueError, ShardError, InitError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from visionpad.train.tasks import get_task
-
     print("\n".join(table(res) + [""] + [v for m in get_task(opt.task).headline for v in verdicts(res, metric=m)]))
     print(f"report: {opt.out}/report{'_converge' if opt.schedule == 'converge' else ''}.md")
     return 0

@@ -8,6 +8,7 @@ import logging
 import sys
 
 from visionpad.cli import INVOCATION
+from visionpad.safe_paths import redact_text
 from visionpad.train.tasks import finetune_task_names
 
 _DOWNSTREAM = ", ".join(finetune_task_names())  # the registry's names: listing them imports no task
@@ -74,7 +75,7 @@ class TqdmLogHandler(logging.StreamHandler):
         try:
             from tqdm import tqdm
 
-            tqdm.write(self.format(record), file=sys.stderr)
+            tqdm.write(redact_text(self.format(record)), file=sys.stderr)
         except Exception:  # noqa: BLE001 - logging must never raise
             self.handleError(record)
 
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
         line = one_line_error(e)
         if line is None:
             raise
-        print(f"error: {line}", file=sys.stderr)
+        print(f"error: {redact_text(line)}", file=sys.stderr)
         return 2
 
 

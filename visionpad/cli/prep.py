@@ -19,6 +19,7 @@ import sys
 from tqdm import tqdm
 
 from visionpad.prep import PrepError, PrepOptions, run_prep
+from visionpad.safe_paths import redact, redact_text
 from visionpad.prep.run import format_summary, parse_image_size
 
 
@@ -46,6 +47,10 @@ def add_arguments(p):
     p.add_argument("--strict", action="store_true",
                    help="fail on any rejected image (or key frame without Occ3D labels) instead of listing it")
     p.add_argument("--check-decode", action="store_true", help="fully decode every JPEG while checking")
+    p.add_argument("--follow-links", action="store_true",
+                   help="follow symbolic links that lead out of the dataroot (a dataroot whose folders live on other "
+                        "disks; by default such a link is refused, since it could copy any file of this machine "
+                        "into the shards)")
     p.add_argument("--cameras", default=None,
                    help="comma-separated camera channels to take (default: every camera sensor of sensor.json, "
                         "nuScenes six first, then others by name)")
@@ -58,18 +63,19 @@ def run(args) -> int:
                           shard_size_mb=args.shard_size_mb,
                           shard_max_images=args.shard_max_images, strict=args.strict, check_decode=args.check_decode,
                           occ_root=args.occ_root, staging=args.staging, executor=args.executor,
-                          ray_address=args.ray_address,
+                          ray_address=args.ray_address, follow_links=args.follow_links,
                           cameras=tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else None)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)
     except PrepError as e:
         logging.getLogger("visionpad.prep").error("%s", e)
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {redact_text(str(e))}", file=sys.stderr)
         return 2
-    print(f"prep: {format_summary(summary)}")
+    out = redact(args.out)
+    print(redact_text(f"prep: {format_summary(summary)}"))
     if args.occ_root:
         print(f"occupancy: {summary['occ_labelled']} key frame(s) labelled, {summary['occ_missing']} without labels"
-              + (f" (see {args.out}/occupancy_missing.jsonl)" if summary["occ_missing"] else ""))
+              + (f" (see {out}/occupancy_missing.jsonl)" if summary["occ_missing"] else ""))
     if summary["rejected"]:
-        print(f"{summary['rejected']} image(s) rejected: see {args.out}/rejected.jsonl")
+        print(f"{summary['rejected']} image(s) rejected: see {out}/rejected.jsonl")
     return 0

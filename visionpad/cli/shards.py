@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 
+from visionpad.safe_paths import redact, redact_text
 from visionpad.shards.dump import dump_csv, dump_jsonl, info_rows
 from visionpad.shards.errors import ShardError
 from visionpad.shards.verify import verify
@@ -31,8 +32,8 @@ def run(args) -> int:
         if args.action == "verify":
             problems = verify(args.folder, hashes=not args.no_hash)
             for p in problems:
-                print(p, file=sys.stderr)
-            print(f"{len(problems)} problem(s)" if problems else f"{args.folder}: ok")
+                print(redact_text(p), file=sys.stderr)
+            print(f"{len(problems)} problem(s)" if problems else f"{redact(args.folder)}: ok")
             return 1 if problems else 0
         if args.action == "info":
             idx, rows = info_rows(args.folder)

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import torch
 
+from visionpad.io_utils import check_torch_archive
+
 NAMINGS = ("timm", "facebook", "mmpretrain")
 WRAPPERS = ("state_dict", "model", "module", "model_state")
 PREFIXES = ("module.", "sparse_encoder.sp_cnn.", "backbone.", "encoder.")
@@ -79,8 +81,13 @@ def read_state_dict(path) -> dict:
     if size > MAX_FILE_BYTES:
         raise BackboneInitError(f"backbone_init: {path} is {size / 2**30:.1f} GiB, more than a ConvNeXt backbone "
                                 f"({MAX_FILE_BYTES / 2**30:.0f} GiB at most)")
+    data = p.read_bytes()
     try:
-        obj = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
+        check_torch_archive(data, f"backbone_init: {path}", MAX_FILE_BYTES)
+    except ValueError as e:
+        raise BackboneInitError(str(e)) from None
+    try:
+        obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
         raise BackboneInitError(f"backbone_init: {path} is not a torch checkpoint of tensors and plain data "
                                 f"({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None

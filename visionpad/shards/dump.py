@@ -10,7 +10,9 @@ import numpy as np
 import pyarrow as pa
 
 from visionpad.shards import store
+from visionpad.shards.errors import ShardError
 from visionpad.shards.index import ShardIndex, read_index
+from visionpad.shards.verify import check_file, check_table, save_verdicts
 
 DUMP_COLUMNS = ["token", "scene_name", "channel", "timestamp_us", "is_key_frame", "prev_token", "next_token",
                 "K", "T_ego_cam", "T_global_ego"]
@@ -24,13 +26,22 @@ def info_rows(folder: Path | str) -> tuple[ShardIndex, list[dict]]:
 
 
 def iter_dump(folder: Path | str):
-    """One dict per camera image (no JPEG bytes); matrices as nested lists."""
+    """One dict per camera image (no JPEG bytes); matrices as nested lists. Each table is read only after the
+    reader's own checks: its size and sha256 against index.json, no compressed body, every batch valid Arrow data
+    (``verify.check_file``, the verdict kept per machine), and its schema again on this open."""
     idx = read_index(folder)
     fs, root, _ = store.filesystem(folder)
     for sh in idx.shards:
         f = sh.files["cams"]
-        with store.open_ipc_source(fs, f"{root}/{f.file}", f.bytes) as src:
-            table = pa.ipc.open_file(src).read_all().select(DUMP_COLUMNS)
+        path = f"{root}/{f.file}"
+        problem = check_file(fs, path, f, "sha256", kind="cams")
+        save_verdicts()
+        if problem:
+            raise ShardError(problem)
+        with store.open_ipc_source(fs, path, f.bytes) as src:
+            reader = pa.ipc.open_file(src)
+            check_table(reader, path, "cams", src, f.bytes)
+            table = reader.read_all().select(DUMP_COLUMNS)
             for row in table.to_pylist():
                 row["scene"] = row.pop("scene_name")
                 row["K"] = np.asarray(row["K"]).reshape(3, 3).tolist()

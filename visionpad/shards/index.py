@@ -27,7 +27,11 @@ MAP_MISSING_NAME = "map_missing.jsonl"        # key frames whose location has no
 PIXEL_CENTRES = "opencv (integer coordinates are pixel centres)"
 TABLES = ("cams", "keyframes")                # the two Arrow IPC files of every shard (``schema``)
 SHARD_NAME = re.compile(r"shard-[0-9]{5,9}")  # the writer's names: shard-00000, its files shard-00000.cams.arrow
-MAX_INDEX_BYTES = 256 << 20                   # trainval's index is ~50 KB; a larger file is not an index
+MAX_INDEX_BYTES = 16 << 20                    # trainval's index is ~50 KB; a collection 300x its size fits
+# JSON values (commas, objects, arrays) an index may hold, counted on the bytes before they are parsed: json.loads
+# makes a Python object of ~70 bytes from as little as 2 ("{}"), so the bytes cap alone would let a 16 MB file cost
+# over 500 MB; 1 M values are ~70 MB at most (trainval's index holds ~4,000)
+MAX_INDEX_VALUES = 1 << 20
 
 
 class _Reader:
@@ -278,6 +282,10 @@ def read_index(folder: Path | str) -> ShardIndex:
         raise ShardError(f"{p}: {e}") from None
     if text is None:
         raise ShardError(f"{p}: no index.json (not a shard folder, or prep did not finish)")
+    values = text.count(b",") + text.count(b"{") + text.count(b"[")
+    if values > MAX_INDEX_VALUES:
+        raise ShardError(f"{p}: {values} JSON values, more than a shard index holds ({MAX_INDEX_VALUES}): refused "
+                         "before parsing it")
     try:
         obj = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
