@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from visionpad.map.classes import DERIVED_LAYERS, LINE_LAYERS, POLYGON_LAYERS
+from visionpad.safe_paths import check_name
 
 from .errors import PrepError
 
@@ -33,7 +34,8 @@ CONTOUR_MARGIN_M = 1.0   # road polygons are clipped this much beyond the patch 
 
 
 def map_file(dataroot, location: str) -> Path:
-    return Path(dataroot) / "maps" / "expansion" / f"{location}.json"
+    """DATAROOT/maps/expansion/<location>.json, the location a safe name (a space, as in Lyft's 'Palo Alto', is)."""
+    return Path(dataroot) / "maps" / "expansion" / (check_name(location, "map location") + ".json")
 
 
 def planar_pose(T_global_ego: np.ndarray) -> np.ndarray:

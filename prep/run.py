@@ -51,6 +51,7 @@ class PrepOptions:
     ray_address: str | None = None              # executor=ray: the cluster to join (None: RAY_ADDRESS, else a local one)
     cameras: tuple | None = None                # camera channels taken (None: every camera sensor of the tables)
     follow_links: bool = False                  # follow symbolic links out of the dataroot (its folders on other disks)
+    lidar: str | None = None                    # the LiDAR channel of every key frame (None: LIDAR_TOP, else the only one)
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -150,7 +151,7 @@ def _survey(opt: PrepOptions, nusc, dataroot: Path) -> _Survey:
     survey = _Survey([], spool, [], {}, [])
     missing, n_missing = [], 0
     try:
-        for sc in scan(nusc, opt.split, opt.cameras):
+        for sc in scan(nusc, opt.split, opt.cameras, opt.lidar):
             nbytes = 0
             for fn, tok, kind in sc.files:
                 try:

@@ -130,6 +130,29 @@ def camera_channels(nusc, cameras=None) -> list[str]:
     return chosen
 
 
+def lidar_channel(nusc, lidar: str | None = None) -> str | None:
+    """The LiDAR channel whose sweep each key frame carries: ``lidar`` when given (one of the sensor table's lidar
+    sensors), else ``LIDAR_TOP`` when the table has it, else its only lidar sensor; None when it has none (prep
+    says so once). PrepError naming the lidar sensors when several are there and none is chosen."""
+    have = sorted(s["channel"] for s in nusc.sensor if s["modality"] == "lidar")
+    if lidar:
+        chosen = [c.strip() for c in lidar.split(",") if c.strip()]
+        if len(chosen) > 1:
+            raise PrepError(f"--lidar {lidar}: one channel per key frame (merging several LiDARs into one key frame's "
+                            f"points is not supported); choose one of {', '.join(have)}")
+        if chosen[0] not in have:
+            raise PrepError(f"--lidar {chosen[0]}: not among the lidar sensors of sensor.json ({', '.join(have) or 'none'})")
+        return chosen[0]
+    if LIDAR_CHANNEL in have:
+        return LIDAR_CHANNEL
+    if len(have) == 1:
+        return have[0]
+    if not have:
+        return None
+    raise PrepError(f"sensor.json lists {len(have)} lidar sensors ({', '.join(have)}) and none is {LIDAR_CHANNEL}: "
+                    "choose one with --lidar")
+
+
 class _Notices:
     """One warning per scene, channel and kind of broken link."""
 
@@ -285,7 +308,7 @@ def box_velocity(nusc, ann_tok: str):
 VELOCITY_MAX_DT_S = 1.5  # the devkit's box_velocity max_time_diff
 
 
-def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None) -> SceneRecords:
+def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None, lidar: str | None = LIDAR_CHANNEL) -> SceneRecords:
     """One scene's records. ``channels``: the cameras taken (default: every camera of the sensor table);
     ``by_scene``: scene token -> its samples (for a scene whose first sample is missing); ``gaps`` collects the raw
     timestamp gaps between consecutive images of a camera (for :func:`check_time_unit`)."""
@@ -307,13 +330,13 @@ def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None) -> SceneRec
     pose_of = {c["token"]: c["T_global_ego"] for c in out.cams if c["is_key_frame"]}
     attr_name = {a["token"]: a["name"] for a in nusc.attribute}
     for s in samples:
-        out.keyframes.append(_keyframe(nusc, scene, s, channels, location, pose_of, attr_name, out.files))
+        out.keyframes.append(_keyframe(nusc, scene, s, channels, location, pose_of, attr_name, out.files, lidar))
     check_names(out, location)
     return out
 
 
-def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files) -> dict:
-    lidar_tok = s["data"].get(LIDAR_CHANNEL, "")
+def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files, lidar=LIDAR_CHANNEL) -> dict:
+    lidar_tok = s["data"].get(lidar, "") if lidar else ""
     first_cam = next((s["data"][ch] for ch in channels if ch in s["data"]), "")
     rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],
            "timestamp_us": timestamp_us(s["timestamp"], f"sample {s['token']}"), "prev_sample": s["prev"],
@@ -323,8 +346,8 @@ def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files) -> 
            # the map patch's frame: the reference camera's key-frame ego pose (``prep.map_vectors``)
            "map_location": location, "map_T_global_ref": pose_of.get(first_cam, [])}
     if lidar_tok:
-        sd = _need(nusc, "sample_data", lidar_tok, f"sample {s['token']} {LIDAR_CHANNEL}")
-        whose = f"sample_data {lidar_tok} ({LIDAR_CHANNEL}, scene {scene['name']})"
+        sd = _need(nusc, "sample_data", lidar_tok, f"sample {s['token']} {lidar}")
+        whose = f"sample_data {lidar_tok} ({lidar}, scene {scene['name']})"
         rec["lidar_T_ego_lidar"] = _pose(_need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose))
         rec["lidar_T_global_ego"] = _pose(_need(nusc, "ego_pose", sd["ego_pose_token"], whose))
         rec["lidar_filename"] = sd["filename"]
@@ -361,7 +384,7 @@ def check_names(out: SceneRecords, location: str) -> None:
         raise PrepError(str(e)) from None
 
 
-def scan(nusc, split: str | None, cameras=None):
+def scan(nusc, split: str | None, cameras=None, lidar: str | None = None):
     """Every scene (of ``split``) in name order, with the cameras ``cameras`` (default: all of the sensor table), one
     :class:`SceneRecords` at a time: the caller keeps what it needs of each, so memory does not grow with the images.
     The time unit of the whole dataset is checked after the last scene (:func:`check_time_unit`)."""
@@ -375,7 +398,13 @@ def scan(nusc, split: str | None, cameras=None):
     by_scene: dict = {}
     for s in nusc.sample:
         by_scene.setdefault(s["scene_token"], []).append(s)
+    channel = lidar_channel(nusc, lidar)
+    if channel is None:
+        logger.warning("%s/%s: sensor.json lists no lidar sensor: key frames carry no points, and rendered depth has "
+                       "no LiDAR to be scored against", nusc.dataroot, nusc.version)
+    elif channel != LIDAR_CHANNEL:
+        logger.info("LiDAR of every key frame: %s", channel)
     gaps = array("d")  # 8 bytes a gap, not a Python number: 9 MB at trainval size
     for s in scenes:
-        yield scan_scene(nusc, s, channels, by_scene, gaps)
+        yield scan_scene(nusc, s, channels, by_scene, gaps, channel)
     check_time_unit(gaps)

@@ -14,9 +14,13 @@ import re
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
-# tokens (32 hex digits in nuScenes), channels (CAM_FRONT, CAMERA_0), scene names (scene-0001), locations
-# (singapore-onenorth): letters, digits, '.', '_', '-', starting with a letter or digit, at most 128 characters
-NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
+# A name that becomes one path component (tokens: 32 hex digits in nuScenes, 64 in Lyft; channels: CAM_FRONT,
+# CAMERA_0; scene names; locations: singapore-onenorth, 'Palo Alto'): refused for what makes a component unsafe, a
+# separator ('/' or '\\'), NUL or another control character, '.' or '..' as the whole name, or more than 128
+# characters; spaces and non-ASCII letters are names like any other. As an RE2 / Python pattern (pyarrow's
+# compute functions take it) with the two dot names checked apart (RE2 has no look-ahead).
+NAME_PATTERN = r"[^/\\\x00-\x1f\x7f]{1,128}"
+DOT_NAMES = (".", "..")
 _NAME = re.compile(NAME_PATTERN)
 
 
@@ -24,11 +28,16 @@ class UnsafeName(ValueError):
     """A name from a file that would leave its folder (or is no name at all)."""
 
 
+def is_name(value) -> bool:
+    """Whether ``value`` is one safe path component (``NAME_PATTERN``, not a dot name)."""
+    return isinstance(value, str) and bool(_NAME.fullmatch(value)) and value not in DOT_NAMES
+
+
 def check_name(value, what: str) -> str:
-    """``value`` when it is one safe path component (``NAME_PATTERN``), else UnsafeName naming ``what``."""
-    if not isinstance(value, str) or not _NAME.fullmatch(value):
-        raise UnsafeName(f"{what}: {value!r:.80} is not a name of letters, digits, '.', '_' and '-' (at most 128, "
-                         "starting with a letter or digit): refused, it could name a path outside its folder")
+    """``value`` when it is one safe path component (:func:`is_name`), else UnsafeName naming ``what``."""
+    if not is_name(value):
+        raise UnsafeName(f"{what}: {value!r:.80} is not a name: a path separator, '..', NUL, a control character or "
+                         "more than 128 characters: refused, it could name a path outside its folder")
     return value
 
 

@@ -22,3 +22,16 @@ def test_finetune_and_evaluate_read_their_options_after_overrides():
     assert args.task == "map" and args.overrides == ["lr=1e-3", "subset=0.5"] and args.init == "scratch"
     _, args = parse(["evaluate", "--shards", "S", "--checkpoint", "C", "--task", "detection", "--pictures", "0"])
     assert (args.task, args.pictures, args.checkpoint) == ("detection", 0, "C")
+
+
+def test_an_option_given_twice_is_an_error_not_dropped(capsys):
+    import pytest
+
+    from visionpad.cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["prep", "--dataroot", "A", "--dataroot", "B", "--out", "x"])
+    assert e.value.code == 2 and "--dataroot given 2 times" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["pretrain", "--shards", "s", "--out", "o", "--max-steps=2", "--max-steps", "3"])
+    assert "--max-steps given 2 times" in capsys.readouterr().err

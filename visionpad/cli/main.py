@@ -87,6 +87,25 @@ def _command_of(argv) -> str | None:
     return None
 
 
+def refuse_repeated(sub: argparse.ArgumentParser, words: list[str]) -> None:
+    """An option that takes one value given twice (``--dataroot A --dataroot B``) is an error naming it: argparse
+    would keep the last and drop the others without a word. Repeatable options (``--arm``) are not counted."""
+    seen: dict = {}
+    for w in words:
+        if not w.startswith("--"):
+            continue
+        a = sub._option_string_actions.get(w.split("=", 1)[0])
+        if a is not None and isinstance(a, (argparse._StoreAction, argparse._StoreTrueAction,
+                                             argparse._StoreFalseAction, argparse._StoreConstAction)):
+            seen.setdefault(a.dest, []).append(w.split("=", 1)[0])
+    twice = {d: ws for d, ws in seen.items() if len(ws) > 1}
+    if twice:
+        d, ws = next(iter(twice.items()))
+        hint = (" (several dataroots are prepared one by one, each into its own shard folder)" if d == "dataroot"
+                else "")
+        sub.error(f"{ws[0]} given {len(ws)} times: give it once (a repeated option is never dropped silently){hint}")
+
+
 def parse(argv: list[str]) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     """(parser, arguments) of a command line. A subcommand's options and its positionals (``key=value`` overrides
     among them) are read wherever they stand (argparse's intermixed parsing): requeue scripts write them in every
@@ -100,6 +119,7 @@ def parse(argv: list[str]) -> tuple[argparse.ArgumentParser, argparse.Namespace]
         return parser, parser.parse_args(argv)
     i = argv.index(command)
     top = parser.parse_args(argv[:i])  # the options before the subcommand: -v
+    refuse_repeated(sub, argv[i + 1:])
     args = sub.parse_intermixed_args(argv[i + 1:])
     args.verbose, args.command = top.verbose, command
     INVOCATION["argv"] = argv[i + 1:]  # the subcommand's own words, as given (data-efficiency --plan repeats them)

@@ -2,8 +2,8 @@
 
 Per camera image (key frames and sweeps): tokens, channel, timestamp, prev/next of the same camera
 and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego from the image's own
-records, and the JPEG bytes. Per key frame: LIDAR_TOP points, annotation boxes and, with --occ-root, the
-Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz, checked: a malformed file is an error; key
+records, and the JPEG bytes. Per key frame: the LiDAR points (--lidar; LIDAR_TOP by default), annotation boxes
+and, with --occ-root, the Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz, checked: a malformed file is an error; key
 frames without one are listed in occupancy_missing.jsonl, an error with --strict). index.json is
 written last; every file atomically. Re-running resumes: shards whose hash verifies are kept. A remote --out
 (s3://bucket/prefix) is written in a local staging folder, then uploaded object by object, index.json last.
@@ -51,6 +51,9 @@ def add_arguments(p):
                    help="follow symbolic links that lead out of the dataroot (a dataroot whose folders live on other "
                         "disks; by default such a link is refused, since it could copy any file of this machine "
                         "into the shards)")
+    p.add_argument("--lidar", default=None, metavar="CH",
+                   help="the LiDAR channel of every key frame (default: LIDAR_TOP when sensor.json has it, else its only "
+                        "lidar sensor; a dataset without one gets a notice, and its depth is not scored against LiDAR)")
     p.add_argument("--cameras", default=None,
                    help="comma-separated camera channels to take (default: every camera sensor of sensor.json, "
                         "nuScenes six first, then others by name)")
@@ -63,7 +66,7 @@ def run(args) -> int:
                           shard_size_mb=args.shard_size_mb,
                           shard_max_images=args.shard_max_images, strict=args.strict, check_decode=args.check_decode,
                           occ_root=args.occ_root, staging=args.staging, executor=args.executor,
-                          ray_address=args.ray_address, follow_links=args.follow_links,
+                          ray_address=args.ray_address, follow_links=args.follow_links, lidar=args.lidar,
                           cameras=tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else None)
         with tqdm(desc="prep images", unit="img") as bar:
             summary = run_prep(opt, progress=bar.update)

@@ -42,8 +42,9 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
                   recorded: dict | None = None) -> set[str] | None:
     """Scene names of ``split``: a devkit split (train, val, mini_train, ...), a name in the dataroot's own
     ``<version>/splits.json`` as the index recorded it (``recorded``) or as the dataroot holds it; None for no split
-    (every scene). SplitError naming the sources otherwise."""
-    if split is None:
+    or ``all`` (every scene: a dataset without splits, one scene per dataroot). SplitError naming the sources
+    otherwise."""
+    if split is None or split == ALL_SCENES:
         return None
     if split in _REGISTERED:
         return set(_REGISTERED[split][0])

@@ -18,7 +18,7 @@ from visionpad.detection.classes import DETECTION_CLASSES
 from visionpad.detection.frame_ap import frame_records
 from visionpad.detection.submission import SubmissionError, boxes_to_global, check_submission, make_submission
 from visionpad.io_utils import atomic_write_json
-from visionpad.shards.splits import SPLITS_OF_VERSION, registered_parent, resolve_split
+from visionpad.shards.splits import ALL_SCENES, SPLITS_OF_VERSION, registered_parent, resolve_split
 
 from .pictures import bev_picture, camera_picture, gt_as_detections
 from ..evaluation import Scorer
@@ -87,9 +87,10 @@ class DetectionScorer(Scorer):
 
 
 def split_sample_tokens(nusc, split: str) -> list[str]:
+    """The sample tokens of ``split`` (``all``: every sample of the tables)."""
     names = resolve_split(split, nusc.dataroot, nusc.version)
     scene_name = {s["token"]: s["name"] for s in nusc.scene}
-    return [s["token"] for s in nusc.sample if scene_name[s["scene_token"]] in names]
+    return [s["token"] for s in nusc.sample if names is None or scene_name[s["scene_token"]] in names]
 
 
 class _SplitPart:
@@ -178,7 +179,9 @@ def devkit_metrics(nusc, result_path: Path, split: str, out_dir: Path, clip_rang
         d = dc.serialize()
         d["class_range"] = {k: min(v, clip_range_m) for k, v in d["class_range"].items()}
         dc = DetectionConfig.deserialize(d)
-    own = class_map is not None or nusc.version not in SPLITS_OF_VERSION
+    # the devkit's own split names are its eval sets; any other (a class map, another version, every scene) is
+    # scored through its loaders on the split's sample tokens
+    own = class_map is not None or nusc.version not in SPLITS_OF_VERSION or split == ALL_SCENES
     parent = registered_parent(split)
     if parent is not None and not own:
         nusc, split = _SplitPart(nusc, split_sample_tokens(nusc, split)), parent

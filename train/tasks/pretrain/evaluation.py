@@ -153,6 +153,9 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
 
 def format_table(res: dict) -> str:
     lines = [f"samples {res['samples']}  split {res['split']}"]
+    if not res.get("depth_lidar", {}).get("metric"):
+        lines.append("depth_lidar: no LiDAR points in these key frames (a dataset without a lidar sensor, or prep "
+                     "--lidar chose none): rendered depth is not scored against LiDAR")
     for key in ("depth_lidar", "depth_exact", "depth_exact_static", "depth_exact_moving"):
         if key in res and res[key].get("metric"):
             r = res[key]
