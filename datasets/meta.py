@@ -27,7 +27,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from visionpad.io_utils import cache_root, check_private, fsync_dir, open_lock, private_dir
-from visionpad.safe_paths import DOT_NAMES, NAME_PATTERN
+from visionpad.safe_paths import NAME_PATTERN
 from visionpad.shards.errors import ShardError
 
 from . import sampling
@@ -82,12 +82,11 @@ def check_names(t: pa.Table, where: str) -> None:
     channels and scene names become file names of renders, pictures and caches."""
     for c in (*NAME_COLUMNS, *LINK_COLUMNS):
         col = t.column(c)
-        ok = pc.and_(pc.match_substring_regex(col, f"^{NAME_PATTERN}$" if c in NAME_COLUMNS else f"^({NAME_PATTERN})?$"),
-                     pc.invert(pc.is_in(col, pa.array(DOT_NAMES))))
+        ok = pc.match_substring_regex(col, f"^{NAME_PATTERN}$" if c in NAME_COLUMNS else f"^({NAME_PATTERN})?$")
         if not pc.all(ok).as_py():
             bad = col.filter(pc.invert(ok))[0].as_py()
-            raise ShardError(f"{where}: column {c}: {bad!r:.80} is not a name: a path separator, '..', NUL, a control "
-                             "character or more than 128 characters (it could name a path outside its folder): refused")
+            raise ShardError(f"{where}: column {c}: {bad!r:.80} is not a name: a path separator, a leading '.', NUL, a "
+                             "control character or more than 128 characters (it could name a path outside its folder): refused")
 
 
 def build(readers) -> CameraMeta:

@@ -384,7 +384,24 @@ def check_names(out: SceneRecords, location: str) -> None:
         raise PrepError(str(e)) from None
 
 
+# what reading a record with a field of another type raises in the scan (a table is someone else's JSON)
+BAD_RECORD = (TypeError, ValueError, KeyError, AttributeError, IndexError)
+
+
 def scan(nusc, split: str | None, cameras=None, lidar: str | None = None):
+    """:func:`scan_records`, with a record whose field has another type than the tables' (any JSON may be in a
+    stranger's table) a PrepError naming the table, record and field (:mod:`.table_records`)."""
+    from .table_records import first_bad_field
+
+    try:
+        yield from scan_records(nusc, split, cameras, lidar)
+    except BAD_RECORD as e:
+        where = first_bad_field(nusc)
+        raise PrepError(where or f"{nusc.dataroot}/{nusc.version}: a table record prep could not read "
+                        f"({type(e).__name__}: {(str(e).splitlines() or [''])[0][:160]})") from None
+
+
+def scan_records(nusc, split: str | None, cameras=None, lidar: str | None = None):
     """Every scene (of ``split``) in name order, with the cameras ``cameras`` (default: all of the sensor table), one
     :class:`SceneRecords` at a time: the caller keeps what it needs of each, so memory does not grow with the images.
     The time unit of the whole dataset is checked after the last scene (:func:`check_time_unit`)."""

@@ -94,7 +94,13 @@ class _TableWriter:
                 k = i % n_ar
                 rows, blob = process(self.arenas[k], batch)
                 if rows:
-                    cols = list(pa.RecordBatch.from_pylist(rows, schema=self.meta_sch).columns)
+                    try:
+                        cols = list(pa.RecordBatch.from_pylist(rows, schema=self.meta_sch).columns)
+                    except (pa.ArrowTypeError, pa.ArrowInvalid, TypeError, ValueError) as e:
+                        # a value the dataroot's tables gave (any JSON may be in a stranger's table) that is not of
+                        # its column's type
+                        raise PrepError(f"{self.path.name}: a record of the dataroot's tables holds a value of "
+                                        f"another type than its column ({str(e).splitlines()[0][:160]})") from None
                     cols.insert(self.blob_idx, blob)
                     self.w.write_batch(pa.RecordBatch.from_arrays(cols, schema=self.sch))
                     self.total_rows += len(rows)

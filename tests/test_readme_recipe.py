@@ -1,5 +1,6 @@
 """The README's "On your own data" commands run as written, in order, on a tiny v1.0-trainval world: only the
-paths are this test's, and each command gains the small sizes and step counts that make it a test."""
+paths and prep's worker count are this test's, and each command gains the small sizes and step counts that make it
+a test."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ pytestmark = pytest.mark.slow
 SMALL = ["input_size=(64,36)", "render_size=(48,27)", "grid_dims=(16,16,4)", "voxel_channels=8", "feat_channels=8",
          "vel_hidden=8", "gs_hidden=16", "backbone_depths=(1,1,1,1)", "backbone_dims=(8,16,32,64)", "warmup_steps=1",
          "log_every=1", "preview_every=0", "eval_every=0"]
-EXTRA = {"prep": ["--workers", "1"], "pretrain": ["--max-steps", "2", *SMALL], "finetune": ["--max-steps", "2",
+EXTRA = {"pretrain": ["--max-steps", "2", *SMALL], "finetune": ["--max-steps", "2",
          "det_hidden=16"], "data-efficiency": ["--fractions", "1", "--seeds", "0", "--epochs", "1", "--threads", "1",
          "det_hidden=16", "warmup_steps=1"]}
 
@@ -35,8 +36,8 @@ def test_the_readme_recipe_runs_in_order(det_root, tmp_path):
     assert [shlex.split(c)[1] for c in lines] == ["prep", "shards", "pretrain", "finetune", "evaluate",
                                                   "data-efficiency"]
     for line in lines:
-        words = shlex.split(line.replace("/data/nuscenes", str(det_root)).replace("shards/", f"{tmp_path}/shards/")
-                            .replace("runs/", f"{tmp_path}/runs/"))[1:]
+        line = line.replace("/data/nuscenes", str(det_root)).replace("--workers 8", "--workers 1")
+        words = shlex.split(line.replace("shards/", f"{tmp_path}/shards/").replace("runs/", f"{tmp_path}/runs/"))[1:]
         rc = cli(words + EXTRA.get(words[0], []))
         assert rc == 0, line
     report = (tmp_path / "runs" / "de" / "report.md").read_text()

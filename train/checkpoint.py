@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from visionpad.config import upgrade_dict
-from visionpad.io_utils import atomic_write_bytes, check_torch_archive
+from visionpad.io_utils import TORCH_LOAD_ERRORS, atomic_write_bytes, check_torch_archive
 
 MAGIC = b"VISIONPAD-CHECKPOINT-SHA256 "
 # what rebuilds numpy data in a pickle: the array type, the dtype and the classes of the dtypes the first release
@@ -114,7 +114,10 @@ def _restricted_load(payload: bytes, path: Path):
     try:
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(io.BytesIO(payload))
+        try:
+            unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(io.BytesIO(payload))
+        except TORCH_LOAD_ERRORS:
+            raise ResumeError(f"{path}: not a torch archive of tensors and plain data ({str(e)[:160]})") from None
         names = {f"{g.__module__}.{g.__name__}" for g in NUMPY_DATA_GLOBALS}
         if unsafe and set(unsafe) <= names:
             with torch.serialization.safe_globals(list(NUMPY_DATA_GLOBALS)):
@@ -122,6 +125,9 @@ def _restricted_load(payload: bytes, path: Path):
         what = ", ".join(unsafe) if unsafe else str(e).splitlines()[0][:200]
         raise ResumeError(f"{path}: refused: its pickle needs code that loading never runs ({what}); only tensors "
                           "and plain data are read") from None
+    except TORCH_LOAD_ERRORS as e:
+        raise ResumeError(f"{path}: not a torch archive of tensors and plain data "
+                          f"({(str(e).splitlines() or [type(e).__name__])[0][:160]})") from None
 
 
 def load_checkpoint(path: Path) -> dict:

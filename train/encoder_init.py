@@ -33,7 +33,7 @@ def _init_source(path) -> tuple[dict, dict]:
         ck = load_checkpoint(Path(path))
     except ResumeError as e:  # unreadable, foreign, hostile or corrupt: --init refuses it
         raise InitError(str(e)) from None
-    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+    if not isinstance(ck, dict) or "model" not in ck or not isinstance(ck.get("config"), dict):
         raise InitError(f"{path}: not a VisionPAD checkpoint (no 'model' and 'config')")
     return upgrade_dict(ck["config"]), ck["model"]
 

@@ -68,6 +68,32 @@ def key(default, section: str, doc: str, *, at_least=None, above=None, choices=N
                                             "encoder": encoder})
 
 
+# bounds that keep a checkpoint's config from asking for a network that takes hours to build: the paper's ConvNeXt-S
+# has 27 blocks in its third stage and 768 channels in its last
+MAX_BLOCKS = 64
+MAX_CHANNELS = 4096
+
+
+def _backbone_depths(c):
+    """4 integers in [1, 64] (MAX_BLOCKS)"""
+    v = c.backbone_depths
+    if len(v) != 4 or any(not isinstance(x, int) or isinstance(x, bool) or not 1 <= x <= MAX_BLOCKS for x in v):
+        return f"4 integers in [1, {MAX_BLOCKS}]"
+
+
+def _backbone_dims(c):
+    """4 integers in [1, 4096] (MAX_CHANNELS)"""
+    v = c.backbone_dims
+    if len(v) != 4 or any(not isinstance(x, int) or isinstance(x, bool) or not 1 <= x <= MAX_CHANNELS for x in v):
+        return f"4 integers in [1, {MAX_CHANNELS}]"
+
+
+def _vt_convs(c):
+    """an integer in [0, 64] (MAX_BLOCKS)"""
+    if not 0 <= c.vt_convs <= MAX_BLOCKS:
+        return f"an integer in [0, {MAX_BLOCKS}]"
+
+
 def _size_wh(c):
     """(W, H) positive integers"""
     return _sizes(c, "input_size")
@@ -206,8 +232,10 @@ class Config:
     backbone_init: str = key("", ENCODER, "a ConvNeXt checkpoint (timm, facebook, mmpretrain or SparK names) the "
         "backbone starts from when a run starts (ImageNet weights; with init=scratch for a fine-tune); \"\" = random",
         check=_backbone_init, absent=SAME)
-    backbone_depths: tuple = key((1, 1, 2, 1), ENCODER, "ConvNeXt blocks per stage", encoder=True)
-    backbone_dims: tuple = key((16, 32, 64, 128), ENCODER, "ConvNeXt channels per stage", encoder=True)
+    backbone_depths: tuple = key((1, 1, 2, 1), ENCODER, "ConvNeXt blocks per stage", check=_backbone_depths,
+                                 encoder=True)
+    backbone_dims: tuple = key((16, 32, 64, 128), ENCODER, "ConvNeXt channels per stage", check=_backbone_dims,
+                               encoder=True)
     backbone_drop_path: float = key(0.0, ENCODER, "stochastic depth rate of the backbone (paper: 0.2)", at_least=0)
     feat_channels: int = key(32, ENCODER, "channels of the neck's image features", at_least=1, encoder=True)
     feat_stride: int = key(8, ENCODER, "image pixels per feature-map cell", at_least=1, encoder=True)
@@ -224,7 +252,7 @@ class Config:
     grid_dims: tuple = key((48, 48, 4), ENCODER, "(X, Y, Z)", check=_grid_dims, encoder=True)
     voxel_channels: int = key(32, ENCODER, "channels of the volume V", at_least=1, encoder=True)
     vt_convs: int = key(2, ENCODER, "3D convolutions after lifting image features into the volume", at_least=0,
-        encoder=True)
+        check=_vt_convs, encoder=True)
     input_frames: int = key(1, ENCODER, "frames the encoder sees: the current one plus input_frames - 1 historical "
         "camera sweeps (the paper's CS rows: 3 = two historical frames), each encoded in its own ego frame, warped "
         "into the current one, fused", at_least=1, encoder=True)
@@ -584,6 +612,8 @@ def upgrade_dict(d: dict) -> dict:
 def config_from_dict(d: dict) -> Config:
     """The Config of a saved dict (``upgrade_dict`` first), every value checked as ``validate`` checks a new one (a
     checkpoint's config is someone else's file); a missing or unknown key is a ConfigError."""
+    if not isinstance(d, dict) or not all(isinstance(k, str) for k in d):
+        raise ConfigError(f"saved config: expected a JSON object of config keys, got {type(d).__name__}")
     d = upgrade_dict(d)
     by_name = {f.name for f in fields(Config)}
     unknown, missing = set(d) - by_name, by_name - set(d)
@@ -601,6 +631,8 @@ def config_from_dict(d: dict) -> Config:
         validate(cfg)
     except ConfigError as e:
         raise ConfigError(f"saved config: {e}") from None
+    except (TypeError, ValueError, IndexError) as e:  # a tuple whose items are not the key's (strings for sizes)
+        raise ConfigError(f"saved config: a value of another type than its key's ({e})") from None
     return cfg
 
 

@@ -166,6 +166,12 @@ def cached_json(path: Path | str, fn):
     return json.loads(path.read_text())
 
 
+# what ``torch.load(weights_only=True)`` raises on bytes that are not a torch archive of tensors (its zip reader,
+# its restricted unpickler, its storage offsets)
+TORCH_LOAD_ERRORS = (RuntimeError, EOFError, ValueError, IndexError, KeyError, TypeError, AttributeError, OSError,
+                     __import__("pickle").UnpicklingError, __import__("zipfile").BadZipFile)
+
+
 def check_torch_archive(payload: bytes, where: str, max_bytes: int) -> None:
     """ValueError unless a ``torch.save`` file's zip archive holds only stored entries (torch writes no compressed
     one; a DEFLATE entry would be inflated whole by ``torch.load``, whatever its size on disk) of at most

@@ -16,11 +16,10 @@ from urllib.parse import urlsplit, urlunsplit
 
 # A name that becomes one path component (tokens: 32 hex digits in nuScenes, 64 in Lyft; channels: CAM_FRONT,
 # CAMERA_0; scene names; locations: singapore-onenorth, 'Palo Alto'): refused for what makes a component unsafe, a
-# separator ('/' or '\\'), NUL or another control character, '.' or '..' as the whole name, or more than 128
-# characters; spaces and non-ASCII letters are names like any other. As an RE2 / Python pattern (pyarrow's
-# compute functions take it) with the two dot names checked apart (RE2 has no look-ahead).
-NAME_PATTERN = r"[^/\\\x00-\x1f\x7f]{1,128}"
-DOT_NAMES = (".", "..")
+# separator ('/' or '\\'), NUL or another control character, a leading '.' ('..', '.', hidden files), or more than
+# 128 characters; spaces and non-ASCII letters are names like any other. One RE2 / Python pattern (pyarrow's compute
+# functions take it too).
+NAME_PATTERN = r"[^./\\\x00-\x1f\x7f][^/\\\x00-\x1f\x7f]{0,127}"
 _NAME = re.compile(NAME_PATTERN)
 
 
@@ -29,15 +28,15 @@ class UnsafeName(ValueError):
 
 
 def is_name(value) -> bool:
-    """Whether ``value`` is one safe path component (``NAME_PATTERN``, not a dot name)."""
-    return isinstance(value, str) and bool(_NAME.fullmatch(value)) and value not in DOT_NAMES
+    """Whether ``value`` is one safe path component (``NAME_PATTERN``)."""
+    return isinstance(value, str) and bool(_NAME.fullmatch(value))
 
 
 def check_name(value, what: str) -> str:
     """``value`` when it is one safe path component (:func:`is_name`), else UnsafeName naming ``what``."""
     if not is_name(value):
-        raise UnsafeName(f"{what}: {value!r:.80} is not a name: a path separator, '..', NUL, a control character or "
-                         "more than 128 characters: refused, it could name a path outside its folder")
+        raise UnsafeName(f"{what}: {value!r:.80} is not a name: a path separator, a leading '.', NUL, a control "
+                         "character or more than 128 characters: refused, it could name a path outside its folder")
     return value
 
 

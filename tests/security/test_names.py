@@ -21,7 +21,7 @@ LYFT_TOKEN = "b98a05255ba2632e957884758cb31f0e6fcc8d3cd6ee76b6d0ba55b72f08fc54" 
 def test_the_rule_names_what_is_unsafe():
     for ok in (LYFT_LOCATION, LYFT_TOKEN, "scene-0001", "CAM_FRONT_ZOOMED", "Zürich-Süd", "boston-seaport"):
         assert is_name(ok), ok
-    for bad in ("../x", "a/b", "a\\b", "x\x00y", "x\x1b[31my", "tab\there", "..", ".", "", "n" * 129):
+    for bad in ("../x", "a/b", "a\\b", "x\x00y", "x\x1b[31my", "tab\there", "..", ".", ".hidden", "", "n" * 129):
         assert not is_name(bad), bad
 
 

@@ -26,14 +26,13 @@ torch build, and no library maps the mmpretrain or SparK names.
 from __future__ import annotations
 
 import io
-import pickle
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-from visionpad.io_utils import check_torch_archive
+from visionpad.io_utils import TORCH_LOAD_ERRORS, check_torch_archive
 
 NAMINGS = ("timm", "facebook", "mmpretrain")
 WRAPPERS = ("state_dict", "model", "module", "model_state")
@@ -88,7 +87,7 @@ def read_state_dict(path) -> dict:
         raise BackboneInitError(str(e)) from None
     try:
         obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+    except TORCH_LOAD_ERRORS as e:
         raise BackboneInitError(f"backbone_init: {path} is not a torch checkpoint of tensors and plain data "
                                 f"({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None
     for _ in range(3):

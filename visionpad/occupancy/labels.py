@@ -7,7 +7,9 @@ key-frame table, so training and evaluation read exactly what a user's Occ3D fol
 from __future__ import annotations
 
 import io
+import tokenize
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +37,11 @@ def labels_path(gts_root: Path | str, scene_name: str, sample_token: str) -> Pat
 NPY_HEADER_MAX_BYTES = 4096   # an .npy header is 64-4096 bytes (numpy.lib.format)
 
 
+# what numpy's .npy header parser (ast / tokenize) and the zip reader raise on bytes that are not a labels file
+UNREADABLE = (ValueError, OSError, zipfile.BadZipFile, EOFError, SyntaxError, tokenize.TokenError, zlib.error,
+              NotImplementedError)
+
+
 def _member(zf: zipfile.ZipFile, k: str, where: str) -> np.ndarray:
     """Array ``k`` of a labels.npz, its declared size, shape and dtype checked before its data is read: a member
     whose header claims more than OCC3D_DIMS uint8 is refused without allocating it."""
@@ -60,8 +67,8 @@ def _member(zf: zipfile.ZipFile, k: str, where: str) -> np.ndarray:
                 raise OccLabelError(f"{where}: field {k!r} declares {size} bytes, at most "
                                     f"{want + NPY_HEADER_MAX_BYTES} for {OCC3D_DIMS} uint8")
             raw = f.read(want + 1)
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
-        raise OccLabelError(f"{where}: field {k!r} unreadable ({e})") from None
+    except UNREADABLE as e:
+        raise OccLabelError(f"{where}: field {k!r} unreadable ({(str(e).splitlines() or [type(e).__name__])[0][:160]})") from None
     if len(raw) != want:
         raise OccLabelError(f"{where}: field {k!r} holds {len(raw)} bytes of data, expected {want}")
     return np.frombuffer(raw, np.uint8).reshape(OCC3D_DIMS, order="F" if fortran else "C")

@@ -101,6 +101,9 @@ def compressed_batches(f, size: int) -> int:
             raise MalformedIPC(f"a block at {offset} (+{meta_len}) outside the file of {size} bytes")
         head = _read(f, meta_len, offset)
         start = 8 if head[:4] == CONTINUATION else 4   # the pre-1.0 format has no continuation marker
-        if _is_compressed(head[start:]):
-            n += 1
+        try:
+            compressed = _is_compressed(head[start:])
+        except (IndexError, ValueError) as e:  # an offset of the flatbuffer that points outside its message
+            raise MalformedIPC(f"the message header at {offset} is not a flatbuffer ({e})") from None
+        n += compressed
     return n

@@ -148,7 +148,7 @@ def validate_table(reader: pa.ipc.RecordBatchFileReader, path: str) -> None:
     for i in range(reader.num_record_batches):
         try:
             reader.get_batch(i).validate(full=True)
-        except (pa.ArrowInvalid, pa.ArrowIndexError) as e:
+        except (pa.ArrowException, OSError) as e:  # a corrupt message header is an ArrowIOError (an OSError)
             reason = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
             raise ShardError(f"shard file {path}: record batch {i} is not valid Arrow data ({reason})") from None
 
@@ -162,8 +162,8 @@ def validate_file(fs, path: str, kind: str, size: int) -> str | None:
             validate_table(r, path)
     except ShardError as e:
         return str(e).removeprefix("shard file ")
-    except pa.ArrowInvalid as e:
-        return f"{path}: not a readable Arrow IPC file ({str(e).splitlines()[0][:160]})"
+    except (pa.ArrowException, OSError) as e:
+        return f"{path}: not a readable Arrow IPC file ({(str(e).splitlines() or [type(e).__name__])[0][:160]})"
     return None
 
 
