@@ -27,3 +27,21 @@ def test_no_command_prints_help_and_exits_2(capsys):
     from visionpad.cli.main import main
 
     assert main([]) == 2 and "COMMAND" in capsys.readouterr().out
+
+
+def test_one_version_printed_by_version(capsys):
+    import re
+    from pathlib import Path
+
+    import pytest
+
+    import visionpad
+    from visionpad.cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"visionpad {visionpad.__version__}"
+    root = Path(__file__).resolve().parents[2]
+    assert 'dynamic = ["version"]' in (root / "pyproject.toml").read_text()  # pyproject reads it, never restates it
+    assert re.search(rf"^version: {re.escape(visionpad.__version__)}$", (root / "CITATION.cff").read_text(), re.M)
+    assert f"## {visionpad.__version__}" in (root / "CHANGELOG.md").read_text()

@@ -27,7 +27,7 @@ def test_help_shows_defaults(capsys):
     assert "(default: 320)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["demo", "--help"])
-    assert "15-19 min" in capsys.readouterr().out.replace("\n", " ")
+    assert "it took 7 min with the compiled CPU rasterizer" in capsys.readouterr().out.replace("\n", " ")
 
 
 @pytest.mark.parametrize("argv, msg", [

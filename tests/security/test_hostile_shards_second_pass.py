@@ -157,7 +157,7 @@ def test_a_checkpoint_whose_config_asks_for_a_huge_model_is_refused_before_it_is
 
     cfg = make_config("cpu-tiny").to_dict()
     huge = tmp_path / "huge.pt"
-    save_checkpoint(huge, {"model": {}, "config": {**cfg, "backbone_dims": [4096, 8192, 16384, 32768]}})
+    save_checkpoint(huge, {"model": {}, "config": {**cfg, "backbone_dims": [4096, 4096, 4096, 4096]}})
     with pytest.raises(InitError, match="describes a model of .* parameters, its weights hold 0"):
         load_trained(huge, "pretrain")
     grid = tmp_path / "grid.pt"

@@ -3,8 +3,9 @@
 synth a small world -> prep to Arrow shards -> pre-train cpu-tiny -> evaluate the trained model and the
 same model untrained on held-out scenes -> OUT/report.md with the loss curve, labelled previews (a
 held-out sample before and after training) and the depth/velocity metrics side by side, and the time
-of each stage. On an idle 2-core machine it takes 15-19 min (synth ~4 min, pre-training 10.5-14.5 min,
-the rest under a minute). Re-running reuses the world and shards and resumes training.
+of each stage. On an idle 2-core machine it took 7 min with the compiled CPU rasterizer (world 2, 2026-12-17:
+synth 167 s, pre-training 243 s) and 14.5 min with the PyTorch one (world 1), the rest under a minute.
+Re-running reuses the world and shards and resumes training.
 """
 
 from __future__ import annotations

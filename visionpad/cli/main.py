@@ -7,6 +7,7 @@ import importlib
 import logging
 import sys
 
+from visionpad import __version__
 from visionpad.cli import INVOCATION
 from visionpad.safe_paths import redact_text
 from visionpad.train.tasks import finetune_task_names
@@ -37,6 +38,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         description="VisionPAD toolkit: synthetic nuScenes world, nuScenes -> Arrow shards, "
                     f"self-supervised 3D Gaussian pre-training, fine-tuning on {_DOWNSTREAM}.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--version", action="version", version=f"visionpad {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, help_) in COMMANDS.items():
         if name != command:

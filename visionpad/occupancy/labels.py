@@ -67,6 +67,8 @@ def _member(zf: zipfile.ZipFile, k: str, where: str) -> np.ndarray:
                 raise OccLabelError(f"{where}: field {k!r} declares {size} bytes, at most "
                                     f"{want + NPY_HEADER_MAX_BYTES} for {OCC3D_DIMS} uint8")
             raw = f.read(want + 1)
+    except OccLabelError:
+        raise
     except UNREADABLE as e:
         raise OccLabelError(f"{where}: field {k!r} unreadable ({(str(e).splitlines() or [type(e).__name__])[0][:160]})") from None
     if len(raw) != want:
