@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -15,7 +14,7 @@ import torch
 from visionpad.config import make_config, recipe
 from visionpad.io_utils import atomic_write_bytes, atomic_write_json
 from visionpad.machine import machine_description
-from visionpad.safe_paths import redact
+from visionpad.safe_paths import is_name, redact
 from visionpad.shards.index import read_index
 
 from .. import build
@@ -33,7 +32,6 @@ from .unlabelled import pretraining_runs, unlabelled_arms
 from .world import prepare_world
 
 logger = logging.getLogger(__name__)
-ARM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,39}")  # a name that is safe in a run folder's name
 
 
 def check_options(opt: ExperimentOptions) -> None:
@@ -66,9 +64,10 @@ def check_options(opt: ExperimentOptions) -> None:
                          f"streams), got {len(opt.pretrain_shards)}")
     names = [n for n, _ in opt.arm_specs] + ([PRETRAIN_ARM] if opt.pretrain_shards else [])
     for n in names:
-        if not ARM_NAME.fullmatch(n) or n in ARM_LABEL or n in ARMS or parse_unlabelled(n):
-            raise ValueError(f"--arm {n!r}: an arm's name is letters, digits, '-' and '_' (at most 40), not one of "
-                             f"{', '.join(sorted({*ARMS, *ARM_LABEL}))}")
+        # an arm's name becomes part of its run folders' names: the one rule for names in paths
+        if not is_name(n) or n in ARM_LABEL or n in ARMS or parse_unlabelled(n):
+            raise ValueError(f"--arm {n!r}: an arm's name is one safe path component (safe_paths.is_name), not one "
+                             f"of {', '.join(sorted({*ARMS, *ARM_LABEL}))}")
     if len(set(names)) != len(names):
         raise ValueError(f"--arm names must differ, got {', '.join(names)}")
     if names and "scratch" not in opt.arms:
@@ -173,7 +172,7 @@ def user_arms(opt: ExperimentOptions, out: Path, stage) -> tuple[dict, dict, dic
     return checkpoints, values, presets
 
 
-def finetune_config(opt: ExperimentOptions, init: str, checkpoint: str, frac: float, seed: int, arm_values: dict,
+def finetune_config(opt: ExperimentOptions, checkpoint: str, frac: float, seed: int, arm_values: dict,
                     encoder: dict, preset: str):
     """One fine-tune's config: the preset, the demo recipe's keys and the user's overrides; the arm's encoder."""
     return make_config(preset, [*DEMO_RECIPE, *opt.finetune_overrides], values={
@@ -198,7 +197,7 @@ def finetune_jobs(opt: ExperimentOptions, out: Path, shards: Path, checkpoints: 
             for seed in opt.seeds:
                 tag = f"{task.tag}_{frac:g}_{init}_s{seed}"
                 ck = str(checkpoints.get(init, ""))
-                cfg = finetune_config(opt, init, ck, frac, seed, arm_values.get(init, {}), encoder, preset)
+                cfg = finetune_config(opt, ck, frac, seed, arm_values.get(init, {}), encoder, preset)
                 made = {**cfg.to_dict(), "init": file_key(ck) if ck else "scratch"}
                 if cfg.backbone_init:
                     made["backbone_init"] = file_key(cfg.backbone_init)
