@@ -18,6 +18,7 @@ import torch
 from visionpad.geometry.camera import scale_K
 from visionpad.geometry.lidar import LIDAR_DEPTH_MAX_M, LIDAR_DEPTH_MIN_M, T_cam_lidar, lidar_depth_map
 from visionpad.geometry.poses import invert_rigid_np
+from visionpad.map.classes import CONTOUR_RULE
 from visionpad.occupancy.labels import decode_labels
 
 logger = logging.getLogger(__name__)
@@ -154,6 +155,7 @@ class MapLayers(SampleField):
     canvas: object          # visionpad.map.canvas.Canvas
     grid_min: tuple
     grid_max: tuple
+    rule: str = "published"  # visionpad.map.targets.MASK_RULES
     name = "map"
 
     def select(self, src, samples):
@@ -176,16 +178,19 @@ class MapLayers(SampleField):
                              f"expansion file: {missing}); add it to the dataroot and run visionpad prep again")
         if not has.all():
             logger.info("map: %d of %d samples have no map vectors and are left out", int((~has).sum()), len(has))
+        if self.rule == "published" and info is not None and info.contour != CONTOUR_RULE:
+            logger.warning("%s: prepared before UniAD's contours were stored as UniAD builds them; its contour class "
+                           "is drawn from the earlier ones (close, not cell for cell); run visionpad prep again for "
+                           "UniAD's exact masks", src.source)
         return has, {}
 
     def add(self, out, cur, kf, where):
         from visionpad.map.raster import transform_elements
-        from visionpad.map.targets import channel_masks, uniad_thing_masks
+        from visionpad.map.targets import sample_targets
 
         T = invert_rigid_np(cur["T_global_ego"][0]) @ np.asarray(kf["map_T_global_ref"], np.float64).reshape(4, 4)
         els = transform_elements(map_elements(kf["map_elements"]), T)
-        masks = channel_masks(els, self.canvas)
-        out["map"] = {"masks": torch.from_numpy(masks),
-                      "uniad_things": torch.from_numpy(uniad_thing_masks(els, self.canvas, masks)),
+        masks, things = sample_targets(els, self.canvas, self.rule)
+        out["map"] = {"masks": torch.from_numpy(masks), "uniad_things": torch.from_numpy(things),
                       "in_grid": torch.from_numpy(self.canvas.inside(self.grid_min, self.grid_max))}
         out["T_ref_mapref"] = torch.from_numpy(T.astype(np.float32))

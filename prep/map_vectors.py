@@ -8,6 +8,8 @@ volume (conventions.py). The public code uses other frames: BEVFusion's ``LoadBE
 the LIDAR_TOP sensor's pose (x right, y forward on nuScenes' rig) and UniAD the LIDAR_TOP key frame's ego pose,
 rotated to image axes; the geometry is the same, the frame differs by that rigid motion.
 
+UniAD's ``contour`` is built as its ``VectorizedLocalMap`` builds it, on its own patch (``UNIAD_PATCH_M``): the
+re-sampling that draws it starts where each ring starts, and that depends on the exact inputs of its union.
 A patch is clipped as the devkit's ``get_map_geom`` clips it (shapely intersection with the patch; invalid polygons
 of the non-drivable layers skipped, as the devkit does), but records are found with one shapely STRtree per layer
 instead of the devkit's scan of every record per call, which is what makes trainval-sized maps affordable.
@@ -23,14 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from visionpad.map.classes import DERIVED_LAYERS, LINE_LAYERS, POLYGON_LAYERS
+from visionpad.map.classes import DERIVED_LAYERS, LINE_LAYERS, POLYGON_LAYERS, UNIAD_PATCH_M
+from visionpad.map.published import UNIAD_CONTOUR_INSET_M
 from visionpad.safe_paths import check_name
 
 from .errors import PrepError
 
 logger = logging.getLogger(__name__)
 MAP_PATCH_HALF_M = 75.0
-CONTOUR_MARGIN_M = 1.0   # road polygons are clipped this much beyond the patch before their union (speed only)
 
 
 def map_file(dataroot, location: str) -> Path:
@@ -108,13 +110,58 @@ class MapPatches:
             logger.info("%s: %d invalid polygon(s) skipped, as the devkit's get_map_geom does", path, skipped)
 
     def _query(self, layer, patch):
+        """The records of ``layer`` whose bounds meet ``patch``, in the map file's order (the devkit's scan order:
+        BEVFusion's masks clear a polygon's holes after the polygons before it, UniAD's union starts from it)."""
         toks, geoms, tree = self.layers[layer]
-        return [(toks[i], geoms[i]) for i in tree.query(patch)]
+        return [(toks[i], geoms[i]) for i in sorted(tree.query(patch))]
+
+    def uniad_contours(self, P: np.ndarray) -> list:
+        """UniAD's contour vectors at the planar pose ``P`` [4, 4], in its frame: ``VectorizedLocalMap`` with its
+        ``patch_size`` (``UNIAD_PATCH_M``), the same calls in the same order (the devkit's ``_get_layer_polygon`` of
+        ``road_segment`` and ``lane``: each polygon clipped to the rotated patch, rotated and moved to the patch
+        centre; ``poly_geoms_to_vectors``: the union, exteriors clockwise and holes counter-clockwise, the part
+        inside the patch shrunk by 0.2 m, merged). Where a ring starts decides where UniAD's 1 m re-sampling starts,
+        and the union's starting vertex depends on exactly these inputs, so they are reproduced rather than derived
+        from the stored polygons."""
+        from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+        from shapely import affinity, ops
+        from shapely.geometry import LinearRing, MultiLineString, MultiPolygon, box
+
+        x, y = float(P[0, 3]), float(P[1, 3])
+        angle = float(np.arctan2(P[1, 0], P[0, 0])) / np.pi * 180
+        half = UNIAD_PATCH_M / 2
+        patch = NuScenesMapExplorer.get_patch_coord((x, y, UNIAD_PATCH_M, UNIAD_PATCH_M), angle)
+        unions = []
+        for layer in ("road_segment", "lane"):
+            polys = []
+            for _, g in self._query(layer, patch):
+                p = g.intersection(patch)
+                if not p.is_empty:
+                    p = affinity.rotate(p, -angle, origin=(x, y), use_radians=False)
+                    p = affinity.affine_transform(p, [1.0, 0.0, 0.0, 1.0, -x, -y])
+                    polys.append(MultiPolygon([p]) if p.geom_type == "Polygon" else p)
+            unions.append(ops.unary_union(polys))
+        union = ops.unary_union(unions)
+        if union.is_empty:
+            return []
+        union = union if union.geom_type == "MultiPolygon" else MultiPolygon([union])
+        inner = box(-half + UNIAD_CONTOUR_INSET_M, -half + UNIAD_CONTOUR_INSET_M, half - UNIAD_CONTOUR_INSET_M,
+                    half - UNIAD_CONTOUR_INSET_M)
+        rings = [(p.exterior, False) for p in union.geoms] + [(h, True) for p in union.geoms for h in p.interiors]
+        out = []
+        for ring, ccw in rings:
+            if ring.is_ccw != ccw:
+                ring = LinearRing(list(ring.coords)[::-1])
+            piece = ring.intersection(inner)
+            if isinstance(piece, MultiLineString):
+                piece = ops.linemerge(piece)
+            out.extend(_lines(piece))
+        return out
 
     def elements(self, T_global_ref: np.ndarray, half: float = MAP_PATCH_HALF_M) -> list[dict]:
         """The patch's records as ``{"layer", "token", "rings": [flat float32 x, y, ...]}`` in the planar reference
         frame of ``T_global_ref`` [4, 4] (polygons: exterior first, then holes; lines: one polyline each)."""
-        from shapely import affinity, ops
+        from shapely import affinity
         from shapely.geometry import LineString, box
 
         P = planar_pose(T_global_ref)
@@ -145,12 +192,8 @@ class MapPatches:
             for tok, g in self._query(layer, patch):
                 for ln in _lines(g.intersection(patch)):
                     add_line(layer, tok, ln)
-        # UniAD's contour: the boundary of the union of road segments and lanes, the part inside the patch
-        wide = patch.buffer(CONTOUR_MARGIN_M, join_style="mitre")
-        roads = [g.intersection(wide) for layer in ("road_segment", "lane") for _, g in self._query(layer, wide)]
-        if roads:
-            for ln in _lines(ops.unary_union(roads).boundary.intersection(patch)):
-                add_line("contour", "", ln)
+        for ln in self.uniad_contours(P):   # already in the reference frame
+            out.append({"layer": "contour", "token": "", "rings": [ring(ln.coords)]})
         # UniAD's ped crossing lines: the two longest edges of each polygon's exterior, clipped to the patch
         for tok, g in self._query("ped_crossing", patch):
             xy = np.asarray(g.exterior.coords)

@@ -18,6 +18,7 @@ from visionpad.safe_paths import redact
 from visionpad.shards import dataroots, schema, store
 from visionpad.shards.errors import ShardError, SplitError
 from visionpad.shards.splits import read_splits_file
+from visionpad.map.classes import CONTOUR_RULE
 from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
                                     OccupancyInfo, ShardIndex, ShardRecord, Source, write_index)
 
@@ -295,7 +296,7 @@ def _jobs(opt: PrepOptions, survey: _Survey, groups: list, out: Path, dataroot: 
         scenes_json = [pickle.loads(b) for b in pickled]  # the spool this run wrote itself
         group_maps = {loc: survey.maps[loc] for loc in sorted({kf["map_location"] for s in scenes_json
                                                                for kf in s["keyframes"]}) if loc in survey.maps}
-        spec = _spec_hash(scenes_json, {**fmt_opts, "maps": {k: (v["sha256"], v["patch_half_m"])
+        spec = _spec_hash(scenes_json, {**fmt_opts, "maps": {k: (v["sha256"], v["patch_half_m"], CONTOUR_RULE)
                                                             for k, v in group_maps.items()}})
         rec = _reusable(out, name, spec, store_at)
         if rec is not None:
@@ -392,7 +393,7 @@ def _index(opt: PrepOptions, dataroot: Path, results, rejected, survey: _Survey)
         map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(sorted(maps)),
                     tuple(maps[k]["sha256"] for k in sorted(maps)),
                     tuple(sorted({m["expected"] for m in map_missing})),
-                    sum(res.get("map_keyframes", 0) for res in results), len(map_missing)),
+                    sum(res.get("map_keyframes", 0) for res in results), len(map_missing), CONTOUR_RULE),
         shards=shards)
 
 

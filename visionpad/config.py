@@ -407,6 +407,10 @@ class Config:
         at_least=0)
     map_canvas: str = key("bevfusion", MAP, "map task's BEV canvas: bevfusion ([-50, 50] m at 0.5 m) | uniad (200 x "
         "200 over 102.4 m) | HALF:CELL metres (visionpad.map.canvas)", check=_map_canvas, absent=SAME)
+    map_masks: str = key("published", MAP, "map ground truth: published (BEVFusion's masks as the devkit's "
+        "get_map_mask draws them, UniAD's thing classes as its preprocess_map draws them) | centre-inside (a cell "
+        "in a polygon when its centre is, on a line within one cell; thinner, shared by no published number) "
+        "(visionpad.map.targets)", choices=("published", "centre-inside"), absent="centre-inside")
     map_hidden: int = key(32, MAP, "channels of the map segmentation head", at_least=1, absent=SAME)
     w_map: float = key(1.0, MAP, "weight of the map head's sigmoid focal loss", at_least=0, absent=SAME)
     map_focal_gamma: float = key(2.0, MAP, "focal exponent (BEVFusion's segmentation head: 2; 0 = plain BCE)",

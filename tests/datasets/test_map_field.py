@@ -6,7 +6,7 @@ import pytest
 
 from visionpad.datasets import AdjacentFrameDataset, AugmentConfig, MapLayers
 from visionpad.map.canvas import CANVASES, parse_canvas
-from visionpad.map.classes import MAP_CLASSES
+from visionpad.map.classes import BEVFUSION_CLASSES, MAP_CLASSES
 
 from tests.prep.test_map_prep import keyframe_rows, layout_of
 
@@ -14,9 +14,11 @@ GRID = ((-24.0, -24.0, -1.0), (24.0, 24.0, 7.0))
 
 
 def test_masks_after_rotation_and_mirror_are_the_worlds_map(shards, synth_root):
+    """The exact rule (``centre-inside``) after a BEV rotation and a mirror is the world's analytic map: the vectors
+    are moved, then drawn."""
     canvas = CANVASES["bevfusion"]
     ds = AdjacentFrameDataset(str(shards), offsets=(), augment=AugmentConfig(bev_rot_deg=40.0, bev_flip=True),
-                              fields=(MapLayers(canvas, *GRID),), seed=5)
+                              fields=(MapLayers(canvas, *GRID, "centre-inside"),), seed=5)
     checked, flipped = 0, 0
     for sample in ds:
         m = sample["map"]
@@ -70,8 +72,9 @@ def test_contour_and_crossing_edges_lie_on_the_worlds_edges(shards, synth_root):
                 if c is not None:
                     on |= np.isclose(np.abs(s - c), sm.CROSS_ROAD_HALF_M, atol=1e-3) | \
                         np.isclose(np.abs(lat), sm.SIDE_STREET_LEN_M, atol=1e-3)
-                # points where the patch cut the line lie on the patch border instead
-                border = np.isclose(np.abs(p), 75.0, atol=1e-3).any(1)
+                # points where UniAD's patch (102.4 m, kept 0.2 m inside) cut the line lie on its border instead
+                border = np.isclose(np.abs(p), 51.0, atol=1e-3).any(1)
+                assert (np.abs(p) <= 51.0 + 1e-3).all()
                 assert (on | border).all(), row["sample_token"]
             else:                         # the long edges of a zebra
                 crossings = lay.layer_rects("ped_crossing")
@@ -87,3 +90,34 @@ def test_contour_and_crossing_edges_lie_on_the_worlds_edges(shards, synth_root):
 def test_a_canvas_beyond_the_stored_patch_is_refused(shards):
     with pytest.raises(ValueError, match=r"canvas reaches 84.9 m .* \+-75 m"):
         AdjacentFrameDataset(str(shards), offsets=(), fields=(MapLayers(parse_canvas("60:0.5"), *GRID),))
+
+
+def test_published_masks_through_the_dataset_equal_load_bev_segmentation(shards, synth_root, nusc):
+    """Unaugmented key frames of the synthetic world: the dataset's masks (the default rule) are BEVFusion's
+    ``LoadBEVSegmentation`` of the same frame at the reference pose, cell for cell."""
+    from tests.map.test_published_masks import _lines_shapely2, bevfusion_gt
+    from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
+
+    canvas = CANVASES["bevfusion"]
+    ds = AdjacentFrameDataset(str(shards), offsets=(), fields=(MapLayers(canvas, *GRID),))
+    rows = {r["sample_token"]: r for r in keyframe_rows(shards)}
+    maps, bev = {}, [MAP_CLASSES.index(c) for c in BEVFUSION_CLASSES]
+    mp = pytest.MonkeyPatch()
+    mp.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(_lines_shapely2))
+    try:
+        checked = 0
+        for sample in ds:
+            row = rows[sample["sample_token"]]
+            loc = row["map_location"]
+            maps.setdefault(loc, NuScenesMap(str(synth_root), loc))
+            P = np.asarray(row["map_T_global_ref"]).reshape(4, 4)
+            want = bevfusion_gt(maps[loc], P[0, 3], P[1, 3], np.arctan2(P[1, 0], P[0, 0]), canvas)
+            got = sample["map"]["masks"].numpy()[bev]
+            for k, c in enumerate(BEVFUSION_CLASSES):
+                assert np.array_equal(got[k], want[k]), (c, int((got[k] != want[k]).sum()), int(want[k].sum()))
+            checked += 1
+            if checked == 4:
+                break
+    finally:
+        mp.undo()
+    assert checked == 4

@@ -1,5 +1,5 @@
-"""Map rasterisation against a shapely oracle, UniAD's overlap filter against a loop, and both protocols' IoU
-against hand-computed values."""
+"""Map rasterisation (the centre-inside rule) against a shapely oracle, UniAD's overlap filter against a loop, and both
+protocols' IoU against hand-computed values."""
 
 import numpy as np
 import pytest
@@ -72,7 +72,7 @@ def test_uniad_overlap_filter_matches_a_loop():
     rng = np.random.default_rng(3)
     els = [MapElement(layer, "", (rng.uniform(-10, 10, (4, 2)),))
            for layer in ("road_divider", "lane_divider", "ped_crossing_edge", "contour") for _ in range(2)]
-    got = uniad_thing_masks(els, canvas)
+    got = uniad_thing_masks(els, canvas, rule="centre-inside")
     layers = {"divider": ("road_divider", "lane_divider"), "ped_crossing_edge": ("ped_crossing_edge",),
               "contour": ("contour",)}
     thin = [reference_mask(els, canvas, layers[c], 2) for c in UNIAD_THINGS]
@@ -87,7 +87,8 @@ def test_uniad_overlap_filter_matches_a_loop():
                         want[lower][i, j] = 0
     assert np.array_equal(got, np.stack(want))
     assert got[0].sum() < thin[0].sum()   # the filter did remove divider cells
-    assert np.array_equal(uniad_thing_masks(els, canvas, channel_masks(els, canvas)), got)  # the dataset's path
+    ch = channel_masks(els, canvas, "centre-inside")
+    assert np.array_equal(uniad_thing_masks(els, canvas, ch, "centre-inside"), got)  # the shared-channel path
 
 
 def _iou_loops(prob, gt, t):

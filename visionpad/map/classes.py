@@ -5,21 +5,21 @@ Stored layers (``prep``, vectors in the key frame's reference frame): the devkit
 ``road_divider, lane_divider``, clipped to the patch, plus two derived line layers, each following UniAD's
 vectorised local map (OpenDriveLab/UniAD ``VectorizedLocalMap``):
 
-* ``contour``: the boundary of the union of ``road_segment`` and ``lane`` polygons (their exteriors and holes), the
-  part inside the patch;
+* ``contour``: the boundary of the union of ``road_segment`` and ``lane`` polygons (exteriors clockwise, holes
+  counter-clockwise), built as UniAD builds it on its own patch (``UNIAD_PATCH_M`` around the reference pose, the
+  part inside it shrunk by 0.2 m; ``CONTOUR_RULE`` in index.json says so);
 * ``ped_crossing_edge``: the two longest edges of each ``ped_crossing`` polygon's exterior.
 
 Model channels (``MAP_CLASSES``), one sigmoid each (the layers overlap: a zebra lies on the drivable area):
 
 * BEVFusion's six (mit-han-lab/bevfusion ``LoadBEVSegmentation``, its nuScenes map config):
   ``drivable_area, ped_crossing, walkway, stop_line, carpark_area`` (filled polygons) and ``divider``
-  (``road_divider`` + ``lane_divider`` lines, 2 cells wide: the devkit's ``get_map_mask`` draws them with OpenCV at
-  thickness 2 on BEVFusion's 200 x 200 canvas);
-* UniAD's thing classes (its ``preprocess_map``: lines of thickness 2 on its 200 x 200 canvas): ``divider`` (the
-  same channel), ``ped_crossing_edge``, ``contour``; its stuff class is ``drivable_area``.
+  (``road_divider`` + ``lane_divider`` lines), drawn as the devkit's ``get_map_mask`` draws them;
+* UniAD's thing classes (its ``preprocess_map``): ``divider`` (the same channel; UniAD's own re-sampled drawing of
+  it is its ground truth), ``ped_crossing_edge``, ``contour``; its stuff class is ``drivable_area``.
 
-Our rasteriser's rule is exact (``map.raster``): a line of width 2 is the cells whose centre lies within one cell of
-it, a polygon the cells whose centre lies inside it.
+How each is drawn: ``map.targets`` (the published masks by default, ``map.published``; the exact centre-inside rule,
+``map.raster``, as the option ``map_masks=centre-inside``).
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ CHANNEL_LAYERS = {"drivable_area": ("drivable_area",), "ped_crossing": ("ped_cro
                   "stop_line": ("stop_line",), "carpark_area": ("carpark_area",),
                   "divider": ("road_divider", "lane_divider"), "ped_crossing_edge": ("ped_crossing_edge",),
                   "contour": ("contour",)}
-LINE_WIDTH_CELLS = 2          # the devkit's mask_for_lines and UniAD's preprocess_map (200-cell canvases): thickness 2
+LINE_WIDTH_CELLS = 2          # centre-inside lines: 2 cells wide, as the published thickness 2
+UNIAD_PATCH_M = 102.4         # UniAD's patch_size: its contours are built on this patch around the pose
+CONTOUR_RULE = f"uniad:{UNIAD_PATCH_M:g}"   # index.json map.contour: how prep built the stored contours
 UNIAD_FILTER_EXTRA_CELLS = 4  # UniAD's overlap filter draws each class thickness + 4 wide
 
 # picture colours (RGB) per channel

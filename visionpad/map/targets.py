@@ -1,5 +1,13 @@
 """The ground truth of one sample on a canvas: every model channel (``classes.MAP_CLASSES``) and UniAD's thing masks
-after its overlap filter."""
+after its overlap filter, drawn by one of ``MASK_RULES``:
+
+* ``published`` (the default): the public protocols' own masks (``map.published``): BEVFusion's six channels and
+  UniAD's drivable area as the devkit's ``get_map_mask`` draws them, UniAD's thing classes (and the model's
+  ``ped_crossing_edge`` and ``contour`` channels) as UniAD's ``preprocess_map`` draws them;
+* ``centre-inside``: the exact geometric rule (``map.raster``): a cell is in a polygon when its centre is, on a line
+  when its centre lies within one cell of it; about one cell thinner per edge than the published masks (measured
+  in benchmarks/results/map.md), unchanged under BEV rotations, shared by no published number.
+"""
 
 from __future__ import annotations
 
@@ -10,23 +18,85 @@ from visionpad.map.classes import (CHANNEL_LAYERS, LINE_WIDTH_CELLS, MAP_CLASSES
                                    UNIAD_THINGS)
 from visionpad.map.raster import rasterize
 
+MASK_RULES = ("published", "centre-inside")
+DEVKIT_CHANNELS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
 
-def channel_masks(elements, canvas: Canvas) -> np.ndarray:
+
+def _layers(elements, layers) -> list:
+    return [e for e in elements if e.layer in layers]
+
+
+def _uniad_vectors(elements, canvas: Canvas) -> list:
+    """UniAD's vectors of ``UNIAD_THINGS`` (one list of shapely lines per class) from the stored elements."""
+    from visionpad.map.published import UNIAD_CONTOUR_INSET_M, uniad_clipped_lines
+
+    return [uniad_clipped_lines(_layers(elements, CHANNEL_LAYERS["divider"]), canvas),
+            uniad_clipped_lines(_layers(elements, ("ped_crossing_edge",)), canvas),
+            uniad_clipped_lines(_layers(elements, ("contour",)), canvas, UNIAD_CONTOUR_INSET_M)]
+
+
+def _check(rule: str) -> None:
+    if rule not in MASK_RULES:
+        raise ValueError(f"map mask rule must be one of {', '.join(MASK_RULES)}, got {rule!r}")
+
+
+def _published_channels(elements, canvas: Canvas, vectors) -> np.ndarray:
+    from visionpad.map.published import devkit_lines, devkit_polygons, uniad_lines
+
+    out = {c: devkit_polygons(_layers(elements, CHANNEL_LAYERS[c]), canvas) for c in DEVKIT_CHANNELS[:-1]}
+    out["divider"] = devkit_lines(_layers(elements, CHANNEL_LAYERS["divider"]), canvas)
+    vec = dict(zip(UNIAD_THINGS, vectors))
+    out["ped_crossing_edge"] = uniad_lines(vec["ped_crossing_edge"], canvas)
+    out["contour"] = uniad_lines(vec["contour"], canvas)
+    return np.stack([out[c] for c in MAP_CLASSES])
+
+
+def _published_things(canvas: Canvas, vectors) -> np.ndarray:
+    from visionpad.map.published import UNIAD_FILTER_EXTRA, UNIAD_LINE_THICKNESS, uniad_lines
+
+    masks = np.stack([uniad_lines(v, canvas) for v in vectors])
+    wide = [None] + [uniad_lines(v, canvas, UNIAD_LINE_THICKNESS + UNIAD_FILTER_EXTRA) != 0 for v in vectors[1:]]
+    return _overlap_filter(masks, wide)
+
+
+def _overlap_filter(masks: np.ndarray, wide: list) -> np.ndarray:
+    for c in range(len(UNIAD_THINGS) - 1, 0, -1):  # the first class clears nothing: its wide mask is not needed
+        masks[:c, wide[c]] = 0
+    return masks
+
+
+def sample_targets(elements, canvas: Canvas, rule: str = "published") -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`channel_masks`, :func:`uniad_thing_masks`) of one sample, each shared piece drawn once."""
+    _check(rule)
+    if rule == "centre-inside":
+        ch = channel_masks(elements, canvas, rule)
+        return ch, uniad_thing_masks(elements, canvas, ch, rule)
+    vectors = _uniad_vectors(elements, canvas)
+    return _published_channels(elements, canvas, vectors), _published_things(canvas, vectors)
+
+
+def channel_masks(elements, canvas: Canvas, rule: str = "published") -> np.ndarray:
     """uint8 [K, X, Y] of the elements (already in the canvas's frame), one per ``MAP_CLASSES`` channel."""
-    return np.stack([rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS) for c in MAP_CLASSES])
+    _check(rule)
+    if rule == "centre-inside":
+        return np.stack([rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS) for c in MAP_CLASSES])
+    return _published_channels(elements, canvas, _uniad_vectors(elements, canvas))
 
 
-def uniad_thing_masks(elements, canvas: Canvas, channels: np.ndarray | None = None) -> np.ndarray:
+def uniad_thing_masks(elements, canvas: Canvas, channels: np.ndarray | None = None,
+                      rule: str = "published") -> np.ndarray:
     """uint8 [3, X, Y]: UniAD's ``divider, ped_crossing_edge, contour`` masks after its overlap filter: from the last
     class to the first, every lower class is cleared where this class, drawn ``UNIAD_FILTER_EXTRA_CELLS`` wider,
     lies (``preprocess_map`` / ``overlap_filter`` of OpenDriveLab/UniAD). ``channels``: this sample's
-    :func:`channel_masks`, whose thing channels are then not drawn again."""
+    :func:`channel_masks` of the same rule, whose thing channels are then not drawn again (``centre-inside``; under
+    ``published`` UniAD's divider is its own re-sampled drawing, not BEVFusion's)."""
+    _check(rule)
+    if rule == "published":
+        return _published_things(canvas, _uniad_vectors(elements, canvas))
     if channels is None:
         masks = np.stack([rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS) for c in UNIAD_THINGS])
     else:
         masks = channels[[MAP_CLASSES.index(c) for c in UNIAD_THINGS]].copy()
-    for c in range(len(UNIAD_THINGS) - 1, 0, -1):  # the first class clears nothing: its wide mask is not needed
-        wide = rasterize(elements, canvas, CHANNEL_LAYERS[UNIAD_THINGS[c]],
-                         LINE_WIDTH_CELLS + UNIAD_FILTER_EXTRA_CELLS) != 0
-        masks[:c, wide] = 0
-    return masks
+    wide = [None] + [rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS + UNIAD_FILTER_EXTRA_CELLS)
+                     != 0 for c in UNIAD_THINGS[1:]]
+    return _overlap_filter(masks, wide)

@@ -205,11 +205,13 @@ class MapInfo:
     missing: tuple[str, ...]           # the files expected but absent (their key frames carry no map)
     labelled_keyframes: int
     missing_keyframes: int
+    contour: str | None = None         # how the contour layer was built (map.classes.CONTOUR_RULE); None: earlier
 
     @classmethod
     def read(cls, r: _Reader) -> "MapInfo":
         return cls(r.str("format"), r.number("patch_half_m"), r.strings("locations"), r.strings("sha256"),
-                   r.strings("missing"), r.int("labelled_keyframes"), r.int("missing_keyframes"))
+                   r.strings("missing"), r.int("labelled_keyframes"), r.int("missing_keyframes"),
+                   r.str("contour", optional=True))
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ MAP_CLASS_COLUMNS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "d
 
 
 def map_field(cfg) -> MapLayers:
-    return MapLayers(parse_canvas(cfg.map_canvas), tuple(cfg.grid_min), tuple(cfg.grid_max))
+    return MapLayers(parse_canvas(cfg.map_canvas), tuple(cfg.grid_min), tuple(cfg.grid_max), cfg.map_masks)
 
 
 def map_model(cfg):
