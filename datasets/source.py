@@ -1,9 +1,11 @@
 """``ShardSource``: the dataset's reader of a shard folder (local, memory-mapped; or any pyarrow.fs URI such as
 s3://...), through the shard format package ``visionpad.shards``.
 
-A remote folder is read either in place (every read retried, re-fetched each epoch) or, with a cache directory
-(``cache_dir`` or ``$VISIONPAD_SHARD_CACHE``), through local copies downloaded once and verified while they are
-written, then memory-mapped like a local folder by every later epoch and process (``shards.store``).
+A remote folder is read through local copies (``cache_dir``, else ``$VISIONPAD_SHARD_CACHE``, else
+``$VISIONPAD_CACHE/shards``), downloaded once and verified while they are written, then memory-mapped like a local
+folder by every later epoch and process (``shards.store``); or, asked for with ``none``, in place (every read
+retried, re-fetched each epoch, hashed once when opened). A local file is re-checked on every open when it changed
+since its verdict (``shards.verify.open_verified_local``).
 
 Workers open files lazily (open handles are never pickled); the per-image metadata (``datasets.meta``) is built once
 per machine and memory-mapped by every rank and worker, so it is shared rather than copied.
@@ -20,14 +22,33 @@ import pyarrow as pa
 
 import pyarrow.fs as pafs
 
+from visionpad.io_utils import cache_root
 from visionpad.safe_paths import redact
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
-from visionpad.shards.verify import MODES, check_file, check_table, remember_verified, save_verdicts, validate_file
+from visionpad.shards.verify import (MODES, check_file, check_table, open_verified_local, remember_verified, save_verdicts,
+                                     validate_file)
 
 from . import meta
 from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
+
+IN_PLACE = "none"   # VISIONPAD_SHARD_CACHE=none: a remote folder read in place
+
+
+def _shard_cache(source: str, cache_dir: str | None) -> str | None:
+    """Where the local verified copies of a remote folder live: ``cache_dir``, else ``$VISIONPAD_SHARD_CACHE``, else
+    ``$VISIONPAD_CACHE/shards``; None (read in place) when either says ``none``. In place, bytes are hashed once when
+    the folder is opened and read from the store afterwards, where they can change (one warning says so); a local
+    copy is re-checked on every open like any local file."""
+    chosen = cache_dir or os.environ.get("VISIONPAD_SHARD_CACHE") or ""
+    if chosen == IN_PLACE:
+        logging.getLogger(__name__).warning(
+            "%s: read in place from the store (shard cache 'none'): its files are hashed once when opened, and "
+            "bytes that change on the store afterwards are not checked again", source)
+        return None
+    return chosen or str(cache_root() / "shards")
+
 
 class ShardSource:
     def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None):
@@ -39,7 +60,8 @@ class ShardSource:
         if verify == "none":
             logging.getLogger(__name__).warning("%s: shard files are read without checking their size or sha256 "
                                                 "(verify='none')", self.source)
-        self.cache_dir = None if self.local else (cache_dir or os.environ.get("VISIONPAD_SHARD_CACHE") or None)
+        self.verify = verify
+        self.cache_dir = None if self.local else _shard_cache(self.source, cache_dir)
         self.shards = self.index.shards
         self._copies = {}  # file name -> verified local copy (a remote source with a cache)
 
@@ -99,8 +121,10 @@ class ShardSource:
             f = self.shards[shard].files[kind]
             p = self._path(f.file)
             try:
-                if f.file in self._copies:
-                    src = pa.memory_map(self._copies[f.file], "r")
+                if f.file in self._copies:   # a local copy: its stamp checked on every open, like a local file
+                    src = open_verified_local(self._copies[f.file], f, self.verify, kind)
+                elif self.local:             # re-verified when it changed since it was checked (others may write it)
+                    src = open_verified_local(p, f, self.verify, kind)
                 else:
                     src = store.open_ipc_source(self.fs, p, f.bytes)
                 r = pa.ipc.open_file(src)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import pickle
 import shutil
 import tempfile
@@ -13,7 +14,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from visionpad.io_utils import atomic_write_bytes, atomic_write_json, remove_stale_tmp, sha256_file
+from visionpad.io_utils import (UnsafeCache, atomic_write_bytes, atomic_write_json, private_dir, remove_stale_tmp,
+                                sha256_file)
+from visionpad.safe_files import SourceFiles, UnsafeFile
 from visionpad.safe_paths import redact
 from visionpad.shards import dataroots, schema, store
 from visionpad.shards.errors import ShardError, SplitError
@@ -97,14 +100,22 @@ class _MapFiles:
     """The map expansion file of each location, looked up and hashed once: {"file", "sha256", "patch_half_m"}, None
     where the dataroot has none."""
 
-    def __init__(self, dataroot: Path):
+    def __init__(self, dataroot: Path, follow_links: bool = False):
         self.dataroot, self.found = dataroot, {}
+        self.files = SourceFiles(dataroot, follow_links)
 
     def __call__(self, location: str) -> dict | None:
         if location not in self.found:
             p = map_file(self.dataroot, location)
-            self.found[location] = ({"file": str(p), "sha256": sha256_file(p), "patch_half_m": MAP_PATCH_HALF_M}
-                                    if p.is_file() else None)
+            self.found[location] = None
+            if os.path.lexists(p):
+                try:  # inside the dataroot, a regular file, at most MAX_BYTES["map expansion"]: before it is parsed
+                    f, _ = self.files.open(p, "map expansion")
+                except UnsafeFile as e:
+                    raise PrepError(str(e)) from None
+                with f:
+                    digest = hashlib.file_digest(f, "sha256").hexdigest()
+                self.found[location] = {"file": str(p), "sha256": digest, "patch_half_m": MAP_PATCH_HALF_M}
         return self.found[location]
 
     def present(self) -> dict:
@@ -147,7 +158,7 @@ def _survey(opt: PrepOptions, nusc, dataroot: Path) -> _Survey:
     are made (pickled: ~1 KB an image): the driver keeps ~100 bytes a scene instead of ~3.5 KB of Python objects an
     image."""
     occ_root = resolve_occ_root(opt.occ_root) if opt.occ_root else None
-    maps = _MapFiles(dataroot)
+    maps = _MapFiles(dataroot, opt.follow_links)
     spool = tempfile.TemporaryFile(prefix="visionpad-prep-scan-")
     survey = _Survey([], spool, [], {}, [])
     missing, n_missing = [], 0
@@ -278,6 +289,14 @@ def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
         logger.info("staging %s in %s before upload", redact(opt.out), out)
     if out.exists() and not out.is_dir():
         raise PrepError(f"--out {str(out)!r} is a file, not a folder for shards")
+    if not out_local and not opt.staging:
+        # the default staging folder lives in the shared cache: done-records planted there by someone else would
+        # be believed and uploaded, so it is this user's own (0700) or refused
+        try:
+            private_dir(out.parent, "prep staging folder")
+            private_dir(out, "prep staging folder")
+        except UnsafeCache as e:
+            raise PrepError(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
     stale = remove_stale_tmp(out)
     if stale:

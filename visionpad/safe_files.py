@@ -1,5 +1,5 @@
 """Opening the files of someone else's dataroot: one rule for every source file that prep copies or parses (camera
-images, LiDAR sweeps, Occ3D labels).
+images, LiDAR sweeps, Occ3D labels, map expansion files, splits.json).
 
 A file named by the tables is opened only when (1) it resolves inside its root (a symbolic link that stays inside
 is followed; one that leads out of it, anywhere on the path, is refused, unless the user vouches for the dataroot
@@ -24,6 +24,10 @@ MAX_BYTES = {
     "camera image": 256 << 20,   # an 8192 x 8192 JPEG (the header check's cap) at quality 100 is ~60 MB; PNG sources more
     "lidar sweep": 512 << 20,    # 5 float32 a point: 26 M points (a nuScenes LIDAR_TOP sweep is ~35 k points, 0.7 MB)
     "occupancy labels": 64 << 20,  # Occ3D's 200 x 200 x 16 labels.npz is ~0.1 MB compressed, 1.9 MB stored
+    # the devkit's NuScenesMap parses the whole JSON (about 10 bytes of Python objects per byte of text); the map
+    # expansion v1.3 files of nuScenes are each far below this bound
+    "map expansion": 1 << 30,
+    "splits": 64 << 20,          # <version>/splits.json: scene names per split (nuScenes trainval's is ~30 KB)
 }
 _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 _NONBLOCK = getattr(os, "O_NONBLOCK", 0)

@@ -81,7 +81,14 @@ def redact(uri: str) -> str:
 _URI = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*://[^\s'\"<>]+")
 
 
+# C0 controls but tab and newline, DEL and C1: a terminal acts on them (ESC [ ... moves the cursor, clears the screen,
+# retitles the window), so text from others' files is shown with them escaped
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
 def redact_text(text: str) -> str:
-    """``text`` with every URI in it redacted (:func:`redact`): the one filter of everything the command line prints
-    (its error lines and log lines), so that a credential given in a URI is never shown, whichever message names it."""
-    return _URI.sub(lambda m: redact(m.group(0)), str(text))
+    """``text`` with every URI in it redacted (:func:`redact`) and terminal control characters escaped (``\\x1b``):
+    the one filter of everything the command line prints from a message or a file (its error lines, log lines and
+    summaries), so that a credential given in a URI is never shown and a string from someone else's file cannot
+    drive the terminal, whichever message carries them."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group(0)):02x}", _URI.sub(lambda m: redact(m.group(0)), str(text)))

@@ -202,3 +202,29 @@ def test_a_run_folders_own_subfolder_planted_as_a_link_is_refused(det_shards, tm
                    str(det_shards), "--split", "val"])
         assert rc == 2
     assert sorted(p.name for p in elsewhere.iterdir()) == ["keep.txt"]
+
+
+def test_a_shard_file_replaced_after_it_was_verified_is_checked_again_when_it_is_opened(hostile):
+    """A folder someone else can write: a shard file swapped (a new file renamed over it) after the reader verified
+    it is hashed again on the next open, and refused; an untouched one is opened on its verdict."""
+    from visionpad.datasets import AdjacentFrameDataset
+
+    ds = AdjacentFrameDataset(str(hostile), shuffle=False)
+    next(iter(ds))
+    idx = json.loads((hostile / "index.json").read_text())
+    victim = hostile / idx["shards"][1]["files"]["cams"]["file"]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 1
+    swap = victim.with_name(victim.name + ".new")
+    swap.write_bytes(bytes(data))
+    os.replace(swap, victim)
+    ds.src.drop_handles()                 # as a new loader worker, or the next epoch's
+    ds.src.reader(0)                      # unchanged: opened
+    with pytest.raises(ShardError, match=r"sha256 does not match index.json \(it changed after it was checked\)"):
+        ds.src.reader(1)
+    # the same bytes put back (a new inode, a new ctime): hashed again and accepted
+    data[len(data) // 2] ^= 1
+    swap.write_bytes(bytes(data))
+    os.replace(swap, victim)
+    r, _ = ds.src.reader(1)
+    assert r.num_record_batches > 0

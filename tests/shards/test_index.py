@@ -55,7 +55,10 @@ def test_every_missing_or_ill_typed_field_is_one_error_naming_it(shards, tmp_pat
         missing, wrong = copy.deepcopy(raw), copy.deepcopy(raw)
         _edit(missing, path, lambda parent, k: parent.pop(k))
         _edit(wrong, path, lambda parent, k: parent.__setitem__(k, True if isinstance(value, str) else "x"))
-        for bad, word in ((missing, "is missing"), (wrong, "expected")):
+        optional = path in ("map.contour",)   # absent from indexes written before it existed
+        if optional:
+            assert ShardIndex.from_json(missing, "index.json").map.contour is None
+        for bad, word in ((wrong, "expected"),) if optional else ((missing, "is missing"), (wrong, "expected")):
             with pytest.raises(ShardError) as e:
                 ShardIndex.from_json(bad, "index.json")
             msg = str(e.value)

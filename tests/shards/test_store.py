@@ -109,12 +109,26 @@ def test_dataset_over_s3_reads_what_a_local_folder_reads_through_transient_error
     store.fail("GET", "shard-00000.cams.arrow", "503", 2)
     store.fail("GET", "shard-00001.cams.arrow", "reset", 1)
     retries = object_store.STATS["retries"]
-    remote = AdjacentFrameDataset(URI, shuffle=False, fields=(LidarPoints(),))
+    remote = AdjacentFrameDataset(URI, shuffle=False, fields=(LidarPoints(),), cache_dir="none")   # read in place
     assert object_store.STATS["retries"] - retries >= 2  # the 503s were retried and counted
     _same_samples(local, remote)
     # the reset happened; it was recovered (by the client's reconnect or by a counted retry) with the same bytes
     assert any(s == 0 for _, p, s in store.requests("GET", "shard-00001.cams"))
     assert torch.equal(next(iter(remote))["lidar_points"], next(iter(local))["lidar_points"])
+
+
+def test_a_remote_folder_is_read_through_verified_local_copies_by_default(published, shards, store, tmp_path,
+                                                                           monkeypatch):
+    """Bytes on a store can change after they were hashed: by default they are read from local copies, downloaded
+    once, hashed while written and re-checked on every open like local files."""
+    monkeypatch.setenv("VISIONPAD_CACHE", str(tmp_path / "vc"))
+    monkeypatch.delenv("VISIONPAD_SHARD_CACHE", raising=False)
+    ds = AdjacentFrameDataset(URI, shuffle=False)
+    assert not ds.src.reads_remotely
+    assert sorted(p.name for p in (tmp_path / "vc" / "shards").iterdir()) == sorted(
+        f"{f.sha256}.arrow" for sh in ds.src.shards for f in sh.files.values())
+    _same_samples(AdjacentFrameDataset(str(shards), shuffle=False), ds)
+    assert AdjacentFrameDataset(URI, shuffle=False, cache_dir="none").src.reads_remotely
 
 
 def test_shard_cache_downloads_each_file_once_across_epochs_and_processes(published, shards, store, tmp_path):
@@ -153,8 +167,10 @@ def test_a_missing_or_changed_object_is_a_clear_error(published, store, tmp_path
     for info in fs.get_file_info(pafs.FileSelector(root)):
         fs.copy_file(info.path, info.path.replace("trainval/shards", "broken/shards"))
     fs.delete_file("vp-bucket/broken/shards/shard-00001.cams.arrow")
+    with pytest.raises(ShardError, match=r"shard-00001\.cams\.arrow: object not found \(listed in index.json\)"):
+        AdjacentFrameDataset(copy, shuffle=False)          # the default: through local copies
     with pytest.raises(ShardError, match=r"shard-00001\.cams\.arrow: missing \(listed in index.json\)"):
-        AdjacentFrameDataset(copy, shuffle=False)
+        AdjacentFrameDataset(copy, shuffle=False, cache_dir="none")
     fs.copy_file(f"{root}/shard-00000.cams.arrow", "vp-bucket/broken/shards/shard-00001.cams.arrow")
     with pytest.raises(ShardError, match="shard-00001.cams.arrow"):
         AdjacentFrameDataset(copy, shuffle=False, cache_dir=str(tmp_path / "c"))
@@ -171,6 +187,6 @@ def test_a_missing_or_changed_object_is_a_clear_error(published, store, tmp_path
 def test_worker_processes_stream_from_the_store(published, shards):
     from visionpad.datasets import StreamingLoader
 
-    remote = StreamingLoader(AdjacentFrameDataset(URI, shuffle=False), num_workers=2)
+    remote = StreamingLoader(AdjacentFrameDataset(URI, shuffle=False, cache_dir="none"), num_workers=2)
     local = AdjacentFrameDataset(str(shards), shuffle=False)
     assert [b["token"][0] for b in remote] == [s["token"] for s in local]

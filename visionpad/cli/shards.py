@@ -42,18 +42,19 @@ def run(args) -> int:
             cols = ["shard", "scenes", "images", "keyframes", "MB"]
             table = [cols] + [[f"{r[c]:.2f}" if c == "MB" else str(r[c]) for c in cols] for r in rows + [total]]
             widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
+            show = lambda line: print(redact_text(line))  # noqa: E731 - index.json's strings are others'
             for row in table:  # first column left-aligned, numbers right-aligned
-                print("  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(row, widths))))
+                show("  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(row, widths))))
             src = idx.source
-            print(f"schema {idx.schema_version}  source {src.version}, "
-                  f"{'split ' + src.split if src.split else 'all scenes'}  rejected images {idx.num_rejected}")
+            show(f"schema {idx.schema_version}  source {src.version}, "
+                 f"{'split ' + src.split if src.split else 'all scenes'}  rejected images {idx.num_rejected}")
             occ = idx.occupancy
-            print(f"occupancy: {occ.labelled_keyframes} labelled key frame(s), {occ.missing_keyframes} without "
-                  f"labels ({occ.format}, from {occ.root})" if occ else "occupancy: none (prep without --occ-root)")
+            show(f"occupancy: {occ.labelled_keyframes} labelled key frame(s), {occ.missing_keyframes} without "
+                 f"labels ({occ.format}, from {occ.root})" if occ else "occupancy: none (prep without --occ-root)")
             mp = idx.map
-            print(f"map: {mp.labelled_keyframes} key frame(s) with vectors (+-{mp.patch_half_m:g} m patches of "
-                  f"{', '.join(mp.locations) or 'no location'}), {mp.missing_keyframes} without"
-                  + (f" (missing {', '.join(mp.missing)})" if mp.missing else "") if mp else "map: none")
+            show(f"map: {mp.labelled_keyframes} key frame(s) with vectors (+-{mp.patch_half_m:g} m patches of "
+                 f"{', '.join(mp.locations) or 'no location'}), {mp.missing_keyframes} without"
+                 + (f" (missing {', '.join(mp.missing)})" if mp.missing else "") if mp else "map: none")
             return 0
         try:
             dump_jsonl(args.folder, sys.stdout) if args.format == "jsonl" else dump_csv(args.folder, sys.stdout)

@@ -1,12 +1,12 @@
-"""Map vectors -> BEV masks on a canvas, and the vector type both sides of the shard table use.
+"""Map vectors -> BEV masks by the exact rule (``map_masks=centre-inside``), and the vector type every rule draws.
 
 The rule is exact and the same for every canvas: a cell belongs to a polygon when its *centre* lies inside it
 (even-odd over the element's rings, so holes are holes), and to a line ``width`` cells wide when its centre lies
 within ``width / 2`` cells of the polyline. Hand-written (numpy scanlines and point-to-segment distances) because
-OpenCV's ``fillPoly`` / ``polylines`` fill every cell an edge touches: a polygon comes out about one cell wider
-(measured: a 0.5 m stop line at 0.1 m cells scores IoU 0.85 against its exact mask, a 3 m zebra 0.96), and the
-devkit's ``get_map_mask`` adds to that by rounding (polygons) or truncating (lines) every vertex to a whole pixel.
-:func:`reference_mask` is the obviously-correct shapely oracle of the tests.
+OpenCV's ``fillPoly`` / ``polylines`` fill every cell an edge touches. That wider drawing is what the public
+protocols use, and it is the default (``map.published``): measured on the synthetic world (benchmarks/results/map.md),
+the exact masks are thinner, stop lines less than half the published area. :func:`reference_mask` is the
+obviously-correct shapely oracle of the tests.
 """
 
 from __future__ import annotations

@@ -68,10 +68,20 @@ def resolve_split(split: str | None, dataroot: str | None = None, version: str |
 
 
 def read_splits_file(path: Path) -> dict:
-    """``<version>/splits.json``: {split name: [scene names]}; SplitError naming the file otherwise."""
+    """``<version>/splits.json``: {split name: [scene names]}; SplitError naming the file otherwise. Opened by the
+    dataroot files' rule (``safe_files``: inside the dataroot, a regular file, its size checked before it is read)."""
+    from visionpad.safe_files import SourceFiles, UnsafeFile
+
+    path = Path(path)
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
+        raw = SourceFiles(path.parent.parent).read_bytes(path, "splits")
+    except UnsafeFile as e:
+        raise SplitError(str(e)) from None
+    except OSError as e:
+        raise SplitError(f"{path}: not a readable JSON object of split -> scene names ({e})") from None
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except ValueError as e:
         raise SplitError(f"{path}: not a readable JSON object of split -> scene names ({e})") from None
     if not isinstance(data, dict) or not all(isinstance(v, list) and all(isinstance(n, str) for n in v)
                                              for v in data.values()):

@@ -61,6 +61,44 @@ def _remember(key: str, stamp: list, sha: str) -> None:
     _VERIFIED_NEW.add(key)
 
 
+def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
+    """A local shard file as a zero-copy Arrow source whose bytes are the ones verified: the file is opened and its
+    stamp read from that descriptor (``fstat``), and unless this machine holds a verdict for exactly that stamp (the
+    file hashed and validated since it last changed), those very bytes are hashed and validated before they are
+    returned. So a file replaced or rewritten after the reader's first check (a folder others can write) is never
+    read unchecked. A file that someone writes *in place* while it is open is not covered (no reader can be):
+    docs/files-from-others.md."""
+    import hashlib
+    import mmap
+
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
+        data = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if st.st_size else b""
+    finally:
+        os.close(fd)
+    src = pa.BufferReader(pa.py_buffer(data))
+    if mode == "none":
+        return src
+    if st.st_size != record.bytes:
+        raise ShardError(f"shard file {path}: {st.st_size} bytes, index.json says {record.bytes} (it changed after "
+                         "it was checked)")
+    key = os.path.realpath(path)
+    if mode == "sha256" and _cached_verdicts().get(key) != [*stamp, record.sha256, VERDICT]:
+        if hashlib.sha256(data).hexdigest() != record.sha256:
+            raise ShardError(f"shard file {path}: sha256 does not match index.json (it changed after it was checked)")
+        try:
+            reader = pa.ipc.open_file(src)
+            check_table(reader, path, kind, src, record.bytes)
+            validate_table(reader, path)
+        except (pa.ArrowException, OSError) as e:
+            raise ShardError(f"shard file {path}: not a readable Arrow IPC file ({str(e)[:160]})") from None
+        _remember(key, stamp, record.sha256)
+        src = pa.BufferReader(pa.py_buffer(data))
+    return src
+
+
 def remember_verified(path: str, record: FileRecord) -> None:
     """Keep the verdict of a local file hashed and validated elsewhere (a download hashed while it was written)."""
     _remember(os.path.realpath(path), _stamp(path), record.sha256)
