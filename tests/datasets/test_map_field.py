@@ -121,3 +121,24 @@ def test_published_masks_through_the_dataset_equal_load_bev_segmentation(shards,
     finally:
         mp.undo()
     assert checked == 4
+
+
+def test_shards_prepared_before_the_uniad_contour_still_load_with_a_notice(shards, tmp_path, caplog):
+    import json
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(shards, old)
+    idx = json.loads((old / "index.json").read_text())
+    assert idx["map"]["contour"] == "uniad:102.4"
+    del idx["map"]["contour"]                   # as an index written before the field existed
+    (old / "index.json").write_text(json.dumps(idx))
+    with caplog.at_level("WARNING"):
+        ds = AdjacentFrameDataset(str(old), offsets=(), fields=(MapLayers(CANVASES["bevfusion"], *GRID),))
+        sample = next(iter(ds))
+    assert "prepared before UniAD's contours" in caplog.text
+    assert sample["map"]["masks"][MAP_CLASSES.index("contour")].sum() > 0
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        AdjacentFrameDataset(str(shards), offsets=(), fields=(MapLayers(CANVASES["bevfusion"], *GRID),))
+    assert "prepared before" not in caplog.text
