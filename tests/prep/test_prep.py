@@ -126,6 +126,11 @@ def test_verify_catches_a_flipped_byte(shards, tmp_path):
     problems = verify(copy)
     assert len(problems) == 1 and f.name in problems[0] and "sha256" in problems[0]
     assert cli_main(["shards", "verify", str(copy)]) == 1
+    # files checked on several threads: the same problems in the same (index) order as one at a time
+    g = sorted(copy.glob("*.keyframes.arrow"))[-1]
+    g.write_bytes(g.read_bytes()[:-3])
+    many, one = verify(copy, workers=4), verify(copy, workers=1)
+    assert many == one and len(many) == 2 and f.name in many[0] and g.name in many[1]
 
 
 def test_corrupt_jpeg_is_rejected_and_listed(synth_root, tmp_path):

@@ -205,15 +205,20 @@ def validate_file(fs, path: str, kind: str, size: int) -> str | None:
     return None
 
 
-def verify(folder: Path | str, hashes: bool = True) -> list[str]:
-    """Every problem of a shard folder (local or a URI) as one line each (empty list = healthy)."""
+def verify(folder: Path | str, hashes: bool = True, workers: int | None = None) -> list[str]:
+    """Every problem of a shard folder (local or a URI) as one line each, in index order (empty list = healthy).
+    Files are checked ``workers`` at a time (default: every core): sha256 and Arrow's validation release the GIL,
+    so threads hash on every core."""
+    from concurrent.futures import ThreadPoolExecutor
+
     try:
         idx = read_index(folder)
     except ShardError as e:
         return [str(e)]
     fs, root, _ = store.filesystem(folder)
-    problems = []
-    for _, table, f in idx.files():
+
+    def one(item) -> str | None:
+        _, table, f = item
         p = f"{root}/{f.file}"
         problem = check_file(fs, p, f, "sha256" if hashes else "size", use_cache=False)  # always re-hash
         if not problem:
@@ -223,7 +228,9 @@ def verify(folder: Path | str, hashes: bool = True) -> list[str]:
                 r = pa.ipc.open_file(src)
                 if sum(r.get_batch(i).num_rows for i in range(r.num_record_batches)) != f.rows:
                     problem = f"{p}: row count differs from index.json ({f.rows})"
-        if problem:
-            problems.append(problem)
+        return problem
+
+    with ThreadPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1)) as pool:
+        problems = [p for p in pool.map(one, list(idx.files())) if p]
     save_verdicts()
     return problems
