@@ -67,7 +67,8 @@ def estimate(preset: str) -> dict:
     fwd = sum(parts.values())
     return {"preset": preset, "input_size": list(cfg.input_size), "grid_dims": list(cfg.grid_dims),
             "voxel_channels": cfg.voxel_channels, "cameras": NUM_CAMERAS, "parameters": params,
-            "forward_flops": dict(parts), "forward_gflops": {k: v / 1e9 for k, v in parts.items()}, "forward_gflops_total": fwd / 1e9,
+            "forward_flops": dict(parts), "forward_gflops": {k: v / 1e9 for k, v in parts.items()},
+            "forward_gflops_total": fwd / 1e9,
             "train_step_gflops": 3 * fwd / 1e9,
             "param_state_gib": 4 * params * 4 / 2**30, "saved_activations_gib": sum(saved) / 2**30}
 
