@@ -59,7 +59,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from visionpad.io_utils import atomic_write_json
-from visionpad.shards.splits import resolve_split
+from visionpad.shards.splits import index_split
 
 from . import partition, sampling
 from .augment import AugmentConfig, apply_augment
@@ -166,8 +166,7 @@ class AdjacentFrameDataset(IterableDataset):
         m = self.src.meta
         self.channels = chans = sampling.select_cameras(sampling.channel_order(m.channel), self.cameras,
                                                         self.src.source)
-        src = self.src.index.source
-        names = resolve_split(split, src.local_dataroot(), src.version, src.splits)
+        names = index_split(self.src.index, split)
         if scenes is not None:
             names = set(scenes) if names is None else names & set(scenes)
         scene_ok = np.ones(len(m.token), bool) if names is None else np.isin(m.scene_name, sorted(names))

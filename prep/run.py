@@ -56,6 +56,59 @@ class PrepOptions:
     cameras: tuple | None = None                # camera channels taken (None: every camera sensor of the tables)
     follow_links: bool = False                  # follow symbolic links out of the dataroot (its folders on other disks)
     lidar: str | None = None                    # the LiDAR channel of every key frame (None: LIDAR_TOP, else the only one)
+    dataroots: tuple = ()                       # more dataroots, "PATH" (--version) or "PATH:VERSION", into the same shards
+    collection: str | None = None               # a folder of datasets found by layout (prep_sources), into the same shards
+
+
+def _root_and_version(text: str, default_version: str) -> tuple[Path, str]:
+    """``PATH`` (with ``default_version``) or ``PATH:VERSION`` (a version is a name: no separator in it)."""
+    head, sep, tail = str(text).rpartition(":")
+    if sep and head and tail and "/" not in tail and not Path(text).exists():
+        return Path(head).resolve(), tail
+    return Path(text).resolve(), default_version
+
+
+def find_datasets(root: Path) -> list[tuple[Path, str]]:
+    """The datasets under a collection folder, by layout, in path order: a folder ``D`` with ``D/annotation/scene.json``
+    is the dataroot ``D`` of version ``annotation`` (TIER IV's T4: ``<dataset_id>/<version>/annotation``); a folder
+    ``D`` with ``D/V/scene.json`` is the dataroot ``D`` of version ``V`` (nuScenes' layout). Searched three levels
+    deep; a dataset's own folders are not searched further."""
+    found = []
+
+    def walk(d: Path, depth: int):
+        versions = sorted(v.name for v in d.iterdir() if v.is_dir() and not v.is_symlink() and
+                          (v / "scene.json").is_file())
+        if versions:
+            found.extend((d.resolve(), v) for v in versions)
+            return
+        if depth < 3:
+            for c in sorted(x for x in d.iterdir() if x.is_dir() and not x.is_symlink()):
+                walk(c, depth + 1)
+
+    if not root.is_dir():
+        raise PrepError(f"--collection {str(root)!r} is not a directory")
+    walk(root, 0)
+    if not found:
+        raise PrepError(f"--collection {str(root)!r}: no dataset found (a folder with <version>/scene.json, or "
+                        "<dataset>/<version>/annotation/scene.json), three levels deep")
+    return found
+
+
+def prep_sources(opt: "PrepOptions") -> list[tuple[Path, str]]:
+    """Every (dataroot, version) prep converts into the one shard folder: ``dataroot``, then ``dataroots``, then the
+    datasets found under ``collection``; the same one twice is an error."""
+    out = ([_root_and_version(opt.dataroot, opt.version)] if opt.dataroot else [])
+    out += [_root_and_version(d, opt.version) for d in opt.dataroots]
+    if opt.collection:
+        out += find_datasets(Path(opt.collection))
+    if not out:
+        raise PrepError("no dataroot: give --dataroot (repeatable) or --collection")
+    seen = set()
+    for root, version in out:
+        if (root, version) in seen:
+            raise PrepError(f"dataroot {root} version {version} given twice: each dataset is prepared once")
+        seen.add((root, version))
+    return out
 
 
 def parse_image_size(s: str) -> tuple[int, int] | None:
@@ -137,6 +190,8 @@ class _Scanned:
     nbytes: int
     images: int
     keyframes: int
+    name: str = ""
+    token: str = ""
 
 
 @dataclass
@@ -144,7 +199,8 @@ class _Survey:
     scenes: list          # _Scanned, in scan order
     spool: object         # the scenes' records pickled one after another (an unlinked temp file: gone on any exit)
     occ_missing: list     # key frames without Occ3D labels
-    maps: dict            # location -> map file record, for the locations that have one
+    maps: object          # location -> map file record, for the locations that have one; merged over the
+                          # dataroots: [(location, sha256)]
     map_missing: list     # key frames whose location has no map expansion file
 
     def pickled(self, sc: _Scanned) -> bytes:
@@ -177,7 +233,8 @@ def _survey(opt: PrepOptions, nusc, dataroot: Path) -> _Survey:
             survey.map_missing.extend(_map_missing(sc, maps, dataroot))
             blob = pickle.dumps({"token": sc.token, "name": sc.name, "cams": sc.cams, "keyframes": sc.keyframes},
                                 protocol=pickle.HIGHEST_PROTOCOL)
-            survey.scenes.append(_Scanned(spool.tell(), len(blob), nbytes, len(sc.cams), len(sc.keyframes)))
+            survey.scenes.append(_Scanned(spool.tell(), len(blob), nbytes, len(sc.cams), len(sc.keyframes), sc.name,
+                                          sc.token))
             spool.write(blob)
         if n_missing:
             first = "\n".join(f"  {kind} {tok}: {fn}" for fn, tok, kind in missing)
@@ -304,12 +361,14 @@ def _output_folder(opt: PrepOptions, out_root: str, out_local: bool) -> Path:
     return out
 
 
-def _jobs(opt: PrepOptions, survey: _Survey, groups: list, out: Path, dataroot: Path, reused: list, store_at=None):
+def _jobs(opt: PrepOptions, survey: _Survey, groups: list, out: Path, dataroot: Path, reused: list, store_at=None,
+          first: int = 0):
     """Pass 2, one shard at a time: the job of each group of the plan, its scenes read back from the spool; a shard
-    already written with the same content (verified) is kept instead, its record appended to ``reused``."""
+    already written with the same content (verified) is kept instead, its record appended to ``reused``. Shards are
+    numbered from ``first`` (the shards of the dataroots before this one)."""
     fmt_opts = {"schema_version": schema.SCHEMA_VERSION, "image_size": opt.image_size, "check_decode": opt.check_decode,
                 "writer": SHARD_WRITER_VERSION}
-    for i, group in enumerate(groups):
+    for i, group in enumerate(groups, first):
         name = f"shard-{i:05d}"
         pickled = [survey.pickled(sc) for sc in group]
         scenes_json = [pickle.loads(b) for b in pickled]  # the spool this run wrote itself
@@ -375,7 +434,8 @@ def _write_shards(opt: PrepOptions, jobs, n_jobs: int, write, finish, out_local:
 
 
 # PrepOptions that are local paths or how this machine ran: not written into the shards
-LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging", "follow_links")
+LOCAL_OPTIONS = ("dataroot", "out", "workers", "executor", "ray_address", "occ_root", "staging", "follow_links",
+                 "dataroots", "collection")
 # options added later, written only when set: the index of a prep without them stays as it was
 OMITTED_WHEN_NONE = ("cameras",)
 OMITTED_WHEN_DEFAULT = {"shard_max_images": PrepOptions.shard_max_images}
@@ -393,14 +453,18 @@ def _custom_splits(dataroot: Path, version: str) -> dict | None:
         raise PrepError(str(e)) from None
 
 
-def _index(opt: PrepOptions, dataroot: Path, results, rejected, survey: _Survey) -> ShardIndex:
+def _index(opt: PrepOptions, sources, results, rejected, survey: _Survey) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
-                               {t: FileRecord(**f) for t, f in r["files"].items()}) for r in results)
-    dataroot_id = dataroots.fingerprint(dataroot, opt.version)
-    dataroots.remember(dataroot_id, dataroot)   # this machine finds it again; the index names no path
+                               {t: FileRecord(**f) for t, f in r["files"].items()}, r.get("source", 0))
+                   for r in results)
+    recorded = []
+    for root, version in sources:
+        dataroot_id = dataroots.fingerprint(root, version)
+        dataroots.remember(dataroot_id, root)   # this machine finds it again; the index names no path
+        recorded.append(Source("", version, opt.split, dataroot_id, _custom_splits(root, version)))
     maps, map_missing = survey.maps, survey.map_missing
     return ShardIndex(
-        source=Source("", opt.version, opt.split, dataroot_id, _custom_splits(dataroot, opt.version)),
+        source=recorded[0], sources=tuple(recorded) if len(recorded) > 1 else (),
         options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS and
                  not (k in OMITTED_WHEN_NONE and v is None) and
                  not (k in OMITTED_WHEN_DEFAULT and v == OMITTED_WHEN_DEFAULT[k])},
@@ -409,8 +473,8 @@ def _index(opt: PrepOptions, dataroot: Path, results, rejected, survey: _Survey)
         occupancy=None if not opt.occ_root else OccupancyInfo(
             "occ3d-nuscenes", "",  # the labels' local folder is not written into the shards
             sum(res.get("occ_labelled", 0) for res in results), len(survey.occ_missing)),
-        map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(sorted(maps)),
-                    tuple(maps[k]["sha256"] for k in sorted(maps)),
+        map=MapInfo("nuscenes-map-expansion", MAP_PATCH_HALF_M, tuple(loc for loc, _ in maps),
+                    tuple(sha for _, sha in maps),
                     tuple(sorted({m["expected"] for m in map_missing})),
                     sum(res.get("map_keyframes", 0) for res in results), len(map_missing), CONTOUR_RULE),
         shards=shards)
@@ -427,15 +491,39 @@ def _publish(opt: PrepOptions, out: Path, out_fs, out_root: str, index: ShardInd
     return published
 
 
-def _convert(opt: PrepOptions, dataroot: Path, out_fs, out_root: str, out_local: bool, write, progress, pool):
-    """Load, survey and write every shard: (records written, records kept, the survey, the local output folder)."""
-    nusc = load_nuscenes(str(dataroot), opt.version)
-    survey = _survey(opt, nusc, dataroot)
-    with survey.spool:
+def _disjoint(sources, surveys) -> None:
+    """A scene name or token that two dataroots share is refused: the shards name scenes by both."""
+    seen = {}
+    for (root, version), sv in zip(sources, surveys):
+        for sc in sv.scenes:
+            for what, key in (("scene name", sc.name), ("scene token", sc.token)):
+                other = seen.setdefault((what, key), (root, version))
+                if other != (root, version):
+                    raise PrepError(f"{what} {key!r} is in both {other[0]} ({other[1]}) and {root} ({version}): the "
+                                    "shards of one prep name each scene once (prepare them into separate folders)")
+
+
+def _merged_maps(surveys) -> list[tuple[str, str]]:
+    """(location, sha256) of every map file read, each once: two dataroots may hold different maps of one location
+    (each shard's key frames are cut from its own dataroot's)."""
+    return sorted({(loc, m["sha256"]) for sv in surveys for loc, m in sv.maps.items()})
+
+
+def _convert(opt: PrepOptions, sources, out_fs, out_root: str, out_local: bool, write, progress, pool):
+    """Load, survey and write every shard of every dataroot: (records written, records kept, the surveys, the local
+    output folder, each shard's source position)."""
+    if len(sources) > 1 and opt.occ_root:
+        raise PrepError("--occ-root with several dataroots: one Occ3D folder cannot be told apart per dataroot; "
+                        "prepare them into separate folders")
+    surveys = []
+    try:
+        for root, version in sources:
+            surveys.append(_survey(opt, load_nuscenes(str(root), version), root))
+        _disjoint(sources, surveys)
         out = _output_folder(opt, out_root, out_local)
-        groups = _plan(survey.scenes, opt.shard_size_mb * 2**20, opt.shard_max_images)
         reused: list = []
         results: list = []
+        source_of: dict = {}
 
         def finish(res):
             atomic_write_json(out / f"{res['name']}.done.json", res)
@@ -445,9 +533,21 @@ def _convert(opt: PrepOptions, dataroot: Path, out_fs, out_root: str, out_local:
 
         # on Ray, tasks upload to an object-store --out themselves: a re-run finds their shards there
         store_at = (out_fs, out_root) if not out_local and opt.executor == "ray" else None
-        jobs = _jobs(opt, survey, groups, out, dataroot, reused, store_at)
-        _write_shards(opt, jobs, len(groups), write, finish, out_local, pool)
-    return results, reused, survey, out
+        plans = [_plan(sv.scenes, opt.shard_size_mb * 2**20, opt.shard_max_images) for sv in surveys]
+
+        def all_jobs():
+            first = 0
+            for k, ((root, _), sv, groups) in enumerate(zip(sources, surveys, plans)):
+                for i in range(first, first + len(groups)):
+                    source_of[f"shard-{i:05d}"] = k
+                yield from _jobs(opt, sv, groups, out, root, reused, store_at, first)
+                first += len(groups)
+
+        _write_shards(opt, all_jobs(), sum(len(g) for g in plans), write, finish, out_local, pool)
+    finally:
+        for sv in surveys:
+            sv.spool.close()
+    return results, reused, surveys, out, source_of
 
 
 def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
@@ -466,23 +566,26 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
         out_fs, out_root, out_local = store.filesystem(opt.out)
     except ShardError as e:
         raise PrepError(f"--out: {e}") from None
-    dataroot = Path(opt.dataroot).resolve()
+    sources = prep_sources(opt)
     pool = worker_pool(opt)
     try:
-        results, reused, survey, out = _convert(opt, dataroot, out_fs, out_root, out_local, write, progress, pool)
+        results, reused, surveys, out, source_of = _convert(opt, sources, out_fs, out_root, out_local, write,
+                                                            progress, pool)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+    survey = _Survey([sc for sv in surveys for sc in sv.scenes], None, [m for sv in surveys for m in sv.occ_missing],
+                     _merged_maps(surveys), [m for sv in surveys for m in sv.map_missing])
     if reused:
         logger.info("resumed: %d shard(s) verified and kept, %d written", len(reused), len(results))
-    results = sorted(results + reused, key=lambda r: r["name"])
+    results = [{**r, "source": source_of[r["name"]]} for r in sorted(results + reused, key=lambda r: r["name"])]
     rejected = [r for res in results for r in res["rejected"]]
     if rejected and opt.strict:
         raise PrepError(f"--strict: {len(rejected)} image(s) rejected, first: {rejected[0]}")
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.occ_missing).encode())
     atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.map_missing).encode())
-    index = _index(opt, dataroot, results, rejected, survey)
+    index = _index(opt, sources, results, rejected, survey)
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:

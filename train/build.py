@@ -12,7 +12,7 @@ from visionpad.model.visionpad import DecoderSpec, RenderSpec, VisionPAD, WarpSp
 from visionpad.model.volume_pad import FieldSpec, VolumePAD
 from visionpad.safe_paths import redact
 from visionpad.shards.index import read_index
-from visionpad.shards.splits import HOLDOUT, registered_split, resolve_split, resolve_train_split
+from visionpad.shards.splits import HOLDOUT, index_split, registered_split, resolve_train_split
 
 from ..datasets import AdjacentFrameDataset, AugmentConfig, LidarDepth
 from ..datasets.subsets import holdout_scenes
@@ -96,7 +96,7 @@ def holdout_names(cfg: Config, shards: str) -> list[str]:
         return []
     idx = read_index(shards)
     split = resolve_train_split(cfg.train_split, shards)
-    names = resolve_split(split, idx.source.local_dataroot(), idx.source.version, idx.source.splits)
+    names = index_split(idx, split)
     by_token = {t: n for sh in idx.shards for t, n in zip(sh.scenes, sh.scene_names) if names is None or n in names}
     if cfg.holdout_scenes >= len(by_token):
         raise ConfigError(f"holdout_scenes={cfg.holdout_scenes} leaves no training scene: the train split of {redact(shards)} "

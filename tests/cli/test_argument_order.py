@@ -30,8 +30,8 @@ def test_an_option_given_twice_is_an_error_not_dropped(capsys):
     from visionpad.cli.main import main
 
     with pytest.raises(SystemExit) as e:
-        main(["prep", "--dataroot", "A", "--dataroot", "B", "--out", "x"])
-    assert e.value.code == 2 and "--dataroot given 2 times" in capsys.readouterr().err
+        main(["prep", "--dataroot", "A", "--out", "x", "--out", "y"])   # --dataroot is repeatable: --out is not
+    assert e.value.code == 2 and "--out given 2 times" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["pretrain", "--shards", "s", "--out", "o", "--max-steps=2", "--max-steps", "3"])
     assert "--max-steps given 2 times" in capsys.readouterr().err

@@ -122,3 +122,17 @@ def test_ray_prep_to_s3(synth_root, shards, tmp_path):
                 os.environ["AWS_ENDPOINT_URL"] = saved
     local = json.loads((Path(shards) / "index.json").read_text())
     assert [sh["files"] for sh in remote["shards"]] == [sh["files"] for sh in local["shards"]]
+
+
+def test_ray_prep_of_several_dataroots_writes_the_bytes_of_local_prep(tmp_path):
+    from tests.prep.test_several_dataroots import SMALL
+    from visionpad.synth import SynthOptions, generate
+
+    generate(SynthOptions(out=str(tmp_path / "a"), version="v1.0-mini", **SMALL))
+    generate(SynthOptions(out=str(tmp_path / "b"), version="v1.0-trainval", scene_offset=20, **SMALL))
+    kw = dict(dataroots=(f"{tmp_path / 'b'}:v1.0-trainval",))
+    run_prep(opts(tmp_path / "a", tmp_path / "local", **kw))
+    run_prep(opts(tmp_path / "a", tmp_path / "ray", executor="ray", **kw))
+    assert hashes(tmp_path / "ray") == hashes(tmp_path / "local")
+    both = [json.loads((tmp_path / d / "index.json").read_text()) for d in ("local", "ray")]
+    assert both[0]["sources"] == both[1]["sources"] and len(both[0]["sources"]) == 2

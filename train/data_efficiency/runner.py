@@ -246,7 +246,7 @@ def eval_split_of(opt: ExperimentOptions, shards) -> str:
 
 def check_user_shards(opt: ExperimentOptions) -> None:
     """A user's shard folder: readable, its splits known, the labels the task needs present (one line otherwise)."""
-    from visionpad.shards.splits import resolve_split, resolve_train_split
+    from visionpad.shards.splits import index_split, resolve_train_split
 
     idx = read_index(opt.shards)
     names = {n for sh in idx.shards for n in sh.scene_names}
@@ -258,7 +258,7 @@ def check_user_shards(opt: ExperimentOptions) -> None:
         if split is None or split == "all":
             continue
         try:
-            want = resolve_split(split, idx.source.local_dataroot(), idx.source.version, idx.source.splits)
+            want = index_split(idx, split)
         except (KeyError, ValueError) as e:
             raise ValueError(f"{opt.shards}: {what} {split!r}: {e}") from None
         if want is not None and not (set(want) & names):

@@ -90,7 +90,7 @@ def _command_of(argv) -> str | None:
 
 
 def refuse_repeated(sub: argparse.ArgumentParser, words: list[str]) -> None:
-    """An option that takes one value given twice (``--dataroot A --dataroot B``) is an error naming it: argparse
+    """An option that takes one value given twice (``--out A --out B``) is an error naming it: argparse
     would keep the last and drop the others without a word. Repeatable options (``--arm``) are not counted."""
     seen: dict = {}
     for w in words:
@@ -102,10 +102,8 @@ def refuse_repeated(sub: argparse.ArgumentParser, words: list[str]) -> None:
             seen.setdefault(a.dest, []).append(w.split("=", 1)[0])
     twice = {d: ws for d, ws in seen.items() if len(ws) > 1}
     if twice:
-        d, ws = next(iter(twice.items()))
-        hint = (" (several dataroots are prepared one by one, each into its own shard folder)" if d == "dataroot"
-                else "")
-        sub.error(f"{ws[0]} given {len(ws)} times: give it once (a repeated option is never dropped silently){hint}")
+        ws = next(iter(twice.values()))
+        sub.error(f"{ws[0]} given {len(ws)} times: give it once (a repeated option is never dropped silently)")
 
 
 def parse(argv: list[str]) -> tuple[argparse.ArgumentParser, argparse.Namespace]:

@@ -1,4 +1,5 @@
-"""Convert a nuScenes dataroot into Arrow IPC shards through the real nuscenes-devkit.
+"""Convert nuScenes-format dataroots into Arrow IPC shards through the real nuscenes-devkit (several dataroots, or
+a collection of them, become one shard folder).
 
 Per camera image (key frames and sweeps): tokens, channel, timestamp, prev/next of the same camera
 and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego from the image's own
@@ -24,8 +25,13 @@ from visionpad.prep.run import format_summary, parse_image_size
 
 
 def add_arguments(p):
-    p.add_argument("--dataroot", required=True)
-    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--dataroot", action="append", default=[], metavar="PATH[:VERSION]",
+                   help="a dataroot (repeatable: several become one shard folder, each recorded in index.json as a "
+                        "source); PATH:VERSION gives its own version, else --version")
+    p.add_argument("--collection", default=None, metavar="ROOT",
+                   help="a folder of datasets found by layout, three levels deep: D/<version>/scene.json (nuScenes) "
+                        "or <dataset>/<version>/annotation/scene.json (TIER IV T4), all into the one shard folder")
+    p.add_argument("--version", default="v1.0-mini", help="the version of a --dataroot given without one")
     p.add_argument("--out", required=True,
                    help="shard folder to write, or an object-store URI (s3://bucket/prefix; credentials and endpoint "
                         "from the usual AWS_* variables, see the README)")
@@ -61,7 +67,11 @@ def add_arguments(p):
 
 def run(args) -> int:
     try:
-        opt = PrepOptions(dataroot=args.dataroot, out=args.out, version=args.version, split=args.split,
+        if not args.dataroot and not args.collection:
+            raise PrepError("give --dataroot PATH[:VERSION] (repeatable) or --collection ROOT")
+        first, *more = args.dataroot or [""]
+        opt = PrepOptions(dataroot=first, dataroots=tuple(more), collection=args.collection, out=args.out,
+                          version=args.version, split=args.split,
                           workers=args.workers, image_size=parse_image_size(args.image_size),
                           shard_size_mb=args.shard_size_mb,
                           shard_max_images=args.shard_max_images, strict=args.strict, check_decode=args.check_decode,

@@ -48,6 +48,9 @@ def run(args) -> int:
             src = idx.source
             show(f"schema {idx.schema_version}  source {src.version}, "
                  f"{'split ' + src.split if src.split else 'all scenes'}  rejected images {idx.num_rejected}")
+            for k, s in enumerate(idx.sources):   # prepared from several dataroots
+                n = sum(len(sh.scene_names) for sh in idx.shards if sh.source == k)
+                show(f"  source {k}: {s.version}, {n} scene(s), dataroot {s.dataroot_id or s.dataroot}")
             occ = idx.occupancy
             show(f"occupancy: {occ.labelled_keyframes} labelled key frame(s), {occ.missing_keyframes} without "
                  f"labels ({occ.format}, from {occ.root})" if occ else "occupancy: none (prep without --occ-root)")

@@ -117,6 +117,7 @@ class ShardRecord:
     scenes: tuple[str, ...]        # scene tokens
     scene_names: tuple[str, ...]
     files: dict                    # table ("cams" | "keyframes") -> FileRecord
+    source: int = 0                # the position in the index's ``sources`` of the dataroot its scenes come from
 
     @classmethod
     def read(cls, r: _Reader) -> "ShardRecord":
@@ -135,7 +136,10 @@ class ShardRecord:
             if f.file != f"{name}.{t}.arrow":
                 raise ShardError(f"{r.where}: field {r.path}.files.{t}.file: expected {name}.{t}.arrow, got "
                                  f"{f.file!r:.80}")
-        return cls(name, scenes, scene_names, records)
+        src = r._get("source", (int,), "an integer >= 0", optional=True) or 0
+        if src < 0:
+            raise ShardError(f"{r.where}: field {r.path}.source: expected an integer >= 0, got {src}")
+        return cls(name, scenes, scene_names, records, src)
 
     def nbytes(self) -> int:
         return sum(f.bytes for f in self.files.values())
@@ -227,6 +231,9 @@ class ShardIndex:
     map: MapInfo | None = None
     schema_version: str = SCHEMA_VERSION
     pixel_centre_convention: str = PIXEL_CENTRES
+    # prepared from several dataroots: each one (``source`` is then the first); a shard's ``source`` is its position.
+    # Empty for one dataroot, whose index is written as before
+    sources: tuple = ()
     # the order of index.json's keys
     KEY_ORDER = ("schema_version", "source", "options", "pixel_centre_convention", "num_scenes", "num_images",
                  "num_keyframes", "num_rejected", "occupancy", "map", "shards")
@@ -240,7 +247,13 @@ class ShardIndex:
             if hasattr(v, "__dataclass_fields__"):
                 return {f.name: plain(getattr(v, f.name)) for f in fields(v)}
             return v
-        return {k: plain(getattr(self, k)) for k in self.KEY_ORDER}
+        out = {k: plain(getattr(self, k)) for k in self.KEY_ORDER}
+        if self.sources:
+            out["sources"] = plain(self.sources)
+        else:  # one dataroot: the index as before
+            for sh in out["shards"]:
+                del sh["source"]
+        return out
 
     @classmethod
     def from_json(cls, obj, where: str) -> "ShardIndex":
@@ -254,12 +267,33 @@ class ShardIndex:
         shards = tuple(ShardRecord.read(s) for s in r.objects("shards"))
         occ = r.object("occupancy", optional=True)
         mp = r.object("map", optional=True)
-        return cls(source=Source.read(r.object("source")), options=dict(r.object("options").obj),
+        sources = tuple(Source.read(x) for x in r.objects("sources")) if "sources" in obj else ()
+        for i, sh in enumerate(shards):
+            if sh.source >= max(1, len(sources)):
+                raise ShardError(f"{where}: field shards[{i}].source: {sh.source} names no entry of sources "
+                                 f"({len(sources)})")
+        return cls(source=Source.read(r.object("source")), options=dict(r.object("options").obj), sources=sources,
                    num_scenes=r.int("num_scenes"), num_images=r.int("num_images"),
                    num_keyframes=r.int("num_keyframes"), num_rejected=r.int("num_rejected"),
                    occupancy=OccupancyInfo.read(occ) if occ else None, shards=shards,
                    map=MapInfo.read(mp) if mp else None,
                    pixel_centre_convention=r.str("pixel_centre_convention"))
+
+    def all_sources(self) -> tuple:
+        """Every dataroot the shards come from (one, unless prep was given several)."""
+        return self.sources or (self.source,)
+
+    def source_of(self, scene_names, what: str) -> "Source":
+        """The one dataroot the scenes ``scene_names`` come from; ShardError naming ``what`` when they span several
+        (what reads one dataroot's tables, as the devkit's evaluation, needs one)."""
+        if not self.sources:
+            return self.source
+        wanted = set(scene_names)
+        used = sorted({sh.source for sh in self.shards if wanted & set(sh.scene_names)})
+        if len(used) > 1:
+            raise ShardError(f"{what} reads one dataroot's tables, and these scenes come from {len(used)} of the shards' "
+                             f"dataroots ({', '.join(self.sources[i].version for i in used)}): choose a split of one")
+        return self.sources[used[0] if used else 0]
 
     def files(self):
         """Every (shard position, table, FileRecord)."""

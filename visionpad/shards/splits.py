@@ -89,10 +89,43 @@ def read_splits_file(path: Path) -> dict:
     return data
 
 
+def index_split(idx, split: str | None) -> set[str] | None:
+    """Scene names of ``split`` in the shards of index ``idx`` (:func:`resolve_split` of its dataroot; with several
+    dataroots the union of each one's, a split that some of them lack taken from the others with one notice); None
+    for every scene."""
+    sources = idx.all_sources()
+    if len(sources) == 1:
+        s = sources[0]
+        return resolve_split(split, s.local_dataroot(), s.version, s.splits)
+    if split is None or split == ALL_SCENES:
+        return None
+    names, lacking, first = set(), [], None
+    for s in sources:
+        try:
+            names |= resolve_split(split, s.local_dataroot(), s.version, s.splits) or set()
+        except SplitError as e:
+            lacking.append(s.version)
+            first = first or e
+    if len(lacking) == len(sources):
+        raise first
+    if lacking:
+        import logging
+
+        logging.getLogger(__name__).info("split %r: %d of the shards' %d dataroots do not define it (%s); it names "
+                                         "the scenes of the others", split, len(lacking), len(sources),
+                                         ", ".join(lacking))
+    return names
+
+
 def default_splits(shards: str) -> tuple[str | None, str | None]:
     """(train split, val split) of the shards: the devkit's for its versions; for another version the ``train`` and
-    ``val`` of the dataroot's splits.json as prep recorded it; (None, None) when there is no split information."""
-    return _default_splits(read_index(shards).source)
+    ``val`` of the dataroot's splits.json as prep recorded it; (None, None) when there is no split information. With
+    several dataroots, their common pair (None where they differ: a run then names its split)."""
+    pairs = {_default_splits(s) for s in read_index(shards).all_sources()}
+    if len(pairs) == 1:
+        return next(iter(pairs))
+    trains, vals = {p[0] for p in pairs}, {p[1] for p in pairs}
+    return (trains.pop() if len(trains) == 1 else None), (vals.pop() if len(vals) == 1 else None)
 
 
 def _default_splits(src) -> tuple[str | None, str | None]:
@@ -110,15 +143,21 @@ def resolve_train_split(name: str, shards: str) -> str | None:
         return None
     if name:
         return name
-    src = read_index(shards).source
-    train, val = _default_splits(src)
+    idx = read_index(shards)
+    src = idx.source
+    train, val = default_splits(shards)
+    if train is None and len(idx.all_sources()) > 1:
+        raise SplitError(f"train_split: the shards' dataroots ({', '.join(s.version for s in idx.all_sources())}) have "
+                         "no common train split: set train_split=all to train on every scene, or name a split")
     if train is None:
         raise SplitError(f"train_split: the shards' version {src.version!r} has no train split (not a devkit "
                          "version, and its dataroot's splits.json, if any, names no \"train\"): set train_split=all "
                          "to train on every scene, or name a split")
-    if src.version not in SPLITS_OF_VERSION and val is not None:
-        both = set(src.splits[train]) & set(src.splits[val])
-        if both:
-            raise SplitError(f"train_split: splits.json's train and val share {len(both)} scene(s) (first "
-                             f"{sorted(both)[0]}): a run would train on val scenes")
+    for s in idx.all_sources():
+        own = s.splits or {}
+        if s.version not in SPLITS_OF_VERSION and val is not None and train in own and val in own:
+            both = set(own[train]) & set(own[val])
+            if both:
+                raise SplitError(f"train_split: splits.json's train and val share {len(both)} scene(s) (first "
+                                 f"{sorted(both)[0]}): a run would train on val scenes")
     return train

@@ -67,7 +67,7 @@ class DetectionScorer(Scorer):
             logger.warning("--max-samples: the submission covers %d samples, not the whole split; devkit not run",
                            len(self.results))
             return res
-        source, split = self.ds.src.index.source, self.split
+        source, split = self.ds.src.index.source_of(self.ds.scene_names, "detection evaluation"), self.split
         root = source.local_dataroot(self.dataroot)
         if root is None:
             where = f" (recorded as {source.dataroot})" if source.dataroot else ""

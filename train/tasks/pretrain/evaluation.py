@@ -77,7 +77,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     max_depth = max_depth or default_max_depth(cfg)
     ds = build.dataset(cfg, shards, "evaluate", fields=EVAL_FIELDS, split=split)
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    root = ds.src.index.source.local_dataroot(dataroot)
+    root = ds.src.index.source_of(ds.scene_names, "depth evaluation").local_dataroot(dataroot)
     gt_dir = synth_gt.images_dir(root) if root else None
     has_gt = gt_dir is not None and gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
