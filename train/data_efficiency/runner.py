@@ -60,8 +60,8 @@ def check_options(opt: ExperimentOptions) -> None:
         raise ValueError("--pretrain-scenes makes synthetic worlds disjoint from the synthetic labelled world; with "
                          "--shards name your pre-trained encoders with --arm or --pretrain-shards")
     if len(opt.pretrain_shards) > 1:
-        raise ValueError(f"--pretrain-shards takes one shard folder (several in one pre-training need weighted "
-                         f"streams), got {len(opt.pretrain_shards)}")
+        raise ValueError(f"--pretrain-shards takes one shard folder, got {len(opt.pretrain_shards)}: prepare several "
+                         "dataroots into one with visionpad prep --dataroot A --dataroot B (or --collection)")
     names = [n for n, _ in opt.arm_specs] + ([PRETRAIN_ARM] if opt.pretrain_shards else [])
     for n in names:
         # an arm's name becomes part of its run folders' names: the one rule for names in paths

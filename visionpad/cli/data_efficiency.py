@@ -68,7 +68,8 @@ def add_arguments(p):
                         "checkpoint or an export) or NAME=backbone_init=FILE (an ImageNet ConvNeXt)")
     p.add_argument("--pretrain-shards", action=SortedAppend, default=[], metavar="U",
                    help="pre-train the arm 'pt' on this shard folder first (its train split; --pretrain-recipe, "
-                        "--pretrain-preset, --pretrain-steps); one folder (several need weighted streams)")
+                        "--pretrain-preset, --pretrain-steps); one folder: several dataroots become one with prep --dataroot A "
+                        "--dataroot B (or --collection)")
     p.add_argument("--pretrain-recipe", default=d.pretrain_recipe, help="measured | paper (visionpad pretrain --recipe)")
     p.add_argument("--pretrain-preset", default=d.pretrain_preset, help="the pre-training's size preset")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads of every fine-tune (0: the machine's "
