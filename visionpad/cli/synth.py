@@ -60,5 +60,9 @@ def run(args) -> int:
                        placeholder=args.placeholder_images, rig=args.rig)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
-    print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")
+    if opt.rig == "t4":
+        print(f"wrote {opt.scenes} T4-layout datasets (one per scene) to {opt.out}: visionpad prep --collection "
+              f"{opt.out} --out SHARDS")
+    else:
+        print(f"wrote {opt.scenes} scenes to {opt.out} ({opt.version})")
     return 0

@@ -291,8 +291,9 @@ class ShardIndex:
         wanted = set(scene_names)
         used = sorted({sh.source for sh in self.shards if wanted & set(sh.scene_names)})
         if len(used) > 1:
+            names = ", ".join(f"{self.sources[i].version} {self.sources[i].dataroot_id}" for i in used)
             raise ShardError(f"{what} reads one dataroot's tables, and these scenes come from {len(used)} of the shards' "
-                             f"dataroots ({', '.join(self.sources[i].version for i in used)}): choose a split of one")
+                             f"dataroots ({names}): choose a split of one")
         return self.sources[used[0] if used else 0]
 
     def files(self):

@@ -158,7 +158,17 @@ def _keyframes() -> Rig:
                about="key frames only at 5 Hz (no sweeps), float microsecond timestamps, images staggered over 83 ms")
 
 
-RIGS = {r.name: r for r in (_nuscenes(), _ring(), _mixed(), _keyframes())}
+T4_HZ = 10    # TIER IV's T4 datasets: key frames only, at 10 Hz
+
+
+def _t4() -> Rig:
+    cams = {ch: CameraSpec(*v[:5], -10.0 * i / (len(CAMERAS) - 1)) for i, (ch, v) in enumerate(CAMERAS.items())}
+    return Rig("t4", cams, camera_hz=T4_HZ, keyframe_hz=T4_HZ,
+               about="TIER IV T4 layout: a collection of one dataroot per scene (<id>/0/annotation, data/<CHANNEL>), "
+                     "key frames only at 10 Hz, LIDAR_CONCAT, T4 category names, no map expansion")
+
+
+RIGS = {r.name: r for r in (_nuscenes(), _ring(), _mixed(), _keyframes(), _t4())}
 DEFAULT_RIG = "nuscenes"
 
 

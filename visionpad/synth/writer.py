@@ -14,7 +14,7 @@ import hashlib
 import logging
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -520,7 +520,15 @@ def _build_scene(args):
 
 
 def generate(opt: SynthOptions, progress=None) -> Path:
-    """Write the world; returns the dataroot. ``progress`` is called once per finished scene."""
+    """Write the world; returns the dataroot (with ``rig="t4"``: the collection folder of one T4-layout dataroot per
+    scene, ``synth.t4``). ``progress`` is called once per finished scene."""
+    if opt.rig == "t4":
+        return _generate_t4(opt, progress)
+    return _write_world(opt, progress)
+
+
+def _write_world(opt: SynthOptions, progress=None) -> Path:
+    """The world in nuScenes' layout under ``opt.out`` (``generate``)."""
     root = Path(opt.out)
     if opt.scene_offset and not opt.version.endswith("trainval"):
         raise ValueError(f"scene_offset needs a v1.0-trainval world (the devkit's train names), got {opt.version}")
@@ -580,3 +588,20 @@ def generate(opt: SynthOptions, progress=None) -> Path:
                        "world_version": WORLD_VERSION, "files": GT_README, "options": asdict(opt)})
     logger.info("wrote %d scenes, %d sample_data to %s", len(names), len(tables["sample_data"]), root)
     return root
+
+
+def _generate_t4(opt: SynthOptions, progress=None) -> Path:
+    """The world written in nuScenes' layout beside the collection, then split into T4 datasets (``synth.t4``)."""
+    import shutil
+
+    from visionpad.synth.t4 import to_t4
+
+    out = Path(opt.out)
+    staging = out / ".nuscenes-layout"
+    if staging.exists():
+        shutil.rmtree(staging)
+    _write_world(replace(opt, out=str(staging), occ3d=False, map_expansion=False), progress)
+    roots = to_t4(staging, out, opt.version)
+    shutil.rmtree(staging)
+    logger.info("wrote %d T4-layout datasets under %s", len(roots), out)
+    return out

@@ -14,6 +14,7 @@ from visionpad.io_utils import atomic_write_json
 from visionpad.geometry.voxels import voxel_centres
 from visionpad.render import covered_depth
 from visionpad.safe_paths import redact
+from visionpad.shards.errors import ShardError
 from visionpad.synth import gt as synth_gt
 
 from ....datasets import Boxes, LidarPoints, StreamingLoader
@@ -77,7 +78,12 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     max_depth = max_depth or default_max_depth(cfg)
     ds = build.dataset(cfg, shards, "evaluate", fields=EVAL_FIELDS, split=split)
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    root = ds.src.index.source_of(ds.scene_names, "depth evaluation").local_dataroot(dataroot)
+    try:   # the dataroot holds a synthetic world's exact depth (visionpad_gt): one dataroot's, when it has one
+        root = ds.src.index.source_of(ds.scene_names, "depth evaluation").local_dataroot(dataroot)
+    except ShardError:
+        logger.info("the evaluated scenes come from several dataroots: depth is scored against LiDAR, not against "
+                    "a synthetic world's exact depth")
+        root = None
     gt_dir = synth_gt.images_dir(root) if root else None
     has_gt = gt_dir is not None and gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
