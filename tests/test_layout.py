@@ -128,7 +128,8 @@ def test_the_task_names_are_one_list():
     from visionpad.cli.main import COMMANDS, build_parser
     from visionpad.train.tasks import finetune_task_names, get_task, task_names
 
-    assert task_names() == ("pretrain", "detection", "map", "occupancy")
+    folders = {p.parent.name for p in (Path(__file__).parents[1] / "train" / "tasks").glob("*/task.py")}
+    assert set(task_names()) == folders and task_names()[0] == "pretrain"   # every task folder, pre-training first
     assert all(get_task(n).name == n for n in task_names())
     assert finetune_task_names() == task_names()[1:]
     finetune = build_parser("finetune")._subparsers._group_actions[0].choices["finetune"]

@@ -66,7 +66,7 @@ def test_a_t4_collection_becomes_one_shard_folder_and_scores_depth_against_its_l
     assert cli(["pretrain", "--shards", str(shards), "--out", str(tmp_path / "pt"), "--max-steps", "2", "--threads", "1",
                 "train_split=all", *MODEL]) == 0
     capsys.readouterr()
-    assert cli(["evaluate", "--task", "depth", "--checkpoint", str(tmp_path / "pt" / "checkpoints" / "last.pt"),
+    assert cli(["evaluate", "--task", "pretrain", "--checkpoint", str(tmp_path / "pt" / "checkpoints" / "last.pt"),
                 "--shards", str(shards), "--split", "all"]) == 0
     out = capsys.readouterr().out
     assert "depth_lidar (180 images" in out and "abs_rel" in out

@@ -1,6 +1,6 @@
 """Evaluate a checkpoint.
 
---task depth (pre-training checkpoints): rendered depth vs LIDAR_TOP points projected into every key-frame camera
+--task pretrain (or its earlier name depth; pre-training checkpoints): rendered depth vs LIDAR_TOP points projected into every key-frame camera
 (and vs the exact depth of the synthetic world when present), AbsRel/SqRel/RMSE/RMSE-log/delta,
 metric and median-scaled; PSNR/L1 of the renders; velocity end-point error on voxels inside
 moving boxes and inside static boxes. Writes JSON and prints a table.
@@ -35,8 +35,9 @@ from visionpad.io_utils import atomic_write_json
 def add_arguments(p):
     from visionpad.train.tasks import finetune_task_names
 
-    p.add_argument("--task", default="depth", choices=["depth", *finetune_task_names()],
-                   help="depth: a pre-training checkpoint; a downstream task: its fine-tune")
+    p.add_argument("--task", default="pretrain", choices=["pretrain", "depth", *finetune_task_names()],
+                   help="pretrain: a pre-training checkpoint (its rendered depth, images and velocity; 'depth' is "
+                        "the same, its earlier name); a downstream task: its fine-tune")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--shards", required=True)
     p.add_argument("--split", default=None, help="devkit split of the evaluation scenes (e.g. mini_val)")
@@ -57,7 +58,7 @@ def _task(args):
     """(evaluate(progress) -> result, format, the errors shown as one line) of ``--task``."""
     from visionpad.shards.errors import ShardError
 
-    if args.task == "depth":
+    if args.task in ("pretrain", "depth"):
         from visionpad.train.tasks.pretrain.evaluation import evaluate, format_table
 
         # ResumeError (an unreadable, corrupt or non-finite checkpoint) is a ValueError

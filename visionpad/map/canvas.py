@@ -53,10 +53,12 @@ def parse_canvas(text: str) -> Canvas:
     """A named canvas (``CANVASES``) or ``HALF:CELL``; ValueError naming what is expected."""
     if text in CANVASES:
         return CANVASES[text]
+    bad = ValueError(f"map canvas must be one of {sorted(CANVASES)} or HALF:CELL with 2*HALF a multiple of CELL "
+                     f"(e.g. 25:0.25), got {text!r}")
     try:
         half, cell = (float(x) for x in text.split(":"))
-        assert half > 0 and cell > 0 and abs(round(2 * half / cell) - 2 * half / cell) < 1e-6
-    except (ValueError, AssertionError):
-        raise ValueError(f"map canvas must be one of {sorted(CANVASES)} or HALF:CELL with 2*HALF a multiple of CELL "
-                         f"(e.g. 25:0.25), got {text!r}") from None
+    except ValueError:
+        raise bad from None
+    if not (half > 0 and cell > 0 and abs(round(2 * half / cell) - 2 * half / cell) < 1e-6):
+        raise bad
     return Canvas(-half, half, -half, half, cell)

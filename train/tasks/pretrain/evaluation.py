@@ -70,6 +70,17 @@ def box_voxel_velocities(batch: dict, centres: np.ndarray, grow: float = 1.0):
             yield inside, gv
 
 
+def _exact_depth_root(ds, dataroot: str | None) -> str | None:
+    """The dataroot whose ``visionpad_gt`` may hold a synthetic world's exact depth: the one the evaluated scenes come
+    from; None when it is not known here, or when they come from several (depth is then scored against LiDAR)."""
+    try:
+        return ds.src.index.source_of(ds.scene_names, "depth evaluation").local_dataroot(dataroot)
+    except ShardError:
+        logger.info("the evaluated scenes come from several dataroots: depth is scored against LiDAR, not against "
+                    "a synthetic world's exact depth")
+        return None
+
+
 @torch.no_grad()
 def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int | None = None,
              max_depth: float | None = None, dataroot: str | None = None, progress=None) -> dict:
@@ -78,12 +89,7 @@ def evaluate(checkpoint, shards: str, split: str | None = None, max_samples: int
     max_depth = max_depth or default_max_depth(cfg)
     ds = build.dataset(cfg, shards, "evaluate", fields=EVAL_FIELDS, split=split)
     leaked = trained_scenes_scored(checkpoint, ds.scene_names)
-    try:   # the dataroot holds a synthetic world's exact depth (visionpad_gt): one dataroot's, when it has one
-        root = ds.src.index.source_of(ds.scene_names, "depth evaluation").local_dataroot(dataroot)
-    except ShardError:
-        logger.info("the evaluated scenes come from several dataroots: depth is scored against LiDAR, not against "
-                    "a synthetic world's exact depth")
-        root = None
+    root = _exact_depth_root(ds, dataroot)
     gt_dir = synth_gt.images_dir(root) if root else None
     has_gt = gt_dir is not None and gt_dir.is_dir()
     lid, exact = DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth), DepthAccumulator(MIN_EVAL_DEPTH_M, max_depth)
