@@ -1,7 +1,8 @@
 """Evaluate a checkpoint.
 
---task pretrain (or its earlier name depth; pre-training checkpoints): rendered depth vs LIDAR_TOP points projected into every key-frame camera
-(and vs the exact depth of the synthetic world when present), AbsRel/SqRel/RMSE/RMSE-log/delta,
+--task pretrain (or its earlier name depth; pre-training checkpoints): rendered depth vs the key frame's LiDAR points
+projected into every key-frame camera (and vs the exact depth of the synthetic world when present),
+AbsRel/SqRel/RMSE/RMSE-log/delta,
 metric and median-scaled; PSNR/L1 of the renders; velocity end-point error on voxels inside
 moving boxes and inside static boxes. Writes JSON and prints a table.
 
