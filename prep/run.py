@@ -199,8 +199,7 @@ class _Survey:
     scenes: list          # _Scanned, in scan order
     spool: object         # the scenes' records pickled one after another (an unlinked temp file: gone on any exit)
     occ_missing: list     # key frames without Occ3D labels
-    maps: object          # location -> map file record, for the locations that have one; merged over the
-                          # dataroots: [(location, sha256)]
+    maps: dict            # location -> map file record, for the locations that have one
     map_missing: list     # key frames whose location has no map expansion file
 
     def pickled(self, sc: _Scanned) -> bytes:
@@ -453,7 +452,7 @@ def _custom_splits(dataroot: Path, version: str) -> dict | None:
         raise PrepError(str(e)) from None
 
 
-def _index(opt: PrepOptions, sources, results, rejected, survey: _Survey) -> ShardIndex:
+def _index(opt: PrepOptions, sources, results, rejected, survey: _Survey, maps: list) -> ShardIndex:
     shards = tuple(ShardRecord(r["name"], tuple(r["scenes"]), tuple(r["scene_names"]),
                                {t: FileRecord(**f) for t, f in r["files"].items()}, r.get("source", 0))
                    for r in results)
@@ -462,7 +461,7 @@ def _index(opt: PrepOptions, sources, results, rejected, survey: _Survey) -> Sha
         dataroot_id = dataroots.fingerprint(root, version)
         dataroots.remember(dataroot_id, root)   # this machine finds it again; the index names no path
         recorded.append(Source("", version, opt.split, dataroot_id, _custom_splits(root, version)))
-    maps, map_missing = survey.maps, survey.map_missing
+    map_missing = survey.map_missing
     return ShardIndex(
         source=recorded[0], sources=tuple(recorded) if len(recorded) > 1 else (),
         options={k: v for k, v in asdict(opt).items() if k not in LOCAL_OPTIONS and
@@ -575,7 +574,7 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     survey = _Survey([sc for sv in surveys for sc in sv.scenes], None, [m for sv in surveys for m in sv.occ_missing],
-                     _merged_maps(surveys), [m for sv in surveys for m in sv.map_missing])
+                     {}, [m for sv in surveys for m in sv.map_missing])   # every dataroot's; maps: _merged_maps
     if reused:
         logger.info("resumed: %d shard(s) verified and kept, %d written", len(reused), len(results))
     results = [{**r, "source": source_of[r["name"]]} for r in sorted(results + reused, key=lambda r: r["name"])]
@@ -585,7 +584,7 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     atomic_write_bytes(out / REJECTED_NAME, "".join(json.dumps(r) + "\n" for r in rejected).encode())
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.occ_missing).encode())
     atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.map_missing).encode())
-    index = _index(opt, sources, results, rejected, survey)
+    index = _index(opt, sources, results, rejected, survey, _merged_maps(surveys))
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:

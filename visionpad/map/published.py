@@ -12,7 +12,7 @@ patch, which BEVFusion takes at the LIDAR_TOP sensor pose and UniAD at the LIDAR
   BEVFusion, whose ``BEVGridTransform`` samples at ``x_min + (i + 0.5) * cell``); polygons: vertices rounded (numpy's
   round, half to even), exterior filled with OpenCV ``fillPoly`` (every pixel an edge touches), then its holes
   cleared the same way; lines: vertices truncated to int32 and drawn with ``polylines`` at thickness 2;
-* **UniAD's drawing** (:func:`uniad_lines`): each line clipped to the canvas box, re-sampled every
+* **UniAD's drawing** (:func:`uniad_polylines`, :func:`draw_uniad`): each line clipped to the canvas box, re-sampled every
   ``UNIAD_SAMPLE_DIST_M`` metres from its start (the last partial metre dropped, as its ``sample_pts_from_line``
   does), clipped again, vertices truncated and drawn at thickness 2. Its contours are stored by prep as UniAD
   builds them on its own patch (``prep.map_vectors.MapPatches.uniad_contours``: where a ring starts decides where
@@ -120,20 +120,27 @@ def uniad_sample(line, dist: float = UNIAD_SAMPLE_DIST_M) -> np.ndarray:
     return shapely.get_coordinates(shapely.line_interpolate_point(line, d)).reshape(-1, 2)
 
 
-def uniad_lines(lines, canvas: Canvas, thickness: int = UNIAD_LINE_THICKNESS) -> np.ndarray:
-    """uint8 [X, Y]: shapely ``lines`` (already UniAD's vectors: clipped to the patch) re-sampled every metre and
-    drawn as ``preprocess_map`` draws one class (``line_geom_to_mask``), transposed to ``[x, y]``."""
+def uniad_polylines(lines, canvas: Canvas) -> list:
+    """UniAD's vectors ``lines`` (shapely lines clipped to the patch) as it draws them: each re-sampled every metre
+    (vectors of fewer than 2 points dropped, as ``preprocess_map`` does) and clipped to the canvas again; [P, 2]
+    metres per piece."""
     from shapely.geometry import LineString
 
-    X, Y = canvas.dims
-    img = np.zeros((Y, X), np.uint8)
-    patch = _box(canvas)
+    patch, out = _box(canvas), []
     for ln in lines:
         pts = uniad_sample(ln)
-        if len(pts) < 2:                    # preprocess_map keeps vectors of >= 2 points
-            continue
-        for part in _parts(LineString(pts).intersection(patch), ("LineString",)):
-            _draw_polyline(img, np.asarray(part.coords), canvas, thickness, 2)
+        if len(pts) >= 2:
+            out.extend(np.asarray(p.coords) for p in _parts(LineString(pts).intersection(patch), ("LineString",)))
+    return out
+
+
+def draw_uniad(polylines, canvas: Canvas, thickness: int = UNIAD_LINE_THICKNESS) -> np.ndarray:
+    """uint8 [X, Y]: :func:`uniad_polylines` drawn as ``line_geom_to_mask`` draws one class (truncated to int32,
+    ``polylines`` at ``thickness``), transposed to ``[x, y]``."""
+    X, Y = canvas.dims
+    img = np.zeros((Y, X), np.uint8)
+    for xy in polylines:
+        _draw_polyline(img, xy, canvas, thickness, 2)
     return np.ascontiguousarray(img.T)
 
 

@@ -14,25 +14,15 @@ from __future__ import annotations
 import numpy as np
 
 from visionpad.map.canvas import Canvas
-from visionpad.map.classes import (CHANNEL_LAYERS, LINE_WIDTH_CELLS, MAP_CLASSES, UNIAD_FILTER_EXTRA_CELLS,
-                                   UNIAD_THINGS)
+from visionpad.map.classes import (BEVFUSION_CLASSES, CHANNEL_LAYERS, LINE_WIDTH_CELLS, MAP_CLASSES,
+                                   UNIAD_FILTER_EXTRA_CELLS, UNIAD_THINGS)
 from visionpad.map.raster import rasterize
 
 MASK_RULES = ("published", "centre-inside")
-DEVKIT_CHANNELS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
 
 
 def _layers(elements, layers) -> list:
     return [e for e in elements if e.layer in layers]
-
-
-def _uniad_vectors(elements, canvas: Canvas) -> list:
-    """UniAD's vectors of ``UNIAD_THINGS`` (one list of shapely lines per class) from the stored elements."""
-    from visionpad.map.published import UNIAD_CONTOUR_INSET_M, uniad_clipped_lines
-
-    return [uniad_clipped_lines(_layers(elements, CHANNEL_LAYERS["divider"]), canvas),
-            uniad_clipped_lines(_layers(elements, ("ped_crossing_edge",)), canvas),
-            uniad_clipped_lines(_layers(elements, ("contour",)), canvas, UNIAD_CONTOUR_INSET_M)]
 
 
 def _check(rule: str) -> None:
@@ -40,23 +30,21 @@ def _check(rule: str) -> None:
         raise ValueError(f"map mask rule must be one of {', '.join(MASK_RULES)}, got {rule!r}")
 
 
-def _published_channels(elements, canvas: Canvas, vectors) -> np.ndarray:
-    from visionpad.map.published import devkit_lines, devkit_polygons, uniad_lines
+def _published(elements, canvas: Canvas) -> tuple[np.ndarray, np.ndarray]:
+    """(channels [K, X, Y], UniAD's filtered things [3, X, Y]) of the published rule; UniAD's vectors re-sampled
+    once and each of its thin masks drawn once (the model's crossing-edge and contour channels are those masks)."""
+    from visionpad.map.published import (UNIAD_CONTOUR_INSET_M, UNIAD_FILTER_EXTRA, UNIAD_LINE_THICKNESS, devkit_lines,
+                                         devkit_polygons, draw_uniad, uniad_clipped_lines, uniad_polylines)
 
-    out = {c: devkit_polygons(_layers(elements, CHANNEL_LAYERS[c]), canvas) for c in DEVKIT_CHANNELS[:-1]}
-    out["divider"] = devkit_lines(_layers(elements, CHANNEL_LAYERS["divider"]), canvas)
-    vec = dict(zip(UNIAD_THINGS, vectors))
-    out["ped_crossing_edge"] = uniad_lines(vec["ped_crossing_edge"], canvas)
-    out["contour"] = uniad_lines(vec["contour"], canvas)
-    return np.stack([out[c] for c in MAP_CLASSES])
-
-
-def _published_things(canvas: Canvas, vectors) -> np.ndarray:
-    from visionpad.map.published import UNIAD_FILTER_EXTRA, UNIAD_LINE_THICKNESS, uniad_lines
-
-    masks = np.stack([uniad_lines(v, canvas) for v in vectors])
-    wide = [None] + [uniad_lines(v, canvas, UNIAD_LINE_THICKNESS + UNIAD_FILTER_EXTRA) != 0 for v in vectors[1:]]
-    return _overlap_filter(masks, wide)
+    insets = {"contour": UNIAD_CONTOUR_INSET_M}
+    polylines = [uniad_polylines(uniad_clipped_lines(_layers(elements, CHANNEL_LAYERS[c]), canvas, insets.get(c, 0.0)),
+                                 canvas) for c in UNIAD_THINGS]
+    thin = np.stack([draw_uniad(p, canvas) for p in polylines])
+    out = {c: devkit_polygons(_layers(elements, CHANNEL_LAYERS[c]), canvas) for c in BEVFUSION_CLASSES if c != "divider"}
+    out["divider"] = devkit_lines(_layers(elements, CHANNEL_LAYERS["divider"]), canvas)   # BEVFusion's, not UniAD's
+    out.update({c: thin[k] for k, c in enumerate(UNIAD_THINGS) if c != "divider"})
+    wide = [None] + [draw_uniad(p, canvas, UNIAD_LINE_THICKNESS + UNIAD_FILTER_EXTRA) != 0 for p in polylines[1:]]
+    return np.stack([out[c] for c in MAP_CLASSES]), _overlap_filter(thin.copy(), wide)
 
 
 def _overlap_filter(masks: np.ndarray, wide: list) -> np.ndarray:
@@ -68,11 +56,10 @@ def _overlap_filter(masks: np.ndarray, wide: list) -> np.ndarray:
 def sample_targets(elements, canvas: Canvas, rule: str = "published") -> tuple[np.ndarray, np.ndarray]:
     """(:func:`channel_masks`, :func:`uniad_thing_masks`) of one sample, each shared piece drawn once."""
     _check(rule)
-    if rule == "centre-inside":
-        ch = channel_masks(elements, canvas, rule)
-        return ch, uniad_thing_masks(elements, canvas, ch, rule)
-    vectors = _uniad_vectors(elements, canvas)
-    return _published_channels(elements, canvas, vectors), _published_things(canvas, vectors)
+    if rule == "published":
+        return _published(elements, canvas)
+    ch = channel_masks(elements, canvas, rule)
+    return ch, uniad_thing_masks(elements, canvas, ch, rule)
 
 
 def channel_masks(elements, canvas: Canvas, rule: str = "published") -> np.ndarray:
@@ -80,7 +67,7 @@ def channel_masks(elements, canvas: Canvas, rule: str = "published") -> np.ndarr
     _check(rule)
     if rule == "centre-inside":
         return np.stack([rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS) for c in MAP_CLASSES])
-    return _published_channels(elements, canvas, _uniad_vectors(elements, canvas))
+    return _published(elements, canvas)[0]
 
 
 def uniad_thing_masks(elements, canvas: Canvas, channels: np.ndarray | None = None,
@@ -92,7 +79,7 @@ def uniad_thing_masks(elements, canvas: Canvas, channels: np.ndarray | None = No
     ``published`` UniAD's divider is its own re-sampled drawing, not BEVFusion's)."""
     _check(rule)
     if rule == "published":
-        return _published_things(canvas, _uniad_vectors(elements, canvas))
+        return _published(elements, canvas)[1]
     if channels is None:
         masks = np.stack([rasterize(elements, canvas, CHANNEL_LAYERS[c], LINE_WIDTH_CELLS) for c in UNIAD_THINGS])
     else:

@@ -5,6 +5,7 @@ devkit's splits (``nuscenes.utils.splits``), a dataroot's own ``<version>/splits
 from __future__ import annotations
 
 import json
+import logging
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -16,6 +17,7 @@ SPLITS_OF_VERSION = {"v1.0-mini": ("mini_train", "mini_val"), "v1.0-trainval": (
 ALL_SCENES = "all"
 HOLDOUT = "holdout"  # the train scenes a run holds out of training for checkpoint selection (config holdout_scenes)
 _REGISTERED: dict = {}  # split name -> (scene names, the devkit split they are a part of)
+logger = logging.getLogger(__name__)
 
 
 @contextmanager
@@ -109,11 +111,8 @@ def index_split(idx, split: str | None) -> set[str] | None:
     if len(lacking) == len(sources):
         raise first
     if lacking:
-        import logging
-
-        logging.getLogger(__name__).info("split %r: %d of the shards' %d dataroots do not define it (%s); it names "
-                                         "the scenes of the others", split, len(lacking), len(sources),
-                                         ", ".join(lacking))
+        logger.info("split %r: %d of the shards' %d dataroots do not define it (%s); it names the scenes of the "
+                    "others", split, len(lacking), len(sources), ", ".join(lacking))
     return names
 
 
@@ -121,7 +120,11 @@ def default_splits(shards: str) -> tuple[str | None, str | None]:
     """(train split, val split) of the shards: the devkit's for its versions; for another version the ``train`` and
     ``val`` of the dataroot's splits.json as prep recorded it; (None, None) when there is no split information. With
     several dataroots, their common pair (None where they differ: a run then names its split)."""
-    pairs = {_default_splits(s) for s in read_index(shards).all_sources()}
+    return _index_default_splits(read_index(shards))
+
+
+def _index_default_splits(idx) -> tuple[str | None, str | None]:
+    pairs = {_default_splits(s) for s in idx.all_sources()}
     if len(pairs) == 1:
         return next(iter(pairs))
     trains, vals = {p[0] for p in pairs}, {p[1] for p in pairs}
@@ -145,7 +148,7 @@ def resolve_train_split(name: str, shards: str) -> str | None:
         return name
     idx = read_index(shards)
     src = idx.source
-    train, val = default_splits(shards)
+    train, val = _index_default_splits(idx)
     if train is None and len(idx.all_sources()) > 1:
         raise SplitError(f"train_split: the shards' dataroots ({', '.join(s.version for s in idx.all_sources())}) have "
                          "no common train split: set train_split=all to train on every scene, or name a split")

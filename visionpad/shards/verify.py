@@ -88,12 +88,9 @@ def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
     if mode == "sha256" and _cached_verdicts().get(key) != [*stamp, record.sha256, VERDICT]:
         if hashlib.sha256(data).hexdigest() != record.sha256:
             raise ShardError(f"shard file {path}: sha256 does not match index.json (it changed after it was checked)")
-        try:
-            reader = pa.ipc.open_file(src)
-            check_table(reader, path, kind, src, record.bytes)
-            validate_table(reader, path)
-        except (pa.ArrowException, OSError) as e:
-            raise ShardError(f"shard file {path}: not a readable Arrow IPC file ({str(e)[:160]})") from None
+        problem = _validate_source(src, path, kind, record.bytes)
+        if problem:
+            raise ShardError(f"shard file {problem}")
         _remember(key, stamp, record.sha256)
         src = pa.BufferReader(pa.py_buffer(data))
     return src
@@ -195,9 +192,17 @@ def validate_file(fs, path: str, kind: str, size: int) -> str | None:
     """The problem of one table file (:func:`check_table` with its source, then :func:`validate_table`), or None."""
     try:
         with store.open_ipc_source(fs, path, size) as src:
-            r = pa.ipc.open_file(src)
-            check_table(r, path, kind, src, size)
-            validate_table(r, path)
+            return _validate_source(src, path, kind, size)
+    except OSError as e:
+        return f"{path}: not a readable Arrow IPC file ({(str(e).splitlines() or [type(e).__name__])[0][:160]})"
+
+
+def _validate_source(src, path: str, kind: str, size: int) -> str | None:
+    """:func:`validate_file` of an open source."""
+    try:
+        r = pa.ipc.open_file(src)
+        check_table(r, path, kind, src, size)
+        validate_table(r, path)
     except ShardError as e:
         return str(e).removeprefix("shard file ")
     except (pa.ArrowException, OSError) as e:

@@ -13,6 +13,7 @@ dataset.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -54,7 +55,8 @@ def _relinked(records: list) -> list:
 
 def to_t4(world: Path, out: Path, version: str) -> list[Path]:
     """Split the nuScenes-layout world ``world`` (tables in ``world/version``) into one T4-layout dataroot per scene
-    under ``out``; returns the dataroots (each read with version ``annotation``)."""
+    under ``out``, moving its sensor files (``world`` is a staging folder); returns the dataroots (each read with
+    version ``annotation``)."""
     t = {name: json.loads((world / version / f"{name}.json").read_text()) for name in TABLES}
     sensor_of = {c["token"]: c["sensor_token"] for c in t["calibrated_sensor"]}
     channel_of = {s["token"]: s["channel"] for s in t["sensor"]}
@@ -75,7 +77,7 @@ def to_t4(world: Path, out: Path, version: str) -> list[Path]:
                 rec = {**sd, "filename": f"data/{new_ch}/{name}"}
                 dst = root / rec["filename"]
                 dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(src, dst)
+                os.replace(src, dst)   # each sensor file belongs to one scene: moved out of the staging world
                 by_channel.setdefault(new_ch, []).append(rec)
         sample_data = [r for ch in sorted(by_channel) for r in _relinked(by_channel[ch])]
         pose_toks = {r["ego_pose_token"] for r in sample_data}
@@ -84,7 +86,7 @@ def to_t4(world: Path, out: Path, version: str) -> list[Path]:
         inst_toks = {a["instance_token"] for a in anns}
         log = [lg for lg in t["log"] if lg["token"] == scene["log_token"]]
         maps = [{**m, "log_tokens": [scene["log_token"]]} for m in t["map"] if scene["log_token"] in m["log_tokens"]]
-        for m in maps:
+        for m in maps:   # the world's one semantic-prior map serves every log: copied into each dataset
             (root / m["filename"]).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(world / m["filename"], root / m["filename"])
         own = {"scene": [scene], "sample": samples, "sample_data": sample_data,
