@@ -134,3 +134,42 @@ def test_every_documented_command_parses_the_same_with_its_arguments_in_any_orde
                 assert vars(parse([command, *order])[1]) == want, (page.name, line, order)
             checked += 1
     assert checked > 15
+
+
+NUMBER = re.compile(r"(?<![\w.])\d+(?:[.,]\d+)*(?:-\d+(?:\.\d+)*)?(?:x| %)?")
+
+
+def section(page: Path, anchor: str) -> str:
+    """The text under the heading whose anchor is ``anchor`` up to the next heading of its level or above (the whole
+    page without an anchor)."""
+    text = FENCE.sub("", page.read_text())
+    if not anchor:
+        return text
+    seen, start, level = {}, None, None
+    for m in re.finditer(r"^(#{1,6}) (.+)$", text, re.M):
+        slug = re.sub(r"[^\w\- ]", "", m.group(2).strip().lower()).replace(" ", "-")
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        if start is not None and len(m.group(1)) <= level:
+            return text[start:m.start()]
+        if start is None and (slug if n == 0 else f"{slug}-{n}") == anchor:
+            start, level = m.end(), len(m.group(1))
+    assert start is not None, (page, anchor)
+    return text[start:]
+
+
+def test_every_headline_figure_is_on_the_results_section_it_links_to():
+    """Each number of the README's headline table (values, ratios, ranges, percentages) is written in a section its
+    row links to (every link names its section): a figure on the front page is one that its results section holds."""
+    text = (ROOT / "README.md").read_text()
+    table = text.split("## Headline figures", 1)[1].split("\n\n|", 1)[1].split("\n\n", 1)[0]
+    rows = [r for r in table.splitlines()[2:] if r.startswith("|")]
+    assert len(rows) >= 8
+    missing = []
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        answer, targets = cells[1], LINK.findall(cells[-1])
+        assert targets and all("#" in t for t in targets), row
+        held = "".join(section(ROOT / t.partition("#")[0], t.partition("#")[2]) for t in targets)
+        missing += [(targets, num) for num in NUMBER.findall(answer) if num not in held]
+    assert not missing, missing

@@ -54,7 +54,8 @@ def pretrain_offsets(cfg: Config) -> tuple[int, ...]:
 
 
 def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | None = None, rank: int = 0,
-            world: int = 1, verify: str = "sha256", global_batch: int | None = None) -> AdjacentFrameDataset:
+            world: int = 1, verify: str = "sha256", global_batch: int | None = None,
+            scenes=None) -> AdjacentFrameDataset:
     """The dataset of one purpose, with ``fields`` (the task's extras, ``datasets.fields``):
 
     * ``train``: the run's training scenes (``train_split``; the nested fraction ``subset`` of them), shuffled by
@@ -63,6 +64,8 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
       (default ``cfg.global_batch``, else ranks x ``batch_size``);
     * ``view``: pre-training samples of ``split`` un-augmented and in order (previews of held-out frames);
     * ``evaluate``: every key frame of ``split`` in order, no adjacent frames.
+
+    ``scenes`` (names) narrows ``view`` and ``evaluate`` to those scenes.
     """
     if purpose not in PURPOSES:
         raise ValueError(f"purpose must be one of {PURPOSES}, got {purpose!r}")
@@ -73,9 +76,10 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
     if pretraining and cfg.w_lidar_depth > 0 and purpose != "evaluate":
         fields += (LidarDepth(tuple(cfg.render_size)),)
     if purpose == "evaluate":
-        return AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, fields=fields, **common)
+        return AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, scenes=scenes, fields=fields,
+                                    **common)
     if purpose == "view":
-        return AdjacentFrameDataset(shards, shuffle=False, offsets=pretrain_offsets(cfg), split=split,
+        return AdjacentFrameDataset(shards, shuffle=False, offsets=pretrain_offsets(cfg), split=split, scenes=scenes,
                                     anchor=cfg.anchor, fields=fields, **common)
     if pretraining:
         aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, mask_ratio=cfg.mask_ratio, mask_patch=cfg.mask_patch)

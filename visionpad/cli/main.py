@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": ("evaluate", f"a checkpoint's metrics: depth / image / velocity of pre-training, or a downstream task's "
                              f"({_DOWNSTREAM})"),
     "render": ("render", "export rendered RGB and depth"),
+    "view": ("view", "a scene (and a checkpoint's renders, Gaussians, velocity) as a Rerun recording"),
     "export": ("export", "a pre-trained encoder as safetensors + a model card, for finetune --init"),
     "demo": ("demo", "synth -> prep -> pretrain -> evaluate -> report.md"),
     "data-efficiency": ("data_efficiency", f"pre-trained vs scratch ({_DOWNSTREAM}) at 10/25/50/100 %% of the labels"),
