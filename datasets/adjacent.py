@@ -106,7 +106,7 @@ class AdjacentFrameDataset(IterableDataset):
                  rank: int | None = None, rank_mode: str = "pad", fields=(), verify: str = "sha256",
                  on_bad_image: str = "skip", decode_min_size: tuple[int, int] | None = None,
                  cache_dir: str | None = None, history=(), global_batch: int | None = None, exclude_scenes=(),
-                 cameras=(), **deprecated):
+                 cameras=(), verify_at: str = "first-read", **deprecated):
         super().__init__()
         if missing not in MISSING:
             raise ValueError(f"missing must be 'skip' or 'mask', got {missing!r}")
@@ -134,7 +134,7 @@ class AdjacentFrameDataset(IterableDataset):
         self.history = tuple(sorted(int(h) for h in history))
         self.exclude_scenes = tuple(sorted(exclude_scenes))  # scene names left out (a run's held-out scenes)
         self.cameras = tuple(cameras)                        # the cameras read (() = every camera of the shards)
-        self.src = ShardSource(source, verify=verify, cache_dir=cache_dir)
+        self.src = ShardSource(source, verify=verify, cache_dir=cache_dir, verify_at=verify_at)
         if max_gap_us is None:
             max_gap_us = sampling.auto_max_gap_us(self.src.meta)
         self.offsets = tuple(int(o) for o in offsets)

@@ -116,6 +116,28 @@ def build(readers) -> CameraMeta:
                       pa.concat_arrays(cols["width"]).to_numpy(), pa.concat_arrays(cols["height"]).to_numpy())
 
 
+COMPARED = ("token", "scene", "scene_name", "sample", "channel", "timestamp_us", "is_key_frame", "K", "T_ego_cam",
+            "T_global_ego", "width", "height")
+
+
+def check_shard(meta: CameraMeta, shard: int, reader, where: str) -> None:
+    """ShardError unless ``meta``'s rows of ``shard`` are what ``reader`` (the hashed file) holds: the metadata may
+    have been read from that file before it was hashed (``datasets.source``, first-read verification) or come from
+    the machine's cache. A mismatch also removes the cache entry, so the next start reads it again."""
+    sub = build([reader])
+    lo, hi = (int(x) for x in np.searchsorted(meta.shard, [shard, shard + 1]))
+    differs = [a for a in COMPARED if not np.array_equal(getattr(meta, a)[lo:hi], getattr(sub, a))]
+    for a in ("prev_row", "next_row"):   # links inside the shard (scenes are whole in one shard)
+        local = np.where(getattr(meta, a)[lo:hi] >= 0, getattr(meta, a)[lo:hi] - lo, -1)
+        if not np.array_equal(local, getattr(sub, a)):
+            differs.append(a)
+    if differs:
+        if meta.folder:
+            shutil.rmtree(meta.folder, ignore_errors=True)
+        raise ShardError(f"{where}: its {', '.join(differs)} differ from the metadata read when the dataset started "
+                         "(the file changed since): start again")
+
+
 def load(folder: Path) -> CameraMeta:
     """The cached metadata in ``folder``, memory-mapped read-only."""
     return CameraMeta(**{a: np.load(folder / f"{a}.npy", mmap_mode="r") for a in ARRAYS}, folder=str(folder))

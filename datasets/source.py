@@ -27,13 +27,17 @@ from visionpad.safe_paths import redact
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
-from visionpad.shards.verify import (MODES, check_file, check_table, open_verified_local, remember_verified, save_verdicts,
-                                     validate_file)
+from visionpad.shards.verify import (MODES, check_file, check_table, open_unverified_local, open_verified_local,
+                                     remember_verified, save_verdicts, validate_file, validate_table)
 
 from . import meta
 from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
 
 IN_PLACE = "none"   # VISIONPAD_SHARD_CACHE=none: a remote folder read in place
+# when a local file is hashed: at its first read, by the process that reads it (a rank starts without waiting for
+# shards it will not read; its metadata columns, read before, are compared with the hashed bytes then), or every file
+# when the source opens. A remote folder is always checked when it opens (its local copies are made then).
+VERIFY_AT = ("first-read", "open")
 
 
 def _shard_cache(source: str, cache_dir: str | None) -> str | None:
@@ -51,9 +55,12 @@ def _shard_cache(source: str, cache_dir: str | None) -> str | None:
 
 
 class ShardSource:
-    def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None):
+    def __init__(self, source: str, verify: str = "sha256", cache_dir: str | None = None,
+                 verify_at: str = "first-read"):
         if verify not in MODES:
             raise ValueError(f"verify must be one of {', '.join(MODES)}, got {verify!r}")
+        if verify_at not in VERIFY_AT:
+            raise ValueError(f"verify_at must be one of {', '.join(VERIFY_AT)}, got {verify_at!r}")
         self.source = redact(str(source))  # how messages name it: an s3:// URI without its query (credentials)
         self.fs, self.root, self.local = store.filesystem(source)
         self.index = read_index(source)
@@ -62,6 +69,7 @@ class ShardSource:
                                                 "(verify='none')", self.source)
         self.verify = verify
         self.cache_dir = None if self.local else _shard_cache(self.source, cache_dir)
+        self.verify_at = verify_at if self.local and verify == "sha256" else "open"
         self.shards = self.index.shards
         self._copies = {}  # file name -> verified local copy (a remote source with a cache)
 
@@ -69,17 +77,18 @@ class ShardSource:
             for _, kind, f in self.index.files():
                 if self.cache_dir:
                     self._copies[f.file] = self._cached_copy(f, verify, kind)
-                else:
-                    self._check_file(f, verify, kind)
+                else:  # first-read: present and of its size now, hashed when it is first read
+                    self._check_file(f, "size" if self.verify_at == "first-read" else verify, kind)
             save_verdicts()
 
         self.fingerprint = self.index.fingerprint
         self._readers = {}
         self._jpeg_batches = {}
         self._kf_tables = {}
+        self.meta = None
         rows = sum(sh.files["cams"].rows for sh in self.shards)
         self.meta, self.built_meta = meta.shared(
-            self.fingerprint, rows, lambda: [self.reader(i)[0] for i in range(len(self.shards))], check_files)
+            self.fingerprint, rows, lambda: [self._meta_reader(i) for i in range(len(self.shards))], check_files)
         self.drop_handles()  # reopened lazily per worker
 
     @property
@@ -89,6 +98,16 @@ class ShardSource:
 
     def _path(self, name):
         return f"{self.root}/{name}"
+
+    def _meta_reader(self, shard: int) -> pa.ipc.RecordBatchFileReader:
+        """The cams reader the metadata is built from: with first-read verification a file not yet hashed (its
+        columns are compared with the hashed bytes at the first read, :meth:`reader`)."""
+        if self.verify_at == "first-read":
+            f = self.shards[shard].files["cams"]
+            r = open_unverified_local(self._path(f.file), f, "cams")
+            validate_table(r, self._path(f.file), meta.META_COLUMNS)  # the columns read now, in full
+            return r
+        return self.reader(shard)[0]
 
     def _check_file(self, f: FileRecord, verify, kind: str):
         problem = check_file(self.fs, self._path(f.file), f, verify, kind=kind)
@@ -133,6 +152,8 @@ class ShardSource:
             except OSError as e:
                 raise store.remote_error(p, e) from None
             check_table(r, p, kind, src, f.bytes)
+            if kind == "cams" and self.meta is not None:   # the metadata in use is these hashed bytes' own
+                meta.check_shard(self.meta, shard, r, f"shard file {p}")
             starts = np.cumsum([0] + [r.get_batch(i).num_rows for i in range(r.num_record_batches)])
             self._readers[key] = r = (r, starts)
         return r

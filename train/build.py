@@ -70,7 +70,7 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
     if purpose not in PURPOSES:
         raise ValueError(f"purpose must be one of {PURPOSES}, got {purpose!r}")
     common = dict(decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets(), verify=verify,
-                  cameras=cfg.camera_names(), max_gap_us=cfg.max_gap_us())
+                  cameras=cfg.camera_names(), max_gap_us=cfg.max_gap_us(), verify_at=cfg.verify_at)
     pretraining = cfg.task == "pretrain"
     fields = tuple(fields)
     if pretraining and cfg.w_lidar_depth > 0 and purpose != "evaluate":

@@ -361,6 +361,9 @@ class Config:
         absent=SAME)
     anchor: str = key("keyframes", SCHEDULE, "training samples: key frames (~2 Hz, the paper's) or every sweep (~12 "
         "Hz)", choices=("keyframes", "sweeps"))
+    verify_at: str = key("first-read", SCHEDULE, "when a local shard file is hashed and validated: first-read (by the "
+        "process that first reads it, before any sample of it is used: a rank starts without waiting for shards it "
+        "will not read) or open (every file before the first step)", choices=("first-read", "open"), absent=SAME)
     nonfinite_patience: int = key(5, SCHEDULE, "non-finite steps in a row before a run stops (each one is skipped)",
         at_least=1)
     log_every: int = key(10, SCHEDULE, "steps between samples/s figures in metrics.jsonl (every step is logged)",

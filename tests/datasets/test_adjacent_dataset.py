@@ -153,7 +153,9 @@ def test_bad_input_errors(shards, tmp_path):
     data[-100] ^= 0xFF
     f.write_bytes(bytes(data))
     with pytest.raises(ShardError, match=f.name + ".*sha256"):
-        AdjacentFrameDataset(str(bad))
+        AdjacentFrameDataset(str(bad), verify_at="open")
+    with pytest.raises(ShardError, match=f.name):   # first-read: when it opens, or (metadata cached) when it is read
+        list(AdjacentFrameDataset(str(bad), shuffle=False, offsets=()))
     f.unlink()
     with pytest.raises(ShardError, match=f.name + ".*missing"):
         AdjacentFrameDataset(str(bad))
@@ -232,8 +234,8 @@ def test_reduced_jpeg_decode_matches_an_area_resize_and_scales_K(shards):
     assert torch.equal(a["T_ego_cam"], b["T_ego_cam"]) and a["token"] == b["token"]
 
 
-def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_path, monkeypatch):
-    """evaluate/render/every rank open shards with the default sha256 check; a file's verdict is kept under its
+def test_readers_verify_content_when_opened_hashing_each_file_once(shards, tmp_path, monkeypatch):
+    """With ``verify_at="open"`` every file is hashed when the source opens; a file's verdict is kept under its
     size and mtime, so a second reader does not hash again, and a rewritten file is hashed and caught."""
     import shutil
 
@@ -252,21 +254,21 @@ def test_readers_verify_content_by_default_hashing_each_file_once(shards, tmp_pa
         return real(*a)
 
     monkeypatch.setattr(index, "sha256_file", counting)  # the checker's hashes only
-    ShardSource(str(folder))
+    ShardSource(str(folder), verify_at="open")
     first = calls["n"]
     assert first == sum(len(sh.files) for sh in read_index(folder).shards)
     import json as _json
 
     saved = _json.loads(index._cache_path().read_text())   # written once for the batch, for the next process
     assert all(str(p.resolve()) in saved for p in folder.glob("*.arrow"))
-    ShardSource(str(folder))
+    ShardSource(str(folder), verify_at="open")
     assert calls["n"] == first                       # cached: size + mtime unchanged
     victim = sorted(folder.glob("*.cams.arrow"))[0]
     data = bytearray(victim.read_bytes())
     data[len(data) // 2] ^= 0x40
     victim.write_bytes(bytes(data))                  # same size, new mtime: hashed again, and refused
     with pytest.raises(ShardError, match=f"{victim.name}: sha256 does not match"):
-        ShardSource(str(folder))
+        ShardSource(str(folder), verify_at="open")
     assert index.verify(folder)                      # `shards verify` always re-hashes
 
 

@@ -104,18 +104,22 @@ import visionpad.shards.verify as V
 hashed = []
 real = V.sha256_file
 V.sha256_file = lambda p: (hashed.append(str(p)), real(p))[1]
-ds = AdjacentFrameDataset(sys.argv[1], world_size=2, rank=int(sys.argv[2]), verify="sha256")
+ds = AdjacentFrameDataset(sys.argv[1], world_size=2, rank=int(sys.argv[2]), verify="sha256", verify_at=sys.argv[3])
 print(json.dumps({"built": ds.src.built_meta, "hashed": len(hashed), "samples": ds.num_samples,
                   "first": [int(x) for x in ds.cur_rows[0]]}))
 """
 
 
-def test_ranks_started_together_build_and_hash_once(shards, tmp_path):
+@pytest.mark.parametrize("verify_at", ["open", "first-read"])
+def test_ranks_started_together_build_and_hash_once(shards, tmp_path, verify_at):
+    """Two ranks started together: one builds the metadata, the other maps it; opened with ``verify_at="open"`` one
+    of them hashes every file and the other finds every verdict, with first-read neither hashes before its first
+    sample."""
     env = {**os.environ, "VISIONPAD_CACHE": str(tmp_path / "fresh")}
-    procs = [subprocess.Popen([sys.executable, "-c", RANK, str(shards), str(r)], stdout=subprocess.PIPE, text=True,
-                              env=env) for r in range(2)]
+    procs = [subprocess.Popen([sys.executable, "-c", RANK, str(shards), str(r), verify_at], stdout=subprocess.PIPE,
+                              text=True, env=env) for r in range(2)]
     out = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in procs]
     assert sorted(o["built"] for o in out) == [False, True]
     n_files = len(read_index(shards).files())
-    assert sorted(o["hashed"] for o in out) == [0, n_files]  # the second rank found every verdict
+    assert sorted(o["hashed"] for o in out) == ([0, n_files] if verify_at == "open" else [0, 0])
     assert out[0]["samples"] == out[1]["samples"] and out[0]["first"] == out[1]["first"]

@@ -34,8 +34,8 @@ def hostile(shards, tmp_path, fresh_cache):
 
 
 def refused(folder, match):
-    with pytest.raises(ShardError, match=match) as e:
-        AdjacentFrameDataset(str(folder), shuffle=False, offsets=())
+    with pytest.raises(ShardError, match=match) as e:   # when the dataset opens, or at the first read of the file
+        list(AdjacentFrameDataset(str(folder), shuffle=False, offsets=()))
     assert "\n" not in str(e.value)
     return str(e.value)
 

@@ -1,7 +1,8 @@
 """``visionpad synth --rig t4``: a collection of T4-layout datasets (one dataroot per scene, tables in
 ``annotation/``, files under ``data/<CHANNEL>/``, LIDAR_CONCAT at every key frame, key frames only at 10 Hz, T4
-category names) that the devkit reads; one prep of the collection makes one shard folder whose key frames all carry
-their LIDAR_CONCAT points; pre-training on it and depth evaluation over every scene score against them."""
+category names, one ego pose per frame shared by every sensor) that the devkit reads; one prep of the collection
+makes one shard folder whose key frames all carry their LIDAR_CONCAT points and one pose for every camera;
+pre-training on it and depth evaluation over every scene score against them."""
 
 import json
 
@@ -41,6 +42,9 @@ def test_the_t4_layout_is_what_the_devkit_reads(collection):
         assert all((root / sd["filename"]).is_file() for sd in nusc.sample_data)
         for s in nusc.sample:       # every key frame (10 Hz) has its LIDAR_CONCAT sweep and every camera
             assert T4_LIDAR in s["data"] and len(s["data"]) == 7
+            # one ego pose per frame, shared by every sensor's record of it
+            assert len({nusc.get("sample_data", t)["ego_pose_token"] for t in s["data"].values()}) == 1
+        assert len(nusc.ego_pose) == len(nusc.sample)
         gaps = sorted({b["timestamp"] - a["timestamp"] for a, b in zip(nusc.sample, nusc.sample[1:])})
         assert gaps == [100_000]
         names = {c["name"] for c in nusc.category}
@@ -63,6 +67,11 @@ def test_a_t4_collection_becomes_one_shard_folder_and_scores_depth_against_its_l
     rows = [r for sh in idx.shards for r in pa.ipc.open_file(str(shards / sh.files["keyframes"].file)).read_all()
             .select(["lidar_token", "num_points"]).to_pylist()]
     assert len(rows) == idx.num_keyframes == 30 and all(r["lidar_token"] and r["num_points"] > 100 for r in rows)
+    lidar_pose = {r["sample_token"]: r["lidar_T_global_ego"] for sh in idx.shards for r in pa.ipc.open_file(
+        str(shards / sh.files["keyframes"].file)).read_all().select(["sample_token", "lidar_T_global_ego"]).to_pylist()}
+    cams = [r for sh in idx.shards for r in pa.ipc.open_file(str(shards / sh.files["cams"].file)).read_all()
+            .select(["sample_token", "T_global_ego"]).to_pylist()]
+    assert len(cams) == 6 * 30 and all(r["T_global_ego"] == lidar_pose[r["sample_token"]] for r in cams)  # one pose
     assert cli(["pretrain", "--shards", str(shards), "--out", str(tmp_path / "pt"), "--max-steps", "2", "--threads", "1",
                 "train_split=all", *MODEL]) == 0
     capsys.readouterr()

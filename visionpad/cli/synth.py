@@ -41,10 +41,12 @@ def add_arguments(p):
                    help="do not write maps/expansion/*.json (a dataroot without the map expansion)")
     p.add_argument("--no-occ3d", action="store_true",
                    help="skip the Occ3D labels (gts/): they cost ~1.3 s per key frame")
-    p.add_argument("--placeholder-images", action="store_true",
-                   help="metadata scale only: the full tables, but every image and LIDAR_TOP file a hard link to one "
-                        "placeholder (no rendering, no visionpad_gt, no Occ3D labels): a trainval-sized world "
-                        "(--version v1.0-trainval --scenes 850 --seconds 20) in minutes")
+    p.add_argument("--placeholder-images", nargs="?", const="tiny", default=None, choices=("tiny", "real"),
+                   help="no rendering, no visionpad_gt, no Occ3D labels: the full tables with placeholder files. tiny "
+                        "(the flag alone): every image and LIDAR_TOP file a hard link to one placeholder (metadata "
+                        "scale: a trainval-sized world, --version v1.0-trainval --scenes 850 --seconds 20, in "
+                        "minutes); real: every camera JPEG its own file of nuScenes' size (~150 KB at --width 1600 "
+                        "--height 900: start-up, verification, prep and loading at real bytes)")
     p.add_argument("--rig", default=d.rig, choices=list(RIGS),
                    help="sensor rig: " + "; ".join(f"{r.name}: {r.about}" for r in RIGS.values()))
     p.add_argument("--workers", type=int, default=1)
@@ -57,7 +59,8 @@ def run(args) -> int:
                        all_classes=args.all_classes, val_fraction=args.val_fraction, occ3d=not args.no_occ3d,
                        scene_offset=args.scene_offset,
                        side_streets=args.side_streets, map_expansion=not args.no_map_expansion, workers=args.workers,
-                       placeholder=args.placeholder_images, rig=args.rig)
+                       placeholder=args.placeholder_images is not None,
+                       placeholder_bytes=args.placeholder_images or "tiny", rig=args.rig)
     with tqdm(total=opt.scenes, desc="synth scenes", unit="scene") as bar:
         generate(opt, progress=lambda: bar.update(1))
     if opt.rig == "t4":

@@ -15,7 +15,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from visionpad.io_utils import UnsafeCache, atomic_write_json, cache_root, check_private, private_dir, sha256_file
+from visionpad.io_utils import (UnsafeCache, atomic_write_json, cache_root, check_private, open_lock, private_dir,
+                                sha256_file)
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
@@ -36,19 +37,25 @@ VERDICT = "hashed+validated"
 _VERIFIED_NEW: set = set()  # verdicts not yet written to the cache file
 
 
-def _cached_verdicts() -> dict:
+def _cached_verdicts(fresh: bool = False) -> dict:
     """This machine's verdicts, when this user's own file holds them: verdicts someone else could have written are
-    not believed (every file is hashed again, with one notice)."""
-    if not _VERIFIED:
-        p = _cache_path()
-        try:
-            check_private(p, "shard verdict cache")
-            _VERIFIED.update(json.loads(p.read_text()))
-        except UnsafeCache as e:
-            logging.getLogger(__name__).warning("%s", e)
-        except (OSError, ValueError):
-            pass
+    not believed (every file is hashed again, with one notice). ``fresh``: read the file again (another process of
+    this machine may have verified a file since)."""
+    if not _VERIFIED or fresh:
+        _VERIFIED.update({k: v for k, v in _read_verdicts().items() if k not in _VERIFIED_NEW})
     return _VERIFIED
+
+
+def _read_verdicts() -> dict:
+    p = _cache_path()
+    try:
+        check_private(p, "shard verdict cache")
+        return json.loads(p.read_text())
+    except UnsafeCache as e:
+        logging.getLogger(__name__).warning("%s", e)
+    except (OSError, ValueError):
+        pass
+    return {}
 
 
 def _stamp(path: str) -> list:
@@ -61,14 +68,8 @@ def _remember(key: str, stamp: list, sha: str) -> None:
     _VERIFIED_NEW.add(key)
 
 
-def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
-    """A local shard file as a zero-copy Arrow source whose bytes are the ones verified: the file is opened and its
-    stamp read from that descriptor (``fstat``), and unless this machine holds a verdict for exactly that stamp (the
-    file hashed and validated since it last changed), those very bytes are hashed and validated before they are
-    returned. So a file replaced or rewritten after the reader's first check (a folder others can write) is never
-    read unchecked. A file that someone writes *in place* while it is open is not covered (no reader can be):
-    docs/files-from-others.md."""
-    import hashlib
+def _open_mapped(path: str):
+    """(zero-copy source, stamp, mapped bytes) of a local file, its stamp read from the descriptor it is mapped from."""
     import mmap
 
     fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
@@ -78,22 +79,82 @@ def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
         data = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if st.st_size else b""
     finally:
         os.close(fd)
-    src = pa.BufferReader(pa.py_buffer(data))
+    return pa.BufferReader(pa.py_buffer(data)), stamp, data
+
+
+def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
+    """A local shard file as a zero-copy Arrow source whose bytes are the ones verified: the file is opened and its
+    stamp read from that descriptor (``fstat``), and unless this machine holds a verdict for exactly that stamp (the
+    file hashed and validated since it last changed), those very bytes are hashed and validated before they are
+    returned. So a file replaced or rewritten after the reader's first check (a folder others can write) is never
+    read unchecked. A file that someone writes *in place* while it is open is not covered (no reader can be):
+    docs/files-from-others.md.
+
+    Processes of one machine that open the same unverified file at once (ranks, loader workers) take turns on a
+    per-file lock, and each looks at the machine's verdicts again once it holds it: one of them hashes the file,
+    the others use its verdict."""
+    import fcntl
+    import hashlib
+
+    src, stamp, data = _open_mapped(path)
     if mode == "none":
         return src
-    if st.st_size != record.bytes:
-        raise ShardError(f"shard file {path}: {st.st_size} bytes, index.json says {record.bytes} (it changed after "
+    if stamp[0] != record.bytes:
+        raise ShardError(f"shard file {path}: {stamp[0]} bytes, index.json says {record.bytes} (it changed after "
                          "it was checked)")
     key = os.path.realpath(path)
-    if mode == "sha256" and _cached_verdicts().get(key) != [*stamp, record.sha256, VERDICT]:
+    verdict = [*stamp, record.sha256, VERDICT]
+    if mode != "sha256" or _cached_verdicts().get(key) == verdict:
+        return src
+    with _file_lock(record.sha256) as lock:
+        if lock is not None:
+            fcntl.flock(lock, fcntl.LOCK_EX)   # released when the lock file closes
+        if _cached_verdicts(fresh=True).get(key) == verdict:
+            return src
         if hashlib.sha256(data).hexdigest() != record.sha256:
             raise ShardError(f"shard file {path}: sha256 does not match index.json (it changed after it was checked)")
         problem = _validate_source(src, path, kind, record.bytes)
         if problem:
             raise ShardError(f"shard file {problem}")
         _remember(key, stamp, record.sha256)
-        src = pa.BufferReader(pa.py_buffer(data))
-    return src
+        save_verdicts()
+    return pa.BufferReader(pa.py_buffer(data))
+
+
+class _file_lock:
+    """The machine-wide lock of one shard file's verification (by its sha256), or None where the cache folder
+    cannot hold it (then processes may hash the same file at once: only time is lost)."""
+
+    def __init__(self, sha: str):
+        self.sha, self.f = sha, None
+
+    def __enter__(self):
+        try:
+            d = private_dir(cache_root() / "verify-locks", "cache")
+            self.f = os.fdopen(open_lock(d / f"{self.sha[:32]}.lock"), "a+")
+        except (OSError, UnsafeCache):
+            self.f = None
+        return self.f
+
+    def __exit__(self, *exc):
+        if self.f is not None:
+            self.f.close()
+
+
+def open_unverified_local(path: str, record: FileRecord, kind: str) -> pa.ipc.RecordBatchFileReader:
+    """A local shard table *not yet hashed*, for reading its metadata columns before any sample of it is used
+    (``datasets.source`` hashes the file at its first read and compares those columns with the bytes it hashed):
+    its size against index.json, its schema and the absence of compressed bodies are checked here, and the reader
+    of its columns validates them in full before using them (``datasets.meta.build``)."""
+    src, stamp, _ = _open_mapped(path)
+    if stamp[0] != record.bytes:
+        raise ShardError(f"shard file {path}: {stamp[0]} bytes, index.json says {record.bytes}")
+    try:
+        r = pa.ipc.open_file(src)
+    except (pa.ArrowException, OSError) as e:
+        raise ShardError(f"shard file {path}: not a readable Arrow IPC file ({str(e)[:160]})") from None
+    check_table(r, path, kind, src, record.bytes)
+    return r
 
 
 def remember_verified(path: str, record: FileRecord) -> None:
@@ -106,10 +167,16 @@ def save_verdicts() -> None:
     (best effort: a read-only home only costs a re-hash in the next process)."""
     if not _VERIFIED_NEW:
         return
+    import fcntl
+
     try:
         p = _cache_path()
         private_dir(p.parent, "cache")
-        atomic_write_json(p, _VERIFIED, indent=None)
+        with os.fdopen(open_lock(p.with_name(p.name + ".lock")), "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)   # merged with what other processes of this machine saved meanwhile
+            merged = {**_read_verdicts(), **{k: _VERIFIED[k] for k in _VERIFIED_NEW}}
+            atomic_write_json(p, merged, indent=None)
+        _VERIFIED.update(merged)
         _VERIFIED_NEW.clear()
     except (OSError, UnsafeCache):  # an unusable cache only costs a re-hash in the next process
         pass
@@ -177,12 +244,14 @@ def check_table(reader: pa.ipc.RecordBatchFileReader, path: str, kind: str, sour
                              "none, and a compressed body is decompressed whole when it is read)")
 
 
-def validate_table(reader: pa.ipc.RecordBatchFileReader, path: str) -> None:
+def validate_table(reader: pa.ipc.RecordBatchFileReader, path: str, columns=None) -> None:
     """Every record batch's buffers, offsets and values checked in full (Arrow's ``validate(full=True)``): a table
-    whose offsets point past its buffers is refused here, once, instead of being read past them later."""
+    whose offsets point past its buffers is refused here, once, instead of being read past them later. ``columns``:
+    only those (the metadata columns of a file read before it is hashed)."""
     for i in range(reader.num_record_batches):
         try:
-            reader.get_batch(i).validate(full=True)
+            b = reader.get_batch(i)
+            (b.select(columns) if columns else b).validate(full=True)
         except (pa.ArrowException, OSError) as e:  # a corrupt message header is an ArrowIOError (an OSError)
             reason = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
             raise ShardError(f"shard file {path}: record batch {i} is not valid Arrow data ({reason})") from None

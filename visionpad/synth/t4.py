@@ -4,10 +4,10 @@ recorded scene, the shape Autoware's T4 datasets have.
 Each scene of a world written with the ``t4`` rig (the nuScenes six cameras, every frame a key frame at 10 Hz)
 becomes ``<out>/<dataset_id>/0/``: its tables in ``annotation/`` (the devkit's version folder), its sensor files
 under ``data/<CHANNEL>/``, the LiDAR channel ``LIDAR_CONCAT`` (T4's merged point cloud, five float32 a point) with
-a sweep at key frames only, T4-style category names (``T4_CATEGORIES``; ``docs/examples/t4_class_map.json`` maps them
-to the detection classes) and no map expansion (T4 maps are Lanelet2 files, not the nuScenes map expansion). The
-records are the world's own, filtered per scene and relinked, so the devkit reads each dataroot as it reads a T4
-dataset.
+a sweep at key frames only, one ego pose per frame shared by every sensor's record of it, T4-style category names
+(``T4_CATEGORIES``; ``docs/examples/t4_class_map.json`` maps them to the detection classes) and no map expansion
+(T4 maps are Lanelet2 files, not the nuScenes map expansion). The records are the world's own, filtered per scene
+and relinked, so the devkit reads each dataroot as it reads a T4 dataset.
 """
 
 from __future__ import annotations
@@ -53,6 +53,16 @@ def _relinked(records: list) -> list:
     return records
 
 
+def _shared_frame_poses(sample_data: list) -> list:
+    """T4 records one ego pose per frame, which every sensor's sample_data of that frame references: each key-frame
+    record of a sample takes its LiDAR record's ego pose (the images were rendered at their own camera times, so a
+    camera's pose in the table is the frame's, as in a T4 dataset, not its own)."""
+    lidar_pose = {r["sample_token"]: r["ego_pose_token"] for r in sample_data
+                  if r["is_key_frame"] and f"/{T4_LIDAR}/" in r["filename"]}
+    return [{**r, "ego_pose_token": lidar_pose.get(r["sample_token"], r["ego_pose_token"])} if r["is_key_frame"]
+            else r for r in sample_data]
+
+
 def to_t4(world: Path, out: Path, version: str) -> list[Path]:
     """Split the nuScenes-layout world ``world`` (tables in ``world/version``) into one T4-layout dataroot per scene
     under ``out``, moving its sensor files (``world`` is a staging folder); returns the dataroots (each read with
@@ -79,7 +89,7 @@ def to_t4(world: Path, out: Path, version: str) -> list[Path]:
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(src, dst)   # each sensor file belongs to one scene: moved out of the staging world
                 by_channel.setdefault(new_ch, []).append(rec)
-        sample_data = [r for ch in sorted(by_channel) for r in _relinked(by_channel[ch])]
+        sample_data = _shared_frame_poses([r for ch in sorted(by_channel) for r in _relinked(by_channel[ch])])
         pose_toks = {r["ego_pose_token"] for r in sample_data}
         calib_toks = {r["calibrated_sensor_token"] for r in sample_data}
         anns = [a for a in t["sample_annotation"] if a["sample_token"] in stoks]

@@ -32,7 +32,7 @@ from visionpad.occupancy.labels import OccLabels, labels_path, write_labels
 from visionpad.shards.splits import SPLITS_OF_VERSION
 from visionpad.synth import gt as synth_gt
 from visionpad.synth import occupancy as synth_occ
-from visionpad.synth import raycast, rig, street_map, world
+from visionpad.synth import raycast, real_bytes, rig, street_map, world
 
 logger = logging.getLogger(__name__)
 
@@ -109,11 +109,14 @@ class SynthOptions:
     placeholder: bool = False    # metadata scale only: every table as usual, but no pixels rendered (one shared
                                  # placeholder JPEG and LIDAR_TOP file, hard-linked under every filename; no
                                  # visionpad_gt, no Occ3D labels; see PLACEHOLDER_LIDAR_PTS)
+    placeholder_bytes: str = "tiny"  # with placeholder: "tiny" (the hard links above) or "real": every JPEG camera
+                                     # file its own ~150 KB at 1600x900 (synth.real_bytes), nuScenes' bytes per image
 
 
 PLACEHOLDER_LIDAR_PTS = 1      # num_lidar_pts of an annotation in a placeholder world (not a count: the devkit's
                                # detection eval drops boxes with 0 points, and no points are cast)
 PLACEHOLDER_DIR = "visionpad_gt/placeholder"
+PLACEHOLDER_BYTES = ("tiny", "real")
 
 
 def placeholder_files(root: Path, width: int, height: int) -> dict[str, Path]:
@@ -465,6 +468,9 @@ class _SceneWriter:
                 placeholder_files(self.root, w, h)
             for tok_, (ts, _, _, _), rec, T_ge, q in zip(toks, frames, recs, cam_T, cam_q):
                 self.rows["ego_pose"].append(_ego_record(tok_, T_ge, q, self.stamp(ts)))
+                if blank and opt.placeholder_bytes == "real" and ext == ".jpg":
+                    self.blob_path(rec).write_bytes(real_bytes.camera_file(tok_, w, h))
+                    continue
                 if blank:
                     _link(blank[ext], self.blob_path(rec))
                     continue
@@ -530,6 +536,8 @@ def generate(opt: SynthOptions, progress=None) -> Path:
 def _write_world(opt: SynthOptions, progress=None) -> Path:
     """The world in nuScenes' layout under ``opt.out`` (``generate``)."""
     root = Path(opt.out)
+    if opt.placeholder_bytes not in PLACEHOLDER_BYTES:
+        raise ValueError(f"placeholder_bytes must be one of {', '.join(PLACEHOLDER_BYTES)}, got {opt.placeholder_bytes!r}")
     if opt.scene_offset and not opt.version.endswith("trainval"):
         raise ValueError(f"scene_offset needs a v1.0-trainval world (the devkit's train names), got {opt.version}")
     names = (offset_scene_names(opt.scenes, opt.scene_offset) if opt.scene_offset else
