@@ -55,7 +55,8 @@ class PrepOptions:
     ray_address: str | None = None              # executor=ray: the cluster to join (None: RAY_ADDRESS, else a local one)
     cameras: tuple | None = None                # camera channels taken (None: every camera sensor of the tables)
     follow_links: bool = False                  # follow symbolic links out of the dataroot (its folders on other disks)
-    lidar: str | None = None                    # the LiDAR channel of every key frame (None: LIDAR_TOP, else the only one)
+    lidar: str | None = None                    # the LiDAR channel(s) of every key frame, "A" or "A,B" (merged into A's
+                                                # frame); None: LIDAR_TOP, else the only one
     dataroots: tuple = ()                       # more dataroots, "PATH" (--version) or "PATH:VERSION", into the same shards
     collection: str | None = None               # a folder of datasets found by layout (prep_sources), into the same shards
 

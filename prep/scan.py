@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from visionpad.conventions import LIDAR_CHANNEL, camera_order, select_cameras
-from visionpad.geometry.poses import pose_matrices_np, pose_matrix_np
+from visionpad.geometry.poses import invert_rigid_np, pose_matrices_np, pose_matrix_np
 from visionpad.safe_paths import UnsafeName, check_name, relative_file
 from visionpad.shards.splits import resolve_split
 
@@ -130,27 +130,27 @@ def camera_channels(nusc, cameras=None) -> list[str]:
     return chosen
 
 
-def lidar_channel(nusc, lidar: str | None = None) -> str | None:
-    """The LiDAR channel whose sweep each key frame carries: ``lidar`` when given (one of the sensor table's lidar
-    sensors), else ``LIDAR_TOP`` when the table has it, else its only lidar sensor; None when it has none (prep
-    says so once). PrepError naming the lidar sensors when several are there and none is chosen."""
+def lidar_channels(nusc, lidar: str | None = None) -> tuple[str, ...]:
+    """The LiDAR channel(s) whose sweeps each key frame carries: ``lidar`` when given (comma-separated lidar sensors
+    of the sensor table; with several, their points are merged into the first one's frame, :func:`_keyframe`), else
+    ``LIDAR_TOP`` when the table has it, else its only lidar sensor; () when it has none (prep says so once).
+    PrepError naming the lidar sensors when several are there and none is chosen."""
     have = sorted(s["channel"] for s in nusc.sensor if s["modality"] == "lidar")
     if lidar:
-        chosen = [c.strip() for c in lidar.split(",") if c.strip()]
-        if len(chosen) > 1:
-            raise PrepError(f"--lidar {lidar}: one channel per key frame (merging several LiDARs into one key frame's "
-                            f"points is not supported); choose one of {', '.join(have)}")
-        if chosen[0] not in have:
-            raise PrepError(f"--lidar {chosen[0]}: not among the lidar sensors of sensor.json ({', '.join(have) or 'none'})")
-        return chosen[0]
+        chosen = tuple(dict.fromkeys(c.strip() for c in lidar.split(",") if c.strip()))
+        unknown = [c for c in chosen if c not in have]
+        if unknown or not chosen:
+            named = ", ".join(unknown) or repr(lidar)
+            raise PrepError(f"--lidar {named}: not among the lidar sensors of sensor.json ({', '.join(have) or 'none'})")
+        return chosen
     if LIDAR_CHANNEL in have:
-        return LIDAR_CHANNEL
+        return (LIDAR_CHANNEL,)
     if len(have) == 1:
-        return have[0]
+        return (have[0],)
     if not have:
-        return None
+        return ()
     raise PrepError(f"sensor.json lists {len(have)} lidar sensors ({', '.join(have)}) and none is {LIDAR_CHANNEL}: "
-                    "choose one with --lidar")
+                    "choose one with --lidar, or several to merge (--lidar A,B)")
 
 
 class _Notices:
@@ -308,10 +308,11 @@ def box_velocity(nusc, ann_tok: str):
 VELOCITY_MAX_DT_S = 1.5  # the devkit's box_velocity max_time_diff
 
 
-def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None, lidar: str | None = LIDAR_CHANNEL) -> SceneRecords:
+def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None, lidar=(LIDAR_CHANNEL,)) -> SceneRecords:
     """One scene's records. ``channels``: the cameras taken (default: every camera of the sensor table);
     ``by_scene``: scene token -> its samples (for a scene whose first sample is missing); ``gaps`` collects the raw
-    timestamp gaps between consecutive images of a camera (for :func:`check_time_unit`)."""
+    timestamp gaps between consecutive images of a camera (for :func:`check_time_unit`); ``lidar``: the LiDAR
+    channel(s) of every key frame (:func:`lidar_channels`; a name is one channel)."""
     out = SceneRecords(token=scene["token"], name=scene["name"])
     note = _Notices(scene["name"])
     samples = _scene_samples(nusc, scene, by_scene or {}, note)
@@ -335,8 +336,29 @@ def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None, lidar: str 
     return out
 
 
-def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files, lidar=LIDAR_CHANNEL) -> dict:
-    lidar_tok = s["data"].get(lidar, "") if lidar else ""
+def _merged_sweeps(nusc, scene, s, chans, rec, files) -> list[dict]:
+    """The key frame's sweeps of the other chosen LiDARs: their files and the transform of their points into the
+    first LiDAR's frame at the key frame (through each sweep's own calibration and ego pose and the global frame),
+    which the shard writer applies when it merges them."""
+    T_global_ref = np.reshape(rec["lidar_T_global_ego"], (4, 4)) @ np.reshape(rec["lidar_T_ego_lidar"], (4, 4))
+    out = []
+    for ch in chans:
+        tok = s["data"][ch]
+        sd = _need(nusc, "sample_data", tok, f"sample {s['token']} {ch}")
+        whose = f"sample_data {tok} ({ch}, scene {scene['name']})"
+        T_global_sensor = (np.reshape(_pose(_need(nusc, "ego_pose", sd["ego_pose_token"], whose)), (4, 4))
+                           @ np.reshape(_pose(_need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose)),
+                                        (4, 4)))
+        out.append({"filename": sd["filename"], "T_ref_sensor": (invert_rigid_np(T_global_ref) @ T_global_sensor)
+                    .reshape(-1).tolist()})
+        files.append((sd["filename"], tok, "lidar"))
+    return out
+
+
+def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files, lidar=(LIDAR_CHANNEL,)) -> dict:
+    present = [ch for ch in ((lidar,) if isinstance(lidar, str) else tuple(lidar or ())) if s["data"].get(ch)]
+    lidar = present[0] if present else None
+    lidar_tok = s["data"][lidar] if lidar else ""
     first_cam = next((s["data"][ch] for ch in channels if ch in s["data"]), "")
     rec = {"sample_token": s["token"], "scene_token": scene["token"], "scene_name": scene["name"],
            "timestamp_us": timestamp_us(s["timestamp"], f"sample {s['token']}"), "prev_sample": s["prev"],
@@ -352,6 +374,7 @@ def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files, lid
         rec["lidar_T_global_ego"] = _pose(_need(nusc, "ego_pose", sd["ego_pose_token"], whose))
         rec["lidar_filename"] = sd["filename"]
         files.append((sd["filename"], lidar_tok, "lidar"))
+        rec["lidar_extra"] = _merged_sweeps(nusc, scene, s, present[1:], rec, files)
     boxes = []
     for ann_tok in s["anns"]:
         a = _need(nusc, "sample_annotation", ann_tok, f"sample {s['token']}")
@@ -415,12 +438,13 @@ def scan_records(nusc, split: str | None, cameras=None, lidar: str | None = None
     by_scene: dict = {}
     for s in nusc.sample:
         by_scene.setdefault(s["scene_token"], []).append(s)
-    channel = lidar_channel(nusc, lidar)
-    if channel is None:
+    channel = lidar_channels(nusc, lidar)
+    if not channel:
         logger.warning("%s/%s: sensor.json lists no lidar sensor: key frames carry no points, and rendered depth has "
                        "no LiDAR to be scored against", nusc.dataroot, nusc.version)
-    elif channel != LIDAR_CHANNEL:
-        logger.info("LiDAR of every key frame: %s", channel)
+    elif channel != (LIDAR_CHANNEL,):
+        logger.info("LiDAR of every key frame: %s%s", ", ".join(channel),
+                    f" (merged in {channel[0]}'s frame)" if len(channel) > 1 else "")
     gaps = array("d")  # 8 bytes a gap, not a Python number: 9 MB at trainval size
     for s in scenes:
         yield scan_scene(nusc, s, channels, by_scene, gaps, channel)

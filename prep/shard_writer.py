@@ -191,13 +191,9 @@ def _occupancy(kf: dict, occ_files) -> tuple[bytes, list]:
 
     if not kf.get("occ_file"):
         return b"", []
+    data = _read_source(occ_files, kf["occ_file"], "occupancy labels")
     try:
-        data = occ_files.read_bytes(kf["occ_file"], "occupancy labels")
         return data, class_counts(decode_labels(data, kf["occ_file"])).tolist()
-    except UnsafeFile as e:
-        raise PrepError(str(e)) from None
-    except OSError as e:
-        raise PrepError(f"{kf['occ_file']}: cannot read ({e.strerror})") from None
     except OccLabelError as e:
         raise PrepError(str(e)) from None
 
@@ -214,27 +210,63 @@ def _map(kf: dict, job: dict) -> tuple[str, list, list]:
     return kf["map_location"], P.reshape(-1).tolist(), els
 
 
-KEYFRAME_INPUT_ONLY = ("lidar_filename", "occ_file", "occ_bytes")  # scan fields that are not columns
+KEYFRAME_INPUT_ONLY = ("lidar_filename", "lidar_extra", "occ_file", "occ_bytes")  # scan fields that are not columns
+POINT_BYTES = 5 * 4   # x, y, z, intensity, ring as float32
+
+
+def _merged_points(main, kf: dict, root: Path, files) -> bytes:
+    """The key frame's first LiDAR sweep ``main`` (its bytes) with the other chosen LiDARs' sweeps appended, their
+    x, y, z moved into the first LiDAR's frame (``scan._merged_sweeps``; intensity and ring kept as recorded)."""
+    parts = [np.frombuffer(main, "<f4").reshape(-1, 5)]
+    for e in kf["lidar_extra"]:
+        data = _read_source(files, root / e["filename"], "lidar sweep")
+        if len(data) % POINT_BYTES:
+            raise PrepError(f"{e['filename']}: {len(data)} bytes is not a multiple of 5 float32 (x, y, z, intensity, "
+                            "ring)")
+        p = np.frombuffer(data, "<f4").reshape(-1, 5).copy()
+        T = np.reshape(e["T_ref_sensor"], (4, 4))
+        p[:, :3] = (p[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        parts.append(p)
+    return np.concatenate(parts).astype("<f4").tobytes()
+
+
+def _read_source(files, name: str, kind: str) -> bytes:
+    try:
+        return files.read_bytes(name, kind)
+    except UnsafeFile as e:
+        raise PrepError(str(e)) from None
+    except OSError as e:
+        raise PrepError(f"{name}: cannot read ({e.strerror})") from None
 
 
 def _write_keyframes(path: Path, root: Path, job: dict) -> dict:
     labelled, mapped = [0], [0]
 
     def process(arena: Arena, batch):
-        rows = []
+        rows, merged = [], {}
         for i, (kf, _) in enumerate(batch):
             row = {k: v for k, v in kf.items() if k not in KEYFRAME_INPUT_ONLY}
             n = arena.size(i)
-            if n % (5 * 4):
+            if n % POINT_BYTES:
                 raise PrepError(f"{kf['lidar_filename']}: {n} bytes is not a multiple of 5 float32 "
                                 "(x, y, z, intensity, ring)")
-            row["num_points"] = n // 20
+            if kf.get("lidar_extra"):
+                with arena.view(i) as data:
+                    merged[i] = _merged_points(data, kf, root, files)
+                n = len(merged[i])
+            row["num_points"] = n // POINT_BYTES
             row["occ_labels"], row["occ_class_counts"] = _occupancy(kf, occ_files)
             labelled[0] += bool(row["occ_labels"])
             row["map_location"], row["map_T_global_ref"], row["map_elements"] = _map(kf, job)
             mapped[0] += bool(row["map_location"])
             rows.append(row)
-        return rows, arena.array()
+        blob = arena.array()
+        if merged:
+            values = blob.to_pylist()
+            for i, b in merged.items():
+                values[i] = b
+            blob = pa.array(values, type=pa.large_binary())
+        return rows, blob
 
     kfs = [(kf, root / kf["lidar_filename"] if kf["lidar_filename"] else None)
            for sc in job["scenes"] for kf in sc["keyframes"]]

@@ -3,9 +3,10 @@ a collection of them, become one shard folder).
 
 Per camera image (key frames and sweeps): tokens, channel, timestamp, prev/next of the same camera
 and the gaps, K (OpenCV pixel-centre convention), T_ego_cam and T_global_ego from the image's own
-records, and the JPEG bytes. Per key frame: the LiDAR points (--lidar; LIDAR_TOP by default), annotation boxes
-and, with --occ-root, the Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz, checked: a malformed file is an error; key
-frames without one are listed in occupancy_missing.jsonl, an error with --strict). index.json is
+records, and the JPEG bytes. Per key frame: the LiDAR points (--lidar, one channel or several merged; LIDAR_TOP
+by default), annotation boxes and, with --occ-root, the Occ3D-nuScenes labels (gts/<scene>/<sample_token>/labels.npz,
+checked: a malformed file is an error; key frames without one are listed in occupancy_missing.jsonl, an error with
+--strict). index.json is
 written last; every file atomically. Re-running resumes: shards whose hash verifies are kept. A remote --out
 (s3://bucket/prefix) is written in a local staging folder, then uploaded object by object, index.json last.
 
@@ -57,9 +58,11 @@ def add_arguments(p):
                    help="follow symbolic links that lead out of the dataroot (a dataroot whose folders live on other "
                         "disks; by default such a link is refused, since it could copy any file of this machine "
                         "into the shards)")
-    p.add_argument("--lidar", default=None, metavar="CH",
-                   help="the LiDAR channel of every key frame (default: LIDAR_TOP when sensor.json has it, else its only "
-                        "lidar sensor; a dataset without one gets a notice, and its depth is not scored against LiDAR)")
+    p.add_argument("--lidar", default=None, metavar="CH[,CH]",
+                   help="the LiDAR channel(s) of every key frame; several (Lyft's three, LIDAR_TOP,LIDAR_FRONT_LEFT) are "
+                        "merged into the first one's frame at the key frame through each sweep's own calibration and "
+                        "ego pose (default: LIDAR_TOP when sensor.json has it, else its only lidar sensor; a dataset "
+                        "without one gets a notice, and its depth is not scored against LiDAR)")
     p.add_argument("--cameras", default=None,
                    help="comma-separated camera channels to take (default: every camera sensor of sensor.json, "
                         "nuScenes six first, then others by name)")
