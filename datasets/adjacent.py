@@ -315,6 +315,9 @@ class AdjacentFrameDataset(IterableDataset):
         m = self.src.meta
         cur_rows = self.cur_rows[index]
         r0 = cur_rows[0]
+        # every image of the sample asked for at once (a cold disk serves them together, not one fault at a time)
+        self.src.will_need(np.unique(np.concatenate([cur_rows, self.adj_rows[index][self.adj_valid[index]],
+                                                     self.hist_rows[index][self.hist_valid[index]]])))
         cur = self._frame(cur_rows)
         adj = {}
         for k, o in enumerate(self.offsets):

@@ -28,7 +28,8 @@ from visionpad.shards import store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
 from visionpad.shards.verify import (MODES, check_file, check_table, open_unverified_local, open_verified_local,
-                                     remember_verified, save_verdicts, validate_file, validate_table)
+                                     prefetch_batch_heads, remember_verified, save_verdicts, validate_file,
+                                     validate_table)
 
 from . import meta
 from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
@@ -85,10 +86,11 @@ class ShardSource:
         self._readers = {}
         self._jpeg_batches = {}
         self._kf_tables = {}
+        self._maps = {}   # (shard, table) -> (its memory map, the map's address): for will_need
         self.meta = None
         rows = sum(sh.files["cams"].rows for sh in self.shards)
         self.meta, self.built_meta = meta.shared(
-            self.fingerprint, rows, lambda: [self._meta_reader(i) for i in range(len(self.shards))], check_files)
+            self.fingerprint, rows, self._meta_readers, check_files)
         self.drop_handles()  # reopened lazily per worker
 
     @property
@@ -98,6 +100,15 @@ class ShardSource:
 
     def _path(self, name):
         return f"{self.root}/{name}"
+
+    def _meta_readers(self) -> list:
+        """Every shard's cams reader for the metadata build; with first-read verification each file's batch heads
+        are asked for first, all files at once (``verify.prefetch_batch_heads``)."""
+        if self.verify_at == "first-read":
+            for sh in self.shards:
+                f = sh.files["cams"]
+                prefetch_batch_heads(self._path(f.file), f)
+        return [self._meta_reader(i) for i in range(len(self.shards))]
 
     def _meta_reader(self, shard: int) -> pa.ipc.RecordBatchFileReader:
         """The cams reader the metadata is built from: with first-read verification a file not yet hashed (its
@@ -140,10 +151,12 @@ class ShardSource:
             f = self.shards[shard].files[kind]
             p = self._path(f.file)
             try:
-                if f.file in self._copies:   # a local copy: its stamp checked on every open, like a local file
-                    src = open_verified_local(self._copies[f.file], f, self.verify, kind)
-                elif self.local:             # re-verified when it changed since it was checked (others may write it)
-                    src = open_verified_local(p, f, self.verify, kind)
+                if f.file in self._copies or self.local:
+                    # a local file or the local copy of a remote one: its stamp checked on every open, re-verified
+                    # when it changed since it was checked (others may write it)
+                    src, mapped = open_verified_local(self._copies.get(f.file, p), f, self.verify, kind, with_map=True)
+                    if hasattr(mapped, "madvise"):
+                        self._maps[key] = (mapped, pa.py_buffer(mapped).address)
                 else:
                     src = store.open_ipc_source(self.fs, p, f.bytes)
                 r = pa.ipc.open_file(src)
@@ -160,10 +173,31 @@ class ShardSource:
 
     def drop_handles(self) -> None:
         """Forget open files and cached tables (each DataLoader worker reopens its own)."""
-        self._readers, self._jpeg_batches, self._kf_tables = {}, {}, {}
+        self._readers, self._jpeg_batches, self._kf_tables, self._maps = {}, {}, {}, {}
+
+    def will_need(self, rows) -> None:
+        """Ask the kernel for the JPEG bytes of these images (global rows of ``meta``) at once, before they are
+        decoded one by one (``MADV_WILLNEED``): on a cold disk a memory-mapped image is otherwise read in a chain of
+        page faults, a disk round trip each, and one sample's images in turn."""
+        import mmap
+
+        m = self.meta
+        for r in rows:
+            shard = int(m.shard[r])
+            view = self.jpeg(shard, int(m.row[r]))       # opens (and verifies) the shard on its first read
+            mapped = self._maps.get((shard, "cams"))
+            if mapped is None or not len(view):
+                continue
+            mp, base = mapped
+            start = view.ctypes.data - base
+            if start < 0 or start + len(view) > len(mp):   # not a view of this map: nothing to ask for
+                continue
+            aligned = start // mmap.PAGESIZE * mmap.PAGESIZE
+            mp.madvise(mmap.MADV_WILLNEED, aligned, start + len(view) - aligned)
 
     def __getstate__(self):
         d = dict(self.__dict__)
+        d["_maps"] = {}
         d["_readers"] = {}
         d["_jpeg_batches"] = {}
         d["_kf_tables"] = {}

@@ -83,9 +83,10 @@ def _read(f, n: int, offset: int) -> bytes:
     return b if isinstance(b, bytes) else b.to_pybytes()
 
 
-def compressed_batches(f, size: int) -> int:
-    """How many batches of the IPC file ``f`` (a pyarrow random-access file of ``size`` bytes) are compressed;
-    MalformedIPC when its footer or a message header is not what the format says."""
+def batch_blocks(f, size: int) -> list[tuple[int, int]]:
+    """(offset, metadata length) of every (dictionary) record batch of the IPC file ``f`` (a pyarrow random-access
+    file of ``size`` bytes), from its footer, each inside the file; MalformedIPC when the footer is not what the
+    format says. A batch's body starts at offset + metadata length."""
     if size < 2 * len(MAGIC) + 4 + 4:
         raise MalformedIPC(f"{size} bytes is too short for an Arrow IPC file")
     tail = _read(f, 10, size - 10)
@@ -94,11 +95,18 @@ def compressed_batches(f, size: int) -> int:
     flen = _u(tail, 0, 4, signed=True)
     if flen <= 0 or flen > min(MAX_FOOTER_BYTES, size - 18):
         raise MalformedIPC(f"footer length {flen} in a file of {size} bytes")
-    footer = _read(f, flen, size - 10 - flen)
-    n = 0
-    for offset, meta_len in _record_batch_blocks(footer):
+    blocks = _record_batch_blocks(_read(f, flen, size - 10 - flen))
+    for offset, meta_len in blocks:
         if offset < 8 or meta_len < 8 or offset + meta_len > size:
             raise MalformedIPC(f"a block at {offset} (+{meta_len}) outside the file of {size} bytes")
+    return blocks
+
+
+def compressed_batches(f, size: int) -> int:
+    """How many batches of the IPC file ``f`` (a pyarrow random-access file of ``size`` bytes) are compressed;
+    MalformedIPC when its footer or a message header is not what the format says."""
+    n = 0
+    for offset, meta_len in batch_blocks(f, size):
         head = _read(f, meta_len, offset)
         start = 8 if head[:4] == CONTINUATION else 4   # the pre-1.0 format has no continuation marker
         try:

@@ -20,7 +20,7 @@ from visionpad.io_utils import (UnsafeCache, atomic_write_json, cache_root, chec
 from visionpad.shards import schema, store
 from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
-from visionpad.shards.ipc_body import MalformedIPC, compressed_batches
+from visionpad.shards.ipc_body import MalformedIPC, batch_blocks, compressed_batches
 
 TABLE_SCHEMAS = {"cams": schema.CAM_SCHEMA, "keyframes": schema.KEYFRAME_SCHEMA}
 MODES = ("sha256", "size", "none")
@@ -82,7 +82,7 @@ def _open_mapped(path: str):
     return pa.BufferReader(pa.py_buffer(data)), stamp, data
 
 
-def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
+def open_verified_local(path: str, record: FileRecord, mode: str, kind: str, with_map: bool = False):
     """A local shard file as a zero-copy Arrow source whose bytes are the ones verified: the file is opened and its
     stamp read from that descriptor (``fstat``), and unless this machine holds a verdict for exactly that stamp (the
     file hashed and validated since it last changed), those very bytes are hashed and validated before they are
@@ -92,25 +92,30 @@ def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
 
     Processes of one machine that open the same unverified file at once (ranks, loader workers) take turns on a
     per-file lock, and each looks at the machine's verdicts again once it holds it: one of them hashes the file,
-    the others use its verdict."""
+    the others use its verdict. ``with_map``: (source, the memory map it reads) instead of the source."""
+    src, data = _open_verified(path, record, mode, kind)
+    return (src, data) if with_map else src
+
+
+def _open_verified(path: str, record: FileRecord, mode: str, kind: str):
     import fcntl
     import hashlib
 
     src, stamp, data = _open_mapped(path)
     if mode == "none":
-        return src
+        return src, data
     if stamp[0] != record.bytes:
         raise ShardError(f"shard file {path}: {stamp[0]} bytes, index.json says {record.bytes} (it changed after "
                          "it was checked)")
     key = os.path.realpath(path)
     verdict = [*stamp, record.sha256, VERDICT]
     if mode != "sha256" or _cached_verdicts().get(key) == verdict:
-        return src
+        return src, data
     with _file_lock(record.sha256) as lock:
         if lock is not None:
             fcntl.flock(lock, fcntl.LOCK_EX)   # released when the lock file closes
         if _cached_verdicts(fresh=True).get(key) == verdict:
-            return src
+            return src, data
         if hashlib.sha256(data).hexdigest() != record.sha256:
             raise ShardError(f"shard file {path}: sha256 does not match index.json (it changed after it was checked)")
         problem = _validate_source(src, path, kind, record.bytes)
@@ -118,7 +123,7 @@ def open_verified_local(path: str, record: FileRecord, mode: str, kind: str):
             raise ShardError(f"shard file {problem}")
         _remember(key, stamp, record.sha256)
         save_verdicts()
-    return pa.BufferReader(pa.py_buffer(data))
+    return pa.BufferReader(pa.py_buffer(data)), data
 
 
 class _file_lock:
@@ -141,12 +146,37 @@ class _file_lock:
             self.f.close()
 
 
+PREFETCH_BODY_BYTES = 64 << 10   # of each batch's body: its metadata columns come first (a cams batch of 32 rows holds
+                                 # ~25 KB of them before its JPEG bytes)
+
+
+def prefetch_batch_heads(path: str, record: FileRecord) -> None:
+    """Ask the kernel for every record batch's message header and the start of its body (``MADV_WILLNEED``: reads
+    it issues together, into the page cache) before they are read one by one: on a cold disk, reading the metadata
+    of thousands of batches in turn waits a disk round trip each. Called for every file of a folder before the
+    first is read. A file that is not what index.json says is left to the checks that follow."""
+    import mmap
+
+    src, stamp, data = _open_mapped(path)
+    if stamp[0] != record.bytes or not hasattr(data, "madvise"):
+        return
+    size = record.bytes
+    try:
+        blocks = batch_blocks(src, size)
+    except MalformedIPC:
+        return
+    page = mmap.PAGESIZE
+    for offset, meta_len in blocks:
+        start = offset // page * page
+        data.madvise(mmap.MADV_WILLNEED, start, min(size, offset + meta_len + PREFETCH_BODY_BYTES) - start)
+
+
 def open_unverified_local(path: str, record: FileRecord, kind: str) -> pa.ipc.RecordBatchFileReader:
     """A local shard table *not yet hashed*, for reading its metadata columns before any sample of it is used
     (``datasets.source`` hashes the file at its first read and compares those columns with the bytes it hashed):
     its size against index.json, its schema and the absence of compressed bodies are checked here, and the reader
     of its columns validates them in full before using them (``datasets.meta.build``)."""
-    src, stamp, _ = _open_mapped(path)
+    src, stamp, data = _open_mapped(path)
     if stamp[0] != record.bytes:
         raise ShardError(f"shard file {path}: {stamp[0]} bytes, index.json says {record.bytes}")
     try:
