@@ -175,8 +175,8 @@ def open_unverified_local(path: str, record: FileRecord, kind: str) -> pa.ipc.Re
     """A local shard table *not yet hashed*, for reading its metadata columns before any sample of it is used
     (``datasets.source`` hashes the file at its first read and compares those columns with the bytes it hashed):
     its size against index.json, its schema and the absence of compressed bodies are checked here, and the reader
-    of its columns validates them in full before using them (``datasets.meta.build``)."""
-    src, stamp, data = _open_mapped(path)
+    of its columns validates them in full before using them (``datasets.source``, :func:`validate_table`)."""
+    src, stamp, _ = _open_mapped(path)
     if stamp[0] != record.bytes:
         raise ShardError(f"shard file {path}: {stamp[0]} bytes, index.json says {record.bytes}")
     try:
