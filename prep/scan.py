@@ -312,7 +312,7 @@ def scan_scene(nusc, scene, channels=None, by_scene=None, gaps=None, lidar=(LIDA
     """One scene's records. ``channels``: the cameras taken (default: every camera of the sensor table);
     ``by_scene``: scene token -> its samples (for a scene whose first sample is missing); ``gaps`` collects the raw
     timestamp gaps between consecutive images of a camera (for :func:`check_time_unit`); ``lidar``: the LiDAR
-    channel(s) of every key frame (:func:`lidar_channels`; a name is one channel)."""
+    channels of every key frame (:func:`lidar_channels`)."""
     out = SceneRecords(token=scene["token"], name=scene["name"])
     note = _Notices(scene["name"])
     samples = _scene_samples(nusc, scene, by_scene or {}, note)
@@ -346,9 +346,10 @@ def _merged_sweeps(nusc, scene, s, chans, rec, files) -> list[dict]:
         tok = s["data"][ch]
         sd = _need(nusc, "sample_data", tok, f"sample {s['token']} {ch}")
         whose = f"sample_data {tok} ({ch}, scene {scene['name']})"
-        T_global_sensor = (np.reshape(_pose(_need(nusc, "ego_pose", sd["ego_pose_token"], whose)), (4, 4))
-                           @ np.reshape(_pose(_need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose)),
-                                        (4, 4)))
+        pose = _need(nusc, "ego_pose", sd["ego_pose_token"], whose)
+        calib = _need(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], whose)
+        T_global_sensor = (pose_matrix_np(pose["translation"], pose["rotation"])
+                           @ pose_matrix_np(calib["translation"], calib["rotation"]))
         out.append({"filename": sd["filename"], "T_ref_sensor": (invert_rigid_np(T_global_ref) @ T_global_sensor)
                     .reshape(-1).tolist()})
         files.append((sd["filename"], tok, "lidar"))
@@ -356,7 +357,7 @@ def _merged_sweeps(nusc, scene, s, chans, rec, files) -> list[dict]:
 
 
 def _keyframe(nusc, scene, s, channels, location, pose_of, attr_name, files, lidar=(LIDAR_CHANNEL,)) -> dict:
-    present = [ch for ch in ((lidar,) if isinstance(lidar, str) else tuple(lidar or ())) if s["data"].get(ch)]
+    present = [ch for ch in lidar if s["data"].get(ch)]
     lidar = present[0] if present else None
     lidar_tok = s["data"][lidar] if lidar else ""
     first_cam = next((s["data"][ch] for ch in channels if ch in s["data"]), "")

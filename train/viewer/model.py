@@ -28,10 +28,10 @@ MIN_SPEED_MPS = 0.5   # below this a voxel's velocity is not drawn: a walking pe
 ARROW_SECONDS = 0.5   # an arrow is where the voxel's content goes in half a second
 
 
-def gaussian_points(gs: dict, b: int, opacity_filter: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(means [N, 3], RGBA uint8 [N, 4], radii [N]) of batch element b's rendered Gaussians."""
+def gaussian_points(gs: dict, b: int, keep: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(means [N, 3], RGBA uint8 [N, 4], radii [N]) of batch element b's rendered Gaussians (``keep`` [N] bool,
+    ``VisionPAD.rendered``)."""
     o = gs["opacities"][b]
-    keep = o > 0 if opacity_filter else torch.ones_like(o, dtype=torch.bool)
     if gs["colors"] is not None:
         col = gs["colors"][b][keep]
     else:  # view-dependent colour: its direction-free part (degree 0)
@@ -77,7 +77,7 @@ def log_model(rec, checkpoint: str, shards: str, scene: sc.Scene, shown: set) ->
             rec.log(f"{e}/rgb", rr.Image(rgb))
             d = covered_depth(o["expected_depth"][0, v, 0], o["alpha"][0, v, 0], MIN_COVERAGE_ALPHA)
             rec.log(f"{e}/depth", rr.DepthImage(d.numpy().astype(np.float32), meter=1.0))
-        means, rgba, radii = gaussian_points(o["gaussians"], 0, model.decoder_spec.opacity_filter)
+        means, rgba, radii = gaussian_points(o["gaussians"], 0, model.rendered(o["gaussians"], 0))
         rec.log("world/model/gaussians", sc.transform(T_global_ref))
         rec.log("world/model/gaussians", rr.Points3D(means, colors=rgba, radii=radii))
         if model.velocity_head is not None:

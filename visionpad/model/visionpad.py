@@ -77,13 +77,18 @@ class VisionPAD(VolumeEncoder):
         self.velocity_head = VelocityHead(encoder.voxel_channels, warp.hidden) if warp is not None else None
 
     # ----------------------------------------------------------------- parts
+    def rendered(self, gs: dict, b: int) -> torch.Tensor:
+        """[N] bool: batch element b's Gaussians that reach the rasterizer (opacity > 0 with the opacity filter)."""
+        o = gs["opacities"][b]
+        return o > 0 if self.decoder_spec.opacity_filter else torch.ones_like(o, dtype=torch.bool)
+
     def render(self, gs: dict, b: int, viewmats: torch.Tensor, Ks: torch.Tensor):
         """Render batch element b's Gaussians into cameras viewmats [V,4,4], Ks [V,3,3] (OpenCV K at render
         size). Gaussians with opacity <= 0 are removed here, so they never reach the rasterizer."""
         r = self.render_spec
         W, H = r.size
+        keep = self.rendered(gs, b)
         o = gs["opacities"][b]
-        keep = o > 0 if self.decoder_spec.opacity_filter else torch.ones_like(o, dtype=torch.bool)
         means, quats, scales, o = gs["means"][b][keep], gs["quats"][b][keep], gs["scales"][b][keep], o[keep]
         Kr = K_opencv_to_raster(Ks)
         kw = dict(near=r.near, far=r.far, tile_size=r.tile_size, backend=r.backend)

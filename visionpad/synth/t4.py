@@ -53,12 +53,11 @@ def _relinked(records: list) -> list:
     return records
 
 
-def _shared_frame_poses(sample_data: list) -> list:
+def _shared_frame_poses(sample_data: list, lidar: list) -> list:
     """T4 records one ego pose per frame, which every sensor's sample_data of that frame references: each key-frame
-    record of a sample takes its LiDAR record's ego pose (the images were rendered at their own camera times, so a
+    record of a sample takes its ``lidar`` record's ego pose (the images were rendered at their own camera times, so a
     camera's pose in the table is the frame's, as in a T4 dataset, not its own)."""
-    lidar_pose = {r["sample_token"]: r["ego_pose_token"] for r in sample_data
-                  if r["is_key_frame"] and f"/{T4_LIDAR}/" in r["filename"]}
+    lidar_pose = {r["sample_token"]: r["ego_pose_token"] for r in lidar if r["is_key_frame"]}
     return [{**r, "ego_pose_token": lidar_pose.get(r["sample_token"], r["ego_pose_token"])} if r["is_key_frame"]
             else r for r in sample_data]
 
@@ -89,7 +88,8 @@ def to_t4(world: Path, out: Path, version: str) -> list[Path]:
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(src, dst)   # each sensor file belongs to one scene: moved out of the staging world
                 by_channel.setdefault(new_ch, []).append(rec)
-        sample_data = _shared_frame_poses([r for ch in sorted(by_channel) for r in _relinked(by_channel[ch])])
+        sample_data = _shared_frame_poses([r for ch in sorted(by_channel) for r in _relinked(by_channel[ch])],
+                                          by_channel.get(T4_LIDAR, []))
         pose_toks = {r["ego_pose_token"] for r in sample_data}
         calib_toks = {r["calibrated_sensor_token"] for r in sample_data}
         anns = [a for a in t["sample_annotation"] if a["sample_token"] in stoks]
