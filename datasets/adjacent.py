@@ -52,7 +52,6 @@ good sample at the end, so every rank still yields the same number of samples.
 from __future__ import annotations
 
 import logging
-import multiprocessing
 
 import numpy as np
 import torch
@@ -65,6 +64,7 @@ from . import partition, sampling
 from .augment import AugmentConfig, apply_augment
 from .fields import Boxes, LidarDepth, LidarPoints, Occupancy, SampleField
 from .frames import ImageDecodeError, finish_frame, read_frame, relative_frame
+from .position import EpochPosition, ResumeMismatch  # noqa: F401 (ResumeMismatch: its import path)
 from .source import ShardSource
 from .subsets import select_scenes
 
@@ -76,10 +76,6 @@ ON_BAD_IMAGE = ("skip", "raise")
 DEPRECATED_FIELD_ARGS = {"with_lidar": lambda v: LidarPoints(), "with_boxes": lambda v: Boxes(),
                          "with_occupancy": lambda v: Occupancy(), "lidar_depth_size": lambda v: LidarDepth(tuple(v))}
 _NOTICED: set = set()
-
-
-class ResumeMismatch(ValueError):
-    """A saved loader state that does not belong to this dataset configuration."""
 
 
 def _fields_from_deprecated(kw: dict) -> list[SampleField]:
@@ -98,7 +94,7 @@ def _fields_from_deprecated(kw: dict) -> list[SampleField]:
     return out
 
 
-class AdjacentFrameDataset(IterableDataset):
+class AdjacentFrameDataset(EpochPosition, IterableDataset):
     def __init__(self, source: str, *, subset: float = 1.0, subset_seed: int = 0, seed: int = 0,
                  shuffle: bool = True, offsets=(-1, 1), augment: AugmentConfig | None = None,
                  split: str | None = None, scenes=None, anchor: str = "keyframes", missing: str = "skip",
@@ -156,9 +152,7 @@ class AdjacentFrameDataset(IterableDataset):
             raise ValueError(f"global batch {self.global_batch} is not a multiple of {world_size} rank(s) x batch size "
                              f"{batch_size}: no whole number of accumulation steps keeps it")
         self.per_rank = self.global_batch // world_size  # this rank's share of one optimizer step
-        self.epoch, self.consumed, self.bad_images = 0, 0, 0
-        self._driven = False                              # StreamingLoader counts consumption itself
-        self._worker_flag = multiprocessing.RawValue("b", 0)  # set by a worker of a plain DataLoader
+        self._init_position()
         self._build(split, scenes)
 
     # ---------------------------------------------------------------- index
@@ -223,9 +217,8 @@ class AdjacentFrameDataset(IterableDataset):
         return partition.per_rank_count(len(self.cur_rows), self.world_size, self.rank_mode, self.per_rank)
 
     @property
-    def accumulation(self) -> int:
-        """Batches of ``batch_size`` per optimizer step on this rank (the global batch kept on any number of ranks)."""
-        return self.per_rank // self.batch_size
+    def reads_remotely(self) -> bool:
+        return self.src.reads_remotely
 
     @property
     def num_samples(self) -> int:
@@ -243,51 +236,8 @@ class AdjacentFrameDataset(IterableDataset):
                 **({"exclude_scenes": list(self.exclude_scenes)} if self.exclude_scenes else {}),
                 **({"cameras": list(self.channels)} if self.cameras else {})}
 
-    def global_consumed(self) -> int:
-        """Epoch positions consumed by all ranks together: whole global batches (one process: every sample)."""
-        if self.world_size == 1:
-            return self.consumed
-        if self.consumed % self.per_rank:
-            raise RuntimeError(f"state_dict(): this rank is {self.consumed % self.per_rank} sample(s) into a global "
-                               f"batch of {self.global_batch}; save between optimizer steps")
-        return self.consumed // self.per_rank * self.global_batch
-
-    def state_dict(self) -> dict:
-        """The position to resume from, on this or another number of ranks: exact after iterating this dataset
-        directly or through ``StreamingLoader``; refused after a plain DataLoader's worker processes iterated it
-        (their progress is invisible here)."""
-        if self._worker_flag.value and not self._driven:
-            raise RuntimeError("state_dict(): DataLoader worker processes iterated this dataset, so this process "
-                               "cannot know how far; use visionpad.datasets.StreamingLoader (exact resume with "
-                               "workers) or iterate the dataset in this process")
-        return {**self.identity(), "epoch": self.epoch, "global_consumed": self.global_consumed(),
-                "world_size": self.world_size, "samples_consumed": self.consumed, "channels": list(self.channels)}
-
-    def load_state_dict(self, state: dict) -> None:
-        state = dict(state)
-        if "global_consumed" not in state:  # the first release: per-rank counts, global batch = ranks x batch
-            state["global_consumed"] = int(state["samples_consumed"]) * int(state["world_size"])
-            state["global_batch"] = int(state["world_size"]) * int(state["batch_size"])
-        mine = self.identity()
-        diff = [k for k in mine if state.get(k) != mine[k]]
-        if diff:
-            what = ", ".join(f"{k}: saved {state.get(k)!r:.60} vs now {mine[k]!r:.60}" for k in diff)
-            raise ResumeMismatch(f"cannot resume: the saved loader state belongs to another configuration ({what})")
-        done, length = int(state["global_consumed"]), len(self) * self.world_size
-        saved_world, saved_count = int(state.get("world_size", 1)), int(state.get("samples_consumed", 0))
-        per_saved = self.global_batch // saved_world if self.global_batch % saved_world == 0 else 0
-        implied = done if saved_world == 1 else (done // self.global_batch * per_saved if per_saved else -1)
-        if implied != saved_count:
-            raise ResumeMismatch(f"cannot resume: the saved loader state is inconsistent ({saved_count} samples "
-                                 f"consumed on each of {saved_world} rank(s), {done} in all)")
-        if not 0 <= done <= length or (self.world_size > 1 and done % self.global_batch):
-            raise ResumeMismatch(f"cannot resume: the saved loader state has consumed {done} samples of an epoch of "
-                                 f"{length} in global batches of {self.global_batch}")
-        self.epoch = int(state["epoch"])
-        self.consumed = done if self.world_size == 1 else done // self.global_batch * self.per_rank
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch, self.consumed = epoch, 0
+    def _state_extra(self) -> dict:
+        return {"channels": list(self.channels)}
 
     def save_scene_list(self, path) -> None:
         atomic_write_json(path, {"subset": self.subset, "subset_seed": self.subset_seed,
@@ -345,9 +295,7 @@ class AdjacentFrameDataset(IterableDataset):
 
     def __iter__(self):
         info = get_worker_info()
-        if info is not None and not self._driven:
-            self._worker_flag.value = 1  # the parent cannot see this worker's progress: its state_dict() refuses
-        count_here = info is None and not self._driven  # direct iteration in this process: count what is handed out
+        count_here = self._note_worker(info)  # direct iteration in this process: count what is handed out
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         order = self.rank_order()
         positions = partition.worker_positions(len(order), self.consumed, wid, nw, self.batch_size)
@@ -373,17 +321,4 @@ class AdjacentFrameDataset(IterableDataset):
             if count_here:
                 self.consumed += 1
             yield last
-        if count_here:  # a whole epoch handed out: the next iteration starts the next one (as StreamingLoader)
-            self.set_epoch(self.epoch + 1)
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        # shared with worker processes while they are being started (fork or spawn); a plain copy gets its own
-        if multiprocessing.context.get_spawning_popen() is None:
-            d["_worker_flag"] = None
-        return d
-
-    def __setstate__(self, d):
-        self.__dict__.update(d)
-        if self._worker_flag is None:
-            self._worker_flag = multiprocessing.RawValue("b", 0)
+        self._after_epoch(count_here)

@@ -9,6 +9,7 @@ from visionpad import threads
 
 from .adjacent import AdjacentFrameDataset
 from .collate import collate
+from .mixture import MixtureDataset
 
 
 class StreamingLoader:
@@ -16,7 +17,7 @@ class StreamingLoader:
 
     The dataset's ``batch_size`` must equal the loader's (it decides the worker split)."""
 
-    def __init__(self, dataset: AdjacentFrameDataset, num_workers: int = 0, prefetch_factor: int | None = None):
+    def __init__(self, dataset: AdjacentFrameDataset | MixtureDataset, num_workers: int = 0, prefetch_factor: int | None = None):
         self.dataset = dataset
         self.num_workers = num_workers
         self.kw = {} if num_workers == 0 else {"prefetch_factor": prefetch_factor or 2}
@@ -31,7 +32,7 @@ class StreamingLoader:
             if self.num_workers:
                 threads.before_workers()
             kw = dict(self.kw)
-            if self.num_workers and ds.src.reads_remotely:
+            if self.num_workers and ds.reads_remotely:
                 # pyarrow's S3 client (the AWS SDK) does not survive a fork: workers that read remote objects
                 # start fresh (spawn) and open their own client from the pickled dataset
                 kw["multiprocessing_context"] = "spawn"

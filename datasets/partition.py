@@ -59,3 +59,46 @@ def worker_positions(n_rank: int, consumed: int, worker: int, num_workers: int, 
     chunks = [pos[i:i + batch_size] for i in range(0, len(pos), batch_size)]
     mine = chunks[worker::num_workers]
     return np.concatenate(mine) if mine else np.zeros(0, np.int64)
+
+
+MIX_SALT = 0x6D6978  # "mix": the batch order of a mixture draws from its own stream, apart from each stream's
+
+
+def stream_order(n: int, count: int, seed: int, epoch: int, stream: int, shuffle: bool) -> np.ndarray:
+    """``count`` sample indices of a stream of ``n`` for one epoch: whole passes over the stream, each a permutation
+    of its own (seed, epoch, stream, pass), cut at ``count`` (so a repeat of 2.5 sees every sample twice and half of
+    them a third time)."""
+    if n == 0 or count == 0:
+        return np.zeros(0, np.int64)
+    passes = -(-count // n)
+    parts = [np.arange(n, dtype=np.int64) if not shuffle else
+             np.random.default_rng([seed, epoch, stream, q]).permutation(n).astype(np.int64) for q in range(passes)]
+    return np.concatenate(parts)[:count]
+
+
+def mixture_order(sizes, counts, seed: int, epoch: int, shuffle: bool, global_batch: int,
+                  mode: str = "pad") -> tuple[np.ndarray, np.ndarray]:
+    """(stream [L], index [L]) of one epoch over several streams, L a whole number of global batches: each
+    stream's :func:`stream_order` cut into global batches of its own (``pad`` repeats its start to fill the last,
+    ``drop`` cuts it), then the batches of all streams in an order drawn from (seed, epoch) (``shuffle``; else stream
+    after stream), each stream's batches keeping their order. Every global batch holds one stream's samples, so a
+    step never mixes two rigs; the order depends on nothing but its arguments, so a run resumes on any number of
+    ranks from a global position (see the module's contract)."""
+    batches = []
+    for k, (n, c) in enumerate(zip(sizes, counts)):
+        idx = stream_order(n, c, seed, epoch, k, shuffle)
+        total = epoch_length(len(idx), global_batch, mode)
+        idx = np.resize(idx, total) if mode == "pad" else idx[:total]
+        batches.append(idx.reshape(-1, global_batch))
+    slots = np.concatenate([np.full(len(b), k, np.int64) for k, b in enumerate(batches)])
+    if shuffle:
+        slots = slots[np.random.default_rng([seed, epoch, MIX_SALT]).permutation(len(slots))]
+    taken = [0] * len(batches)
+    stream, index = [], []
+    for k in slots:
+        stream.append(np.full(global_batch, k, np.int64))
+        index.append(batches[k][taken[k]])
+        taken[k] += 1
+    if not slots.size:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(stream), np.concatenate(index)

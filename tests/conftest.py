@@ -85,3 +85,18 @@ def occ_shards(det_root, tmp_path_factory):
     run_prep(PrepOptions(dataroot=str(det_root), version="v1.0-trainval", out=str(out), workers=1,
                          occ_root=str(det_root / "gts")))
     return out
+
+
+# an eight-camera ring (CAMERA_0..7) beside the nuScenes six: a second rig for training streams
+RING_WORLD = dict(scenes=3, seconds=1.5, width=64, height=36, seed=6, supersample=1, drop_prob=0.05, occ3d=False,
+                  occ_min=(-8.0, -8.0, -2.0), occ_max=(8.0, 8.0, 4.0), occ_voxel=2.0, rig="ring8")
+
+
+@pytest.fixture(scope="session")
+def ring_shards(tmp_path_factory):
+    from visionpad.prep import PrepOptions, run_prep
+
+    root = _world(tmp_path_factory, "ring8", RING_WORLD)
+    out = tmp_path_factory.mktemp("ringshards")
+    run_prep(PrepOptions(dataroot=str(root), out=str(out), workers=1))
+    return out

@@ -110,6 +110,20 @@ def _groups(sub, argv):
     return options, positionals
 
 
+def _reversed_keeping_repeats(sub, options):
+    """The option groups reversed, except that a repeatable option's groups (``--shards A --shards B``: the first is
+    the first stream) keep their order among themselves."""
+    import argparse
+
+    backwards = list(reversed(options))
+    dest = lambda g: sub._option_string_actions[g[0]].dest
+    for d in {dest(g) for g in options if isinstance(sub._option_string_actions[g[0]], argparse._AppendAction)}:
+        slots = [i for i, g in enumerate(backwards) if dest(g) == d]
+        for i, g in zip(slots, [g for g in options if dest(g) == d]):
+            backwards[i] = g
+    return backwards
+
+
 def test_every_documented_command_parses_the_same_with_its_arguments_in_any_order():
     import argparse
 
@@ -126,8 +140,9 @@ def test_every_documented_command_parses_the_same_with_its_arguments_in_any_orde
                 continue  # config show: a subcommand of a subcommand keeps its order
             want = vars(parse(argv)[1])
             options, positionals = _groups(sub, rest)
+            backwards = _reversed_keeping_repeats(sub, options)
             orders = [[*positionals, *[t for g in options for t in g]],           # overrides first
-                      [*[t for g in reversed(options) for t in g], *positionals],  # options reversed, overrides last
+                      [*[t for g in backwards for t in g], *positionals],          # options reversed, overrides last
                       [t for pair in zip(positionals + [None] * len(options), options + [None] * len(positionals))
                        for item in pair if item is not None for t in (item if isinstance(item, list) else [item])]]
             for order in orders:

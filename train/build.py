@@ -15,6 +15,8 @@ from visionpad.shards.index import read_index
 from visionpad.shards.splits import HOLDOUT, index_split, registered_split, resolve_train_split
 
 from ..datasets import AdjacentFrameDataset, AugmentConfig, LidarDepth
+from ..datasets.mixture import MixtureDataset
+from ..datasets.streams import StreamError, as_streams
 from ..datasets.subsets import holdout_scenes
 
 PURPOSES = ("train", "view", "evaluate")
@@ -55,13 +57,15 @@ def pretrain_offsets(cfg: Config) -> tuple[int, ...]:
 
 def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | None = None, rank: int = 0,
             world: int = 1, verify: str = "sha256", global_batch: int | None = None,
-            scenes=None) -> AdjacentFrameDataset:
+            scenes=None, streams=None) -> AdjacentFrameDataset | MixtureDataset:
     """The dataset of one purpose, with ``fields`` (the task's extras, ``datasets.fields``):
 
     * ``train``: the run's training scenes (``train_split``; the nested fraction ``subset`` of them), shuffled by
       ``seed``, augmented; pre-training reads key frames (or sweeps, ``anchor``) with their adjacent frames (and the
       LiDAR depth of C+L), a fine-tune its labelled key frames; consumed in global batches of ``global_batch``
-      (default ``cfg.global_batch``, else ranks x ``batch_size``);
+      (default ``cfg.global_batch``, else ranks x ``batch_size``). With ``streams`` (``datasets.streams``: several
+      shard folders, or one with a share of its own) a ``MixtureDataset`` of them; the run's held-out scenes are
+      taken from the first stream, where validation reads;
     * ``view``: pre-training samples of ``split`` un-augmented and in order (previews of held-out frames);
     * ``evaluate``: every key frame of ``split`` in order, no adjacent frames.
 
@@ -70,27 +74,44 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
     if purpose not in PURPOSES:
         raise ValueError(f"purpose must be one of {PURPOSES}, got {purpose!r}")
     common = dict(decode_min_size=cfg.decode_min_size(), history=cfg.history_offsets(), verify=verify,
-                  cameras=cfg.camera_names(), max_gap_us=cfg.max_gap_us(), verify_at=cfg.verify_at)
+                  max_gap_us=cfg.max_gap_us(), verify_at=cfg.verify_at)
     pretraining = cfg.task == "pretrain"
     fields = tuple(fields)
     if pretraining and cfg.w_lidar_depth > 0 and purpose != "evaluate":
         fields += (LidarDepth(tuple(cfg.render_size)),)
     if purpose == "evaluate":
         return AdjacentFrameDataset(shards, shuffle=False, offsets=(), split=split, scenes=scenes, fields=fields,
-                                    **common)
+                                    cameras=cfg.camera_names(), **common)
     if purpose == "view":
         return AdjacentFrameDataset(shards, shuffle=False, offsets=pretrain_offsets(cfg), split=split, scenes=scenes,
-                                    anchor=cfg.anchor, fields=fields, **common)
+                                    anchor=cfg.anchor, fields=fields, cameras=cfg.camera_names(), **common)
     if pretraining:
         aug = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, mask_ratio=cfg.mask_ratio, mask_patch=cfg.mask_patch)
         offsets, anchor = pretrain_offsets(cfg), cfg.anchor
     else:
         aug, offsets, anchor = AugmentConfig(bev_rot_deg=cfg.bev_rot_deg, bev_flip=cfg.bev_flip), (), "keyframes"
-    return AdjacentFrameDataset(shards, subset=cfg.subset, subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True,
-                                offsets=offsets, augment=aug, split=resolve_train_split(cfg.train_split, shards),
-                                anchor=anchor, batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
-                                global_batch=global_batch or cfg.global_batch or None,
-                                exclude_scenes=holdout_names(cfg, shards), **common)
+    train = dict(subset_seed=cfg.subset_seed, seed=cfg.seed, shuffle=True, offsets=offsets, augment=aug, anchor=anchor,
+                 batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
+                 global_batch=global_batch or cfg.global_batch or None, **common)
+    specs = as_streams(streams if streams is not None else shards)
+    if len(specs) == 1 and specs[0].plain:
+        return AdjacentFrameDataset(shards, subset=cfg.subset, split=resolve_train_split(cfg.train_split, shards),
+                                    exclude_scenes=holdout_names(cfg, shards), cameras=cfg.camera_names(), **train)
+    parts = []
+    for k, spec in enumerate(specs):
+        src = spec.source
+        split_name = spec.split if spec.split is not None else cfg.train_split
+        try:
+            parts.append(AdjacentFrameDataset(
+                src, subset=spec.subset if spec.subset is not None else cfg.subset,
+                split=resolve_train_split(split_name, src), exclude_scenes=holdout_names(cfg, src) if k == 0 else (),
+                cameras=spec.cameras if spec.cameras is not None else cfg.camera_names(), **train))
+        except StreamError:
+            raise
+        except ValueError as e:  # which stream, for a run of several
+            raise StreamError(f"stream {k + 1} ({redact(src)}): {e}") from None
+    return MixtureDataset(parts, specs, seed=cfg.seed, shuffle=True, batch_size=cfg.batch_size, world_size=world,
+                          rank=rank, global_batch=train["global_batch"])
 
 
 def holdout_names(cfg: Config, shards: str) -> list[str]:

@@ -63,6 +63,14 @@ def _consumed(logs: Path) -> dict:
     return steps
 
 
+def _complete_records(path: Path) -> list[dict]:
+    """The records of a metrics.jsonl that a live run is appending to: a line is read only once its newline is
+    written, as a reader racing rank 0's write may see the start of a line without its end."""
+    if not path.exists():
+        return []
+    return [json.loads(ln) for ln in path.read_text().split("\n")[:-1] if ln]
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the agents' workers through /proc")
 def test_two_agents_shrink_and_grow_back(shards, tmp_path):
@@ -70,7 +78,7 @@ def test_two_agents_shrink_and_grow_back(shards, tmp_path):
     logs.mkdir()
     port = _port()
     metrics = out / "metrics.jsonl"
-    recs = lambda: [json.loads(ln) for ln in metrics.read_text().splitlines()] if metrics.exists() else []
+    recs = lambda: _complete_records(metrics)
     files = [open(tmp_path / f"agent{i}.log", "w") for i in range(3)]
     a = _agent(port, True, shards, out, logs, files[0])
     b = _agent(port, False, shards, out, logs, files[1])

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ...datasets.streams import as_streams
+
 
 @dataclass(frozen=True)
 class Validator:
@@ -25,8 +27,11 @@ class Task:
     fields: tuple = ()                  # the dataset fields of its samples (``datasets.fields``)
     validator: Validator | None = None
 
-    def __init__(self, shards: str):
-        self.shards = shards
+    def __init__(self, shards):
+        """``shards``: a shard folder, or the run's training streams (``datasets.streams.as_streams``: several
+        folders, ``PATH:REPEAT``, a mixture file); validation and evaluation read the first."""
+        self.streams = as_streams(shards)
+        self.shards = self.streams[0].source
         self.cfg = None
 
     # -- what the recipe trains
@@ -53,7 +58,7 @@ class Task:
         from .. import build
 
         return build.dataset(cfg, self.shards, "train", fields=self.dataset_fields(cfg), rank=rank, world=world,
-                             global_batch=global_batch)
+                             global_batch=global_batch, streams=self.streams)
 
     def setup(self, cfg, model, dataset, device) -> None:
         """Called once model and dataset exist (on the run's device); the config the losses and previews use."""

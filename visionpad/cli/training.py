@@ -20,7 +20,10 @@ def positive_int(text: str) -> int:
 
 def add_run_arguments(p, preset_help: str = "cpu-tiny | light | paper", preset_default: str | None = "cpu-tiny") -> None:
     """--shards, --out, --preset, --max-steps, --resume, --overwrite, --threads and key=value overrides."""
-    p.add_argument("--shards", required=True)
+    p.add_argument("--shards", required=True, action="append", metavar="S[:REPEAT]",
+                   help="a shard folder; repeat it to train on several at once (streams), PATH:REPEAT for a stream's "
+                        "share of an epoch (0.25: a quarter of its samples, 2: each twice), or a mixture file MIX.json "
+                        "(docs/training.md, streams); validation and previews read the first")
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default=preset_default, help=preset_help)
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after N optimizer steps (default: epochs decide)")
