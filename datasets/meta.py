@@ -29,6 +29,7 @@ import pyarrow.compute as pc
 from visionpad.io_utils import cache_root, check_private, fsync_dir, open_lock, private_dir
 from visionpad.safe_paths import NAME_PATTERN
 from visionpad.shards.errors import ShardError
+from visionpad.shards.schema import CAMS_META_COLUMNS
 
 from . import sampling
 
@@ -38,8 +39,7 @@ NAME_COLUMNS = ("token", "scene_token", "scene_name", "sample_token", "channel")
 # links to the same camera's neighbours: a name, or "" at a scene's ends (an unchecked one would become a
 # fixed-width array of rows x its length when the links are resolved)
 LINK_COLUMNS = ("prev_token", "next_token")
-META_COLUMNS = ["token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
-                "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height"]
+META_COLUMNS = list(CAMS_META_COLUMNS)
 
 
 @dataclass
@@ -89,12 +89,13 @@ def check_names(t: pa.Table, where: str) -> None:
                              "control character or more than 128 characters (it could name a path outside its folder): refused")
 
 
-def build(readers) -> CameraMeta:
-    """From the shards' ``cams`` tables (``readers``: one RecordBatchFileReader per shard, in index order)."""
+def build(tables) -> CameraMeta:
+    """From the shards' metadata columns (``tables``: one per shard, in index order: its cams table, or its record
+    batch of cams_meta.arrow; a RecordBatchFileReader is read whole)."""
     cols = {c: [] for c in META_COLUMNS}
     shard_ids, rows = [], []
-    for i, r in enumerate(readers):
-        t = r.read_all().select(META_COLUMNS)
+    for i, r in enumerate(tables):
+        t = (r.read_all() if hasattr(r, "read_all") else r).select(META_COLUMNS)
         check_names(t, f"shard {i} cams table")
         for c in META_COLUMNS:
             cols[c].append(t.column(c).combine_chunks())

@@ -32,7 +32,6 @@ from visionpad.shards.verify import (MODES, check_file, check_table, open_unveri
                                      validate_table)
 
 from . import meta
-from .meta import CameraMeta  # noqa: F401  (its home before datasets.meta)
 
 IN_PLACE = "none"   # VISIONPAD_SHARD_CACHE=none: a remote folder read in place
 # when a local file is hashed: at its first read, by the process that reads it (a rank starts without waiting for
@@ -102,13 +101,35 @@ class ShardSource:
         return f"{self.root}/{name}"
 
     def _meta_readers(self) -> list:
-        """Every shard's cams reader for the metadata build; with first-read verification each file's batch heads
-        are asked for first, all files at once (``verify.prefetch_batch_heads``)."""
+        """Every shard's metadata columns for the metadata build: from cams_meta.arrow when the folder has it (one
+        contiguous file, hashed and validated in full now), else each shard's cams reader; with first-read
+        verification each cams file's batch heads are asked for first, all files at once
+        (``verify.prefetch_batch_heads``). Either way each shard's rows are compared with its hashed cams bytes at
+        its first read (:meth:`reader`)."""
+        if self.index.cams_meta is not None:
+            return self._sidecar_tables()
         if self.verify_at == "first-read":
             for sh in self.shards:
                 f = sh.files["cams"]
                 prefetch_batch_heads(self._path(f.file), f)
         return [self._meta_reader(i) for i in range(len(self.shards))]
+
+    def _sidecar_tables(self) -> list[pa.Table]:
+        """cams_meta.arrow's record batch of every shard, each checked to hold that shard's number of rows."""
+        f = self.index.cams_meta
+        r, _ = self._open_table(f, "cams_meta")
+        p = self._path(f.file)
+        if r.num_record_batches != len(self.shards):
+            raise ShardError(f"shard file {p}: {r.num_record_batches} record batches, expected one per shard "
+                             f"({len(self.shards)})")
+        tables = []
+        for i, sh in enumerate(self.shards):
+            b = r.get_batch(i)
+            if b.num_rows != sh.files["cams"].rows:
+                raise ShardError(f"shard file {p}: batch {i} holds {b.num_rows} rows, {sh.name}'s cams table "
+                                 f"{sh.files['cams'].rows}")
+            tables.append(pa.Table.from_batches([b]))
+        return tables
 
     def _meta_reader(self, shard: int) -> pa.ipc.RecordBatchFileReader:
         """The cams reader the metadata is built from: with first-read verification a file not yet hashed (its
@@ -150,26 +171,33 @@ class ShardSource:
         if r is None:
             f = self.shards[shard].files[kind]
             p = self._path(f.file)
-            try:
-                if f.file in self._copies or self.local:
-                    # a local file or the local copy of a remote one: its stamp checked on every open, re-verified
-                    # when it changed since it was checked (others may write it)
-                    src, mapped = open_verified_local(self._copies.get(f.file, p), f, self.verify, kind, with_map=True)
-                    if hasattr(mapped, "madvise"):
-                        self._maps[key] = (mapped, pa.py_buffer(mapped).address)
-                else:
-                    src = store.open_ipc_source(self.fs, p, f.bytes)
-                r = pa.ipc.open_file(src)
-            except pa.ArrowInvalid as e:
-                raise ShardError(f"shard file {p}: not a readable Arrow IPC file ({e})") from None
-            except OSError as e:
-                raise store.remote_error(p, e) from None
-            check_table(r, p, kind, src, f.bytes)
+            r, mapped = self._open_table(f, kind)
+            if hasattr(mapped, "madvise"):
+                self._maps[key] = (mapped, pa.py_buffer(mapped).address)
             if kind == "cams" and self.meta is not None:   # the metadata in use is these hashed bytes' own
                 meta.check_shard(self.meta, shard, r, f"shard file {p}")
             starts = np.cumsum([0] + [r.get_batch(i).num_rows for i in range(r.num_record_batches)])
             self._readers[key] = r = (r, starts)
         return r
+
+    def _open_table(self, f: FileRecord, kind: str):
+        """(reader, its memory map or None) of one table file of the index, checked as :func:`check_table` does:
+        a local file or the local copy of a remote one has its stamp checked on every open and is re-verified when
+        it changed since it was checked (others may write it); a remote one in place is read through the store."""
+        p = self._path(f.file)
+        mapped = None
+        try:
+            if f.file in self._copies or self.local:
+                src, mapped = open_verified_local(self._copies.get(f.file, p), f, self.verify, kind, with_map=True)
+            else:
+                src = store.open_ipc_source(self.fs, p, f.bytes)
+            r = pa.ipc.open_file(src)
+        except pa.ArrowInvalid as e:
+            raise ShardError(f"shard file {p}: not a readable Arrow IPC file ({e})") from None
+        except OSError as e:
+            raise store.remote_error(p, e) from None
+        check_table(r, p, kind, src, f.bytes)
+        return r, mapped
 
     def drop_handles(self) -> None:
         """Forget open files and cached tables (each DataLoader worker reopens its own)."""

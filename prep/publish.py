@@ -59,7 +59,8 @@ def publish(staging: Path, fs, root: str, index: ShardIndex, progress=None) -> d
         uploaded += 1
         if progress:
             progress(sh.name)
-    for name in (REJECTED_NAME, OCC_MISSING_NAME, INDEX_NAME):  # the index last
+    extra = (index.cams_meta.file,) if index.cams_meta is not None else ()
+    for name in (REJECTED_NAME, OCC_MISSING_NAME, *extra, INDEX_NAME):  # the index last
         store.upload_file(fs, staging / name, f"{root}/{name}")
     removed = 0
     for name in store.list_names(fs, root):

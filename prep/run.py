@@ -11,7 +11,7 @@ import shutil
 import tempfile
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from visionpad.io_utils import (UnsafeCache, atomic_write_bytes, atomic_write_json, private_dir, remove_stale_tmp,
@@ -25,6 +25,7 @@ from visionpad.map.classes import CONTOUR_RULE
 from visionpad.shards.index import (MAP_MISSING_NAME, OCC_MISSING_NAME, REJECTED_NAME, FileRecord, MapInfo,
                                     OccupancyInfo, ShardIndex, ShardRecord, Source, write_index)
 
+from .cams_meta import write_cams_meta
 from .errors import PrepError
 from .map_vectors import MAP_PATCH_HALF_M, map_file
 from .publish import default_staging, publish
@@ -586,6 +587,9 @@ def run_prep(opt: PrepOptions, progress=None, write=write_shard) -> dict:
     atomic_write_bytes(out / OCC_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.occ_missing).encode())
     atomic_write_bytes(out / MAP_MISSING_NAME, "".join(json.dumps(r) + "\n" for r in survey.map_missing).encode())
     index = _index(opt, sources, results, rejected, survey, _merged_maps(surveys))
+    index = replace(index, cams_meta=write_cams_meta(out, [sh.files["cams"].file for sh in index.shards]))
+    if index.cams_meta is None:
+        (out / schema.CAMS_META_NAME).unlink(missing_ok=True)   # an earlier prep's, which this index does not describe
     write_index(out, index)
     stale = remove_unlisted_shards(out, {r["name"] for r in results})
     if stale:

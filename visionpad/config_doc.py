@@ -19,11 +19,6 @@ def meaning(f) -> str:
     return f"{f.metadata['doc']}: {' | '.join(task_names())}"
 
 
-def field_docs() -> list[tuple[str, str, str]]:
-    """(section, key, meaning) per Config field, in declaration order."""
-    return [(f.metadata["section"], f.name, meaning(f)) for f in fields(Config)]
-
-
 def bounds(f) -> str:
     """The declared bounds of a key, in words ("" when it has none beyond its type)."""
     m = f.metadata

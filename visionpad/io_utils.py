@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import io
@@ -87,14 +88,16 @@ def open_lock(path: Path | str) -> int:
     return fd
 
 
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole or not at all: a failed write (a full disk) removes its temp file and
-    leaves any earlier ``path`` as it was. A symbolic link at ``path`` is replaced, never written through."""
+@contextlib.contextmanager
+def atomic_file(path: Path | str):
+    """A binary file to write ``path`` through, whole or not at all: written beside it, fsynced and renamed over it
+    when the block ends; an error in the block (a full disk) removes the temp file and leaves any earlier ``path``
+    as it was. A symbolic link at ``path`` is replaced, never written through."""
     path = Path(path)
     fd, tmp = create_tmp(path)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -102,6 +105,12 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (:func:`atomic_file`)."""
+    with atomic_file(path) as f:
+        f.write(data)
 
 
 def write_no_follow(path: Path | str, data: bytes) -> None:

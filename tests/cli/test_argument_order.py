@@ -13,7 +13,8 @@ from visionpad.cli.training import resume_mode
     ["-v", "pretrain", "--out", "R", "max_steps=2", "--shards", "S", "--resume", "auto"]])
 def test_resume_auto_and_overrides_in_any_order(argv):
     _, args = parse(argv)
-    assert resume_mode(args) == "auto" and args.overrides == ["max_steps=2"] and (args.shards, args.out) == (["S"], "R")  # --shards repeats: a list
+    # --shards repeats (streams): a list
+    assert resume_mode(args) == "auto" and args.overrides == ["max_steps=2"] and (args.shards, args.out) == (["S"], "R")
 
 
 def test_finetune_and_evaluate_read_their_options_after_overrides():

@@ -256,7 +256,7 @@ def test_readers_verify_content_when_opened_hashing_each_file_once(shards, tmp_p
     monkeypatch.setattr(index, "sha256_file", counting)  # the checker's hashes only
     ShardSource(str(folder), verify_at="open")
     first = calls["n"]
-    assert first == sum(len(sh.files) for sh in read_index(folder).shards)
+    assert first == len(read_index(folder).files())  # every shard file and the metadata file
     import json as _json
 
     saved = _json.loads(index._cache_path().read_text())   # written once for the batch, for the next process

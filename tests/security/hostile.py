@@ -39,6 +39,33 @@ def republish(folder: Path, shard: int, kind: str, data: bytes, rows: int | None
     rec["bytes"], rec["sha256"] = len(data), hashlib.sha256(data).hexdigest()
     if rows is not None:
         rec["rows"] = rows
+    if kind == "cams" and "cams_meta" in idx:
+        _resync_cams_meta(folder, idx)
+    (folder / "index.json").write_text(json.dumps(idx))
+
+
+def _resync_cams_meta(folder: Path, idx: dict) -> None:
+    """The folder's cams_meta.arrow made again from its cams tables, as prep writes it (a consistent publisher ships
+    the metadata of what it ships); dropped from the index where the new table cannot give it (another schema)."""
+    from dataclasses import asdict
+
+    from visionpad.prep.cams_meta import write_cams_meta
+
+    try:
+        for sh in idx["shards"]:   # invalid buffers are not copied on: the publisher's metadata file is then absent
+            with pa.memory_map(str(folder / sh["files"]["cams"]["file"])) as f:
+                pa.ipc.open_file(f).read_all().validate(full=True)
+        idx["cams_meta"] = asdict(write_cams_meta(folder, [sh["files"]["cams"]["file"] for sh in idx["shards"]]))
+    except (pa.ArrowException, ValueError, KeyError):
+        del idx["cams_meta"]
+        (folder / "cams_meta.arrow").unlink(missing_ok=True)
+
+
+def drop_cams_meta(folder: Path) -> None:
+    """The folder as written before cams_meta.arrow existed: its readers build the metadata from the cams tables."""
+    idx = json.loads((folder / "index.json").read_text())
+    idx.pop("cams_meta", None)
+    (folder / "cams_meta.arrow").unlink(missing_ok=True)
     (folder / "index.json").write_text(json.dumps(idx))
 
 

@@ -13,7 +13,7 @@ from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.shards.errors import ShardError
 from visionpad.shards.verify import verify
 
-from .hostile import copy_shards, ipc_bytes, peak_rss_mb, read_table, republish, rewrite, table_path, with_column
+from .hostile import copy_shards, drop_cams_meta, ipc_bytes, peak_rss_mb, read_table, republish, rewrite, table_path, with_column
 
 MEMORY_SLACK_MB = 64   # documented bound: a refused hostile file costs at most this above a clean open
 
@@ -57,13 +57,20 @@ def peak_of_open(folder, cache):
     return peak_rss_mb(OPEN.format(folder=str(folder)), env)
 
 
-def test_a_compressed_shard_is_refused_before_its_body_is_decompressed(shards, hostile, tmp_path):
+def test_a_compressed_shard_is_refused_before_its_body_is_decompressed(shards, hostile, tmp_path, fresh_cache):
     t = read_table(hostile)
     bomb = t.slice(0, 1)
     bomb = with_column(bomb, "jpeg", [bytes(256 << 20)])  # 256 MB of zeros: a few hundred KB compressed
     data = ipc_bytes(bomb.replace_schema_metadata(t.schema.metadata), compression="zstd")
     assert len(data) < 2 << 20
-    republish(hostile, 0, "cams", data, rows=1)
+    republish(hostile, 0, "cams", data, rows=1)   # with the publisher's cams_meta.arrow made from it
+    from visionpad.datasets.source import ShardSource
+
+    src = ShardSource(str(hostile))               # opens on cams_meta.arrow; no sample reads this one-row shard
+    with pytest.raises(ShardError, match="compressed body"):
+        src.reader(0)                             # its first read
+    drop_cams_meta(hostile)                       # a folder without the metadata file: refused when it opens
+    __import__("shutil").rmtree(fresh_cache / "meta")   # (on a machine that has not opened it before)
     msg = refused(hostile, "compressed body")
     assert str(table_path(hostile)) in msg
     assert any("compressed body" in p for p in verify(hostile))

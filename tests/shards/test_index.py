@@ -50,7 +50,8 @@ def test_every_missing_or_ill_typed_field_is_one_error_naming_it(shards, tmp_pat
     paths = [p for p, _ in _paths(raw)]
     assert "shards[0].files.cams.sha256" in paths and "source.version" in paths
     for path, value in _paths(raw):
-        if path in ("schema_version", "shards", "source.split", "occupancy", "map"):  # by value; not an index; optional
+        # by value; not an index; optional
+        if path in ("schema_version", "shards", "source.split", "occupancy", "map", "cams_meta"):
             continue
         missing, wrong = copy.deepcopy(raw), copy.deepcopy(raw)
         _edit(missing, path, lambda parent, k: parent.pop(k))

@@ -126,7 +126,7 @@ def test_a_remote_folder_is_read_through_verified_local_copies_by_default(publis
     ds = AdjacentFrameDataset(URI, shuffle=False)
     assert not ds.src.reads_remotely
     assert sorted(p.name for p in (tmp_path / "vc" / "shards").iterdir()) == sorted(
-        f"{f.sha256}.arrow" for sh in ds.src.shards for f in sh.files.values())
+        f"{f.sha256}.arrow" for _, _, f in ds.src.index.files())     # every shard file and the metadata file
     _same_samples(AdjacentFrameDataset(str(shards), shuffle=False), ds)
     assert AdjacentFrameDataset(URI, shuffle=False, cache_dir="none").src.reads_remotely
 
@@ -135,11 +135,10 @@ def test_shard_cache_downloads_each_file_once_across_epochs_and_processes(publis
     cache = tmp_path / "cache"
     store.clear()
     first = AdjacentFrameDataset(URI, shuffle=False, cache_dir=str(cache))
-    n_files = sum(len(sh.files) for sh in first.src.shards)
+    n_files = len(first.src.index.files())                             # every shard file and the metadata file
     gets = [p for m, p, _ in store.requests("GET") if ".arrow" in p]
     assert len({p.split("?")[0] for p in gets}) == n_files
-    assert sorted(p.name for p in cache.iterdir()) == sorted(
-        f"{f.sha256}.arrow" for sh in first.src.shards for f in sh.files.values())
+    assert sorted(p.name for p in cache.iterdir()) == sorted(f"{f.sha256}.arrow" for _, _, f in first.src.index.files())
     store.clear()
     os.environ["VISIONPAD_SHARD_CACHE"] = str(cache)  # the variable every CLI reader honours
     try:

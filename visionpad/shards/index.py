@@ -18,7 +18,7 @@ from visionpad.io_utils import atomic_write_json
 from visionpad.safe_paths import UnsafeName, check_name
 from visionpad.shards import store
 from visionpad.shards.errors import ShardError
-from visionpad.shards.schema import SCHEMA_VERSION
+from visionpad.shards.schema import CAMS_META_NAME, SCHEMA_VERSION
 
 INDEX_NAME = "index.json"
 REJECTED_NAME = "rejected.jsonl"
@@ -234,6 +234,8 @@ class ShardIndex:
     # prepared from several dataroots: each one (``source`` is then the first); a shard's ``source`` is its position.
     # Empty for one dataroot, whose index is written as before
     sources: tuple = ()
+    # cams_meta.arrow (``schema``): every cams table's metadata columns in one file; None in folders written before it
+    cams_meta: FileRecord | None = None
     # the order of index.json's keys
     KEY_ORDER = ("schema_version", "source", "options", "pixel_centre_convention", "num_scenes", "num_images",
                  "num_keyframes", "num_rejected", "occupancy", "map", "shards")
@@ -248,6 +250,8 @@ class ShardIndex:
                 return {f.name: plain(getattr(v, f.name)) for f in fields(v)}
             return v
         out = {k: plain(getattr(self, k)) for k in self.KEY_ORDER}
+        if self.cams_meta is not None:
+            out["cams_meta"] = plain(self.cams_meta)
         if self.sources:
             out["sources"] = plain(self.sources)
         else:  # one dataroot: the index as before
@@ -272,7 +276,16 @@ class ShardIndex:
             if sh.source >= max(1, len(sources)):
                 raise ShardError(f"{where}: field shards[{i}].source: {sh.source} names no entry of sources "
                                  f"({len(sources)})")
+        cams_meta = None
+        if "cams_meta" in obj:
+            cams_meta = FileRecord.read(r.object("cams_meta"))
+            if cams_meta.file != CAMS_META_NAME:  # a name, never a path
+                raise ShardError(f"{where}: field cams_meta.file: expected {CAMS_META_NAME}, got {cams_meta.file!r:.80}")
+            rows = sum(sh.files["cams"].rows for sh in shards)
+            if cams_meta.rows != rows:
+                raise ShardError(f"{where}: field cams_meta.rows: {cams_meta.rows}, the shards' cams tables hold {rows}")
         return cls(source=Source.read(r.object("source")), options=dict(r.object("options").obj), sources=sources,
+                   cams_meta=cams_meta,
                    num_scenes=r.int("num_scenes"), num_images=r.int("num_images"),
                    num_keyframes=r.int("num_keyframes"), num_rejected=r.int("num_rejected"),
                    occupancy=OccupancyInfo.read(occ) if occ else None, shards=shards,
@@ -297,8 +310,9 @@ class ShardIndex:
         return self.sources[used[0] if used else 0]
 
     def files(self):
-        """Every (shard position, table, FileRecord)."""
-        return [(i, t, f) for i, sh in enumerate(self.shards) for t, f in sh.files.items()]
+        """Every (shard position, table, FileRecord), then (-1, "cams_meta", its FileRecord) when the folder has it."""
+        return ([(i, t, f) for i, sh in enumerate(self.shards) for t, f in sh.files.items()]
+                + ([(-1, "cams_meta", self.cams_meta)] if self.cams_meta is not None else []))
 
     @property
     def fingerprint(self) -> str:

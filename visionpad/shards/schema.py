@@ -4,6 +4,11 @@ A shard is two uncompressed Arrow IPC *files* (memory-mappable) holding whole sc
 ``<name>.cams.arrow`` (one row per camera image, key frames and sweeps) and
 ``<name>.keyframes.arrow`` (one row per key frame: LIDAR_TOP points, annotation boxes, the map expansion's
 vectors around the key frame when the dataroot has it, and, with ``prep --occ-root``, the Occ3D occupancy labels).
+
+Beside the shards, ``cams_meta.arrow`` holds the per-image metadata columns of every cams table (``CAMS_META_COLUMNS``,
+one record batch per shard, in index order): what a reader needs before its first sample, in one contiguous file,
+where the cams tables interleave it with the JPEG bytes (a cold start then reads it in one pass instead of a seek
+per record batch). It is derived: a folder without it (written before it existed) is read from the cams tables.
 """
 
 import pyarrow as pa
@@ -41,6 +46,13 @@ CAM_SCHEMA = pa.schema([
     ("calibrated_sensor_token", pa.string()),
     ("jpeg", pa.large_binary()),
 ], metadata={"schema_version": SCHEMA_VERSION})
+
+# the cams columns every reader needs before its first sample (``datasets.meta``), stored apart in cams_meta.arrow
+CAMS_META_COLUMNS = ("token", "scene_token", "scene_name", "sample_token", "channel", "timestamp_us", "is_key_frame",
+                     "prev_token", "next_token", "K", "T_ego_cam", "T_global_ego", "width", "height")
+CAMS_META_SCHEMA = pa.schema([CAM_SCHEMA.field(c) for c in CAMS_META_COLUMNS],
+                             metadata={"schema_version": SCHEMA_VERSION})
+CAMS_META_NAME = "cams_meta.arrow"
 
 BOX_TYPE = pa.struct([
     ("token", pa.string()),

@@ -22,7 +22,7 @@ from visionpad.shards.errors import ShardError
 from visionpad.shards.index import FileRecord, read_index
 from visionpad.shards.ipc_body import MalformedIPC, batch_blocks, compressed_batches
 
-TABLE_SCHEMAS = {"cams": schema.CAM_SCHEMA, "keyframes": schema.KEYFRAME_SCHEMA}
+TABLE_SCHEMAS = {"cams": schema.CAM_SCHEMA, "keyframes": schema.KEYFRAME_SCHEMA, "cams_meta": schema.CAMS_META_SCHEMA}
 MODES = ("sha256", "size", "none")
 
 
