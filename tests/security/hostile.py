@@ -51,14 +51,31 @@ def _resync_cams_meta(folder: Path, idx: dict) -> None:
 
     from visionpad.prep.cams_meta import write_cams_meta
 
+    import pyarrow.fs as pafs
+
+    from visionpad.shards.verify import validate_file
+
     try:
-        for sh in idx["shards"]:   # invalid buffers are not copied on: the publisher's metadata file is then absent
-            with pa.memory_map(str(folder / sh["files"]["cams"]["file"])) as f:
-                pa.ipc.open_file(f).read_all().validate(full=True)
+        for sh in idx["shards"]:   # a table the readers' own checks refuse is not copied on: no metadata file then
+            rec = sh["files"]["cams"]
+            if validate_file(pafs.LocalFileSystem(), str(folder / rec["file"]), "cams", rec["bytes"]):
+                raise ValueError(rec["file"])
         idx["cams_meta"] = asdict(write_cams_meta(folder, [sh["files"]["cams"]["file"] for sh in idx["shards"]]))
-    except (pa.ArrowException, ValueError, KeyError):
+    except (pa.ArrowException, OSError, ValueError, KeyError):
         del idx["cams_meta"]
         (folder / "cams_meta.arrow").unlink(missing_ok=True)
+
+
+def ship_cams_meta(folder: Path) -> None:
+    """A metadata file made from the folder's cams tables as they are, listed in index.json: a publisher's,
+    consistent with a table that the readers' checks refuse."""
+    from dataclasses import asdict
+
+    from visionpad.prep.cams_meta import write_cams_meta
+
+    idx = json.loads((folder / "index.json").read_text())
+    idx["cams_meta"] = asdict(write_cams_meta(folder, [sh["files"]["cams"]["file"] for sh in idx["shards"]]))
+    (folder / "index.json").write_text(json.dumps(idx))
 
 
 def drop_cams_meta(folder: Path) -> None:

@@ -13,7 +13,8 @@ from visionpad.datasets import AdjacentFrameDataset, StreamingLoader
 from visionpad.shards.errors import ShardError
 from visionpad.shards.verify import verify
 
-from .hostile import copy_shards, drop_cams_meta, ipc_bytes, peak_rss_mb, read_table, republish, rewrite, table_path, with_column
+from .hostile import (copy_shards, drop_cams_meta, ipc_bytes, peak_rss_mb, read_table, republish, rewrite,
+                      ship_cams_meta, table_path, with_column)
 
 MEMORY_SLACK_MB = 64   # documented bound: a refused hostile file costs at most this above a clean open
 
@@ -63,7 +64,8 @@ def test_a_compressed_shard_is_refused_before_its_body_is_decompressed(shards, h
     bomb = with_column(bomb, "jpeg", [bytes(256 << 20)])  # 256 MB of zeros: a few hundred KB compressed
     data = ipc_bytes(bomb.replace_schema_metadata(t.schema.metadata), compression="zstd")
     assert len(data) < 2 << 20
-    republish(hostile, 0, "cams", data, rows=1)   # with the publisher's cams_meta.arrow made from it
+    republish(hostile, 0, "cams", data, rows=1)
+    ship_cams_meta(hostile)                       # with the publisher's cams_meta.arrow made from it
     from visionpad.datasets.source import ShardSource
 
     src = ShardSource(str(hostile))               # opens on cams_meta.arrow; no sample reads this one-row shard
