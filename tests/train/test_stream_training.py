@@ -1,6 +1,6 @@
 """Pre-training on two streams of different rigs (the nuScenes six and an eight-camera ring) through the CLI's
---shards: it trains, a preempted run resumes to the uninterrupted run's weights bit for bit, and a resume with other
-streams is refused."""
+--shards: it trains, a preempted run and a crashed one resume to the uninterrupted run's weights bit for bit, and a
+resume with other streams is refused."""
 
 from __future__ import annotations
 
@@ -49,6 +49,18 @@ def test_two_rigs_pretrain_and_a_preempted_run_resumes_bit_for_bit(shards, ring_
     a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # a crash (no checkpoint written on the way out, as kill -9): the run continues from its last periodic checkpoint
+    crash_cfg = make_config("cpu-tiny", STREAMS + ["max_steps=5", "ckpt_every=2"])
+
+    def crash_at_3(step, total, record):
+        if step == 3:
+            raise KeyboardInterrupt("killed")
+
+    with pytest.raises(KeyboardInterrupt):
+        run_training(crash_cfg, _task(shards, ring_shards), tmp_path / "crashed", on_step=crash_at_3)
+    assert load_checkpoint(tmp_path / "crashed" / "checkpoints" / "last.pt")["step"] == 2
+    again = run_training(crash_cfg, _task(shards, ring_shards), tmp_path / "crashed", resume=True)
+    assert again["resumed_from"] == 2 and again["param_checksum"] == whole["param_checksum"]
     streams = json.loads((tmp_path / "cut" / "scenes.json").read_text())["streams"]
     assert [s["shards"] for s in streams] == [str(shards), str(ring_shards)] and streams[1]["repeat"] == 0.5
     from visionpad.datasets.position import ResumeMismatch
