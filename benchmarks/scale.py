@@ -83,7 +83,7 @@ out = {{"import_s": t1 - t0, "splits_import_s": t2 - t1, "startup_s": t3 - t2, "
 if {baseline}:
     tb = time.perf_counter()
     src = ds.src
-    M.build([src.reader(i)[0] for i in range(len(src.shards))])
+    M.build([src.reader(i)[0].read_all() for i in range(len(src.shards))])
     src.drop_handles()
     out["build_in_process_s"] = time.perf_counter() - tb
     out["peak_after_build_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -81,8 +81,7 @@ def main():
             if name == "one folder":
                 ds = _dataset(both)
             else:
-                ds = MixtureDataset([_dataset(s0), _dataset(s1)],
-                                    [StreamSpec(str(s0)), StreamSpec(str(s1))], seed=0, batch_size=2)
+                ds = MixtureDataset([_dataset(s0), _dataset(s1)], [StreamSpec(str(s0)), StreamSpec(str(s1))])
             n, dt = _epoch(ds, a.workers)
             n_samples[name] = n
             rates[name].append(n / dt)

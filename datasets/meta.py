@@ -90,12 +90,12 @@ def check_names(t: pa.Table, where: str) -> None:
 
 
 def build(tables) -> CameraMeta:
-    """From the shards' metadata columns (``tables``: one per shard, in index order: its cams table, or its record
-    batch of cams_meta.arrow; a RecordBatchFileReader is read whole)."""
+    """From the shards' metadata columns (``tables``: one pa.Table per shard, in index order: its cams table, or its
+    record batch of cams_meta.arrow)."""
     cols = {c: [] for c in META_COLUMNS}
     shard_ids, rows = [], []
-    for i, r in enumerate(tables):
-        t = (r.read_all() if hasattr(r, "read_all") else r).select(META_COLUMNS)
+    for i, t in enumerate(tables):
+        t = t.select(META_COLUMNS)
         check_names(t, f"shard {i} cams table")
         for c in META_COLUMNS:
             cols[c].append(t.column(c).combine_chunks())
@@ -125,7 +125,7 @@ def check_shard(meta: CameraMeta, shard: int, reader, where: str) -> None:
     """ShardError unless ``meta``'s rows of ``shard`` are what ``reader`` (the hashed file) holds: the metadata may
     have been read from that file before it was hashed (``datasets.source``, first-read verification) or come from
     the machine's cache. A mismatch also removes the cache entry, so the next start reads it again."""
-    sub = build([reader])
+    sub = build([reader.read_all()])
     lo, hi = (int(x) for x in np.searchsorted(meta.shard, [shard, shard + 1]))
     differs = [a for a in COMPARED if not np.array_equal(getattr(meta, a)[lo:hi], getattr(sub, a))]
     for a in ("prev_row", "next_row"):   # links inside the shard (scenes are whole in one shard)
@@ -178,7 +178,7 @@ def _usable(folder: Path, rows: int) -> CameraMeta | None:
 def shared(fingerprint: str, rows: int, readers, prepare=lambda: None) -> tuple[CameraMeta, bool]:
     """(metadata, whether this process built it) for the shards of ``fingerprint`` holding ``rows`` images.
 
-    ``readers()`` gives the shards' cams readers (only called to build); ``prepare()`` runs under the machine-wide
+    ``readers()`` gives the shards' metadata tables (only called to build); ``prepare()`` runs under the machine-wide
     lock before the metadata is read or built (the source verifies its files there, so that concurrent ranks hash
     each file once, not once each)."""
     root = cache_root() / "meta"

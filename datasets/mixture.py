@@ -31,25 +31,26 @@ logger = logging.getLogger(__name__)
 
 
 class MixtureDataset(EpochPosition, IterableDataset):
-    def __init__(self, streams: list[AdjacentFrameDataset], specs: list[StreamSpec], *, seed: int = 0,
-                 shuffle: bool = True, batch_size: int = 1, world_size: int = 1, rank: int = 0,
-                 global_batch: int | None = None, rank_mode: str = "pad", on_bad_image: str = "skip"):
+    def __init__(self, streams: list[AdjacentFrameDataset], specs: list[StreamSpec]):
+        """``streams``: one training dataset per stream, built with the same seed, shuffle, batch, ranks and global
+        batch (the run's); their epoch position is replaced by the mixture's. ``specs``: their shares."""
         super().__init__()
         if len(streams) != len(specs) or not streams:
             raise ValueError("MixtureDataset: one spec per stream dataset, at least one")
         self.streams, self.specs = list(streams), list(specs)
-        self.seed, self.shuffle, self.batch_size, self.rank_mode = seed, shuffle, batch_size, rank_mode
-        self.world_size, self.rank, self.on_bad_image = world_size, rank, on_bad_image
-        self.global_batch = int(global_batch or world_size * batch_size)
-        if self.global_batch % (world_size * batch_size):
-            raise ValueError(f"global batch {self.global_batch} is not a multiple of {world_size} rank(s) x batch size "
-                             f"{batch_size}: no whole number of accumulation steps keeps it")
-        self.per_rank = self.global_batch // world_size
+        first = self.streams[0]
+        shared = ("seed", "shuffle", "batch_size", "rank_mode", "world_size", "rank", "global_batch", "on_bad_image")
+        for ds in self.streams[1:]:
+            differ = [k for k in shared if getattr(ds, k) != getattr(first, k)]
+            if differ:
+                raise ValueError(f"MixtureDataset: the streams' datasets differ in {', '.join(differ)}")
+        for k in shared:
+            setattr(self, k, getattr(first, k))
+        self.per_rank = first.per_rank
         self.sizes = [s.num_samples for s in self.streams]
         self.counts = epoch_counts(self.sizes, self.specs)
         self._init_position()
-        self._length = len(partition.mixture_order(self.sizes, self.counts, seed, 0, False, self.global_batch,
-                                                   rank_mode)[0])
+        self._length = sum(partition.epoch_length(c, self.global_batch, self.rank_mode) for c in self.counts)
         for a in range(len(self.streams)):
             for b in range(a + 1, len(self.streams)):
                 shared = sorted(set(self.streams[a].scene_tokens) & set(self.streams[b].scene_tokens))

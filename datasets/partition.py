@@ -91,6 +91,8 @@ def mixture_order(sizes, counts, seed: int, epoch: int, shuffle: bool, global_ba
         idx = np.resize(idx, total) if mode == "pad" else idx[:total]
         batches.append(idx.reshape(-1, global_batch))
     slots = np.concatenate([np.full(len(b), k, np.int64) for k, b in enumerate(batches)])
+    if not slots.size:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     if shuffle:
         slots = slots[np.random.default_rng([seed, epoch, MIX_SALT]).permutation(len(slots))]
     taken = [0] * len(batches)
@@ -99,6 +101,4 @@ def mixture_order(sizes, counts, seed: int, epoch: int, shuffle: bool, global_ba
         stream.append(np.full(global_batch, k, np.int64))
         index.append(batches[k][taken[k]])
         taken[k] += 1
-    if not slots.size:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(stream), np.concatenate(index)

@@ -89,7 +89,7 @@ class ShardSource:
         self.meta = None
         rows = sum(sh.files["cams"].rows for sh in self.shards)
         self.meta, self.built_meta = meta.shared(
-            self.fingerprint, rows, self._meta_readers, check_files)
+            self.fingerprint, rows, self._meta_tables, check_files)
         self.drop_handles()  # reopened lazily per worker
 
     @property
@@ -100,9 +100,9 @@ class ShardSource:
     def _path(self, name):
         return f"{self.root}/{name}"
 
-    def _meta_readers(self) -> list:
+    def _meta_tables(self) -> list[pa.Table]:
         """Every shard's metadata columns for the metadata build: from cams_meta.arrow when the folder has it (one
-        contiguous file, hashed and validated in full now), else each shard's cams reader; with first-read
+        contiguous file, hashed and validated in full now), else each shard's cams table (memory-mapped); with first-read
         verification each cams file's batch heads are asked for first, all files at once
         (``verify.prefetch_batch_heads``). Either way each shard's rows are compared with its hashed cams bytes at
         its first read (:meth:`reader`)."""
@@ -112,7 +112,7 @@ class ShardSource:
             for sh in self.shards:
                 f = sh.files["cams"]
                 prefetch_batch_heads(self._path(f.file), f)
-        return [self._meta_reader(i) for i in range(len(self.shards))]
+        return [self._meta_reader(i).read_all() for i in range(len(self.shards))]
 
     def _sidecar_tables(self) -> list[pa.Table]:
         """cams_meta.arrow's record batch of every shard, each checked to hold that shard's number of rows."""

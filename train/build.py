@@ -94,24 +94,23 @@ def dataset(cfg: Config, shards: str, purpose: str, *, fields=(), split: str | N
                  batch_size=cfg.batch_size, world_size=world, rank=rank, fields=fields,
                  global_batch=global_batch or cfg.global_batch or None, **common)
     specs = as_streams(streams if streams is not None else shards)
+
+    def one(k, spec):   # a stream's own subset, split and cameras, else the run's; held-out scenes from the first
+        return AdjacentFrameDataset(
+            spec.source, subset=spec.subset if spec.subset is not None else cfg.subset,
+            split=resolve_train_split(spec.split if spec.split is not None else cfg.train_split, spec.source),
+            exclude_scenes=holdout_names(cfg, spec.source) if k == 0 else (),
+            cameras=spec.cameras if spec.cameras is not None else cfg.camera_names(), **train)
+
     if len(specs) == 1 and specs[0].plain:
-        return AdjacentFrameDataset(shards, subset=cfg.subset, split=resolve_train_split(cfg.train_split, shards),
-                                    exclude_scenes=holdout_names(cfg, shards), cameras=cfg.camera_names(), **train)
+        return one(0, specs[0])
     parts = []
     for k, spec in enumerate(specs):
-        src = spec.source
-        split_name = spec.split if spec.split is not None else cfg.train_split
         try:
-            parts.append(AdjacentFrameDataset(
-                src, subset=spec.subset if spec.subset is not None else cfg.subset,
-                split=resolve_train_split(split_name, src), exclude_scenes=holdout_names(cfg, src) if k == 0 else (),
-                cameras=spec.cameras if spec.cameras is not None else cfg.camera_names(), **train))
-        except StreamError:
-            raise
+            parts.append(one(k, spec))
         except ValueError as e:  # which stream, for a run of several
-            raise StreamError(f"stream {k + 1} ({redact(src)}): {e}") from None
-    return MixtureDataset(parts, specs, seed=cfg.seed, shuffle=True, batch_size=cfg.batch_size, world_size=world,
-                          rank=rank, global_batch=train["global_batch"])
+            raise StreamError(f"stream {k + 1} ({redact(spec.source)}): {e}") from None
+    return MixtureDataset(parts, specs)
 
 
 def holdout_names(cfg: Config, shards: str) -> list[str]:

@@ -21,7 +21,7 @@ from visionpad.shards.index import read_index
 def _direct(shards) -> M.CameraMeta:
     idx = read_index(shards)
     readers = [pa.ipc.open_file(pa.memory_map(str(shards / sh.files["cams"].file))) for sh in idx.shards]
-    return M.build(readers)
+    return M.build([r.read_all() for r in readers])
 
 
 def _same(a: M.CameraMeta, b: M.CameraMeta):
@@ -69,7 +69,7 @@ def test_pickle_maps_the_files_again_instead_of_copying(shards, cache):
     back = pickle.loads(blob)
     assert isinstance(back.T_global_ego, np.memmap)
     _same(back, src.meta)
-    own = M.build([src.reader(i)[0] for i in range(len(src.shards))])  # no folder: pickled whole
+    own = M.build([src.reader(i)[0].read_all() for i in range(len(src.shards))])  # no folder: pickled whole
     _same(pickle.loads(pickle.dumps(own)), own)
 
 
